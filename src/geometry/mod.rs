@@ -1,0 +1,7 @@
+//! Geometry shared by the rig, the model and the synthesiser: the rig calibration of eq 17
+//! (light positions from the rig frame into the object frame) and, in `camera`, the pinhole
+//! camera of eq 12.
+
+mod calibration;
+
+pub use calibration::Calibration;

@@ -1,0 +1,5 @@
+//! btfrig: a lighting-rig control daemon plus a BTF acquisition-and-fit service.
+//!
+//! See ARCHITECTURE.md for the map of modules and their invariants.
+
+pub mod geometry;
