@@ -2,6 +2,6 @@
 //! (light positions from the rig frame into the object frame) and, in `camera`, the pinhole
 //! camera of eq 12.
 
-mod calibration;
+pub mod calibration;
 
 pub use calibration::Calibration;

@@ -1,0 +1,403 @@
+//! The session manifest `session.json` (docs/session-format.md, version 1): serde types, loading
+//! with validation that names the bad field, and saving (atomically).
+
+use std::path::{Component, Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::geometry::calibration::HEIGHTS;
+use crate::geometry::Calibration;
+
+/// The format version this build reads and writes.
+pub const FORMAT_VERSION: u32 = 1;
+
+/// File name of the manifest inside a session directory.
+pub const MANIFEST: &str = "session.json";
+
+/// Why a session could not be read or written.
+#[derive(Debug, thiserror::Error)]
+pub enum SessionError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: invalid JSON: {source}")]
+    Json {
+        path: PathBuf,
+        source: serde_json::Error,
+    },
+    #[error("{path}: format_version {found} is not supported (this build reads {supported})")]
+    Version {
+        path: PathBuf,
+        found: u32,
+        supported: u32,
+    },
+    #[error("{path}: {field}: {why}")]
+    Invalid {
+        path: PathBuf,
+        field: String,
+        why: String,
+    },
+}
+
+/// The camera as recorded: a 3x4 projection in pixel units (eq 12) and the sensor's encoding.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraRecord {
+    pub width: u32,
+    pub height: u32,
+    /// Rows of `P = [R | t]`.
+    pub projection: [[f64; 4]; 3],
+    /// 8 or 16; `None` means "whatever the files are" (they must agree).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bit_depth: Option<u8>,
+    #[serde(default)]
+    pub response: Response,
+    /// Values at or above this are saturated and unused; default full scale of the bit depth.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub saturation: Option<u32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub exposure_s: Option<f64>,
+}
+
+/// How stored pixel values map to linear radiance.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Response {
+    #[default]
+    Linear,
+    Srgb,
+}
+
+/// The rig geometry as recorded (informational for the fit; lights are per frame).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RigRecord {
+    pub lamp_heights_mm: [f64; HEIGHTS],
+    pub radius_mm: f64,
+    #[serde(default)]
+    pub axis_mm: [f64; 2],
+    #[serde(default)]
+    pub bulb_radius_mm: f64,
+    /// The firmware's HELLO identification, when captured on a rig.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub firmware: Option<String>,
+}
+
+/// One planned position (captured or not).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlannedPosition {
+    pub index: usize,
+    pub height: usize,
+    pub angle_deg: f64,
+    pub light_rig: [f64; 3],
+    pub light_object: [f64; 3],
+}
+
+/// One captured frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FrameRecord {
+    /// Position index in the plan; unique within the session.
+    pub index: usize,
+    /// Image path relative to the session directory.
+    pub file: String,
+    /// Lamp height index 0..5 (selects eta).
+    pub height: usize,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub angle_deg: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub light_rig: Option<[f64; 3]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub light_object: Option<[f64; 3]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub started: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub captured: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub exposure_s: Option<f64>,
+    /// Hex SHA-256 of the file, checked on resume and fit when present.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sha256: Option<String>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub flags: Vec<String>,
+}
+
+/// `session.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Manifest {
+    pub format_version: u32,
+    #[serde(default)]
+    pub name: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub created: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source: Option<String>,
+    pub camera: CameraRecord,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rig: Option<RigRecord>,
+    #[serde(default)]
+    pub calibration: Calibration,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub plan: Vec<PlannedPosition>,
+    pub mask: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub range: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub truth: Option<String>,
+    #[serde(default)]
+    pub frames: Vec<FrameRecord>,
+    #[serde(default = "yes")]
+    pub complete: bool,
+}
+
+fn yes() -> bool {
+    true
+}
+
+impl Manifest {
+    /// Reads and validates `dir/session.json`.
+    pub fn load(dir: &Path) -> Result<Manifest, SessionError> {
+        let path = dir.join(MANIFEST);
+        let text = std::fs::read_to_string(&path).map_err(|source| SessionError::Io {
+            path: path.clone(),
+            source,
+        })?;
+        // Look at the version first so that a newer file gets a version error, not a field error.
+        #[derive(Deserialize)]
+        struct Version {
+            format_version: Option<u32>,
+        }
+        let version: Version =
+            serde_json::from_str(&text).map_err(|source| SessionError::Json {
+                path: path.clone(),
+                source,
+            })?;
+        match version.format_version {
+            Some(FORMAT_VERSION) => {}
+            Some(found) => {
+                return Err(SessionError::Version {
+                    path,
+                    found,
+                    supported: FORMAT_VERSION,
+                })
+            }
+            None => {
+                return Err(SessionError::Invalid {
+                    path,
+                    field: "format_version".into(),
+                    why: "missing".into(),
+                })
+            }
+        }
+        let manifest: Manifest =
+            serde_json::from_str(&text).map_err(|source| SessionError::Json {
+                path: path.clone(),
+                source,
+            })?;
+        manifest.validate(&path)?;
+        Ok(manifest)
+    }
+
+    /// Writes `dir/session.json` atomically.
+    pub fn save(&self, dir: &Path) -> Result<(), SessionError> {
+        let path = dir.join(MANIFEST);
+        let mut text = serde_json::to_string_pretty(self).map_err(|source| SessionError::Json {
+            path: path.clone(),
+            source,
+        })?;
+        text.push('\n');
+        super::atomic::write_atomic(&path, text.as_bytes())
+            .map_err(|source| SessionError::Io { path, source })
+    }
+
+    /// Checks every field a reader relies on; `path` names the file in errors.
+    pub fn validate(&self, path: &Path) -> Result<(), SessionError> {
+        let invalid = |field: String, why: String| SessionError::Invalid {
+            path: path.to_path_buf(),
+            field,
+            why,
+        };
+        let cam = &self.camera;
+        if cam.width == 0 || cam.height == 0 {
+            return Err(invalid("camera.width/height".into(), "must be > 0".into()));
+        }
+        for (r, row) in cam.projection.iter().enumerate() {
+            for (c, v) in row.iter().enumerate() {
+                if !v.is_finite() {
+                    return Err(invalid(
+                        format!("camera.projection[{r}][{c}]"),
+                        "not finite".into(),
+                    ));
+                }
+            }
+        }
+        let r = nalgebra::Matrix3::from_fn(|i, j| cam.projection[i][j]);
+        if r.determinant().abs() < 1e-12 * r.norm().powi(3).max(1e-300) {
+            return Err(invalid(
+                "camera.projection".into(),
+                "its left 3x3 block is singular".into(),
+            ));
+        }
+        if let Some(depth) = cam.bit_depth {
+            if depth != 8 && depth != 16 {
+                return Err(invalid("camera.bit_depth".into(), "must be 8 or 16".into()));
+            }
+        }
+        self.calibration
+            .validate()
+            .map_err(|why| invalid("calibration".into(), why))?;
+        check_relative(&self.mask).map_err(|why| invalid("mask".into(), why))?;
+        if let Some(range) = &self.range {
+            check_relative(range).map_err(|why| invalid("range".into(), why))?;
+        }
+        if let Some(truth) = &self.truth {
+            check_relative(truth).map_err(|why| invalid("truth".into(), why))?;
+        }
+        let mut seen = std::collections::HashSet::new();
+        for (i, frame) in self.frames.iter().enumerate() {
+            let field = |name: &str| format!("frames[{i}].{name}");
+            check_relative(&frame.file).map_err(|why| invalid(field("file"), why))?;
+            if !seen.insert(frame.index) {
+                return Err(invalid(
+                    field("index"),
+                    format!("index {} appears twice", frame.index),
+                ));
+            }
+            if frame.height >= HEIGHTS {
+                return Err(invalid(
+                    field("height"),
+                    format!(
+                        "{} is not a lamp height index 0..{}",
+                        frame.height,
+                        HEIGHTS - 1
+                    ),
+                ));
+            }
+            if frame.light_rig.is_none() && frame.light_object.is_none() {
+                return Err(invalid(
+                    field("light_object"),
+                    "a frame needs light_object or light_rig".into(),
+                ));
+            }
+            for (name, l) in [
+                ("light_rig", frame.light_rig),
+                ("light_object", frame.light_object),
+            ] {
+                if l.is_some_and(|l| l.iter().any(|v| !v.is_finite())) {
+                    return Err(invalid(field(name), "not finite".into()));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+impl FrameRecord {
+    /// The commanded light in the object frame: recorded, or from `light_rig` via the calibration.
+    pub fn light_object(&self, calibration: &Calibration) -> [f64; 3] {
+        match (self.light_object, self.light_rig) {
+            (Some(l), _) => l,
+            (None, Some(l)) => calibration.apply(nalgebra::Vector3::from(l)).into(),
+            (None, None) => [f64::NAN; 3], // rejected by Manifest::validate
+        }
+    }
+
+    /// The commanded light in the rig frame: recorded, or `Q⁻¹ (light_object − t)`.
+    pub fn light_rig(&self, calibration: &Calibration) -> [f64; 3] {
+        match (self.light_rig, self.light_object) {
+            (Some(l), _) => l,
+            (None, Some(l)) => {
+                let q = calibration.scale_rotation();
+                let rel = nalgebra::Vector3::from(l) - nalgebra::Vector3::from(calibration.t);
+                q.try_inverse()
+                    .map_or([f64::NAN; 3], |qi| (qi * rel).into())
+            }
+            (None, None) => [f64::NAN; 3],
+        }
+    }
+}
+
+/// A path inside the session directory: relative, no `..`, no root.
+pub fn check_relative(path: &str) -> Result<(), String> {
+    if path.is_empty() {
+        return Err("empty path".into());
+    }
+    let p = Path::new(path);
+    if p.components()
+        .any(|c| !matches!(c, Component::Normal(_) | Component::CurDir))
+    {
+        return Err(format!(
+            "{path:?} must be a relative path inside the session"
+        ));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn minimal() -> Manifest {
+        serde_json::from_str(
+            r#"{"format_version": 1,
+                "camera": {"width": 4, "height": 3,
+                           "projection": [[100,0,2,0],[0,100,1.5,0],[0,0,1,500]]},
+                "mask": "mask.png",
+                "frames": [{"index": 0, "file": "frames/0000.png", "height": 2,
+                            "light_object": [600, 0, 100]}]}"#,
+        )
+        .unwrap()
+    }
+
+    fn dir(tag: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("btfrig-fmt-{tag}-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    #[test]
+    fn minimal_hand_written_manifest_is_valid_and_round_trips() {
+        let m = minimal();
+        let d = dir("rt");
+        m.save(&d).unwrap();
+        assert_eq!(Manifest::load(&d).unwrap(), m);
+        assert!(m.complete);
+        assert_eq!(m.calibration, Calibration::IDENTITY);
+        assert_eq!(m.frames[0].light_rig(&m.calibration), [600.0, 0.0, 100.0]);
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
+    fn errors_name_the_field() {
+        let p = Path::new("s/session.json");
+        let mut m = minimal();
+        m.frames[0].height = 6;
+        let e = m.validate(p).unwrap_err().to_string();
+        assert!(e.contains("frames[0].height"), "{e}");
+        let mut m = minimal();
+        m.frames[0].file = "../../etc/passwd".into();
+        let e = m.validate(p).unwrap_err().to_string();
+        assert!(e.contains("frames[0].file"), "{e}");
+        let mut m = minimal();
+        m.camera.projection[1][2] = f64::NAN;
+        let e = m.validate(p).unwrap_err().to_string();
+        assert!(e.contains("camera.projection[1][2]"), "{e}");
+        let mut m = minimal();
+        m.frames.push(m.frames[0].clone());
+        let e = m.validate(p).unwrap_err().to_string();
+        assert!(e.contains("frames[1].index"), "{e}");
+    }
+
+    #[test]
+    fn newer_version_is_refused_with_both_numbers() {
+        let d = dir("ver");
+        std::fs::write(d.join(MANIFEST), r#"{"format_version": 7, "whatever": 1}"#).unwrap();
+        let e = Manifest::load(&d).unwrap_err().to_string();
+        assert!(e.contains('7') && e.contains('1'), "{e}");
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+}
