@@ -2,4 +2,6 @@
 //!
 //! See ARCHITECTURE.md for the map of modules and their invariants.
 
+pub mod config;
 pub mod geometry;
+pub mod rig;

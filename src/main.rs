@@ -1,1 +1,66 @@
-fn main() {}
+//! The `btfrig` command line: parses arguments, installs tracing and calls the library.
+
+use std::path::PathBuf;
+
+use anyhow::Context as _;
+use clap::{Parser, Subcommand};
+use tracing_subscriber::EnvFilter;
+
+use btfrig::config::Config;
+use btfrig::rig::plan::Plan;
+
+/// Lighting-rig control and BTF acquisition-and-fit.
+#[derive(Debug, Parser)]
+#[command(name = "btfrig", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Print the capture plan: every (height, angle) position, and the skipped ones.
+    Plan {
+        /// Config file (TOML); the embedded default when omitted.
+        #[arg(long, value_name = "FILE")]
+        config: Option<PathBuf>,
+        /// Print the plan as JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn main() -> anyhow::Result<()> {
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Plan { config, json } => plan(config, json),
+    }
+}
+
+/// The config at `path`, or the embedded default.
+fn load_config(path: Option<PathBuf>) -> anyhow::Result<Config> {
+    let config = match &path {
+        Some(path) => Config::load(path)?,
+        None => Config::embedded_default()?,
+    };
+    tracing::debug!(config = ?path, "config loaded");
+    Ok(config)
+}
+
+fn plan(config: Option<PathBuf>, json: bool) -> anyhow::Result<()> {
+    let config = load_config(config)?;
+    let plan = Plan::from_config(&config)?;
+    if json {
+        let text = serde_json::to_string_pretty(&plan).context("serialising the plan")?;
+        println!("{text}");
+    } else {
+        print!("{}", plan.table());
+        println!("{}", plan.summary());
+    }
+    Ok(())
+}
