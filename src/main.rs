@@ -55,12 +55,22 @@ fn load_config(path: Option<PathBuf>) -> anyhow::Result<Config> {
 fn plan(config: Option<PathBuf>, json: bool) -> anyhow::Result<()> {
     let config = load_config(config)?;
     let plan = Plan::from_config(&config)?;
-    if json {
-        let text = serde_json::to_string_pretty(&plan).context("serialising the plan")?;
-        println!("{text}");
+    let text = if json {
+        let mut text = serde_json::to_string_pretty(&plan).context("serialising the plan")?;
+        text.push('\n');
+        text
     } else {
-        print!("{}", plan.table());
-        println!("{}", plan.summary());
+        format!("{}{}\n", plan.table(), plan.summary())
+    };
+    write_stdout(&text)
+}
+
+/// Print to stdout; a closed pipe (`btfrig plan | head`) is not an error.
+fn write_stdout(text: &str) -> anyhow::Result<()> {
+    use std::io::Write as _;
+    let mut out = std::io::stdout().lock();
+    match out.write_all(text.as_bytes()).and_then(|()| out.flush()) {
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+        other => other.context("writing to stdout"),
     }
-    Ok(())
 }
