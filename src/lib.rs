@@ -2,5 +2,7 @@
 //!
 //! See ARCHITECTURE.md for the map of modules and their invariants.
 
+pub mod config;
 pub mod geometry;
+pub mod rig;
 pub mod session;
