@@ -95,11 +95,7 @@ pub struct Request {
 
 /// The next sequence number after `seq` (65535 wraps to 1; 0 is never produced).
 pub fn next_seq(seq: u16) -> u16 {
-    if seq >= u16::MAX {
-        1
-    } else {
-        seq + 1
-    }
+    seq.checked_add(1).unwrap_or(1)
 }
 
 /// What the device reports in `OK HELLO`: who it is and how it moves, so the host can time it.

@@ -595,6 +595,9 @@ fn text_of(line: &str) -> &[u8] {
     line.as_bytes()
 }
 
+/// The last request of an exchange: decoded, as text, the cache's stored reply, reused?
+type Sent = (Result<Request, DecodeError>, String, Option<Vec<u8>>, bool);
+
 #[test]
 fn exchanges_decode_reencode_and_agree_with_the_replay_cache() {
     let exchanges = vectors::parse_exchanges(vectors::EXCHANGES).unwrap();
@@ -603,7 +606,7 @@ fn exchanges_decode_reencode_and_agree_with_the_replay_cache() {
     for ex in &exchanges {
         let mut cache = ReplayCache::new();
         // The last request sent, and what the cache said about it.
-        let mut last: Option<(Result<Request, DecodeError>, String, Option<Vec<u8>>, bool)> = None;
+        let mut last: Option<Sent> = None;
         for step in &ex.steps {
             match step {
                 Step::Send(line) => {
@@ -652,6 +655,12 @@ fn exchanges_decode_reencode_and_agree_with_the_replay_cache() {
                                     Err(ErrorReply::new(ErrorCode::SeqReused))
                                 );
                             } else {
+                                assert_ne!(
+                                    reply.result,
+                                    Err(ErrorReply::new(ErrorCode::SeqReused)),
+                                    "{}: {sent_line} is new",
+                                    ex.title
+                                );
                                 assert!(cache.store(r.seq, sent_line.as_bytes(), &bytes));
                             }
                         }
