@@ -739,3 +739,29 @@ fn vector_parser_reports_bad_files() {
     assert_eq!(vectors::unescape("a\\x41\\\\\\r").unwrap(), b"aA\\\r");
     assert!(vectors::unescape("\\x4").is_err());
 }
+
+#[test]
+fn protocol_md_examples_are_golden_lines() {
+    let spec = include_str!("../PROTOCOL.md");
+    let mut n = 0;
+    for l in spec.lines() {
+        let Some((tag, line)) = l.split_once(' ') else {
+            continue;
+        };
+        if [">", "<", "!"].contains(&tag) && line.contains(" *") {
+            n += 1;
+            assert!(
+                vectors::EXCHANGES.lines().any(|v| v == l),
+                "not in vectors: {l}"
+            );
+        }
+    }
+    assert!(n >= 40, "only {n} example lines");
+    // The timing example of section 9: 0 -> -85 deg at 30 deg/s, 60 deg/s².
+    let c = caps();
+    assert_eq!(c.move_timeout_ms(Millideg(0), Millideg(-85_000)), 7668);
+    assert!(spec.contains("the host waits 7.67 s"));
+    // The checksum example of section 2.
+    assert!(spec.contains("`btfrig rig crc \"4 HOME\"` prints\n`4 HOME *E1`"));
+    assert_eq!(seal_line("4 HOME"), "4 HOME *E1");
+}
