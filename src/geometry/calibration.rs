@@ -2,7 +2,7 @@
 //! commanded light positions from the rig frame into the object frame) and eq 18 (one intensity
 //! per lamp height).
 
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::{Matrix3, Matrix3x4, Vector3};
 use serde::{Deserialize, Serialize};
 
 /// Number of lamp heights on the rig.
@@ -43,6 +43,12 @@ impl Calibration {
         self.scale_rotation() * l_rig + Vector3::from(self.t)
     }
 
+    /// Derivative of eq 17's corrected light position with respect to `q` (3x4, column j is
+    /// `d l' / d q_j`). The derivative with respect to `t` is the identity.
+    pub fn apply_jacobian_q(&self, l_rig: Vector3<f64>) -> Matrix3x4<f64> {
+        scale_rotation_jacobian(self.q, l_rig)
+    }
+
     /// Every field finite and every eta positive; the name of the first bad field otherwise.
     pub fn validate(&self) -> Result<(), String> {
         if let Some(i) = self.q.iter().position(|v| !v.is_finite()) {
@@ -77,6 +83,36 @@ pub fn scale_rotation(q: [f64; 4]) -> Matrix3<f64> {
     )
 }
 
+/// `d (Q(q) l) / d q` for a fixed vector `l` (3x4, column j is `(dQ/dq_j) l`).
+///
+/// Every entry of `Q(q)` is a quadratic form in `q`, so each column is linear in `q`.
+pub fn scale_rotation_jacobian(q: [f64; 4], l: Vector3<f64>) -> Matrix3x4<f64> {
+    let [a, b, c, d] = q;
+    let [x, y, z] = [l.x, l.y, l.z];
+    // dQ/da = 2 [[a, -d, c], [d, a, -b], [-c, b, a]], and likewise for b, c, d.
+    let da = Vector3::new(
+        a * x - d * y + c * z,
+        d * x + a * y - b * z,
+        -c * x + b * y + a * z,
+    );
+    let db = Vector3::new(
+        b * x + c * y + d * z,
+        c * x - b * y - a * z,
+        d * x + a * y - b * z,
+    );
+    let dc = Vector3::new(
+        -c * x + b * y + a * z,
+        b * x + c * y + d * z,
+        -a * x + d * y - c * z,
+    );
+    let dd = Vector3::new(
+        -d * x - a * y + b * z,
+        a * x - d * y + c * z,
+        b * x + c * y + d * z,
+    );
+    Matrix3x4::from_columns(&[da * 2.0, db * 2.0, dc * 2.0, dd * 2.0])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -95,5 +131,45 @@ mod tests {
         assert!((m.determinant() - n2.powi(3)).abs() < 1e-12);
         let mtm = m.transpose() * m;
         assert!((mtm - Matrix3::identity() * n2 * n2).norm() < 1e-12);
+    }
+
+    #[test]
+    fn scale_rotation_jacobian_matches_finite_differences() {
+        let mut rng = crate::model::gradient_check::SeededRng::new(17);
+        for _ in 0..20 {
+            let q0: Vec<f64> = (0..4)
+                .map(|i| rng.uniform(-1.0, 1.0) + f64::from(i == 0))
+                .collect();
+            let l = Vector3::new(
+                rng.uniform(-600.0, 600.0),
+                rng.uniform(-600.0, 600.0),
+                400.0,
+            );
+            let q = [q0[0], q0[1], q0[2], q0[3]];
+            let jac = scale_rotation_jacobian(q, l);
+            let cols: Vec<Vector3<f64>> = (0..4).map(|j| jac.column(j).into_owned()).collect();
+            let f = |p: &[f64]| scale_rotation([p[0], p[1], p[2], p[3]]) * l;
+            crate::model::gradient_check::assert_gradient("d(Q l)/dq", f, &q0, &cols, 1e-3);
+        }
+    }
+
+    #[test]
+    fn scale_rotation_is_scaled_orthogonal_at_random_q() {
+        let mut rng = crate::model::gradient_check::SeededRng::new(5);
+        for _ in 0..50 {
+            let q = [0; 4].map(|_: i32| rng.uniform(-2.0, 2.0));
+            let n2: f64 = q.iter().map(|v| v * v).sum();
+            let m = scale_rotation(q);
+            let tol = 1e-12 * n2.powi(3).max(1.0);
+            assert!(
+                (m.determinant() - n2.powi(3)).abs() < tol,
+                "det Q != |q|^6 at {q:?}"
+            );
+            let mtm = m.transpose() * m;
+            assert!(
+                (mtm - Matrix3::identity() * n2 * n2).norm() < tol,
+                "QtQ != |q|^4 I at {q:?}"
+            );
+        }
     }
 }

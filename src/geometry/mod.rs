@@ -3,5 +3,7 @@
 //! camera of eq 12.
 
 mod calibration;
+pub mod camera;
 
 pub use calibration::Calibration;
+pub use camera::Camera;
