@@ -71,11 +71,16 @@ pub struct BasisResponse {
     pub d_eta: Vector3<f64>,
 }
 
-/// `M` only (for `predict`).
+/// `M` only (for `predict`). Skips the `exp` for a basis with `s = 0` (the generic diffuse
+/// bases), whose specular term is exactly zero inside the usable set.
 #[inline]
 pub fn basis_value(basis: &Basis, eta: f64, s: &Shading) -> Vector3<f64> {
-    let spec = (basis.rho * s.alpha2).exp() * (1.0 / s.cos_gamma);
-    (basis.diffuse * s.cos_beta + basis.specular * spec) * eta
+    let mut m = basis.diffuse * s.cos_beta;
+    if basis.specular != Vector3::zeros() {
+        let spec = (basis.rho * s.alpha2).exp() * (1.0 / s.cos_gamma);
+        m += basis.specular * spec;
+    }
+    m * eta
 }
 
 /// `M` with its derivatives.

@@ -13,11 +13,11 @@
 //!   gamma)`, prediction `i = sum_m w_m M_m`, residual `r = i - i_observed` (RGB).
 //! - Observations are selected once with [`usable`] (`cos beta > COS_BETA_MIN = 0.05`,
 //!   `cos gamma > COS_GAMMA_MIN = 0.1`); inside the selection the model is smooth and unclamped.
-//!   See [`shading`] for the rule and for `alpha -> 0`, [`normal`] for the boundary rule and
+//!   See [`mod@shading`] for the rule and for `alpha -> 0`, [`normal`] for the boundary rule and
 //!   the orientation of normals.
 //!
 //! # Layers
-//! (a) [`shading`]: `(n, x, v, l) -> (cos beta, cos gamma, alpha^2)` and gradients;
+//! (a) [`mod@shading`]: `(n, x, v, l) -> (cos beta, cos gamma, alpha^2)` and gradients;
 //! (b) [`basis`]: one basis' response and its derivatives in `(d, s, rho)`, the shading and `eta`;
 //! (c) [`normal`]: stencil, points on rays, the eq 11 normal and `dn/dlambda`;
 //! (d) [`observation`]: [`predict`] and [`observation_jacobian`] (layout in its doc comment).
@@ -31,8 +31,8 @@ pub mod shading;
 
 pub use basis::{basis_response, basis_value, Basis, BasisResponse};
 pub use normal::{
-    ray_point, stencil_normal, surface_point, Difference, PixelGeometry, Stencil, SurfacePoint,
-    DOWN, LEFT, NEIGHBOUR_OFFSETS, OWN, RIGHT, UP,
+    ray_point, stencil_normal, stencil_rays, surface_point, Difference, PixelGeometry, Stencil,
+    SurfacePoint, DOWN, LEFT, NEIGHBOUR_OFFSETS, OWN, RIGHT, UP,
 };
 pub use observation::{
     observation_jacobian, predict, BasisBlock, Light, ObservationJacobian, Prediction,

@@ -36,6 +36,8 @@
 
 use nalgebra::Vector3;
 
+use crate::geometry::Camera;
+
 /// Index of the pixel itself in the stencil arrays.
 pub const OWN: usize = 0;
 /// Index of `(u - 1, v)`.
@@ -151,6 +153,11 @@ pub fn ray_point(centre: &Vector3<f64>, ray: &Vector3<f64>, lambda: f64) -> Vect
     centre + ray * lambda
 }
 
+/// The unit rays of pixel `(u, v)`'s stencil points, in stencil order (compute once per pixel).
+pub fn stencil_rays(camera: &Camera, u: f64, v: f64) -> [Vector3<f64>; 5] {
+    NEIGHBOUR_OFFSETS.map(|(du, dv)| camera.ray(u + f64::from(du), v + f64::from(dv)))
+}
+
 /// The two tangents `(t_u, t_v)` of the stencil from its points (unused points are ignored).
 #[inline]
 fn tangents(stencil: &Stencil, points: &[Vector3<f64>; 5]) -> (Vector3<f64>, Vector3<f64>) {
@@ -253,7 +260,6 @@ impl PixelGeometry {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::Camera;
     use crate::model::gradient_check::{assert_gradient, SeededRng};
 
     fn all_stencils() -> Vec<Stencil> {
@@ -295,10 +301,6 @@ mod tests {
         .expect("valid camera")
     }
 
-    fn rays_at(cam: &Camera, u: f64, v: f64) -> [Vector3<f64>; 5] {
-        NEIGHBOUR_OFFSETS.map(|(du, dv)| cam.ray(u + f64::from(du), v + f64::from(dv)))
-    }
-
     #[test]
     fn normal_jacobian_matches_finite_differences() {
         let cam = test_camera();
@@ -307,7 +309,7 @@ mod tests {
         for stencil in all_stencils() {
             for _ in 0..10 {
                 let (u, v) = (rng.uniform(100.0, 500.0), rng.uniform(100.0, 400.0));
-                let rays = rays_at(&cam, u, v);
+                let rays = stencil_rays(&cam, u, v);
                 let base = rng.uniform(500.0, 800.0);
                 let mut lambdas = [0.0; 5].map(|_: f64| base + rng.uniform(-0.4, 0.4));
                 // Garbage where the stencil does not look must not matter.
@@ -395,7 +397,7 @@ mod tests {
                     continue;
                 };
                 let lambdas = nb.map(|l| l.unwrap_or(f64::NAN));
-                let rays = rays_at(&cam, f64::from(u), f64::from(v));
+                let rays = stencil_rays(&cam, f64::from(u), f64::from(v));
                 let g = PixelGeometry::new(&c, &stencil, &rays, &lambdas).expect("normal");
                 let x = g.point.x;
                 assert!((x - cam.point(f64::from(u), f64::from(v), own)).norm() < 1e-9);
@@ -469,7 +471,7 @@ mod tests {
                 let cam =
                     Camera::look_at(f, f, 0.0, 0.0, 1, 1, eye, sc, Vector3::z()).expect("cam");
                 let (u, v) = cam.project(&x);
-                let rays = rays_at(&cam, u, v);
+                let rays = stencil_rays(&cam, u, v);
                 let lambdas = rays.map(|d| hit(&cam.centre(), &d, &sc, r).unwrap_or(f64::NAN));
                 let g = PixelGeometry::new(&cam.centre(), stencil, &rays, &lambdas).expect("n");
                 g.point.n.dot(&truth).clamp(-1.0, 1.0).acos()

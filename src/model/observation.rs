@@ -25,7 +25,7 @@ pub struct Light {
 
 impl Light {
     /// Apply the calibration to a commanded position on lamp height `height`; `None` if
-    /// `height` is not a lamp height (`>= geometry::calibration::HEIGHTS`).
+    /// `height` is not a lamp height (`height >= calib.eta.len()`).
     pub fn from_calibration(
         calib: &Calibration,
         l_rig: Vector3<f64>,
