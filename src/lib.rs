@@ -4,5 +4,6 @@
 
 pub mod config;
 pub mod geometry;
+pub mod model;
 pub mod rig;
 pub mod session;
