@@ -6,6 +6,8 @@
 
 pub mod atomic;
 pub mod format;
+pub mod journal;
 pub mod npy;
+pub mod store;
 
 pub use format::{FrameRecord, Manifest, SessionError, FORMAT_VERSION};

@@ -1,0 +1,462 @@
+//! A session directory being recorded: creation, committing frames (frame file first, then the
+//! journal, then the manifest — each step atomic), and resuming after a crash with every frame
+//! on disk verified against its checksum.
+//!
+//! Invariant: a frame listed in `session.json` exists whole on disk with the listed sha256; a
+//! frame file not listed (a crash between the steps) or failing its checksum is moved aside,
+//! never deleted, and its position is captured again.
+
+use std::path::{Path, PathBuf};
+
+use sha2::{Digest, Sha256};
+
+use super::atomic::{self, TMP_SUFFIX};
+use super::format::{FrameRecord, Manifest, PlannedPosition, SessionError, MANIFEST};
+use super::journal::{self, Journal, Kind};
+
+/// Subdirectory of the frames.
+pub const FRAMES_DIR: &str = "frames";
+
+/// Why a session could not be created, resumed or extended.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error(transparent)]
+    Session(#[from] SessionError),
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{0}: a session already exists there (resume it with --resume, or choose another directory)")]
+    Exists(PathBuf),
+    #[error("{0}: not empty and not a session; refusing to write into it")]
+    NotEmpty(PathBuf),
+    #[error("position {index} is not in the session's plan")]
+    UnknownPosition { index: usize },
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> StoreError + '_ {
+    move |source| StoreError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// What `resume` found on disk.
+#[derive(Debug, Default, Clone, PartialEq)]
+pub struct ResumeReport {
+    /// Frames verified and kept.
+    pub kept: usize,
+    /// Frames whose file was missing or failed its checksum: (file, why); they are retaken.
+    pub rejected: Vec<(String, String)>,
+    /// Half-written temporary files removed.
+    pub tmp_removed: Vec<String>,
+    /// Complete frame files not listed in the manifest, moved aside (`.orphan`).
+    pub orphans: Vec<String>,
+}
+
+/// An open session directory.
+#[derive(Debug)]
+pub struct SessionStore {
+    dir: PathBuf,
+    manifest: Manifest,
+    journal: Journal,
+}
+
+/// Hex SHA-256 of `bytes`.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
+impl SessionStore {
+    /// Starts a new session in `dir` (created if missing; must be empty if present).
+    pub fn create(dir: &Path, mut manifest: Manifest) -> Result<SessionStore, StoreError> {
+        if dir.join(MANIFEST).exists() {
+            return Err(StoreError::Exists(dir.to_path_buf()));
+        }
+        if dir.exists() {
+            let mut entries = std::fs::read_dir(dir).map_err(io_err(dir))?;
+            if entries.next().is_some() {
+                return Err(StoreError::NotEmpty(dir.to_path_buf()));
+            }
+        }
+        let frames = dir.join(FRAMES_DIR);
+        std::fs::create_dir_all(&frames).map_err(io_err(&frames))?;
+        manifest.complete = false;
+        manifest.validate(&dir.join(MANIFEST))?;
+        manifest.save(dir)?;
+        let mut journal = Journal::open(dir).map_err(io_err(dir))?;
+        journal
+            .record(
+                Kind::Session,
+                serde_json::json!({"what": "created", "name": manifest.name}),
+            )
+            .and_then(|_| journal.sync())
+            .map_err(io_err(journal.path()))?;
+        Ok(SessionStore {
+            dir: dir.to_path_buf(),
+            manifest,
+            journal,
+        })
+    }
+
+    /// Reopens an interrupted session: removes half-written files, verifies every listed
+    /// frame's checksum, and moves aside what cannot be trusted so that it is captured again.
+    pub fn resume(dir: &Path) -> Result<(SessionStore, ResumeReport), StoreError> {
+        let mut manifest = Manifest::load(dir)?;
+        let mut report = ResumeReport::default();
+        let frames_dir = dir.join(FRAMES_DIR);
+        std::fs::create_dir_all(&frames_dir).map_err(io_err(&frames_dir))?;
+        for entry in std::fs::read_dir(&frames_dir)
+            .map_err(io_err(&frames_dir))?
+            .flatten()
+        {
+            let name = entry.file_name().to_string_lossy().to_string();
+            if name.ends_with(TMP_SUFFIX) {
+                std::fs::remove_file(entry.path()).map_err(io_err(&entry.path()))?;
+                report.tmp_removed.push(format!("{FRAMES_DIR}/{name}"));
+            }
+        }
+        let mut kept = Vec::new();
+        for frame in std::mem::take(&mut manifest.frames) {
+            match verify_frame(dir, &frame) {
+                Ok(()) => kept.push(frame),
+                Err(why) => {
+                    let path = dir.join(&frame.file);
+                    if path.exists() {
+                        set_aside(&path, "corrupt")?;
+                    }
+                    report.rejected.push((frame.file.clone(), why));
+                }
+            }
+        }
+        report.kept = kept.len();
+        manifest.frames = kept;
+        // Frame files the manifest does not list: a crash after the file, before the manifest.
+        let listed: std::collections::HashSet<&str> =
+            manifest.frames.iter().map(|f| f.file.as_str()).collect();
+        for entry in std::fs::read_dir(&frames_dir)
+            .map_err(io_err(&frames_dir))?
+            .flatten()
+        {
+            let rel = format!("{FRAMES_DIR}/{}", entry.file_name().to_string_lossy());
+            let is_frame = rel.ends_with(".png") || rel.ends_with(".tiff");
+            if is_frame && !listed.contains(rel.as_str()) {
+                set_aside(&entry.path(), "orphan")?;
+                report.orphans.push(rel);
+            }
+        }
+        manifest.complete = false;
+        manifest.save(dir)?;
+        let mut journal = Journal::open(dir).map_err(io_err(dir))?;
+        journal
+            .record(
+                Kind::Session,
+                serde_json::json!({
+                    "what": "resumed",
+                    "kept": report.kept,
+                    "rejected": report.rejected,
+                    "tmp_removed": report.tmp_removed,
+                    "orphans": report.orphans,
+                }),
+            )
+            .and_then(|_| journal.sync())
+            .map_err(io_err(journal.path()))?;
+        Ok((
+            SessionStore {
+                dir: dir.to_path_buf(),
+                manifest,
+                journal,
+            },
+            report,
+        ))
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    pub fn manifest(&self) -> &Manifest {
+        &self.manifest
+    }
+
+    pub fn journal(&mut self) -> &mut Journal {
+        &mut self.journal
+    }
+
+    /// Planned positions with no frame yet, in plan order.
+    pub fn pending(&self) -> Vec<PlannedPosition> {
+        let done: std::collections::HashSet<usize> =
+            self.manifest.frames.iter().map(|f| f.index).collect();
+        self.manifest
+            .plan
+            .iter()
+            .filter(|p| !done.contains(&p.index))
+            .cloned()
+            .collect()
+    }
+
+    /// Writes a frame (atomically), journals it (fsynced), then lists it in the manifest
+    /// (atomically). `record.file` and `record.sha256` are filled in here.
+    pub fn commit_frame(
+        &mut self,
+        bytes: &[u8],
+        extension: &str,
+        mut record: FrameRecord,
+    ) -> Result<FrameRecord, StoreError> {
+        if !self.manifest.plan.iter().any(|p| p.index == record.index) {
+            return Err(StoreError::UnknownPosition {
+                index: record.index,
+            });
+        }
+        let rel = format!("{FRAMES_DIR}/{:04}.{extension}", record.index);
+        let path = self.dir.join(&rel);
+        if path.exists() {
+            // Never overwrite: whatever is there was not listed, so keep it aside.
+            set_aside(&path, "orphan")?;
+        }
+        atomic::write_atomic(&path, bytes).map_err(io_err(&path))?;
+        record.file = rel;
+        record.sha256 = Some(sha256_hex(bytes));
+        self.journal
+            .record(
+                Kind::Capture,
+                serde_json::to_value(&record).unwrap_or_default(),
+            )
+            .and_then(|_| self.journal.sync())
+            .map_err(io_err(self.journal.path()))?;
+        self.manifest.frames.retain(|f| f.index != record.index);
+        self.manifest.frames.push(record.clone());
+        self.manifest.frames.sort_by_key(|f| f.index);
+        self.manifest.save(&self.dir)?;
+        Ok(record)
+    }
+
+    /// Records a lifecycle event (`interrupted`, `completed`, `failed`) and fsyncs.
+    pub fn note_session(
+        &mut self,
+        what: &str,
+        detail: serde_json::Value,
+    ) -> Result<(), StoreError> {
+        self.journal
+            .record(
+                Kind::Session,
+                serde_json::json!({"what": what, "detail": detail}),
+            )
+            .and_then(|_| self.journal.sync())
+            .map_err(io_err(self.journal.path()))
+    }
+
+    /// Marks the session complete when every planned position has a frame.
+    pub fn finish(&mut self) -> Result<bool, StoreError> {
+        let complete = self.pending().is_empty();
+        self.manifest.complete = complete;
+        self.manifest.save(&self.dir)?;
+        self.note_session(
+            if complete { "completed" } else { "incomplete" },
+            serde_json::json!({"frames": self.manifest.frames.len()}),
+        )?;
+        Ok(complete)
+    }
+
+    /// Writes an auxiliary file (mask, range data, truth) atomically, relative to the session.
+    pub fn write_file(&self, rel: &str, bytes: &[u8]) -> Result<(), StoreError> {
+        super::format::check_relative(rel).map_err(|why| SessionError::Invalid {
+            path: self.dir.join(MANIFEST),
+            field: "file".into(),
+            why,
+        })?;
+        let path = self.dir.join(rel);
+        if let Some(parent) = path.parent() {
+            std::fs::create_dir_all(parent).map_err(io_err(parent))?;
+        }
+        atomic::write_atomic(&path, bytes).map_err(io_err(&path))
+    }
+}
+
+/// Checks that a listed frame's file exists and matches its sha256 (when it has one).
+pub fn verify_frame(dir: &Path, frame: &FrameRecord) -> Result<(), String> {
+    let path = dir.join(&frame.file);
+    let bytes = std::fs::read(&path).map_err(|e| format!("{}: {e}", frame.file))?;
+    match &frame.sha256 {
+        Some(expected) => {
+            let found = sha256_hex(&bytes);
+            if !found.eq_ignore_ascii_case(expected) {
+                return Err(format!(
+                    "{}: checksum mismatch (sha256 {found}, session.json says {expected})",
+                    frame.file
+                ));
+            }
+            Ok(())
+        }
+        None => Ok(()),
+    }
+}
+
+/// Renames `path` to `path.<tag>[.N]`, never replacing an existing file.
+fn set_aside(path: &Path, tag: &str) -> Result<PathBuf, StoreError> {
+    for n in 0.. {
+        let mut name = path.file_name().unwrap_or_default().to_os_string();
+        name.push(format!(".{tag}"));
+        if n > 0 {
+            name.push(format!(".{n}"));
+        }
+        let target = path.with_file_name(name);
+        if !target.exists() {
+            std::fs::rename(path, &target).map_err(io_err(path))?;
+            tracing::warn!(from = %path.display(), to = %target.display(), "frame set aside");
+            return Ok(target);
+        }
+    }
+    unreachable!("an unbounded range always yields a free name")
+}
+
+/// The wall clock now, for frame timestamps.
+pub fn now() -> String {
+    journal::wall_now()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::session::format::CameraRecord;
+
+    pub(crate) fn manifest(positions: usize) -> Manifest {
+        Manifest {
+            format_version: 1,
+            name: "t".into(),
+            created: None,
+            source: Some("capture".into()),
+            camera: CameraRecord {
+                width: 4,
+                height: 3,
+                projection: [
+                    [100.0, 0.0, 2.0, 0.0],
+                    [0.0, 100.0, 1.5, 0.0],
+                    [0.0, 0.0, 1.0, 500.0],
+                ],
+                bit_depth: Some(8),
+                response: Default::default(),
+                saturation: None,
+                exposure_s: None,
+            },
+            rig: None,
+            calibration: Default::default(),
+            plan: (0..positions)
+                .map(|i| PlannedPosition {
+                    index: i,
+                    height: 1,
+                    angle_deg: i as f64 * 5.0,
+                    light_rig: [500.0, 0.0, 0.0],
+                    light_object: [500.0, 0.0, 0.0],
+                })
+                .collect(),
+            mask: "mask.png".into(),
+            range: None,
+            truth: None,
+            frames: vec![],
+            complete: false,
+        }
+    }
+
+    fn record(index: usize) -> FrameRecord {
+        FrameRecord {
+            index,
+            file: String::new(),
+            height: 1,
+            angle_deg: Some(index as f64 * 5.0),
+            light_rig: Some([500.0, 0.0, 0.0]),
+            light_object: Some([500.0, 0.0, 0.0]),
+            started: Some(now()),
+            captured: Some(now()),
+            exposure_s: None,
+            sha256: None,
+            flags: vec![],
+        }
+    }
+
+    fn tmpdir(tag: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("btfrig-store-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        d
+    }
+
+    #[test]
+    fn resume_keeps_good_frames_and_retakes_corrupt_torn_and_orphaned_ones() {
+        let dir = tmpdir("resume");
+        let mut store = SessionStore::create(&dir, manifest(5)).unwrap();
+        for i in 0..4 {
+            store
+                .commit_frame(format!("frame {i}").as_bytes(), "png", record(i))
+                .unwrap();
+        }
+        drop(store);
+        // Corrupt frame 1, leave a half-written frame 4 and an unlisted complete file 3.
+        std::fs::write(dir.join("frames/0001.png"), b"frame X").unwrap();
+        std::fs::write(dir.join("frames/0004.png.tmp"), b"fra").unwrap();
+        let mut m = Manifest::load(&dir).unwrap();
+        m.frames.retain(|f| f.index != 3);
+        m.save(&dir).unwrap();
+
+        let (store, report) = SessionStore::resume(&dir).unwrap();
+        assert_eq!(report.kept, 2);
+        assert_eq!(report.rejected.len(), 1);
+        assert!(
+            report.rejected[0].1.contains("frames/0001.png"),
+            "{:?}",
+            report.rejected
+        );
+        assert!(
+            report.rejected[0].1.contains("checksum"),
+            "{:?}",
+            report.rejected
+        );
+        assert_eq!(report.tmp_removed, ["frames/0004.png.tmp"]);
+        assert_eq!(report.orphans, ["frames/0003.png"]);
+        let pending: Vec<usize> = store.pending().iter().map(|p| p.index).collect();
+        assert_eq!(pending, [1, 3, 4]);
+        // Nothing recorded was deleted: the corrupt and orphan files are kept aside.
+        assert!(dir.join("frames/0001.png.corrupt").exists());
+        assert!(dir.join("frames/0003.png.orphan").exists());
+        let (entries, _) = journal::read(&dir).unwrap();
+        assert!(entries
+            .iter()
+            .any(|e| e.data.get("what").and_then(|w| w.as_str()) == Some("resumed")));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn create_refuses_existing_session_and_foreign_directory() {
+        let dir = tmpdir("exists");
+        SessionStore::create(&dir, manifest(1)).unwrap();
+        let e = SessionStore::create(&dir, manifest(1)).unwrap_err();
+        assert!(matches!(e, StoreError::Exists(_)), "{e}");
+        let other = tmpdir("foreign");
+        std::fs::create_dir_all(&other).unwrap();
+        std::fs::write(other.join("thesis.tex"), "precious").unwrap();
+        let e = SessionStore::create(&other, manifest(1)).unwrap_err();
+        assert!(matches!(e, StoreError::NotEmpty(_)), "{e}");
+        assert_eq!(
+            std::fs::read_to_string(other.join("thesis.tex")).unwrap(),
+            "precious"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+        std::fs::remove_dir_all(&other).unwrap();
+    }
+
+    #[test]
+    fn finish_marks_complete_only_when_all_positions_are_captured() {
+        let dir = tmpdir("finish");
+        let mut store = SessionStore::create(&dir, manifest(2)).unwrap();
+        store.commit_frame(b"a", "png", record(0)).unwrap();
+        assert!(!store.finish().unwrap());
+        store.commit_frame(b"b", "png", record(1)).unwrap();
+        assert!(store.finish().unwrap());
+        assert!(Manifest::load(&dir).unwrap().complete);
+        assert!(store.commit_frame(b"c", "png", record(9)).is_err());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
