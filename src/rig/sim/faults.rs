@@ -22,8 +22,8 @@ flip-event:N    flip one bit in each of the next N events the rig sends
 flip-p:P        flip one bit in any sent line with probability P
 delay:MS[:N]    delay the next N replies (all, without N) by MS real milliseconds
 lose:N          never send the next N replies
-stall           the next motion stalls: FAULT STALL, never completes
-stall-silent    the next motion stops without any event (moving=1 forever)
+stall           the next MOVE stalls: FAULT STALL, it never completes
+stall-silent    the next MOVE stops without any event (moving=1 forever)
 disconnect:MS   when the next motion starts, unplug for MS real ms, then come back un-homed
 disconnect-now:MS  unplug at once for MS real ms
 lamp-fail:H     lamp H fails when next switched on (LAMP_FAIL, then ERR 10)
@@ -53,7 +53,7 @@ pub enum Fault {
     },
     /// Never send the next N replies.
     Lose(u32),
-    /// The next motion stalls.
+    /// The next MOVE stalls.
     Stall(StallMode),
     /// Unplug the port for `off` (real time), now or when the next motion starts.
     Disconnect {

@@ -481,3 +481,150 @@ impl Firmware {
         }
     }
 }
+
+/// Replays the golden exchanges against a firmware on a manual clock. Shared by the unit test
+/// and the pty integration test's setup.
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rig::sim::faults::Fault;
+    use crate::rig::sim::mechanics::StallMode;
+    use crate::rig::sim::SimOptions;
+    use firmware_protocol::vectors::{parse_exchanges, parse_malformed, Direction, Step, EXCHANGES};
+
+    /// The faults an exchange's title calls for.
+    pub(crate) fn faults_for(title: &str) -> Vec<Fault> {
+        if title.starts_with("motor stall") {
+            vec![Fault::Stall(StallMode::Fault)]
+        } else if title.starts_with("end-of-travel") {
+            vec![Fault::LimitSwitch {
+                side: firmware_protocol::Side::Max,
+                deg: 165.25,
+            }]
+        } else if title.starts_with("a failed lamp") {
+            vec![Fault::LampFail(4)]
+        } else {
+            Vec::new()
+        }
+    }
+
+    fn firmware_for(title: &str) -> Firmware {
+        let mut fw = SimOptions::as_vectors_assume()
+            .build_firmware()
+            .expect("vector firmware");
+        for f in faults_for(title) {
+            let m = fw.mechanics_mut();
+            match f {
+                Fault::Stall(mode) => m.arm_stall(mode),
+                Fault::LimitSwitch { side, deg } => m.set_switch(side, deg),
+                Fault::LampFail(h) => m.arm_lamp_fail(h),
+                _ => {}
+            }
+        }
+        fw
+    }
+
+    #[test]
+    fn golden_exchanges_replay_byte_for_byte() {
+        let exchanges = parse_exchanges(EXCHANGES).expect("vectors parse");
+        let mut replayed = 0;
+        for ex in &exchanges {
+            if ex
+                .steps
+                .iter()
+                .any(|s| matches!(s, Step::Tolerate { .. }))
+            {
+                continue; // a foreign device's lines: host-side only
+            }
+            let mut fw = firmware_for(&ex.title);
+            let mut now = Duration::ZERO;
+            let mut pending: VecDeque<Outgoing> = VecDeque::new();
+            for step in &ex.steps {
+                let (want, is_reply) = match step {
+                    Step::Send(line) => {
+                        fw.receive(now, line.as_bytes());
+                        pending.extend(fw.drain());
+                        continue;
+                    }
+                    Step::Reply(l) => (l, true),
+                    Step::Event(l) => (l, false),
+                    Step::Tolerate { .. } => unreachable!(),
+                };
+                // Let simulated time pass (10 ms steps, at most 60 s) until a line comes out.
+                let mut waited = Duration::ZERO;
+                while pending.is_empty() && waited < Duration::from_secs(60) {
+                    now += Duration::from_millis(10);
+                    waited += Duration::from_millis(10);
+                    fw.step(now);
+                    pending.extend(fw.drain());
+                }
+                let got = pending
+                    .pop_front()
+                    .unwrap_or_else(|| panic!("{}: nothing sent, expected {want}", ex.title));
+                assert_eq!(
+                    String::from_utf8_lossy(&got.bytes),
+                    format!("{want}\n"),
+                    "{}",
+                    ex.title
+                );
+                assert_eq!(got.is_reply, is_reply, "{}: {want}", ex.title);
+            }
+            // Nothing further is sent, even after a long while.
+            fw.step(now + Duration::from_secs(60));
+            let extra = fw.drain();
+            assert!(extra.is_empty(), "{}: unexpected {extra:?}", ex.title);
+            replayed += 1;
+        }
+        assert_eq!(replayed, exchanges.len() - 1, "all device-side exchanges ran");
+    }
+
+    #[test]
+    fn malformed_requests_get_their_replies_and_no_action() {
+        let mut fw = firmware_for("");
+        fw.receive(Duration::ZERO, b"1 HELLO 1 *1E");
+        fw.drain();
+        let before = fw.counts();
+        for m in parse_malformed(firmware_protocol::vectors::MALFORMED).expect("parse") {
+            if m.direction != Direction::Request {
+                continue;
+            }
+            fw.receive(Duration::ZERO, &m.raw);
+            let out = fw.drain();
+            let got: Vec<String> = out
+                .iter()
+                .map(|o| String::from_utf8_lossy(&o.bytes).trim_end().to_string())
+                .collect();
+            let want: Vec<String> = m.reply.iter().cloned().collect();
+            assert_eq!(got, want, "{}", m.title);
+        }
+        let after = fw.counts();
+        assert_eq!(
+            (after.homes, after.moves, after.lamp_on, after.triggers),
+            (before.homes, before.moves, before.lamp_on, before.triggers),
+            "malformed lines must not act"
+        );
+    }
+
+    #[test]
+    fn resent_trig_during_its_pulse_fires_once() {
+        let mut fw = firmware_for("");
+        fw.receive(Duration::ZERO, b"1 HELLO 1 *1E");
+        fw.drain();
+        let t = firmware_protocol::seal_line("2 TRIG 100");
+        fw.receive(Duration::from_millis(1), t.as_bytes());
+        // The host timed out and resends while the pulse still runs; STOP goes through.
+        fw.receive(Duration::from_millis(50), t.as_bytes());
+        fw.receive(
+            Duration::from_millis(60),
+            firmware_protocol::seal_line("3 STOP").as_bytes(),
+        );
+        let early = fw.drain();
+        assert_eq!(early.len(), 1, "only the STOP answered during the pulse");
+        fw.step(Duration::from_millis(200));
+        let late = fw.drain();
+        assert_eq!(late.len(), 2, "TRIG reply, then the replay of it");
+        assert_eq!(late[0].bytes, late[1].bytes);
+        assert_eq!(fw.counts().triggers, 1);
+        assert_eq!(fw.counts().replayed, 1);
+    }
+}

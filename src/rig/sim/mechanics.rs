@@ -200,7 +200,7 @@ pub struct Mechanics {
     pulse_end: Option<Duration>,
     /// Length of the last pulse (ms), for trigger notifications.
     pulse_ms: u16,
-    /// The next motion stalls like this.
+    /// The next MOVE stalls like this.
     stall_armed: Option<StallMode>,
     /// True angles of the min and max end-of-travel switches.
     switches: [f64; 2],
@@ -443,7 +443,12 @@ impl Mechanics {
     fn start(&mut self, now: Duration, kind: MotionKind, to: f64, target: Millideg) {
         self.step(now);
         let from = self.true_angle();
-        let stall = self.stall_armed.take().map(|mode| {
+        let armed = if kind == MotionKind::Move {
+            self.stall_armed.take()
+        } else {
+            None
+        };
+        let stall = armed.map(|mode| {
             let total = profile_time(to - from, self.p.speed_deg_s, self.p.accel_deg_s2);
             (0.4 * total, mode)
         });
@@ -559,7 +564,7 @@ impl Mechanics {
         self.pulse_end = None;
     }
 
-    /// The next motion stalls 40% into its profile.
+    /// The next MOVE (not HOME) stalls 40% into its profile.
     pub fn arm_stall(&mut self, mode: StallMode) {
         self.stall_armed = Some(mode);
     }
