@@ -350,6 +350,75 @@ impl Default for WatchCameraConfig {
     }
 }
 
+/// Which synthetic scene is rendered (`crate::synth::shapes` and `textures`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SceneKind {
+    /// A sphere, one glaze.
+    Sphere,
+    /// A pot-like surface of revolution (belly and neck), one glaze.
+    Vase,
+    /// A gently bumpy tile facing the camera, one glaze.
+    Tile,
+    /// The vase with two glazes (two specular bases).
+    TwoGlaze,
+}
+
+/// How far the true rig calibration of a synthetic scene is from the one in force.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CalibrationError {
+    /// The true calibration is the one in force.
+    None,
+    /// A seeded paper-like offset: ~1% scale, ~1.5 deg rotation, ~20 mm, eta +-10%.
+    Paper,
+}
+
+/// How the synthetic range finder's initial distance map departs from the truth.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RangeNoiseKind {
+    /// The exact distances.
+    None,
+    /// A smooth ~1 mm low-frequency error plus 0.3 mm white noise.
+    Paper,
+}
+
+/// `[camera.synthetic]`: the scene of the `synthetic` backend. The same values give
+/// byte-identical frames for the same positions, whatever order they are taken in.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SyntheticCameraConfig {
+    /// Which shape and material set.
+    pub scene: SceneKind,
+    /// Seeds textures, the true calibration offset, range noise and image noise.
+    pub seed: u64,
+    /// Distance of the true calibration from the one in force.
+    pub calibration_error: CalibrationError,
+    /// Error model of the initial distance map (`range.npy`).
+    pub range_noise: RangeNoiseKind,
+    /// Punch a few NaN holes into the range map (a range finder's dropouts).
+    pub range_holes: bool,
+    /// Add a few large outliers to the range map.
+    pub range_spikes: bool,
+    /// Render cast shadows (the model has none, so the fit is no longer exact at the truth).
+    pub cast_shadows: bool,
+}
+
+impl Default for SyntheticCameraConfig {
+    fn default() -> Self {
+        Self {
+            scene: SceneKind::Vase,
+            seed: 1,
+            calibration_error: CalibrationError::Paper,
+            range_noise: RangeNoiseKind::Paper,
+            range_holes: false,
+            range_spikes: false,
+            cast_shadows: false,
+        }
+    }
+}
+
 /// `[camera]`: frame source, pixel format, intrinsics and pose. Plain data: the Camera type is
 /// built from it elsewhere. Positions are in the object frame (mm).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -361,6 +430,8 @@ pub struct CameraConfig {
     pub command: CommandCameraConfig,
     /// Options of the `watch` backend.
     pub watch: WatchCameraConfig,
+    /// The scene the `synthetic` backend (and `btfrig synth`) renders.
+    pub synthetic: SyntheticCameraConfig,
     /// Bits per channel of the frames, 8 or 16.
     pub bit_depth: u8,
     /// Tone curve of the frames.
@@ -402,14 +473,15 @@ impl Default for CameraConfig {
             backend: CameraBackend::Synthetic,
             command: CommandCameraConfig::default(),
             watch: WatchCameraConfig::default(),
+            synthetic: SyntheticCameraConfig::default(),
             bit_depth: 8,
             response: Response::Linear,
             saturation_level: 255,
             exposure_s: 1.0,
             width: 640,
             height: 480,
-            fx: 1800.0,
-            fy: 1800.0,
+            fx: 1300.0,
+            fy: 1300.0,
             cx: 319.5,
             cy: 239.5,
             eye_mm: [1000.0, 0.0, 0.0],

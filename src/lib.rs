@@ -7,3 +7,4 @@ pub mod geometry;
 pub mod model;
 pub mod rig;
 pub mod session;
+pub mod synth;
