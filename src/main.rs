@@ -7,12 +7,13 @@ use anyhow::Context as _;
 use clap::{Args, Parser, Subcommand};
 use tracing_subscriber::EnvFilter;
 
-use btfrig::config::Config;
 use btfrig::rig::driver::{Rig, RigOptions};
 use btfrig::rig::plan::Plan;
 use btfrig::rig::sim::faults::{Fault, FAULT_HELP};
 use btfrig::rig::sim::{SimOptions, Simulator};
 use btfrig::rig::transport::Connector;
+use btfrig::config::{CalibrationError, Config, RangeNoiseKind, SceneKind};
+use btfrig::synth::{Scene, Size};
 
 /// Lighting-rig control and BTF acquisition-and-fit.
 #[derive(Debug, Parser)]
@@ -33,6 +34,8 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Write a synthetic session with full ground truth (frames for every plan position).
+    Synth(SynthArgs),
     /// Talk to the rig's firmware (or the simulated one with --port sim).
     Rig(RigCli),
     /// Run the simulated rig firmware on a pseudo-terminal and print its device path.
@@ -122,6 +125,61 @@ fn parse_fault(s: &str) -> Result<Fault, String> {
     s.parse::<Fault>().map_err(|e| e.to_string())
 }
 
+/// Arguments of `btfrig synth`; omitted options take `[camera.synthetic]` of the config.
+#[derive(Debug, clap::Args)]
+struct SynthArgs {
+    /// The scene.
+    #[arg(long, value_enum)]
+    scene: SceneArg,
+    /// Session directory to create (must not exist or be empty).
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Image size: the config's camera (paper, 640x480 by default) or 0.4 times it (small).
+    #[arg(long, value_enum, default_value = "paper")]
+    size: SizeArg,
+    /// True calibration: the one in force (none) or a paper-like offset from it.
+    #[arg(long, value_enum)]
+    calibration_error: Option<LevelArg>,
+    /// Range finder error of range.npy.
+    #[arg(long, value_enum)]
+    range_noise: Option<LevelArg>,
+    /// Seed of textures, calibration offset, range noise and image noise.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Punch NaN holes into range.npy.
+    #[arg(long)]
+    range_holes: bool,
+    /// Add outliers to range.npy.
+    #[arg(long)]
+    range_spikes: bool,
+    /// Render cast shadows (the model has none).
+    #[arg(long)]
+    cast_shadows: bool,
+    /// Config file (TOML); the embedded default when omitted.
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum SceneArg {
+    Sphere,
+    Vase,
+    Tile,
+    TwoGlaze,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum SizeArg {
+    Small,
+    Paper,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum LevelArg {
+    None,
+    Paper,
+}
+
 fn main() -> anyhow::Result<()> {
     let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
     tracing_subscriber::fmt()
@@ -138,6 +196,7 @@ fn main() -> anyhow::Result<()> {
             faults,
             seed,
         } => rig_sim(config, speedup, faults, seed),
+        Command::Synth(args) => synth(args),
     }
 }
 
@@ -308,4 +367,41 @@ fn write_stdout(text: &str) -> anyhow::Result<()> {
         Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
         other => other.context("writing to stdout"),
     }
+}
+
+fn synth(args: SynthArgs) -> anyhow::Result<()> {
+    let mut config = load_config(args.config)?;
+    let spec = &mut config.camera.synthetic;
+    spec.scene = match args.scene {
+        SceneArg::Sphere => SceneKind::Sphere,
+        SceneArg::Vase => SceneKind::Vase,
+        SceneArg::Tile => SceneKind::Tile,
+        SceneArg::TwoGlaze => SceneKind::TwoGlaze,
+    };
+    if let Some(level) = args.calibration_error {
+        spec.calibration_error = match level {
+            LevelArg::None => CalibrationError::None,
+            LevelArg::Paper => CalibrationError::Paper,
+        };
+    }
+    if let Some(level) = args.range_noise {
+        spec.range_noise = match level {
+            LevelArg::None => RangeNoiseKind::None,
+            LevelArg::Paper => RangeNoiseKind::Paper,
+        };
+    }
+    if let Some(seed) = args.seed {
+        spec.seed = seed;
+    }
+    spec.range_holes |= args.range_holes;
+    spec.range_spikes |= args.range_spikes;
+    spec.cast_shadows |= args.cast_shadows;
+    match args.size {
+        SizeArg::Small => Size::Small.apply(&mut config.camera),
+        SizeArg::Paper => Size::Paper.apply(&mut config.camera),
+    }
+    let scene = Scene::from_config(&config);
+    let summary = btfrig::synth::write_session(&scene, &config, &args.out)
+        .with_context(|| format!("writing the synthetic session {}", args.out.display()))?;
+    write_stdout(&format!("{summary}\n"))
 }
