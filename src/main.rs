@@ -7,6 +7,8 @@ use anyhow::Context as _;
 use clap::{Args, Parser, Subcommand};
 use tracing_subscriber::EnvFilter;
 
+mod cmd;
+
 use btfrig::rig::driver::{Rig, RigOptions};
 use btfrig::rig::plan::Plan;
 use btfrig::rig::sim::faults::{Fault, FAULT_HELP};
@@ -34,6 +36,12 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Capture the plan on the rig with the configured camera into a session directory.
+    #[command(long_about = CAPTURE_HELP)]
+    Capture(CaptureArgs),
+    /// The main job on the embedded default: capture a synthetic scene through the simulated
+    /// rig on a pseudo-terminal, then fit it.
+    Demo(DemoArgs),
     /// Write a synthetic session with full ground truth (frames for every plan position).
     Synth(SynthArgs),
     /// Talk to the rig's firmware (or the simulated one with --port sim).
@@ -69,6 +77,53 @@ then type `1 HELLO 1 *1E` and Enter, `2 HOME *17`, `3 STAT *..`, ... Or point th
     btfrig rig status --port PATH
 
 Fault specs (--fault SPEC, repeatable) are listed after the options.";
+
+const CAPTURE_HELP: &str = "\
+Capture the plan on the rig with the configured camera into a session directory.
+
+For each plan position: move, lamp on, settle, trigger the camera, take the frame, lamp off.
+Each frame is written atomically and journalled (log.jsonl, fsynced) before the next position,
+so an interrupted capture (Ctrl-C, SIGTERM, a crash, a power cut) continues with --resume DIR,
+which verifies every frame's checksum and retakes what is missing or damaged.
+
+Examples:
+    btfrig capture --config config/default.toml --out sessions/pot1
+    btfrig capture --resume sessions/pot1
+    btfrig capture --config lab.toml --port /dev/ttyUSB0 --out sessions/pot2";
+
+#[derive(Debug, Args)]
+struct CaptureArgs {
+    /// Config file (TOML); the embedded default when omitted (with --resume: the config saved
+    /// in the session).
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// New session directory (must not exist or be empty).
+    #[arg(long, value_name = "DIR", required_unless_present = "resume", conflicts_with = "resume")]
+    out: Option<PathBuf>,
+    /// Continue the interrupted session in DIR.
+    #[arg(long, value_name = "DIR")]
+    resume: Option<PathBuf>,
+    /// Serial device or `sim` (overrides rig.port).
+    #[arg(long, value_name = "PATH|sim")]
+    port: Option<String>,
+    /// Simulated rig's time compression (overrides rig.sim.speedup).
+    #[arg(long, value_name = "K")]
+    speedup: Option<f64>,
+}
+
+#[derive(Debug, Args)]
+struct DemoArgs {
+    /// Output directory: DIR/session (the recorded session) and DIR/fit (report and images).
+    /// Default: ./btfrig-demo (or btfrig-demo-N if that is taken).
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
+    /// Scene size: paper (640x480, ~35,000 object pixels) or small (256x192).
+    #[arg(long, value_enum, default_value = "paper")]
+    size: SizeArg,
+    /// Simulated rig's time compression.
+    #[arg(long, value_name = "K", default_value_t = 50.0)]
+    speedup: f64,
+}
 
 #[derive(Debug, Args)]
 struct RigCli {
@@ -197,6 +252,8 @@ fn main() -> anyhow::Result<()> {
             seed,
         } => rig_sim(config, speedup, faults, seed),
         Command::Synth(args) => synth(args),
+        Command::Capture(args) => capture(args),
+        Command::Demo(args) => demo(args),
     }
 }
 
@@ -404,4 +461,66 @@ fn synth(args: SynthArgs) -> anyhow::Result<()> {
     let summary = btfrig::synth::write_session(&scene, &config, &args.out)
         .with_context(|| format!("writing the synthetic session {}", args.out.display()))?;
     write_stdout(&format!("{summary}\n"))
+}
+
+fn capture(args: CaptureArgs) -> anyhow::Result<()> {
+    let (dir, resume) = match (&args.resume, &args.out) {
+        (Some(dir), _) => (dir.clone(), true),
+        (None, Some(dir)) => (dir.clone(), false),
+        (None, None) => anyhow::bail!("give --out DIR or --resume DIR"),
+    };
+    let mut config = match (&args.config, resume) {
+        (Some(path), _) => Config::load(path)?,
+        (None, true) => match btfrig::capture::run::saved_config(&dir)? {
+            Some(config) => config,
+            None => Config::embedded_default()?,
+        },
+        (None, false) => Config::embedded_default()?,
+    };
+    if let Some(port) = args.port {
+        config.rig.port = port;
+    }
+    if let Some(k) = args.speedup {
+        config.rig.sim.speedup = k;
+    }
+    let summary = runtime()?.block_on(cmd::capture::run(&config, &dir, resume))?;
+    write_stdout(&format!("{summary}\n"))
+}
+
+/// The first free one of `btfrig-demo`, `btfrig-demo-2`, ...
+fn default_demo_dir() -> PathBuf {
+    let free = |p: &PathBuf| std::fs::read_dir(p).map_or(true, |mut d| d.next().is_none());
+    let first = PathBuf::from("btfrig-demo");
+    if free(&first) {
+        return first;
+    }
+    (2..)
+        .map(|n| PathBuf::from(format!("btfrig-demo-{n}")))
+        .find(free)
+        .unwrap_or(first)
+}
+
+fn demo(args: DemoArgs) -> anyhow::Result<()> {
+    let started = Instant::now();
+    let out = args.out.unwrap_or_else(default_demo_dir);
+    let mut config = Config::embedded_default()?;
+    config.rig.port = "sim".into();
+    config.rig.sim.speedup = args.speedup;
+    if let SizeArg::Small = args.size {
+        Size::Small.apply(&mut config.camera);
+    }
+    let session = out.join("session");
+    let summary = runtime()?.block_on(cmd::capture::run(&config, &session, false))?;
+    let capture_s = started.elapsed().as_secs_f64();
+    let fit_dir = out.join("fit");
+    let fit = cmd::fit::demo_fit(&session, &fit_dir)?;
+    write_stdout(&format!(
+        "captured {} frames through the simulated rig in {capture_s:.1} s ({})\n{fit}\n\
+         total {:.1} s; session in {}, report and images in {}\n",
+        summary.frames,
+        session.display(),
+        started.elapsed().as_secs_f64(),
+        session.display(),
+        fit_dir.display()
+    ))
 }

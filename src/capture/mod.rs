@@ -5,3 +5,6 @@
 //! `session::store`, bytes on the wire through `rig::driver`.
 
 pub mod occlusion;
+pub mod occlusion_data;
+pub mod run;
+pub mod source;

@@ -242,72 +242,47 @@ fn map_array(cam: &SyntheticCamera, map: &[f64]) -> Array {
     }
 }
 
-/// Write the session of `scene` under `config`'s camera, rig and plan into `out_dir`, which must
-/// not exist or be empty.
-pub fn write_session(
-    scene: &Scene,
-    config: &Config,
-    out_dir: &Path,
-) -> Result<Summary, SynthError> {
-    let start = Instant::now();
-    let plan = Plan::from_config(config)?;
-    let camera = camera_of(&config.camera)?;
-    let cam = SyntheticCamera::new(
-        scene.clone(),
-        camera,
-        config.rig.geometry.clone(),
-        config.camera.exposure_s,
-    )?;
-    prepare(out_dir)?;
+/// The encoded PNG of the frame at lamp `height`, rig angle `angle_deg`, and its counts. The
+/// bytes depend only on the scene, the camera and (height, angle): `btfrig synth` and a capture
+/// through the simulated rig produce identical files.
+pub fn encode_frame(
+    cam: &SyntheticCamera,
+    height: usize,
+    angle_deg: f64,
+    name: &Path,
+) -> Result<(Vec<u8>, FrameStats), SynthError> {
+    let (image, stats) = cam.frame_with_stats(height, angle_deg)?;
+    Ok((png_bytes(&image, name)?, stats))
+}
 
-    // Frames, in parallel; each frame's noise depends only on its (height, angle).
-    let rendered: Vec<(FrameRecord, TrueLight, FrameStats)> = plan
-        .positions
+/// The counts of every plan position's frame (rendered, not encoded), in plan order.
+pub fn plan_stats(cam: &SyntheticCamera, plan: &Plan) -> Result<Vec<FrameStats>, SynthError> {
+    plan.positions
         .par_iter()
-        .map(|p| {
-            let file = format!("frames/{:04}.png", p.index);
-            let path = out_dir.join(&file);
-            let (image, stats) = cam.frame_with_stats(p.height, p.angle_deg)?;
-            let bytes = png_bytes(&image, &path)?;
-            write_file(&path, &bytes)?;
-            let light = cam.true_light(p.height, p.angle_deg)?;
-            let record = FrameRecord {
-                index: p.index,
-                file,
-                height: p.height,
-                angle_deg: Some(p.angle_deg),
-                light_rig: Some(p.light_rig),
-                light_object: Some(p.light_object),
-                started: None,
-                captured: None,
-                exposure_s: Some(config.camera.exposure_s),
-                sha256: Some(format!("{:x}", Sha256::digest(&bytes))),
-                flags: Vec::new(),
-            };
-            let truth = TrueLight {
-                index: p.index,
-                height: p.height,
-                angle_deg: p.angle_deg,
-                light_object: light.position.into(),
-                eta: light.eta,
-                saturated: stats.saturated,
-                usable: stats.usable,
-                shadowed: stats.shadowed,
-            };
-            Ok((record, truth, stats))
-        })
-        .collect::<Result<_, SynthError>>()?;
-    let mut stats = FrameStats::default();
-    let mut frames = Vec::with_capacity(rendered.len());
-    let mut lights = Vec::with_capacity(rendered.len());
-    for (record, light, s) in rendered {
-        stats += s;
-        frames.push(record);
-        lights.push(light);
-    }
+        .map(|p| Ok(cam.frame_with_stats(p.height, p.angle_deg)?.1))
+        .collect()
+}
 
+/// What [`write_truth`] measured.
+#[derive(Debug, Clone, Copy)]
+pub struct TruthSummary {
+    pub range_normal_error: AngleStats,
+    pub stencil_normal_error: AngleStats,
+}
+
+/// Writes `mask.png`, `range.npy` and `truth/` of the scene into `out_dir`; `stats` are the
+/// plan's frame counts in plan order.
+pub fn write_truth(
+    cam: &SyntheticCamera,
+    plan: &Plan,
+    stats: &[FrameStats],
+    out_dir: &Path,
+) -> Result<TruthSummary, SynthError> {
+    let scene = cam.scene();
     let truth = cam.truth();
     let (w, h) = (truth.width as u32, truth.height as u32);
+    let truth_dir = out_dir.join("truth");
+    std::fs::create_dir_all(&truth_dir).map_err(io(&truth_dir))?;
     let mask = GrayImage::from_fn(w, h, |u, v| {
         image::Luma([if truth.mask[(v * w + u) as usize] { 255 } else { 0 }])
     });
@@ -324,27 +299,44 @@ pub fn write_session(
     let range_normal_error = range::normal_error(cam.camera(), truth, &range_map);
     let stencil_normal_error = range::stencil_error(truth);
     let range_path = out_dir.join("range.npy");
-    write_file(&range_path, &map_array(&cam, &range_map).to_bytes())?;
+    write_file(&range_path, &map_array(cam, &range_map).to_bytes())?;
 
     let arrays = [
-        ("distance.npy", map_array(&cam, &truth.distance_map())),
+        ("distance.npy", map_array(cam, &truth.distance_map())),
         (
             "weights.npy",
-            pixel_array(&cam, truth.n_bases, |k| truth.pixel_weights(k).to_vec()),
+            pixel_array(cam, truth.n_bases, |k| truth.pixel_weights(k).to_vec()),
         ),
         (
             "normals.npy",
-            pixel_array(&cam, 3, |k| truth.points[k].n.as_slice().to_vec()),
+            pixel_array(cam, 3, |k| truth.points[k].n.as_slice().to_vec()),
         ),
         (
             "normals_analytic.npy",
-            pixel_array(&cam, 3, |k| truth.analytic_normals[k].as_slice().to_vec()),
+            pixel_array(cam, 3, |k| truth.analytic_normals[k].as_slice().to_vec()),
         ),
     ];
     for (name, array) in &arrays {
-        let path = out_dir.join("truth").join(name);
-        write_file(&path, &array.to_bytes())?;
+        write_file(&truth_dir.join(name), &array.to_bytes())?;
     }
+    let lights = plan
+        .positions
+        .iter()
+        .zip(stats)
+        .map(|(p, s)| {
+            let light = cam.true_light(p.height, p.angle_deg)?;
+            Ok(TrueLight {
+                index: p.index,
+                height: p.height,
+                angle_deg: p.angle_deg,
+                light_object: light.position.into(),
+                eta: light.eta,
+                saturated: s.saturated,
+                usable: s.usable,
+                shadowed: s.shadowed,
+            })
+        })
+        .collect::<Result<Vec<_>, SynthError>>()?;
     let white = scene.range_noise.kind == crate::config::RangeNoiseKind::Paper;
     let truth_manifest = TruthManifest {
         format_version: TRUTH_VERSION,
@@ -383,11 +375,24 @@ pub fn write_session(
     };
     let mut text = serde_json::to_string_pretty(&truth_manifest)?;
     text.push('\n');
-    write_file(&out_dir.join("truth").join("truth.json"), text.as_bytes())?;
+    write_file(&truth_dir.join("truth.json"), text.as_bytes())?;
+    Ok(TruthSummary {
+        range_normal_error,
+        stencil_normal_error,
+    })
+}
 
+/// The manifest of a synthetic session of `cam` under `config` and `plan`, with no frames yet.
+pub fn session_manifest(
+    cam: &SyntheticCamera,
+    config: &Config,
+    plan: &Plan,
+) -> Result<Manifest, SynthError> {
+    let scene = cam.scene();
     let p = cam.camera().p();
     let g = &config.rig.geometry;
-    let manifest = Manifest {
+    debug_assert!(HEIGHTS == g.lamp_heights_mm.len());
+    Ok(Manifest {
         format_version: FORMAT_VERSION,
         name: format!(
             "synth-{}-seed{}",
@@ -397,8 +402,8 @@ pub fn write_session(
         created: None,
         source: Some("synth".into()),
         camera: CameraRecord {
-            width: w,
-            height: h,
+            width: cam.camera().width(),
+            height: cam.camera().height(),
             projection: std::array::from_fn(|r| std::array::from_fn(|c| p[(r, c)])),
             bit_depth: Some(8),
             response: Response::Linear,
@@ -427,22 +432,78 @@ pub fn write_session(
         mask: "mask.png".into(),
         range: Some("range.npy".into()),
         truth: Some("truth/truth.json".into()),
-        frames,
-        complete: true,
-    };
+        frames: Vec::new(),
+        complete: false,
+    })
+}
+
+/// Write the session of `scene` under `config`'s camera, rig and plan into `out_dir`, which must
+/// not exist or be empty.
+pub fn write_session(
+    scene: &Scene,
+    config: &Config,
+    out_dir: &Path,
+) -> Result<Summary, SynthError> {
+    let start = Instant::now();
+    let plan = Plan::from_config(config)?;
+    let camera = camera_of(&config.camera)?;
+    let cam = SyntheticCamera::new(
+        scene.clone(),
+        camera,
+        config.rig.geometry.clone(),
+        config.camera.exposure_s,
+    )?;
+    prepare(out_dir)?;
+
+    // Frames, in parallel; each frame's noise depends only on its (height, angle).
+    let rendered: Vec<(FrameRecord, FrameStats)> = plan
+        .positions
+        .par_iter()
+        .map(|p| {
+            let file = format!("frames/{:04}.png", p.index);
+            let path = out_dir.join(&file);
+            let (bytes, stats) = encode_frame(&cam, p.height, p.angle_deg, &path)?;
+            write_file(&path, &bytes)?;
+            let record = FrameRecord {
+                index: p.index,
+                file,
+                height: p.height,
+                angle_deg: Some(p.angle_deg),
+                light_rig: Some(p.light_rig),
+                light_object: Some(p.light_object),
+                started: None,
+                captured: None,
+                exposure_s: Some(config.camera.exposure_s),
+                sha256: Some(format!("{:x}", Sha256::digest(&bytes))),
+                flags: Vec::new(),
+            };
+            Ok((record, stats))
+        })
+        .collect::<Result<_, SynthError>>()?;
+    let mut stats = FrameStats::default();
+    let mut frames = Vec::with_capacity(rendered.len());
+    let mut per_frame = Vec::with_capacity(rendered.len());
+    for (record, s) in rendered {
+        stats += s;
+        frames.push(record);
+        per_frame.push(s);
+    }
+    let measured = write_truth(&cam, &plan, &per_frame, out_dir)?;
+    let mut manifest = session_manifest(&cam, config, &plan)?;
+    manifest.frames = frames;
+    manifest.complete = true;
     manifest.save(out_dir)?;
-    debug_assert!(HEIGHTS == g.lamp_heights_mm.len());
 
     let obs = stats.observations.max(1) as f64;
     Ok(Summary {
         dir: out_dir.to_path_buf(),
         frames: manifest.frames.len(),
-        object_pixels: truth.object_pixels(),
+        object_pixels: cam.truth().object_pixels(),
         stats,
         saturated_fraction: stats.saturated as f64 / obs,
         usable_saturated_fraction: stats.usable_saturated as f64 / stats.usable.max(1) as f64,
-        range_normal_error,
-        stencil_normal_error,
+        range_normal_error: measured.range_normal_error,
+        stencil_normal_error: measured.stencil_normal_error,
         wall_seconds: start.elapsed().as_secs_f64(),
     })
 }

@@ -1,0 +1,6 @@
+//! Subcommand bodies of the `btfrig` binary that are more than a few lines: they parse nothing
+//! (clap does) and compute nothing (the library does); they wire progress, signals and output.
+
+pub mod capture;
+pub mod progress;
+pub mod fit;
