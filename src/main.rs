@@ -9,12 +9,12 @@ use tracing_subscriber::EnvFilter;
 
 mod cmd;
 
+use btfrig::config::{CalibrationError, Config, RangeNoiseKind, SceneKind};
 use btfrig::rig::driver::{Rig, RigOptions};
 use btfrig::rig::plan::Plan;
 use btfrig::rig::sim::faults::{Fault, FAULT_HELP};
 use btfrig::rig::sim::{SimOptions, Simulator};
 use btfrig::rig::transport::Connector;
-use btfrig::config::{CalibrationError, Config, RangeNoiseKind, SceneKind};
 use btfrig::synth::{Scene, Size};
 
 /// Lighting-rig control and BTF acquisition-and-fit.
@@ -98,7 +98,12 @@ struct CaptureArgs {
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
     /// New session directory (must not exist or be empty).
-    #[arg(long, value_name = "DIR", required_unless_present = "resume", conflicts_with = "resume")]
+    #[arg(
+        long,
+        value_name = "DIR",
+        required_unless_present = "resume",
+        conflicts_with = "resume"
+    )]
     out: Option<PathBuf>,
     /// Continue the interrupted session in DIR.
     #[arg(long, value_name = "DIR")]
@@ -281,7 +286,9 @@ fn rig_sim(
     let sim = Simulator::start(options).context("starting the simulated rig")?;
     write_stdout(&format!("{}\n", sim.path().display()))?;
     tracing::info!(path = %sim.path().display(), caps = ?sim.handle().capabilities(), "simulated rig running; Ctrl-C to stop");
-    runtime()?.block_on(tokio::signal::ctrl_c()).context("waiting for Ctrl-C")?;
+    runtime()?
+        .block_on(tokio::signal::ctrl_c())
+        .context("waiting for Ctrl-C")?;
     drop(sim);
     Ok(())
 }

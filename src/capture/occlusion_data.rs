@@ -38,7 +38,11 @@ impl OcclusionData {
             .as_ref()
             .and_then(|r| Array::read(&store.dir().join(r)).ok())
             .map(|a| a.data);
-        let full = if config.camera.bit_depth == 16 { 65535 } else { 255 };
+        let full = if config.camera.bit_depth == 16 {
+            65535
+        } else {
+            255
+        };
         Some(OcclusionData {
             camera,
             mask,
@@ -53,7 +57,11 @@ impl OcclusionData {
             return vec!["undecodable".into()];
         };
         let rgb = image.to_rgb16();
-        let scale = if config.camera.bit_depth == 16 { 1 } else { 257 };
+        let scale = if config.camera.bit_depth == 16 {
+            1
+        } else {
+            257
+        };
         let sat = u32::from(self.saturation) * scale;
         let arm_top = config
             .rig

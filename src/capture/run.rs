@@ -144,9 +144,42 @@ pub fn saved_config(dir: &Path) -> Result<Option<Config>, CaptureError> {
         .map_err(|e| CaptureError::Setup(format!("{}: {e}", path.display())))
 }
 
-/// Runs (or with `resume`, continues) the capture of `config`'s plan into `dir`. `cancel`
-/// turning true stops at once with the rig made safe; the session stays resumable.
+/// Runs (or with `resume`, continues) the capture of `config`'s plan into `dir` on the rig
+/// `config.rig.port` names. `cancel` turning true stops at once with the rig made safe; the
+/// session stays resumable.
 pub async fn capture(
+    config: &Config,
+    dir: &Path,
+    resume: bool,
+    progress: &(dyn Fn(&CaptureProgress) + Sync),
+    mut cancel: watch::Receiver<bool>,
+) -> Result<CaptureSummary, CaptureError> {
+    config
+        .validate()
+        .map_err(|e| CaptureError::Setup(e.to_string()))?;
+    progress(&CaptureProgress {
+        done: 0,
+        total: 0,
+        index: None,
+        height: None,
+        angle_deg: None,
+        elapsed_s: 0.0,
+        eta_s: None,
+        message: format!("opening the rig on {}", config.rig.port),
+    });
+    let rig = tokio::select! {
+        rig = open_rig(config) => rig?,
+        _ = cancelled(&mut cancel) => {
+            return Err(CaptureError::Setup("cancelled while opening the rig".into()));
+        }
+    };
+    capture_on(&rig, config, dir, resume, progress, cancel).await
+}
+
+/// [`capture`] on a rig that is already open (the HTTP service keeps one; tests reach its
+/// simulator to inject faults mid-capture).
+pub async fn capture_on(
+    rig: &Rig,
     config: &Config,
     dir: &Path,
     resume: bool,
@@ -159,46 +192,21 @@ pub async fn capture(
         .map_err(|e| CaptureError::Setup(e.to_string()))?;
     let mut source = Source::from_config(config, &std::env::temp_dir())?;
     let (mut store, report) = if resume {
-        let (mut store, report) = SessionStore::resume(dir)?;
-        store.note_session("resumed", serde_json::to_value(resume_json(&report)).unwrap_or_default())?;
-        (store, report)
+        // `resume` journals what it found (kept, rejected, removed).
+        SessionStore::resume(dir)?
     } else {
-        (create_session(config, dir, &source)?, ResumeReport::default())
+        (
+            create_session(config, dir, &source)?,
+            ResumeReport::default(),
+        )
     };
     let total = store.manifest().plan.len();
-    let say = |store: &SessionStore, message: String| {
-        progress(&CaptureProgress {
-            done: store.manifest().frames.len(),
-            total,
-            index: None,
-            height: None,
-            angle_deg: None,
-            elapsed_s: started.elapsed().as_secs_f64(),
-            eta_s: None,
-            message,
-        })
-    };
-
-    say(&store, format!("opening the rig on {}", config.rig.port));
-    let rig = tokio::select! {
-        rig = open_rig(config) => rig,
-        _ = cancelled(&mut cancel) => {
-            return Err(interrupted(&mut store, "cancelled while opening the rig"));
-        }
-    };
-    let rig = match rig {
-        Ok(rig) => rig,
-        Err(e) => {
-            store.note_session("failed", json!({"error": e.to_string()}))?;
-            return Err(e.into());
-        }
-    };
     if let Some(sim) = rig.sim() {
         source.follow_pulses(sim.subscribe_triggers());
     }
     let mut events = rig.subscribe();
     let mut run = Run {
-        rig: &rig,
+        rig,
         store: &mut store,
         source: &mut source,
         events: &mut events,
@@ -207,14 +215,13 @@ pub async fn capture(
         occlusion: None,
     };
     let outcome = tokio::select! {
-        r = run.session(config, started, total, progress) => r,
-        _ = cancelled(&mut cancel) => Err(CaptureError::Setup(String::new())),
+        r = run.session(config, started, total, progress) => Some(r),
+        _ = cancelled(&mut cancel) => None,
     };
-    let retried = run.reconnected;
     drop(run);
     match outcome {
-        Ok(stats) => {
-            make_safe(&rig, &mut store, false).await;
+        Some(Ok(stats)) => {
+            make_safe(rig, &mut store, false).await;
             let complete = store.finish()?;
             Ok(CaptureSummary {
                 dir: dir.to_path_buf(),
@@ -230,27 +237,17 @@ pub async fn capture(
                 commit_ms_mean: stats.commit_ms / stats.captured.max(1) as f64,
             })
         }
-        Err(CaptureError::Setup(why)) if why.is_empty() => {
+        None => {
             // Cancelled: stop motion and lamps before anything else.
-            make_safe(&rig, &mut store, true).await;
-            let _ = retried;
+            make_safe(rig, &mut store, true).await;
             Err(interrupted(&mut store, "cancelled"))
         }
-        Err(e) => {
-            make_safe(&rig, &mut store, false).await;
+        Some(Err(e)) => {
+            make_safe(rig, &mut store, false).await;
             let _ = store.note_session("failed", json!({"error": e.to_string()}));
             Err(e)
         }
     }
-}
-
-fn resume_json(r: &ResumeReport) -> serde_json::Value {
-    json!({
-        "kept": r.kept,
-        "rejected": r.rejected,
-        "tmp_removed": r.tmp_removed,
-        "orphans": r.orphans,
-    })
 }
 
 async fn cancelled(cancel: &mut watch::Receiver<bool>) {
@@ -381,7 +378,10 @@ fn lab_manifest(config: &Config, plan: &Plan) -> Result<Manifest, CaptureError> 
 }
 
 fn dir_name(config: &Config) -> String {
-    format!("capture-{}", config.rig.port.rsplit('/').next().unwrap_or("rig"))
+    format!(
+        "capture-{}",
+        config.rig.port.rsplit('/').next().unwrap_or("rig")
+    )
 }
 
 fn planned(plan: &Plan) -> Vec<PlannedPosition> {
@@ -402,11 +402,13 @@ fn write_object_files(config: &Config, store: &SessionStore) -> Result<(), Captu
     let (w, h) = (config.camera.width, config.camera.height);
     let mask = match &config.object.mask {
         Some(path) => {
-            let bytes = std::fs::read(path).map_err(|e| {
-                CaptureError::Setup(format!("object.mask {}: {e}", path.display()))
-            })?;
+            let bytes = std::fs::read(path)
+                .map_err(|e| CaptureError::Setup(format!("object.mask {}: {e}", path.display())))?;
             let img = image::load_from_memory(&bytes).map_err(|e| {
-                CaptureError::Setup(format!("object.mask {}: does not decode: {e}", path.display()))
+                CaptureError::Setup(format!(
+                    "object.mask {}: does not decode: {e}",
+                    path.display()
+                ))
             })?;
             if (img.width(), img.height()) != (w, h) {
                 return Err(CaptureError::Setup(format!(
@@ -422,8 +424,11 @@ fn write_object_files(config: &Config, store: &SessionStore) -> Result<(), Captu
             tracing::warn!("no [object] mask configured: the whole image counts as the object");
             let img = image::GrayImage::from_pixel(w, h, image::Luma([255]));
             let mut bytes = Vec::new();
-            img.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)
-                .map_err(|e| CaptureError::Setup(format!("encoding the mask: {e}")))?;
+            img.write_to(
+                &mut std::io::Cursor::new(&mut bytes),
+                image::ImageFormat::Png,
+            )
+            .map_err(|e| CaptureError::Setup(format!("encoding the mask: {e}")))?;
             bytes
         }
     };
@@ -479,12 +484,16 @@ impl Run<'_> {
             Kind::Note,
             json!({"what": "rig", "port": config.rig.port, "capabilities": format!("{caps:?}")}),
         )?;
-        let status = self.exchange(json!({"cmd": "STAT"}), self.rig.status()).await?;
+        let status = self
+            .exchange(json!({"cmd": "STAT"}), self.rig.status())
+            .await?;
         if status.estop || status.fault.is_some() {
-            self.exchange(json!({"cmd": "RESET"}), self.rig.reset()).await?;
+            self.exchange(json!({"cmd": "RESET"}), self.rig.reset())
+                .await?;
         }
         if !status.homed || status.estop || status.fault.is_some() {
-            self.exchange(json!({"cmd": "HOME"}), self.rig.home()).await?;
+            self.exchange(json!({"cmd": "HOME"}), self.rig.home())
+                .await?;
         }
         self.occlusion = super::occlusion_data::OcclusionData::load(self.store, config);
         let pending = self.store.pending();
@@ -503,6 +512,7 @@ impl Run<'_> {
                             Kind::Note,
                             json!({"what": "position retried", "index": position.index, "error": e.to_string()}),
                         )?;
+                        self.settle_rig().await?;
                     }
                     Err(e) => return Err(e),
                 }
@@ -513,11 +523,16 @@ impl Run<'_> {
                     )));
                 }
                 stats.retried += 1;
-                tracing::warn!(index = position.index, "rig reconnected mid-position; capturing it again");
+                tracing::warn!(
+                    index = position.index,
+                    "rig reconnected mid-position; capturing it again"
+                );
             };
             let (record, frame) = record;
             let commit = Instant::now();
-            let committed = self.store.commit_frame(&frame.bytes, frame.extension, record)?;
+            let committed = self
+                .store
+                .commit_frame(&frame.bytes, frame.extension, record)?;
             stats.commit_ms += commit.elapsed().as_secs_f64() * 1e3;
             stats.captured += 1;
             if !committed.flags.is_empty() {
@@ -532,10 +547,42 @@ impl Run<'_> {
                 angle_deg: Some(position.angle_deg),
                 elapsed_s: started.elapsed().as_secs_f64(),
                 eta_s: Some(pace * (pending.len() - k - 1) as f64),
-                message: format!("frame {:04} (height {}, {:+.1} deg)", position.index, position.height, position.angle_deg),
+                message: format!(
+                    "frame {:04} (height {}, {:+.1} deg)",
+                    position.index, position.height, position.angle_deg
+                ),
             });
         }
         Ok(stats)
+    }
+
+    /// After a reconnect or a refused command: wait for the arm to stop, home it if it lost
+    /// its position, so that the position can be taken again from a known state.
+    async fn settle_rig(&mut self) -> Result<(), CaptureError> {
+        let deadline = Instant::now() + Duration::from_secs(60);
+        loop {
+            let s = self
+                .exchange(json!({"cmd": "STAT"}), self.rig.status())
+                .await?;
+            if s.estop || s.fault.is_some() {
+                self.exchange(json!({"cmd": "RESET"}), self.rig.reset())
+                    .await?;
+                continue;
+            }
+            if !s.moving {
+                if !s.homed {
+                    self.exchange(json!({"cmd": "HOME"}), self.rig.home())
+                        .await?;
+                }
+                return Ok(());
+            }
+            if Instant::now() > deadline {
+                return Err(CaptureError::Setup(
+                    "the arm did not stop within 60 s".into(),
+                ));
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
     }
 
     /// One position: move, lamp on, settle, trigger, frame, lamp off.
@@ -545,14 +592,23 @@ impl Run<'_> {
         config: &Config,
     ) -> Result<(FrameRecord, crate::camera::Frame), CaptureError> {
         let started = now();
-        self.exchange(json!({"cmd": "MOVE", "angle_deg": p.angle_deg}), self.rig.move_to(p.angle_deg))
-            .await?;
+        self.exchange(
+            json!({"cmd": "MOVE", "angle_deg": p.angle_deg}),
+            self.rig.move_to(p.angle_deg),
+        )
+        .await?;
         let h = p.height as u8;
-        self.exchange(json!({"cmd": "LAMP", "height": h, "on": true}), self.rig.lamp(h, true))
-            .await?;
+        self.exchange(
+            json!({"cmd": "LAMP", "height": h, "on": true}),
+            self.rig.lamp(h, true),
+        )
+        .await?;
         tokio::time::sleep(self.settle).await;
         let count = self
-            .exchange(json!({"cmd": "TRIG", "ms": TRIGGER_MS}), self.rig.trigger(TRIGGER_MS))
+            .exchange(
+                json!({"cmd": "TRIG", "ms": TRIGGER_MS}),
+                self.rig.trigger(TRIGGER_MS),
+            )
             .await?;
         let shot = Shot {
             index: p.index,
@@ -563,7 +619,10 @@ impl Run<'_> {
         let frame = self.source.frame(shot).await;
         // Lamp off even when the camera failed.
         let off = self
-            .exchange(json!({"cmd": "LAMP", "height": h, "on": false}), self.rig.lamp(h, false))
+            .exchange(
+                json!({"cmd": "LAMP", "height": h, "on": false}),
+                self.rig.lamp(h, false),
+            )
             .await;
         let frame = frame.map_err(|source| CaptureError::Camera {
             index: p.index,
@@ -600,7 +659,9 @@ impl Run<'_> {
         command: serde_json::Value,
         call: impl std::future::Future<Output = Result<T, RigError>>,
     ) -> Result<T, CaptureError> {
-        self.store.journal().record(Kind::Command, command.clone())?;
+        self.store
+            .journal()
+            .record(Kind::Command, command.clone())?;
         let t = Instant::now();
         let result = call.await;
         let ms = t.elapsed().as_secs_f64() * 1e3;
@@ -647,10 +708,14 @@ impl From<std::io::Error> for CaptureError {
 
 /// Errors after which capturing the same position again may work.
 fn retryable(e: &CaptureError) -> bool {
-    matches!(
-        e,
-        CaptureError::Rig(RigError::Disconnected { .. } | RigError::Timeout { .. })
-    )
+    match e {
+        CaptureError::Rig(RigError::Disconnected { .. } | RigError::Timeout { .. }) => true,
+        // A command that raced a recovery's homing.
+        CaptureError::Rig(RigError::Device { name, .. }) => {
+            matches!(*name, "BUSY" | "NOT_HOMED")
+        }
+        _ => false,
+    }
 }
 
 /// Whether the config's camera renders synthetic frames.

@@ -98,10 +98,9 @@ impl Source {
                 let (height, angle_deg) = match pulses {
                     Some(rx) => {
                         let pulse = wait_pulse(rx, shot.trigger_count).await?;
-                        let lamp = pulse.state.lit_lamp.ok_or_else(|| synth_err(
-                            shot,
-                            "no lamp was lit at the trigger pulse".into(),
-                        ))?;
+                        let lamp = pulse.state.lit_lamp.ok_or_else(|| {
+                            synth_err(shot, "no lamp was lit at the trigger pulse".into())
+                        })?;
                         (usize::from(lamp), pulse.state.angle_deg)
                     }
                     None => (shot.height, shot.angle_deg),

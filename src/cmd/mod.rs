@@ -2,5 +2,5 @@
 //! (clap does) and compute nothing (the library does); they wire progress, signals and output.
 
 pub mod capture;
-pub mod progress;
 pub mod fit;
+pub mod progress;

@@ -581,7 +581,11 @@ impl Port {
                     if let Some(r) = self.settled(&s, target, res, what) {
                         return r;
                     }
-                    tracing::warn!(what, ms, "motion did not complete in time; stopping the rig");
+                    tracing::warn!(
+                        what,
+                        ms,
+                        "motion did not complete in time; stopping the rig"
+                    );
                     let _ = self.stop().await;
                     return Err(RigError::NotCompleted {
                         what,
@@ -829,7 +833,11 @@ impl Actor {
                 .map(|f| f.deadline)
                 .min();
             let can_send = self.inflight.is_none() && self.link.is_some();
-            let retry_at = self.down.as_ref().map(|d| d.next);
+            // Reopen attempts only while there is no link: once reopened, recovery decides.
+            let retry_at = match self.link {
+                None => self.down.as_ref().map(|d| d.next),
+                Some(_) => None,
+            };
             tokio::select! {
                 biased;
                 _ = &mut shutdown => break,
@@ -1019,7 +1027,10 @@ impl Actor {
         }
         let Some(f) = self.inflight.take_if(|f| f.seq == r.seq) else {
             self.stats().stats.stale_replies += 1;
-            tracing::debug!(seq = r.seq, "reply for no command in flight (late duplicate)");
+            tracing::debug!(
+                seq = r.seq,
+                "reply for no command in flight (late duplicate)"
+            );
             return;
         };
         let cmd = f.command.verb();
@@ -1151,7 +1162,11 @@ impl Actor {
                         Command::Trigger { ms } => timeout + Duration::from_millis(u64::from(ms)),
                         _ => timeout,
                     };
-                tracing::debug!(seq = f.seq, attempt = f.attempts, "reply timeout; resending");
+                tracing::debug!(
+                    seq = f.seq,
+                    attempt = f.attempts,
+                    "reply timeout; resending"
+                );
                 lines.push(f.bytes.clone());
             }
         }
@@ -1267,8 +1282,12 @@ impl Actor {
                 self.down = None;
                 self.dead = Some(e);
             }
-            Err(RigError::Disconnected { .. }) | Err(RigError::Timeout { .. }) => {
-                // The link went down again; lose_link already scheduled the next attempt.
+            Err(e @ (RigError::Disconnected { .. } | RigError::Timeout { .. })) => {
+                // The reopened link does not answer: drop it and try again after a back-off
+                // (a no-op when it is already gone).
+                if self.link.is_some() {
+                    self.lose_link(format!("recovery after reconnect failed: {e}"));
+                }
             }
             Err(e) => {
                 // Connected, but homing failed (a fault, a limit): let commands through and

@@ -1,0 +1,368 @@
+//! Capture sessions end to end: the simulated firmware on a real pseudo-terminal, the driver on
+//! the real serialport crate, the synthetic camera, the session store on disk.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use btfrig::capture::run::{capture, capture_on, CaptureError};
+use btfrig::config::{CameraBackend, Config};
+use btfrig::rig::driver::{Rig, RigOptions};
+use btfrig::rig::sim::faults::Fault;
+use btfrig::rig::sim::SimOptions;
+use btfrig::session::journal::{self, Kind};
+use btfrig::session::store::SessionStore;
+use btfrig::session::Manifest;
+use btfrig::synth::{Scene, Size};
+
+/// `TTYPort::pair()` is not thread-safe: one in-process rig at a time.
+static PTY: Mutex<()> = Mutex::new(());
+
+fn pty_lock() -> std::sync::MutexGuard<'static, ()> {
+    PTY.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("btfrig-test-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    dir
+}
+
+/// The embedded default at small size, a coarser plan (20-degree steps) and a fast simulator.
+fn test_config() -> Config {
+    let mut config = Config::embedded_default().expect("default config");
+    Size::Small.apply(&mut config.camera);
+    config.plan.step_deg = 20.0;
+    config.rig.port = "sim".into();
+    config.rig.sim.speedup = 200.0;
+    config
+}
+
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .expect("runtime")
+}
+
+fn no_cancel() -> tokio::sync::watch::Receiver<bool> {
+    let (tx, rx) = tokio::sync::watch::channel(false);
+    std::mem::forget(tx);
+    rx
+}
+
+/// Frame index -> sha256 of a session on disk.
+fn checksums(dir: &Path) -> BTreeMap<usize, String> {
+    let m = Manifest::load(dir).expect("manifest");
+    m.frames
+        .iter()
+        .map(|f| (f.index, f.sha256.clone().expect("sha256")))
+        .collect()
+}
+
+/// What `btfrig synth` writes for `config`'s scene.
+fn synth_reference(config: &Config, name: &str) -> BTreeMap<usize, String> {
+    let dir = temp_dir(name).join("synth");
+    btfrig::synth::write_session(&Scene::from_config(config), config, &dir).expect("synth");
+    checksums(&dir)
+}
+
+#[test]
+fn capture_through_the_simulated_rig_matches_synth_frame_for_frame() {
+    let _pty = pty_lock();
+    let config = test_config();
+    let root = temp_dir("e2e");
+    let session = root.join("session");
+    let summary = runtime()
+        .block_on(capture(&config, &session, false, &|_| {}, no_cancel()))
+        .expect("capture");
+    assert!(summary.complete, "{summary}");
+    let m = Manifest::load(&session).expect("manifest");
+    m.validate(&session.join("session.json")).expect("valid");
+    assert!(m.complete && m.frames.len() == m.plan.len() && m.frames.len() > 20);
+    for f in &m.frames {
+        assert!(
+            f.started.is_some() && f.captured.is_some(),
+            "timestamps of {}",
+            f.index
+        );
+    }
+    assert_eq!(checksums(&session), synth_reference(&config, "e2e-ref"));
+    // The journal holds every command with its reply, and the lifecycle.
+    let (entries, torn) = journal::read(&session).expect("journal");
+    assert_eq!(torn, 0);
+    let commands = entries.iter().filter(|e| e.kind == Kind::Command).count();
+    let replies = entries.iter().filter(|e| e.kind == Kind::Reply).count();
+    assert_eq!(commands, replies);
+    assert!(commands >= 4 * m.frames.len(), "{commands} commands");
+    let what = |e: &journal::Entry| {
+        e.data
+            .get("what")
+            .and_then(|v| v.as_str())
+            .map(String::from)
+    };
+    let lifecycle: Vec<String> = entries
+        .iter()
+        .filter(|e| e.kind == Kind::Session)
+        .filter_map(what)
+        .collect();
+    assert_eq!(lifecycle, ["created", "completed"]);
+}
+
+#[test]
+fn a_serial_disconnect_mid_capture_reconnects_rehomes_and_carries_on() {
+    let _pty = pty_lock();
+    let config = test_config();
+    let root = temp_dir("disconnect");
+    let session = root.join("session");
+    let rt = runtime();
+    let injected = AtomicBool::new(false);
+    let (summary, rig) = rt.block_on(async {
+        let rig = Rig::open_sim(
+            SimOptions::from_config(&config.rig.sim),
+            RigOptions::from_config(&config.rig),
+        )
+        .await
+        .expect("open sim");
+        let sim = rig.sim().expect("in-process simulator");
+        let fault: Fault = "disconnect-now:300".parse().expect("fault spec");
+        let progress = |p: &btfrig::capture::run::CaptureProgress| {
+            if p.done == 6 && !injected.swap(true, Ordering::SeqCst) {
+                sim.inject(fault.clone());
+            }
+        };
+        let summary = capture_on(&rig, &config, &session, false, &progress, no_cancel())
+            .await
+            .expect("capture survives the disconnect");
+        (summary, rig)
+    });
+    assert!(injected.load(Ordering::SeqCst));
+    assert!(summary.complete, "{summary}");
+    assert!(rig.stats().reconnects >= 1, "{:?}", rig.stats());
+    assert!(rig.sim().expect("sim").plug_ins() >= 2);
+    assert_eq!(
+        checksums(&session),
+        synth_reference(&config, "disconnect-ref")
+    );
+    let (entries, _) = journal::read(&session).expect("journal");
+    assert!(
+        entries.iter().any(|e| e.kind == Kind::Event
+            && e.data["event"]
+                .as_str()
+                .is_some_and(|s| s.starts_with("Reconnected"))),
+        "the journal shows the reconnect"
+    );
+}
+
+#[test]
+fn a_corrupted_frame_is_detected_on_resume_named_and_retaken() {
+    let _pty = pty_lock();
+    let config = test_config();
+    let root = temp_dir("corrupt");
+    let session = root.join("session");
+    let rt = runtime();
+    rt.block_on(capture(&config, &session, false, &|_| {}, no_cancel()))
+        .expect("capture");
+    let before = checksums(&session);
+    let victim = session.join("frames/0003.png");
+    let mut bytes = std::fs::read(&victim).expect("frame");
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0x40;
+    std::fs::write(&victim, &bytes).expect("corrupt");
+    // A half-written frame from a crash.
+    std::fs::write(session.join("frames/0007.png.tmp"), b"\x89PNG half").expect("tmp");
+
+    let (store, report) = SessionStore::resume(&session).expect("resume");
+    assert_eq!(report.rejected.len(), 1, "{report:?}");
+    assert_eq!(report.rejected[0].0, "frames/0003.png");
+    assert!(report.rejected[0].1.contains("checksum"), "{report:?}");
+    assert_eq!(report.tmp_removed, ["frames/0007.png.tmp"]);
+    assert_eq!(store.pending().len(), 1);
+    drop(store);
+
+    let summary = rt
+        .block_on(capture(&config, &session, true, &|_| {}, no_cancel()))
+        .expect("resume capture");
+    assert!(summary.complete && summary.captured == 1, "{summary}");
+    assert_eq!(
+        checksums(&session),
+        before,
+        "the retaken frame is the same frame"
+    );
+    // The damaged file is kept aside, not deleted.
+    let aside: Vec<_> = std::fs::read_dir(session.join("frames"))
+        .expect("frames")
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().to_string())
+        .filter(|n| n.starts_with("0003.png."))
+        .collect();
+    assert_eq!(aside.len(), 1, "{aside:?}");
+}
+
+/// A command camera whose script fails on the odd calls when `flaky`, or always when `broken`.
+fn command_camera(root: &Path, config: &mut Config, mode: &str) -> PathBuf {
+    let frame = root.join("frame.png");
+    let (w, h) = (config.camera.width, config.camera.height);
+    image::RgbImage::from_fn(w, h, |u, v| {
+        image::Rgb([(u % 256) as u8, (v % 256) as u8, 90])
+    })
+    .save(&frame)
+    .expect("frame");
+    let calls = root.join("calls");
+    let script = root.join("camera.sh");
+    let body = format!(
+        "#!/bin/sh\nn=$(cat {calls} 2>/dev/null || echo 0)\nn=$((n+1))\necho $n > {calls}\n\
+         mode=$(cat {mode_file})\n\
+         if [ \"$mode\" = broken ]; then echo 'camera not found' >&2; exit 1; fi\n\
+         if [ \"$mode\" = flaky ] && [ $((n % 2)) = 1 ]; then echo 'usb busy' >&2; exit 1; fi\n\
+         cp {frame} \"$1\"\n",
+        calls = calls.display(),
+        frame = frame.display(),
+        mode_file = root.join("mode").display(),
+    );
+    std::fs::write(&script, body).expect("script");
+    std::fs::write(root.join("mode"), mode).expect("mode");
+    config.camera.backend = CameraBackend::Command;
+    config.camera.command.template = format!("sh {} {{path}}", script.display());
+    config.camera.command.retries = 2;
+    config.camera.command.timeout_s = 10.0;
+    calls
+}
+
+#[test]
+fn a_flaky_camera_command_is_retried_and_a_broken_one_leaves_a_resumable_session() {
+    let _pty = pty_lock();
+    let root = temp_dir("camera");
+    let mut config = test_config();
+    config.plan.step_deg = 40.0;
+    let calls = command_camera(&root, &mut config, "flaky");
+    let rt = runtime();
+    let flaky = root.join("flaky");
+    let summary = rt
+        .block_on(capture(&config, &flaky, false, &|_| {}, no_cancel()))
+        .expect("a flaky camera is retried");
+    let n: usize = std::fs::read_to_string(&calls)
+        .expect("calls")
+        .trim()
+        .parse()
+        .expect("count");
+    assert!(summary.complete);
+    assert_eq!(
+        n,
+        2 * summary.frames,
+        "each frame failed once, then succeeded"
+    );
+
+    std::fs::write(root.join("mode"), "broken").expect("mode");
+    let broken = root.join("broken");
+    let err = rt
+        .block_on(capture(&config, &broken, false, &|_| {}, no_cancel()))
+        .expect_err("a broken camera ends the capture");
+    assert!(
+        matches!(err, CaptureError::Camera { index: 0, .. }),
+        "{err}"
+    );
+    let text = err.to_string();
+    assert!(
+        text.contains("camera not found") && text.contains("camera.sh"),
+        "{text}"
+    );
+    assert!(err.resumable());
+    // Fixed, the capture continues from where it stopped.
+    std::fs::write(root.join("mode"), "ok").expect("mode");
+    let summary = rt
+        .block_on(capture(&config, &broken, true, &|_| {}, no_cancel()))
+        .expect("resume after the camera is fixed");
+    assert!(
+        summary.complete && summary.captured == summary.total,
+        "{summary}"
+    );
+    let (entries, _) = journal::read(&broken).expect("journal");
+    let what: Vec<_> = entries
+        .iter()
+        .filter(|e| e.kind == Kind::Session)
+        .filter_map(|e| e.data.get("what").and_then(|v| v.as_str()))
+        .collect();
+    assert_eq!(what, ["created", "failed", "resumed", "completed"]);
+}
+
+/// Runs `btfrig capture` as a child process; returns it.
+fn spawn_capture(args: &[&str]) -> std::process::Child {
+    Command::new(env!("CARGO_BIN_EXE_btfrig"))
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("spawn btfrig")
+}
+
+#[test]
+fn kill_9_at_random_points_then_resume_gives_the_uninterrupted_frame_set() {
+    let root = temp_dir("kill");
+    let mut config = test_config();
+    config.rig.sim.speedup = 8.0;
+    let config_path = root.join("config.toml");
+    std::fs::write(&config_path, toml::to_string(&config).expect("toml")).expect("config");
+    let session = root.join("session");
+    let (s, c) = (
+        session.to_str().expect("utf8"),
+        config_path.to_str().expect("utf8"),
+    );
+    // Kill points drawn from a fixed seed (xorshift), 0.3 to 2.5 s into each run (a run takes
+    // several seconds at this speed-up).
+    let mut x: u64 = 0x9E37_79B9_7F4A_7C15;
+    let mut next = || {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        0.3 + (x % 2200) as f64 / 1000.0
+    };
+    let mut child = spawn_capture(&["capture", "--config", c, "--out", s]);
+    let mut kills = 0;
+    for _ in 0..3 {
+        std::thread::sleep(Duration::from_secs_f64(next()));
+        if child.try_wait().expect("wait").is_some() {
+            break;
+        }
+        child.kill().expect("kill -9");
+        let _ = child.wait();
+        kills += 1;
+        if !session.join("session.json").exists() {
+            // Killed before the session existed: start it again.
+            child = spawn_capture(&["capture", "--config", c, "--out", s]);
+        } else {
+            child = spawn_capture(&["capture", "--resume", s]);
+        }
+    }
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let status = loop {
+        if let Some(status) = child.try_wait().expect("wait") {
+            break status;
+        }
+        assert!(Instant::now() < deadline, "capture did not finish");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert!(status.success(), "final run: {status}");
+    assert!(kills >= 1, "the capture was never interrupted");
+    let m = Manifest::load(&session).expect("manifest");
+    assert!(m.complete);
+    assert_eq!(checksums(&session), synth_reference(&config, "kill-ref"));
+    let (entries, _) = journal::read(&session).expect("journal");
+    let resumed = entries
+        .iter()
+        .filter(|e| e.kind == Kind::Session && e.data["what"] == "resumed")
+        .count();
+    let pids: std::collections::BTreeSet<u32> = entries.iter().map(|e| e.pid).collect();
+    assert!(
+        resumed >= 1 && pids.len() >= 2,
+        "{resumed} resumes, pids {pids:?}"
+    );
+    // No frame was captured twice into the manifest, none is missing.
+    assert_eq!(m.frames.len(), m.plan.len());
+}
