@@ -42,6 +42,9 @@ enum Command {
     /// The main job on the embedded default: capture a synthetic scene through the simulated
     /// rig on a pseudo-terminal, then fit it.
     Demo(DemoArgs),
+    /// Check a recorded session offline (manifest, checksums, journal) and re-fit it, or replay
+    /// its command journal against a rig (--rig), reporting every difference.
+    Replay(ReplayArgs),
     /// Write a synthetic session with full ground truth (frames for every plan position).
     Synth(SynthArgs),
     /// Talk to the rig's firmware (or the simulated one with --port sim).
@@ -114,6 +117,22 @@ struct CaptureArgs {
     /// Simulated rig's time compression (overrides rig.sim.speedup).
     #[arg(long, value_name = "K")]
     speedup: Option<f64>,
+}
+
+#[derive(Debug, Args)]
+struct ReplayArgs {
+    /// The recorded session directory.
+    dir: PathBuf,
+    /// Replay the journal's commands against this rig (`sim`: the simulated rig of the
+    /// session's saved config) instead of re-fitting.
+    #[arg(long, value_name = "sim|PORT", num_args = 0..=1, default_missing_value = "sim")]
+    rig: Option<String>,
+    /// Write the differences as JSON to stdout instead of text.
+    #[arg(long)]
+    json: bool,
+    /// Re-fit the session into this directory (the options of `btfrig fit`).
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]
@@ -259,6 +278,7 @@ fn main() -> anyhow::Result<()> {
         Command::Synth(args) => synth(args),
         Command::Capture(args) => capture(args),
         Command::Demo(args) => demo(args),
+        Command::Replay(args) => replay(args),
     }
 }
 
@@ -530,4 +550,37 @@ fn demo(args: DemoArgs) -> anyhow::Result<()> {
         session.display(),
         fit_dir.display()
     ))
+}
+
+fn replay(args: ReplayArgs) -> anyhow::Result<()> {
+    let inspection = btfrig::session::inspect::inspect(&args.dir)
+        .with_context(|| format!("reading the session {}", args.dir.display()))?;
+    if let Some(port) = args.rig {
+        let config = match btfrig::capture::run::saved_config(&args.dir)? {
+            Some(config) => config,
+            None => Config::embedded_default()?,
+        };
+        let report = runtime()?
+            .block_on(btfrig::capture::replay::replay_journal(&args.dir, &config, &port))?;
+        let text = if args.json {
+            format!("{}\n", serde_json::to_string_pretty(&report)?)
+        } else {
+            report.to_string()
+        };
+        return write_stdout(&text);
+    }
+    let mut text = format!("{inspection}\n");
+    if !inspection.bad_frames.is_empty() {
+        write_stdout(&text)?;
+        anyhow::bail!(
+            "{} frame(s) of {} are missing or damaged",
+            inspection.bad_frames.len(),
+            args.dir.display()
+        );
+    }
+    if let Some(out) = args.out {
+        text.push_str(&cmd::fit::demo_fit(&args.dir, &out)?);
+        text.push('\n');
+    }
+    write_stdout(&text)
 }

@@ -6,5 +6,6 @@
 
 pub mod occlusion;
 pub mod occlusion_data;
+pub mod replay;
 pub mod run;
 pub mod source;

@@ -6,6 +6,7 @@
 
 pub mod atomic;
 pub mod format;
+pub mod inspect;
 pub mod journal;
 pub mod npy;
 pub mod store;
