@@ -162,7 +162,9 @@ impl SimOptions {
             } else {
                 Err(SimError::Option {
                     field,
-                    problem: format!("gives {v} deg/s(²) in real time, which the wire cannot carry"),
+                    problem: format!(
+                        "gives {v} deg/s(²) in real time, which the wire cannot carry"
+                    ),
                 })
             }
         };
@@ -502,12 +504,8 @@ impl Runtime {
     fn run(mut self) {
         let mut buf = [0u8; 512];
         loop {
-            loop {
-                match self.ctl.try_recv() {
-                    Ok(Control::Inject(f)) => self.inject(f),
-                    Ok(Control::Shutdown) | Err(mpsc::TryRecvError::Disconnected) => return,
-                    Err(mpsc::TryRecvError::Empty) => break,
-                }
+            if !self.poll_control() {
+                return;
             }
             let now = self.clock.now();
             if let Some(until) = self.down_until {
@@ -528,6 +526,14 @@ impl Runtime {
             let _ = pty.master.set_timeout(wait.max(Duration::from_micros(500)));
             match pty.master.read(&mut buf) {
                 Ok(n) if n > 0 => {
+                    // A fault injected before the host wrote these bytes must apply to them:
+                    // `inject` happened-before the write, so its message is already queued.
+                    if !self.poll_control() {
+                        return;
+                    }
+                    if self.pty.is_none() {
+                        continue; // unplugged by that control message: the bytes are gone
+                    }
                     let mut bytes = buf[..n].to_vec();
                     self.faults.filter_rx(&mut bytes);
                     self.feed(&bytes);
@@ -538,6 +544,17 @@ impl Runtime {
                     tracing::debug!(error = %e, "sim pty read failed");
                     std::thread::sleep(MAX_POLL);
                 }
+            }
+        }
+    }
+
+    /// Applies queued control messages; false on shutdown.
+    fn poll_control(&mut self) -> bool {
+        loop {
+            match self.ctl.try_recv() {
+                Ok(Control::Inject(f)) => self.inject(f),
+                Ok(Control::Shutdown) | Err(mpsc::TryRecvError::Disconnected) => return false,
+                Err(mpsc::TryRecvError::Empty) => return true,
             }
         }
     }
