@@ -608,3 +608,109 @@ async fn emergency_stop_overtakes_a_command_awaiting_its_reply() {
     assert_eq!((c.lamp_on, c.stops), (1, 1));
     assert!(h.status().estop && h.status().lamp.is_none());
 }
+
+/// The faults an exchange's title calls for (mirrors the unit test in `rig::sim::firmware`,
+/// which replays the same vectors against the firmware state machine without a pty).
+fn vector_faults(title: &str) -> Vec<Fault> {
+    if title.starts_with("motor stall") {
+        vec![Fault::Stall(StallMode::Fault)]
+    } else if title.starts_with("end-of-travel") {
+        vec![Fault::LimitSwitch {
+            side: Side::Max,
+            deg: 165.25,
+        }]
+    } else if title.starts_with("a failed lamp") {
+        vec![Fault::LampFail(4)]
+    } else {
+        Vec::new()
+    }
+}
+
+/// Reads one LF-terminated line from `port`, advancing the simulator's manual clock while
+/// nothing arrives (at most `max_sim` of simulated time).
+fn read_line(
+    port: &mut serialport::TTYPort,
+    buf: &mut Vec<u8>,
+    h: &SimHandle,
+    max_sim: Duration,
+) -> Option<String> {
+    use std::io::Read as _;
+    let mut advanced = Duration::ZERO;
+    let mut first = true;
+    loop {
+        if let Some(end) = buf.iter().position(|&b| b == b'\n') {
+            let line: Vec<u8> = buf.drain(..=end).collect();
+            return Some(String::from_utf8_lossy(&line[..end]).into_owned());
+        }
+        // Whatever is already due arrives within real milliseconds; only then let time pass.
+        let wait = if first { 15 } else { 3 };
+        first = false;
+        serialport::SerialPort::set_timeout(port, Duration::from_millis(wait)).expect("timeout");
+        let mut chunk = [0u8; 256];
+        match port.read(&mut chunk) {
+            Ok(n) if n > 0 => {
+                buf.extend_from_slice(&chunk[..n]);
+                continue;
+            }
+            Ok(_) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::TimedOut => {}
+            Err(e) => panic!("pty read: {e}"),
+        }
+        if advanced >= max_sim {
+            return None;
+        }
+        // Coarse steps: only one line is ever pending here, so its content does not depend on
+        // how late (in simulated time) it is read.
+        h.advance(Duration::from_millis(50));
+        advanced += Duration::from_millis(50);
+    }
+}
+
+/// Every device-side golden exchange, byte for byte, through the simulator's runtime and a
+/// real pty (the firmware unit test covers the state machine alone).
+#[test]
+fn golden_exchanges_replay_byte_for_byte_over_the_pty() {
+    use firmware_protocol::vectors::{parse_exchanges, Step, EXCHANGES};
+    use std::io::Write as _;
+    let exchanges = parse_exchanges(EXCHANGES).expect("vectors parse");
+    let mut replayed = 0;
+    for ex in &exchanges {
+        if ex.steps.iter().any(|s| matches!(s, Step::Tolerate { .. })) {
+            continue; // a foreign device's lines: host-side only
+        }
+        let sim = btfrig::rig::sim::Simulator::start(SimOptions {
+            faults: vector_faults(&ex.title),
+            ..SimOptions::as_vectors_assume()
+        })
+        .expect("simulator");
+        let h = sim.handle();
+        let mut port = serialport::new(h.path().to_string_lossy(), 115_200)
+            .exclusive(false)
+            .timeout(Duration::from_millis(30))
+            .open_native()
+            .expect("open the pty");
+        let mut buf = Vec::new();
+        for step in &ex.steps {
+            let want = match step {
+                Step::Send(line) => {
+                    port.write_all(format!("{line}\n").as_bytes())
+                        .expect("write");
+                    continue;
+                }
+                Step::Reply(l) | Step::Event(l) => l,
+                Step::Tolerate { .. } => unreachable!(),
+            };
+            let got = read_line(&mut port, &mut buf, &h, Duration::from_secs(60))
+                .unwrap_or_else(|| panic!("{}: nothing sent, expected {want}", ex.title));
+            assert_eq!(&got, want, "{}", ex.title);
+        }
+        let extra = read_line(&mut port, &mut buf, &h, Duration::from_secs(1));
+        assert_eq!(extra, None, "{}: unexpected line", ex.title);
+        replayed += 1;
+    }
+    assert_eq!(
+        replayed,
+        exchanges.len() - 1,
+        "all device-side exchanges ran"
+    );
+}
