@@ -104,9 +104,9 @@ fn rms_truth_and_initial(kind: SceneKind, stride: usize) -> (Rms, Rms, f64) {
             if !(t.shading.usable() && s.shading.usable()) {
                 continue;
             }
-            for c in 0..3 {
-                at_truth.add(t.rgb[c] * scale - f64::from(px[c]));
-                at_init.add(s.rgb[c] * scale - f64::from(px[c]));
+            for (c, &value) in px.iter().enumerate() {
+                at_truth.add(t.rgb[c] * scale - f64::from(value));
+                at_init.add(s.rgb[c] * scale - f64::from(value));
             }
         }
     }
