@@ -714,3 +714,35 @@ fn golden_exchanges_replay_byte_for_byte_over_the_pty() {
         "all device-side exchanges ran"
     );
 }
+
+/// KNOWN PROTOCOL WEAKNESS, kept as a failing check: the checksum is CRC-8/SMBUS with initial
+/// value 0, so a dropped prefix whose CRC is 0 ("423", "434", "544", "553") is invisible.
+/// "4235 TRIG 10" losing its first 3 bytes verifies as "5 TRIG 10" (seq 5): the rig fires, its
+/// reply (seq 5) is stale to the host, the host resends seq 4235, and the rig fires again.
+/// Un-ignore when the protocol's CRC gets a non-zero initial value (or the seq is otherwise
+/// bound to the line).
+#[test]
+#[ignore = "protocol bug: CRC-8 init 0 lets a dropped zero-CRC prefix pass; see the note above"]
+fn dropped_zero_crc_prefix_must_not_fire_twice() {
+    use std::io::Write as _;
+    let sim = btfrig::rig::sim::Simulator::start(sim(FAST, vec![])).expect("simulator");
+    let h = sim.handle();
+    let mut port = serialport::new(h.path().to_string_lossy(), 115_200)
+        .exclusive(false)
+        .timeout(Duration::from_millis(300))
+        .open_native()
+        .expect("open the pty");
+    let hello = firmware_protocol::seal_line("1 HELLO 1");
+    port.write_all(format!("{hello}\n").as_bytes())
+        .expect("write");
+    std::thread::sleep(Duration::from_millis(100));
+    let trig = format!("{}\n", firmware_protocol::seal_line("4235 TRIG 10"));
+    h.inject(Fault::DropNext(3));
+    std::thread::sleep(Duration::from_millis(20));
+    port.write_all(trig.as_bytes()).expect("write");
+    std::thread::sleep(Duration::from_millis(100));
+    // The host saw no reply for seq 4235 and resends the same line.
+    port.write_all(trig.as_bytes()).expect("write");
+    std::thread::sleep(Duration::from_millis(200));
+    assert_eq!(h.counts().triggers, 1, "one TRIG command fired twice");
+}
