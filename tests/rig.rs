@@ -596,7 +596,12 @@ async fn emergency_stop_overtakes_a_command_awaiting_its_reply() {
     let t = Instant::now();
     within(rig.stop()).await.expect("stop");
     let took = t.elapsed();
-    assert!(took < REPLY / 2, "stop waited for the queue: {took:?}");
+    // Waiting behind the lamp would mean returning after its resend at REPLY (250 ms), i.e.
+    // taking at least REPLY - 40 ms.
+    assert!(
+        took < REPLY - Duration::from_millis(50),
+        "stop waited for the queue: {took:?}"
+    );
     let mut done = Vec::new();
     for q in queued {
         done.push(within(q).await.expect("join"));

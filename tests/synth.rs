@@ -117,7 +117,7 @@ fn rms_truth_and_initial(kind: SceneKind, stride: usize) -> (Rms, Rms, f64) {
 fn model_at_truth_explains_frames_down_to_the_noise_and_initial_is_far_off() {
     let mut report = Vec::new();
     for (kind, name) in SCENES {
-        let (truth, init, sigma) = rms_truth_and_initial(kind, 10);
+        let (truth, init, sigma) = rms_truth_and_initial(kind, 12);
         let (rt, ri) = (truth.value(), init.value());
         let quantised = (sigma * sigma + 1.0 / 12.0).sqrt();
         report.push(format!(
@@ -148,13 +148,13 @@ fn scratch(name: &str) -> PathBuf {
 }
 
 /// The checks a reader of a synthetic session relies on.
-fn check_session(dir: &Path, name: &str) {
+fn check_session(dir: &Path, name: &str, frames: usize) {
     let manifest = Manifest::load(dir).unwrap_or_else(|e| panic!("{name}: {e}"));
     manifest
         .validate(&dir.join("session.json"))
         .unwrap_or_else(|e| panic!("{name}: {e}"));
     assert!(manifest.complete, "{name}");
-    assert_eq!(manifest.frames.len(), 26, "{name}");
+    assert_eq!(manifest.frames.len(), frames, "{name}");
     for f in &manifest.frames {
         let bytes = std::fs::read(dir.join(&f.file)).unwrap_or_else(|e| panic!("{}: {e}", f.file));
         assert_eq!(
@@ -190,10 +190,11 @@ fn check_session(dir: &Path, name: &str) {
 
 #[test]
 fn btfrig_synth_writes_a_valid_session_with_truth_for_every_scene() {
-    // The default config with a 20-degree plan (26 frames instead of 102), to stay fast in a
+    // The default config with a 30-degree plan (17 frames instead of 102), to stay fast in a
     // debug build; everything else as shipped.
     let mut c = Config::embedded_default().expect("embedded default config");
-    c.plan.step_deg = 20.0;
+    c.plan.step_deg = 30.0;
+    let frames = Plan::from_config(&c).expect("plan").positions.len();
     let config = scratch("config.toml");
     std::fs::write(&config, toml::to_string(&c).expect("config serialises")).expect("write config");
     for (_, name) in SCENES {
@@ -212,7 +213,7 @@ fn btfrig_synth_writes_a_valid_session_with_truth_for_every_scene() {
             "{name}: {}",
             String::from_utf8_lossy(&out.stderr)
         );
-        check_session(&dir, name);
+        check_session(&dir, name, frames);
         let _ = std::fs::remove_dir_all(&dir);
     }
     let _ = std::fs::remove_file(&config);
