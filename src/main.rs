@@ -560,8 +560,9 @@ fn replay(args: ReplayArgs) -> anyhow::Result<()> {
             Some(config) => config,
             None => Config::embedded_default()?,
         };
-        let report = runtime()?
-            .block_on(btfrig::capture::replay::replay_journal(&args.dir, &config, &port))?;
+        let report = runtime()?.block_on(btfrig::capture::replay::replay_journal(
+            &args.dir, &config, &port,
+        ))?;
         let text = if args.json {
             format!("{}\n", serde_json::to_string_pretty(&report)?)
         } else {

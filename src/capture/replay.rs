@@ -90,7 +90,10 @@ fn pair_commands(entries: &[Entry]) -> Vec<Recorded> {
                 reply: None,
             }),
             Kind::Reply => {
-                if let Some(last) = out.last_mut().filter(|r| r.reply.is_none() && r.pid == e.pid) {
+                if let Some(last) = out
+                    .last_mut()
+                    .filter(|r| r.reply.is_none() && r.pid == e.pid)
+                {
                     last.reply = Some(serde_json::Value::Object(e.data.clone()));
                 }
             }
@@ -118,12 +121,18 @@ async fn send(rig: &Rig, c: &serde_json::Value) -> Result<serde_json::Value, Str
             rig.move_to(a).await.map(|v| format!("{v:?}"))
         }
         "LAMP" => {
-            let h = c["height"].as_u64().and_then(|h| u8::try_from(h).ok()).ok_or_else(bad)?;
+            let h = c["height"]
+                .as_u64()
+                .and_then(|h| u8::try_from(h).ok())
+                .ok_or_else(bad)?;
             let on = c["on"].as_bool().ok_or_else(bad)?;
             rig.lamp(h, on).await.map(|v| format!("{v:?}"))
         }
         "TRIG" => {
-            let ms = c["ms"].as_u64().and_then(|m| u16::try_from(m).ok()).ok_or_else(bad)?;
+            let ms = c["ms"]
+                .as_u64()
+                .and_then(|m| u16::try_from(m).ok())
+                .ok_or_else(bad)?;
             rig.trigger(ms).await.map(|v| format!("{v:?}"))
         }
         "STAT" => rig.status().await.map(|v| format!("{v:?}")),

@@ -833,11 +833,13 @@ impl Actor {
                 .map(|f| f.deadline)
                 .min();
             let can_send = self.inflight.is_none() && self.link.is_some();
-            // Reopen attempts only while there is no link: once reopened, recovery decides.
-            let retry_at = match self.link {
-                None => self.down.as_ref().map(|d| d.next),
-                Some(_) => None,
-            };
+            // Only while the port is closed: after a reopen, `down` stays set until the recovery
+            // reports, and retrying then would open the port again and again.
+            let retry_at = self
+                .down
+                .as_ref()
+                .filter(|_| self.link.is_none())
+                .map(|d| d.next);
             tokio::select! {
                 biased;
                 _ = &mut shutdown => break,

@@ -39,7 +39,11 @@ impl std::fmt::Display for Inspection {
             self.name,
             self.frames,
             self.planned,
-            if self.complete { "complete" } else { "INCOMPLETE: resume it with btfrig capture --resume" },
+            if self.complete {
+                "complete"
+            } else {
+                "INCOMPLETE: resume it with btfrig capture --resume"
+            },
             self.width,
             self.height,
             self.frames_per_height
@@ -85,7 +89,12 @@ pub fn inspect(dir: &Path) -> Result<Inspection, SessionError> {
     let lifecycle = entries
         .iter()
         .filter(|e| e.kind == Kind::Session)
-        .filter_map(|e| e.data.get("what").and_then(|w| w.as_str()).map(String::from))
+        .filter_map(|e| {
+            e.data
+                .get("what")
+                .and_then(|w| w.as_str())
+                .map(String::from)
+        })
         .collect();
     Ok(Inspection {
         name: m.name.clone(),
