@@ -112,6 +112,53 @@ fn capture_through_the_simulated_rig_matches_synth_frame_for_frame() {
         .filter_map(what)
         .collect();
     assert_eq!(lifecycle, ["created", "completed"]);
+
+    // Replaying the journal against a fresh simulated rig gives the same replies; a reply
+    // altered in the recording is reported with its line.
+    let rt = runtime();
+    let report = rt
+        .block_on(btfrig::capture::replay::replay_journal(
+            &session, &config, "sim",
+        ))
+        .expect("replay");
+    assert_eq!(report.commands, commands);
+    let replies: Vec<_> = report
+        .differences
+        .iter()
+        .filter(|d| d.what == "reply")
+        .collect();
+    assert!(replies.is_empty(), "{report}");
+    let log = session.join("log.jsonl");
+    let text = std::fs::read_to_string(&log).expect("log");
+    let mut lines: Vec<String> = text.lines().map(String::from).collect();
+    let (k, line) = lines
+        .iter()
+        .enumerate()
+        .find(|(_, l)| l.contains(r#""kind":"reply""#) && l.contains(r#""cmd":"MOVE""#))
+        .map(|(k, l)| (k, l.clone()))
+        .expect("a MOVE reply");
+    let ok = line.find(r#""ok":"Millideg("#).expect("ok field") + r#""ok":"Millideg("#.len();
+    lines[k] = format!(
+        "{}{}",
+        &line[..ok],
+        line[ok..].replacen(|c: char| c.is_ascii_digit(), "9", 1)
+    );
+    std::fs::write(&log, lines.join("\n") + "\n").expect("tamper");
+    let report = rt
+        .block_on(btfrig::capture::replay::replay_journal(
+            &session, &config, "sim",
+        ))
+        .expect("replay");
+    let replies: Vec<_> = report
+        .differences
+        .iter()
+        .filter(|d| d.what == "reply")
+        .collect();
+    assert_eq!(replies.len(), 1, "{report}");
+    assert_eq!(
+        replies[0].line, k,
+        "the command line just before the altered reply"
+    );
 }
 
 #[test]
@@ -176,6 +223,13 @@ fn a_corrupted_frame_is_detected_on_resume_named_and_retaken() {
     std::fs::write(&victim, &bytes).expect("corrupt");
     // A half-written frame from a crash.
     std::fs::write(session.join("frames/0007.png.tmp"), b"\x89PNG half").expect("tmp");
+
+    let inspection = btfrig::session::inspect::inspect(&session).expect("inspect");
+    assert_eq!(inspection.bad_frames.len(), 1);
+    assert!(
+        inspection.bad_frames[0].1.contains("frames/0003.png"),
+        "{inspection}"
+    );
 
     let (store, report) = SessionStore::resume(&session).expect("resume");
     assert_eq!(report.rejected.len(), 1, "{report:?}");
