@@ -720,14 +720,12 @@ fn golden_exchanges_replay_byte_for_byte_over_the_pty() {
     );
 }
 
-/// KNOWN PROTOCOL WEAKNESS, kept as a failing check: the checksum is CRC-8/SMBUS with initial
-/// value 0, so a dropped prefix whose CRC is 0 ("423", "434", "544", "553") is invisible.
-/// "4235 TRIG 10" losing its first 3 bytes verifies as "5 TRIG 10" (seq 5): the rig fires, its
-/// reply (seq 5) is stale to the host, the host resends seq 4235, and the rig fires again.
-/// Un-ignore when the protocol's CRC gets a non-zero initial value (or the seq is otherwise
-/// bound to the line).
+/// An 8-bit checksum passes 1 in 256 mangled lines, and some dropped prefixes ("423", "434",
+/// "544", "553") have a CRC of 0 and are invisible: "4235 TRIG 10" losing its first 3 bytes
+/// verifies as "5 TRIG 10". The device must not act on it: its seq is older than the newest seq
+/// it acted on (hosts count up), so it answers SEQ_REUSED, and the host's resend of 4235 fires
+/// the trigger once.
 #[test]
-#[ignore = "protocol bug: CRC-8 init 0 lets a dropped zero-CRC prefix pass; see the note above"]
 fn dropped_zero_crc_prefix_must_not_fire_twice() {
     use std::io::Write as _;
     let sim = btfrig::rig::sim::Simulator::start(sim(FAST, vec![])).expect("simulator");
@@ -737,7 +735,8 @@ fn dropped_zero_crc_prefix_must_not_fire_twice() {
         .timeout(Duration::from_millis(300))
         .open_native()
         .expect("open the pty");
-    let hello = firmware_protocol::seal_line("1 HELLO 1");
+    // Hosts count seqs up: the TRIG follows the HELLO.
+    let hello = firmware_protocol::seal_line("4234 HELLO 1");
     port.write_all(format!("{hello}\n").as_bytes())
         .expect("write");
     std::thread::sleep(Duration::from_millis(100));

@@ -65,5 +65,5 @@ pub use encode::seal_line;
 pub use error::{DecodeError, EncodeError};
 pub use message::*;
 pub use number::Millideg;
-pub use replay::{Lookup, ReplayCache};
+pub use replay::{seq_after, Lookup, ReplayCache};
 pub use text::{Token, TokenError};

@@ -18,6 +18,17 @@ pub enum Lookup<'a> {
     Repeat(&'a [u8]),
     /// Same seq, different line: answer `ERR 12 SEQ_REUSED`.
     Reused,
+    /// A seq not remembered but not newer than the newest one acted on (hosts count up): a
+    /// mangled line, e.g. `4235 TRIG` that lost its first bytes and reads `5 TRIG` with a
+    /// valid checksum. Answer `ERR 12 SEQ_REUSED`, do not act.
+    Stale,
+}
+
+/// Whether `a` comes after `b` in the seq order `1..=65535` (wrapping to 1), within half the
+/// space.
+pub fn seq_after(a: u16, b: u16) -> bool {
+    let d = (i32::from(a) - i32::from(b)).rem_euclid(65535);
+    (1..32768).contains(&d)
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -51,6 +62,8 @@ pub struct ReplayCache {
     slots: [Slot; REPLAY_DEPTH],
     /// Slot to overwrite next.
     next: usize,
+    /// The newest seq acted on since the last clear (0: none).
+    newest: u16,
 }
 
 impl Default for ReplayCache {
@@ -70,6 +83,7 @@ impl ReplayCache {
         ReplayCache {
             slots: [EMPTY; REPLAY_DEPTH],
             next: 0,
+            newest: 0,
         }
     }
 
@@ -82,6 +96,7 @@ impl ReplayCache {
     pub fn lookup(&self, seq: u16, line: &[u8]) -> Lookup<'_> {
         let fp = fingerprint(line);
         match self.slots.iter().find(|s| s.used && s.seq == seq) {
+            None if self.newest != 0 && !seq_after(seq, self.newest) => Lookup::Stale,
             None => Lookup::New,
             Some(s) if (s.line_crc, s.line_len) == fp => {
                 Lookup::Repeat(&s.reply[..usize::from(s.reply_len)])
@@ -108,6 +123,9 @@ impl ReplayCache {
                 i
             }
         };
+        if self.newest == 0 || seq_after(seq, self.newest) {
+            self.newest = seq;
+        }
         let slot = &mut self.slots[idx];
         slot.used = true;
         slot.seq = seq;
@@ -133,11 +151,12 @@ mod tests {
             Lookup::Repeat(b"5 OK HOME *BB\n")
         );
         assert_eq!(c.lookup(5, b"5 STAT *CC"), Lookup::Reused);
-        // Eight more seqs push seq 5 out.
+        // Eight more seqs push seq 5 out; it is then older than the newest, so still refused.
         for seq in 6..14u16 {
             assert!(c.store(seq, b"x", b"y\n"));
         }
-        assert_eq!(c.lookup(5, b"5 HOME *AA"), Lookup::New);
+        assert_eq!(c.lookup(5, b"5 HOME *AA"), Lookup::Stale);
+        assert_eq!(c.lookup(14, b"14 HOME *AA"), Lookup::New);
         assert_eq!(c.lookup(6, b"x"), Lookup::Repeat(b"y\n"));
         c.clear();
         assert_eq!(c.lookup(6, b"x"), Lookup::New);

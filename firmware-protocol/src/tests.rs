@@ -621,7 +621,7 @@ fn exchanges_decode_reencode_and_agree_with_the_replay_cache() {
                             match cache.lookup(r.seq, text_of(line)) {
                                 Lookup::New => {}
                                 Lookup::Repeat(b) => repeat = Some(b.to_vec()),
-                                Lookup::Reused => reused = true,
+                                Lookup::Reused | Lookup::Stale => reused = true,
                             }
                         }
                     }
@@ -764,4 +764,31 @@ fn protocol_md_examples_are_golden_lines() {
     // The checksum example of section 2.
     assert!(spec.contains("`btfrig rig crc \"4 HOME\"` prints\n`4 HOME *E1`"));
     assert_eq!(seal_line("4 HOME"), "4 HOME *E1");
+}
+
+#[test]
+fn a_seq_older_than_the_newest_acted_on_is_stale_and_wraps_correctly() {
+    use crate::replay::seq_after;
+    assert!(seq_after(5, 4) && !seq_after(4, 5) && !seq_after(4, 4));
+    assert!(seq_after(1, 65535), "1 follows 65535");
+    assert!(!seq_after(65535, 1));
+    let mut cache = ReplayCache::new();
+    let line = b"4235 TRIG 10 *00";
+    assert_eq!(cache.lookup(4235, line), Lookup::New);
+    assert!(cache.store(4235, line, b"4235 OK TRIG count=1 *00\n"));
+    // "4235 TRIG" with its first bytes dropped reads as seq 5, 35 or 235: never acted on.
+    for seq in [5, 35, 235, 4234] {
+        assert_eq!(
+            cache.lookup(seq, b"5 TRIG 10 *00"),
+            Lookup::Stale,
+            "seq {seq}"
+        );
+    }
+    assert_eq!(cache.lookup(4236, b"4236 STAT *00"), Lookup::New);
+    cache.clear();
+    assert_eq!(
+        cache.lookup(5, b"5 TRIG 10 *00"),
+        Lookup::New,
+        "HELLO starts afresh"
+    );
 }

@@ -341,7 +341,7 @@ impl Firmware {
                 });
                 return;
             }
-            Lookup::Reused => {
+            Lookup::Reused | Lookup::Stale => {
                 return self.reply_plain(Reply {
                     seq,
                     result: Err(ErrorReply::new(ErrorCode::SeqReused)),
