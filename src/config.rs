@@ -590,7 +590,7 @@ impl CalibrationConfig {
 pub struct ServerConfig {
     /// Address and port to listen on.
     pub listen: String,
-    /// Bearer token required by the API; `BTFRIG_TOKEN` overrides it; none means no auth.
+    /// Bearer token required by the API; `BTFRIG_TOKEN` overrides it; none: one is generated.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub token: Option<String>,
     /// Where the scan queue and results are kept.
@@ -906,7 +906,7 @@ impl Config {
         if matches!(&s.token, Some(t) if t.is_empty()) {
             return Err(ValidationError::new(
                 "server.token",
-                "is empty: omit it for no authentication",
+                "is empty: omit it to have one generated",
             ));
         }
         if s.state_dir.as_os_str().is_empty() {

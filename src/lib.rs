@@ -8,5 +8,6 @@ pub mod config;
 pub mod geometry;
 pub mod model;
 pub mod rig;
+pub mod server;
 pub mod session;
 pub mod synth;

@@ -1,0 +1,444 @@
+//! The routes: `fn app(ctx) -> Router`. Reads are open (the service listens on loopback by
+//! default); every mutating request needs the bearer token.
+
+use std::sync::Arc;
+
+use axum::body::Body;
+use axum::extract::{DefaultBodyLimit, Path, Request, State};
+use axum::http::{header, Method, StatusCode};
+use axum::middleware::{self, Next};
+use axum::response::{Html, IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use serde_json::{json, Value};
+
+use super::auth::Auth;
+use super::error::ApiError;
+use super::events::{self, Event, Filter};
+use super::files;
+use super::json::{StrictJson, BODY_LIMIT};
+use super::model::{
+    is_valid_id, new_id, now_rfc3339, parse_time, Scan, ScanRequest, ScanState, MAX_NAME_CHARS,
+};
+use super::worker;
+use super::{Ctx, StopReason};
+use crate::rig::plan::Plan;
+
+/// The OpenAPI 3.1 description of these routes.
+pub const OPENAPI: &str = include_str!("openapi.json");
+
+/// The dashboard page.
+pub const DASHBOARD: &str = include_str!("dashboard.html");
+
+/// Every route of the service.
+pub fn app(ctx: Arc<Ctx>) -> Router {
+    let api = Router::new()
+        .route("/openapi.json", get(openapi))
+        .route("/health", get(|| async { Json(json!({"ok": true})) }))
+        .route("/scans", post(create_scan).get(list_scans))
+        .route("/scans/{id}", get(get_scan))
+        .route("/scans/{id}/cancel", post(cancel_scan))
+        .route("/scans/{id}/events", get(scan_events))
+        .route("/scans/{id}/report", get(report))
+        .route("/scans/{id}/images", get(list_images))
+        .route("/scans/{id}/images/{name}", get(image))
+        .route("/scans/{id}/frames/{index}", get(frame))
+        .route("/scans/{id}/session.tar", get(session_tar))
+        .route("/rig", get(rig_status))
+        .route("/rig/stop", post(rig_stop))
+        .route("/rig/reset", post(rig_reset))
+        .route("/rig/events", get(rig_events))
+        .route("/calibration", get(calibration))
+        .route("/calibration/history", get(calibration_history))
+        .route("/events", get(all_events))
+        .fallback(|| async { ApiError::NotFound("no such endpoint".into()) });
+    Router::new()
+        .route("/", get(|| async { Html(DASHBOARD) }))
+        .nest("/api", api)
+        .layer(middleware::from_fn_with_state(ctx.clone(), require_token))
+        .layer(DefaultBodyLimit::max(BODY_LIMIT))
+        .with_state(ctx)
+}
+
+/// Mutating requests need `Authorization: Bearer <token>`.
+async fn require_token(State(ctx): State<Arc<Ctx>>, req: Request, next: Next) -> Response {
+    let reads = [Method::GET, Method::HEAD, Method::OPTIONS];
+    if !reads.contains(req.method()) {
+        match ctx.token.check(req.headers()) {
+            Auth::Ok => {}
+            Auth::Missing => {
+                return ApiError::Unauthorized("missing bearer token").into_response();
+            }
+            Auth::Wrong => return ApiError::Unauthorized("wrong bearer token").into_response(),
+        }
+    }
+    let method = req.method().clone();
+    let path = req.uri().path().to_string();
+    let started = std::time::Instant::now();
+    let response = next.run(req).await;
+    tracing::debug!(%method, %path, status = response.status().as_u16(), ms = started.elapsed().as_secs_f64() * 1e3, "request");
+    response
+}
+
+async fn openapi() -> Response {
+    ([(header::CONTENT_TYPE, "application/json")], OPENAPI).into_response()
+}
+
+fn unprocessable(field: &str, message: impl Into<String>) -> ApiError {
+    ApiError::Unprocessable {
+        field: field.into(),
+        message: message.into(),
+    }
+}
+
+/// Checks beyond the schema, each naming its field.
+fn validate_request(ctx: &Ctx, req: &ScanRequest) -> Result<(), ApiError> {
+    let name = req.name.trim();
+    if name.is_empty() {
+        return Err(unprocessable("name", "must not be empty"));
+    }
+    if req.name.chars().count() > MAX_NAME_CHARS {
+        return Err(unprocessable(
+            "name",
+            format!("longer than {MAX_NAME_CHARS} characters"),
+        ));
+    }
+    if req.name.chars().any(char::is_control) {
+        return Err(unprocessable("name", "contains control characters"));
+    }
+    if let Some(t) = &req.not_before {
+        if parse_time(t).is_none() {
+            return Err(unprocessable(
+                "not_before",
+                "is not an RFC 3339 time such as 2026-12-15T18:00:00Z",
+            ));
+        }
+    }
+    if let Some(plan) = &req.plan {
+        let mut config = ctx.config.clone();
+        config.plan = plan.clone();
+        config
+            .validate()
+            .map_err(|e| unprocessable(&e.field, e.problem))?;
+        let positions =
+            Plan::from_config(&config).map_err(|e| unprocessable("plan", e.to_string()))?;
+        if positions.positions.is_empty() {
+            return Err(unprocessable("plan", "selects no position"));
+        }
+    }
+    if let Some(fit) = &req.fit {
+        ctx.pipeline
+            .check_fit_options(&Value::Object(fit.clone()))
+            .map_err(|message| {
+                let field = message
+                    .split_once(':')
+                    .map(|(f, _)| f.trim())
+                    .filter(|f| f.starts_with("fit"))
+                    .unwrap_or("fit")
+                    .to_string();
+                ApiError::Unprocessable { field, message }
+            })?;
+    }
+    Ok(())
+}
+
+async fn create_scan(
+    State(ctx): State<Arc<Ctx>>,
+    StrictJson(req): StrictJson<ScanRequest>,
+) -> Result<Response, ApiError> {
+    validate_request(&ctx, &req)?;
+    let id = new_id().map_err(ApiError::internal)?;
+    let scan = ctx
+        .store
+        .insert(id, req, now_rfc3339())
+        .map_err(ApiError::internal)?;
+    tracing::info!(scan = %scan.id, name = %scan.name, "scan queued");
+    ctx.publish(Event::Scan(scan.clone()));
+    ctx.wake.notify_one();
+    let location = format!("/api/scans/{}", scan.id);
+    Ok((
+        StatusCode::CREATED,
+        [(header::LOCATION, location)],
+        Json(scan),
+    )
+        .into_response())
+}
+
+async fn list_scans(State(ctx): State<Arc<Ctx>>) -> Json<Vec<Scan>> {
+    Json(ctx.store.list())
+}
+
+/// The scan of a path id: 400 for a malformed id (it never reaches the file system), 404 for an
+/// unknown one.
+fn scan_of(ctx: &Ctx, id: &str) -> Result<Scan, ApiError> {
+    if !is_valid_id(id) {
+        return Err(ApiError::BadRequest {
+            field: Some("id".into()),
+            message: "scan id must be 16 lowercase hex digits".into(),
+        });
+    }
+    ctx.store
+        .get(id)
+        .ok_or_else(|| ApiError::NotFound(format!("no scan {id}")))
+}
+
+async fn get_scan(
+    State(ctx): State<Arc<Ctx>>,
+    Path(id): Path<String>,
+) -> Result<Json<Scan>, ApiError> {
+    Ok(Json(scan_of(&ctx, &id)?))
+}
+
+async fn cancel_scan(
+    State(ctx): State<Arc<Ctx>>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let scan = scan_of(&ctx, &id)?;
+    match scan.state {
+        ScanState::Queued | ScanState::Fitting => {
+            let updated = ctx
+                .store
+                .update(&id, |s| {
+                    s.state = ScanState::Cancelled;
+                    s.finished = Some(now_rfc3339());
+                })
+                .map_err(ApiError::internal)?
+                .ok_or_else(|| ApiError::NotFound(format!("no scan {id}")))?;
+            ctx.publish(Event::Scan(updated.clone()));
+            Ok((StatusCode::OK, Json(updated)).into_response())
+        }
+        ScanState::Capturing => {
+            // The capture stops at its next cancel check with the rig safe; the state follows.
+            worker::request_stop(&ctx, StopReason::Cancel);
+            Ok((StatusCode::ACCEPTED, Json(scan)).into_response())
+        }
+        state => Err(ApiError::Conflict(format!(
+            "scan {id} is already {}",
+            state.as_str()
+        ))),
+    }
+}
+
+async fn scan_events(
+    State(ctx): State<Arc<Ctx>>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let scan = scan_of(&ctx, &id)?;
+    Ok(events::sse(&ctx, vec![Event::Scan(scan)], Filter::Scan(id)).into_response())
+}
+
+async fn all_events(State(ctx): State<Arc<Ctx>>) -> Response {
+    let mut initial: Vec<Event> = vec![Event::Rig(rig_snapshot(&ctx))];
+    initial.extend(
+        ctx.store
+            .list()
+            .into_iter()
+            .filter(|s| !s.state.is_terminal())
+            .map(Event::Scan),
+    );
+    events::sse(&ctx, initial, Filter::All).into_response()
+}
+
+async fn rig_events(State(ctx): State<Arc<Ctx>>) -> Response {
+    events::sse(&ctx, vec![Event::Rig(rig_snapshot(&ctx))], Filter::Rig).into_response()
+}
+
+async fn serve_file(path: std::path::PathBuf, name: &str) -> Result<Response, ApiError> {
+    let bytes = tokio::fs::read(&path)
+        .await
+        .map_err(|_| ApiError::NotFound(format!("no file {name}")))?;
+    Ok(([(header::CONTENT_TYPE, files::content_type(name))], bytes).into_response())
+}
+
+async fn report(State(ctx): State<Arc<Ctx>>, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let scan = scan_of(&ctx, &id)?;
+    if scan.state != ScanState::Done {
+        return Err(ApiError::Conflict(format!(
+            "scan {id} is {}: the report exists once it is done",
+            scan.state.as_str()
+        )));
+    }
+    let path = files::regular_file_in(&ctx.fit_dir(&id), "report.json")
+        .ok_or_else(|| ApiError::NotFound(format!("scan {id} has no report.json")))?;
+    serve_file(path, "report.json").await
+}
+
+async fn list_images(
+    State(ctx): State<Arc<Ctx>>,
+    Path(id): Path<String>,
+) -> Result<Json<Value>, ApiError> {
+    scan_of(&ctx, &id)?;
+    let names = files::images_in(&ctx.fit_dir(&id));
+    let images: Vec<Value> = names
+        .iter()
+        .map(|n| json!({"name": n, "url": format!("/api/scans/{id}/images/{n}")}))
+        .collect();
+    Ok(Json(json!({ "images": images })))
+}
+
+async fn image(
+    State(ctx): State<Arc<Ctx>>,
+    Path((id, name)): Path<(String, String)>,
+) -> Result<Response, ApiError> {
+    scan_of(&ctx, &id)?;
+    if !files::is_safe_name(&name) {
+        return Err(ApiError::BadRequest {
+            field: Some("name".into()),
+            message: "image name must be a plain file name".into(),
+        });
+    }
+    let dir = ctx.fit_dir(&id);
+    if !files::images_in(&dir).contains(&name) {
+        return Err(ApiError::NotFound(format!("scan {id} has no image {name}")));
+    }
+    let path = files::regular_file_in(&dir, &name)
+        .ok_or_else(|| ApiError::NotFound(format!("scan {id} has no image {name}")))?;
+    serve_file(path, &name).await
+}
+
+async fn frame(
+    State(ctx): State<Arc<Ctx>>,
+    Path((id, index)): Path<(String, String)>,
+) -> Result<Response, ApiError> {
+    scan_of(&ctx, &id)?;
+    let index: usize = index.parse().map_err(|_| ApiError::BadRequest {
+        field: Some("index".into()),
+        message: "frame index must be a non-negative integer".into(),
+    })?;
+    let dir = ctx.session_dir(&id);
+    let manifest: Value = tokio::fs::read(dir.join("session.json"))
+        .await
+        .ok()
+        .and_then(|b| serde_json::from_slice(&b).ok())
+        .ok_or_else(|| ApiError::NotFound(format!("scan {id} has no session yet")))?;
+    let file = manifest["frames"]
+        .as_array()
+        .and_then(|frames| {
+            frames
+                .iter()
+                .find(|f| f["index"].as_u64() == Some(index as u64))
+        })
+        .and_then(|f| f["file"].as_str())
+        .ok_or_else(|| ApiError::NotFound(format!("scan {id} has no frame {index}")))?;
+    let path = files::regular_file_in(&dir, file)
+        .ok_or_else(|| ApiError::NotFound(format!("scan {id} frame {index}: file not servable")))?;
+    let name = file.to_string();
+    serve_file(path, &name).await
+}
+
+/// Forwards archive bytes from the blocking tar writer to the response body.
+struct ChannelWriter {
+    tx: tokio::sync::mpsc::Sender<Result<Vec<u8>, std::io::Error>>,
+    buf: Vec<u8>,
+}
+
+impl ChannelWriter {
+    const CHUNK: usize = 64 * 1024;
+
+    fn send(&mut self) -> std::io::Result<()> {
+        if self.buf.is_empty() {
+            return Ok(());
+        }
+        let chunk = std::mem::replace(&mut self.buf, Vec::with_capacity(Self::CHUNK));
+        self.tx
+            .blocking_send(Ok(chunk))
+            .map_err(|_| std::io::Error::new(std::io::ErrorKind::BrokenPipe, "client went away"))
+    }
+}
+
+impl std::io::Write for ChannelWriter {
+    fn write(&mut self, data: &[u8]) -> std::io::Result<usize> {
+        self.buf.extend_from_slice(data);
+        if self.buf.len() >= Self::CHUNK {
+            self.send()?;
+        }
+        Ok(data.len())
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.send()
+    }
+}
+
+async fn session_tar(
+    State(ctx): State<Arc<Ctx>>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let scan = scan_of(&ctx, &id)?;
+    if matches!(scan.state, ScanState::Queued | ScanState::Capturing) {
+        return Err(ApiError::Conflict(format!(
+            "scan {id} is {}: the session is complete once captured",
+            scan.state.as_str()
+        )));
+    }
+    let dir = ctx.session_dir(&id);
+    if !std::fs::symlink_metadata(&dir).is_ok_and(|m| m.is_dir()) {
+        return Err(ApiError::NotFound(format!("scan {id} has no session")));
+    }
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    let prefix = format!("{id}-session");
+    tokio::task::spawn_blocking(move || {
+        let mut out = ChannelWriter {
+            tx: tx.clone(),
+            buf: Vec::with_capacity(ChannelWriter::CHUNK),
+        };
+        if let Err(e) = super::tar::write_tree(&dir, &prefix, &mut out) {
+            tracing::warn!(error = %e, "session archive aborted");
+            let _ = tx.blocking_send(Err(e));
+        }
+    });
+    let stream =
+        futures_util::stream::unfold(rx, |mut rx| async move { rx.recv().await.map(|c| (c, rx)) });
+    let disposition = format!("attachment; filename=\"{id}-session.tar\"");
+    Ok((
+        [
+            (header::CONTENT_TYPE, "application/x-tar".to_string()),
+            (header::CONTENT_DISPOSITION, disposition),
+        ],
+        Body::from_stream(stream),
+    )
+        .into_response())
+}
+
+fn rig_snapshot(ctx: &Ctx) -> super::RigStatus {
+    ctx.rig.lock().unwrap_or_else(|p| p.into_inner()).clone()
+}
+
+async fn rig_status(State(ctx): State<Arc<Ctx>>) -> Json<super::RigStatus> {
+    Json(rig_snapshot(&ctx))
+}
+
+async fn rig_stop(State(ctx): State<Arc<Ctx>>) -> Result<Json<Value>, ApiError> {
+    // Rig safe first, then the capture's cancel, then the latch.
+    let hardware = ctx.pipeline.emergency_stop().await;
+    let stopped = worker::request_stop(&ctx, StopReason::EmergencyStop);
+    worker::set_estop(&ctx, true).map_err(ApiError::internal)?;
+    tracing::warn!(scan = ?stopped, "emergency stop");
+    if let Err(e) = &hardware {
+        tracing::error!(error = %e, "emergency stop on the rig failed");
+    }
+    Ok(Json(json!({
+        "rig": rig_snapshot(&ctx),
+        "stopped_scan": stopped,
+        "rig_stop_error": hardware.err(),
+    })))
+}
+
+async fn rig_reset(State(ctx): State<Arc<Ctx>>) -> Result<Json<super::RigStatus>, ApiError> {
+    worker::set_estop(&ctx, false).map_err(ApiError::internal)?;
+    tracing::info!("emergency stop cleared");
+    Ok(Json(rig_snapshot(&ctx)))
+}
+
+async fn calibration(State(ctx): State<Arc<Ctx>>) -> Result<Json<Value>, ApiError> {
+    let (cal, scan) = ctx.calibration_in_force().map_err(ApiError::internal)?;
+    let source = if scan.is_some() { "fit" } else { "config" };
+    Ok(Json(
+        json!({"calibration": cal, "source": source, "scan": scan}),
+    ))
+}
+
+async fn calibration_history(State(ctx): State<Arc<Ctx>>) -> Result<Json<Value>, ApiError> {
+    let history = ctx.store.calibrations().map_err(ApiError::internal)?;
+    Ok(Json(json!({ "history": history })))
+}

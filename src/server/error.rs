@@ -1,0 +1,81 @@
+//! One error type for every handler: client mistakes are 4xx naming the field (not logged as
+//! errors), internal faults are logged in detail and answered generically.
+
+use axum::http::{header, StatusCode};
+use axum::response::{IntoResponse, Response};
+use serde_json::json;
+
+/// An API failure.
+#[derive(Debug, thiserror::Error)]
+pub enum ApiError {
+    /// Malformed request (bad id, bad JSON syntax).
+    #[error("{message}")]
+    BadRequest {
+        /// The offending field or parameter, when there is one.
+        field: Option<String>,
+        /// What is wrong.
+        message: String,
+    },
+    /// Well-formed JSON with a bad field.
+    #[error("{field}: {message}")]
+    Unprocessable {
+        /// Dotted path of the field.
+        field: String,
+        /// What is wrong.
+        message: String,
+    },
+    /// Missing or wrong bearer token.
+    #[error("{0}")]
+    Unauthorized(&'static str),
+    /// No such scan or file.
+    #[error("{0}")]
+    NotFound(String),
+    /// Not possible in the scan's state.
+    #[error("{0}")]
+    Conflict(String),
+    /// Body over the limit.
+    #[error("request body exceeds {0} bytes")]
+    TooLarge(usize),
+    /// Not `application/json`.
+    #[error("expected content-type application/json")]
+    UnsupportedMediaType,
+    /// A fault on our side; the detail is logged, not sent.
+    #[error("internal error")]
+    Internal(String),
+}
+
+impl ApiError {
+    /// An internal fault from anything displayable.
+    pub fn internal(e: impl std::fmt::Display) -> ApiError {
+        ApiError::Internal(e.to_string())
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let (status, field) = match &self {
+            ApiError::BadRequest { field, .. } => (StatusCode::BAD_REQUEST, field.clone()),
+            ApiError::Unprocessable { field, .. } => {
+                (StatusCode::UNPROCESSABLE_ENTITY, Some(field.clone()))
+            }
+            ApiError::Unauthorized(_) => (StatusCode::UNAUTHORIZED, None),
+            ApiError::NotFound(_) => (StatusCode::NOT_FOUND, None),
+            ApiError::Conflict(_) => (StatusCode::CONFLICT, None),
+            ApiError::TooLarge(_) => (StatusCode::PAYLOAD_TOO_LARGE, None),
+            ApiError::UnsupportedMediaType => (StatusCode::UNSUPPORTED_MEDIA_TYPE, None),
+            ApiError::Internal(detail) => {
+                tracing::error!(%detail, "internal error answering a request");
+                (StatusCode::INTERNAL_SERVER_ERROR, None)
+            }
+        };
+        let body = json!({"error": self.to_string(), "field": field});
+        let mut response = (status, axum::Json(body)).into_response();
+        if status == StatusCode::UNAUTHORIZED {
+            response.headers_mut().insert(
+                header::WWW_AUTHENTICATE,
+                header::HeaderValue::from_static("Bearer"),
+            );
+        }
+        response
+    }
+}

@@ -1,0 +1,253 @@
+//! The persistent scan queue: one SQLite file in the state directory, written through on every
+//! state change, with an in-memory copy that answers reads (status polls never touch SQLite).
+//!
+//! Architecture Invariant: the only module that runs SQL; it decides nothing about scheduling.
+
+use std::path::Path;
+use std::sync::{Mutex, RwLock};
+use std::time::{Duration, Instant};
+
+use rusqlite::{params, Connection, OptionalExtension};
+
+use super::model::{Scan, ScanRequest, ScanState};
+use super::pipeline::Progress;
+
+/// Schema version in `PRAGMA user_version`.
+const SCHEMA_VERSION: i64 = 1;
+
+/// Progress is persisted at most this often (state changes always are).
+const PROGRESS_PERSIST_EVERY: Duration = Duration::from_millis(500);
+
+/// A queue database fault.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    /// SQLite failed.
+    #[error("scan database: {0}")]
+    Sql(#[from] rusqlite::Error),
+    /// A stored row does not parse.
+    #[error("scan database: row {id}: {problem}")]
+    Corrupt {
+        /// The scan id.
+        id: String,
+        /// What is wrong.
+        problem: String,
+    },
+    /// Serialising a record failed.
+    #[error("scan database: {0}")]
+    Json(#[from] serde_json::Error),
+}
+
+/// A stored calibration: the refined one a fit produced.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct CalibrationEntry {
+    /// Order of production.
+    pub seq: i64,
+    /// The scan whose fit produced it.
+    pub scan_id: String,
+    /// When it was stored.
+    pub created: String,
+    /// `{q, t, eta}` as in report.json.
+    pub calibration: serde_json::Value,
+}
+
+/// The queue.
+pub struct Store {
+    db: Mutex<Connection>,
+    cache: RwLock<Vec<Scan>>,
+    last_progress_write: Mutex<Option<Instant>>,
+}
+
+impl Store {
+    /// Open (creating if needed) the database at `path` and load every scan.
+    pub fn open(path: &Path) -> Result<Store, StoreError> {
+        let conn = Connection::open(path)?;
+        conn.pragma_update(None, "journal_mode", "WAL")?;
+        conn.pragma_update(None, "synchronous", "FULL")?;
+        conn.busy_timeout(Duration::from_secs(5))?;
+        conn.execute_batch(
+            "CREATE TABLE IF NOT EXISTS scans (
+                id TEXT PRIMARY KEY, seq INTEGER NOT NULL, record TEXT NOT NULL);
+             CREATE TABLE IF NOT EXISTS calibrations (
+                seq INTEGER PRIMARY KEY AUTOINCREMENT, scan_id TEXT NOT NULL,
+                created TEXT NOT NULL, calibration TEXT NOT NULL);
+             CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);",
+        )?;
+        conn.pragma_update(None, "user_version", SCHEMA_VERSION)?;
+        let scans = {
+            let mut stmt = conn.prepare("SELECT id, record FROM scans ORDER BY seq")?;
+            let rows =
+                stmt.query_map([], |r| Ok((r.get::<_, String>(0)?, r.get::<_, String>(1)?)))?;
+            let mut scans = Vec::new();
+            for row in rows {
+                let (id, record) = row?;
+                let scan: Scan =
+                    serde_json::from_str(&record).map_err(|e| StoreError::Corrupt {
+                        id: id.clone(),
+                        problem: e.to_string(),
+                    })?;
+                scans.push(scan);
+            }
+            scans
+        };
+        Ok(Store {
+            db: Mutex::new(conn),
+            cache: RwLock::new(scans),
+            last_progress_write: Mutex::new(None),
+        })
+    }
+
+    fn db(&self) -> std::sync::MutexGuard<'_, Connection> {
+        self.db.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn write(&self, scan: &Scan) -> Result<(), StoreError> {
+        let record = serde_json::to_string(scan)?;
+        self.db().execute(
+            "INSERT INTO scans (id, seq, record) VALUES (?1, ?2, ?3)
+             ON CONFLICT(id) DO UPDATE SET record = excluded.record",
+            params![scan.id, scan.seq, record],
+        )?;
+        Ok(())
+    }
+
+    /// Add a queued scan.
+    pub fn insert(
+        &self,
+        id: String,
+        request: ScanRequest,
+        created: String,
+    ) -> Result<Scan, StoreError> {
+        let mut cache = self.cache.write().unwrap_or_else(|p| p.into_inner());
+        let seq = cache.last().map_or(1, |s| s.seq + 1);
+        let scan = Scan {
+            id,
+            seq,
+            name: request.name.clone(),
+            state: ScanState::Queued,
+            progress: None,
+            error: None,
+            note: None,
+            attempts: 0,
+            created,
+            started: None,
+            finished: None,
+            request,
+        };
+        self.write(&scan)?;
+        cache.push(scan.clone());
+        Ok(scan)
+    }
+
+    /// Every scan in queue order.
+    pub fn list(&self) -> Vec<Scan> {
+        self.cache.read().unwrap_or_else(|p| p.into_inner()).clone()
+    }
+
+    /// One scan.
+    pub fn get(&self, id: &str) -> Option<Scan> {
+        self.cache
+            .read()
+            .unwrap_or_else(|p| p.into_inner())
+            .iter()
+            .find(|s| s.id == id)
+            .cloned()
+    }
+
+    /// Change a scan with `f` and persist it; `None` if there is no such scan.
+    pub fn update(&self, id: &str, f: impl FnOnce(&mut Scan)) -> Result<Option<Scan>, StoreError> {
+        let mut cache = self.cache.write().unwrap_or_else(|p| p.into_inner());
+        let Some(scan) = cache.iter_mut().find(|s| s.id == id) else {
+            return Ok(None);
+        };
+        let mut changed = scan.clone();
+        f(&mut changed);
+        self.write(&changed)?;
+        *scan = changed.clone();
+        Ok(Some(changed))
+    }
+
+    /// Record progress: always in memory, in SQLite at most every 500 ms.
+    pub fn progress(&self, id: &str, progress: Progress) -> Result<Option<Scan>, StoreError> {
+        let due = {
+            let mut last = self
+                .last_progress_write
+                .lock()
+                .unwrap_or_else(|p| p.into_inner());
+            let due = last.is_none_or(|t| t.elapsed() >= PROGRESS_PERSIST_EVERY);
+            if due {
+                *last = Some(Instant::now());
+            }
+            due
+        };
+        if due {
+            return self.update(id, |s| s.progress = Some(progress));
+        }
+        let mut cache = self.cache.write().unwrap_or_else(|p| p.into_inner());
+        Ok(cache.iter_mut().find(|s| s.id == id).map(|s| {
+            s.progress = Some(progress);
+            s.clone()
+        }))
+    }
+
+    /// Store a refined calibration.
+    pub fn add_calibration(
+        &self,
+        scan_id: &str,
+        created: &str,
+        calibration: &serde_json::Value,
+    ) -> Result<(), StoreError> {
+        self.db().execute(
+            "INSERT INTO calibrations (scan_id, created, calibration) VALUES (?1, ?2, ?3)",
+            params![scan_id, created, calibration.to_string()],
+        )?;
+        Ok(())
+    }
+
+    /// Every stored calibration, oldest first.
+    pub fn calibrations(&self) -> Result<Vec<CalibrationEntry>, StoreError> {
+        let db = self.db();
+        let mut stmt =
+            db.prepare("SELECT seq, scan_id, created, calibration FROM calibrations ORDER BY seq")?;
+        let rows = stmt.query_map([], |r| {
+            Ok((
+                r.get::<_, i64>(0)?,
+                r.get::<_, String>(1)?,
+                r.get::<_, String>(2)?,
+                r.get::<_, String>(3)?,
+            ))
+        })?;
+        let mut out = Vec::new();
+        for row in rows {
+            let (seq, scan_id, created, text) = row?;
+            let calibration = serde_json::from_str(&text).map_err(|e| StoreError::Corrupt {
+                id: scan_id.clone(),
+                problem: format!("calibration {seq}: {e}"),
+            })?;
+            out.push(CalibrationEntry {
+                seq,
+                scan_id,
+                created,
+                calibration,
+            });
+        }
+        Ok(out)
+    }
+
+    /// A persisted flag (the emergency-stop latch).
+    pub fn meta(&self, key: &str) -> Result<Option<String>, StoreError> {
+        Ok(self
+            .db()
+            .query_row("SELECT value FROM meta WHERE key = ?1", [key], |r| r.get(0))
+            .optional()?)
+    }
+
+    /// Set a persisted flag.
+    pub fn set_meta(&self, key: &str, value: &str) -> Result<(), StoreError> {
+        self.db().execute(
+            "INSERT INTO meta (key, value) VALUES (?1, ?2)
+             ON CONFLICT(key) DO UPDATE SET value = excluded.value",
+            params![key, value],
+        )?;
+        Ok(())
+    }
+}

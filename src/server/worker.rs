@@ -1,0 +1,414 @@
+//! Scheduling: one capture at a time on the one rig, and a fit worker beside it.
+//!
+//! Why a fit may run beside the next capture: a capture is bound by the rig's mechanics (moves,
+//! settling, lamp warm-up) and barely uses the CPU, while a fit is CPU-bound and needs no rig.
+//! Overlapping them keeps the rig busy instead of idle for the length of every fit. Fits run one
+//! at a time (in submission order) so two fits do not fight over the cores, and a capture's
+//! deadlines (the protocol's reply timeouts) never wait behind a fit: the fit is on a blocking
+//! thread, the capture on the async runtime.
+//!
+//! Crash recovery ([`recover`]): a scan found `capturing` was interrupted. It is queued again and
+//! its capture resumes from the session journal (`resume = true`) when `session.json` exists,
+//! or starts afresh (a partial directory is renamed aside) when it does not; after
+//! [`MAX_ATTEMPTS`] interrupted attempts it fails with that reason. A scan found `fitting` is
+//! fitted again from its complete session.
+
+use std::path::Path;
+use std::sync::Arc;
+use std::time::{Duration, SystemTime};
+
+use tokio::sync::{mpsc, watch};
+
+use super::events::Event;
+use super::model::{now_rfc3339, parse_time, Scan, ScanState};
+use super::pipeline::{CaptureJob, FitJob, PipelineError, Progress, ProgressSink};
+use super::store::StoreError;
+use super::{Ctx, Running, StopReason, ESTOP_KEY};
+use crate::config::Config;
+
+/// Resolves once shutdown is requested (the watch guard is not held across awaits).
+async fn stopped(shutdown: &mut watch::Receiver<bool>) {
+    let _ = shutdown.wait_for(|s| *s).await;
+}
+
+/// Capture attempts before an again-and-again interrupted scan is failed.
+pub const MAX_ATTEMPTS: u32 = 3;
+
+/// How long a capture gets to stop (rig safe) after shutdown is requested.
+const STOP_GRACE: Duration = Duration::from_secs(10);
+
+/// Put scans interrupted by a crash back into the pipeline.
+pub fn recover(ctx: &Arc<Ctx>) -> Result<(), StoreError> {
+    for scan in ctx.store.list() {
+        match scan.state {
+            ScanState::Capturing => {
+                let note = format!(
+                    "capture interrupted (daemon stopped at attempt {}); requeued to resume from its session journal",
+                    scan.attempts
+                );
+                tracing::warn!(scan = %scan.id, "{note}");
+                ctx.store.update(&scan.id, |s| {
+                    s.state = ScanState::Queued;
+                    s.note = Some(note);
+                })?;
+            }
+            ScanState::Fitting => {
+                tracing::warn!(scan = %scan.id, "fit interrupted; fitting again");
+                let _ = ctx.fit_tx.send(scan.id.clone());
+            }
+            _ => {}
+        }
+    }
+    Ok(())
+}
+
+/// The scan's effective configuration: the daemon's, with the scan's plan and the calibration
+/// in force now.
+pub fn scan_config(ctx: &Ctx, scan: &Scan) -> Result<Config, String> {
+    let mut config = ctx.config.clone();
+    if let Some(plan) = &scan.request.plan {
+        config.plan = plan.clone();
+    }
+    let (calibration, _) = ctx.calibration_in_force().map_err(|e| e.to_string())?;
+    config.calibration = calibration;
+    config.validate().map_err(|e| e.to_string())?;
+    Ok(config)
+}
+
+fn log_store(result: Result<Option<Scan>, StoreError>, ctx: &Ctx) {
+    match result {
+        Ok(Some(scan)) => ctx.publish(Event::Scan(scan)),
+        Ok(None) => {}
+        Err(e) => tracing::error!(error = %e, "cannot record a scan's state"),
+    }
+}
+
+fn finish(ctx: &Ctx, id: &str, state: ScanState, error: Option<String>) {
+    log_store(
+        ctx.store.update(id, |s| {
+            s.state = state;
+            s.error = error;
+            s.finished = Some(now_rfc3339());
+        }),
+        ctx,
+    );
+}
+
+/// The next runnable scan: queued, its not-before time passed, lowest submission order. Also the
+/// time to wait for a scan whose not-before time is still ahead.
+fn next_runnable(ctx: &Ctx) -> (Option<Scan>, Option<Duration>) {
+    let now = SystemTime::now();
+    let mut wait: Option<Duration> = None;
+    for scan in ctx.store.list() {
+        if scan.state != ScanState::Queued {
+            continue;
+        }
+        match scan.request.not_before.as_deref().and_then(parse_time) {
+            Some(t) if t > now => {
+                let d = t.duration_since(now).unwrap_or_default();
+                wait = Some(wait.map_or(d, |w| w.min(d)));
+            }
+            _ => return (Some(scan), None),
+        }
+    }
+    (None, wait)
+}
+
+fn estop_latched(ctx: &Ctx) -> bool {
+    ctx.rig.lock().unwrap_or_else(|p| p.into_inner()).estop
+}
+
+/// The capture worker: runs until shutdown.
+pub async fn capture_loop(ctx: Arc<Ctx>) {
+    let mut shutdown = ctx.shutdown.clone();
+    loop {
+        if *shutdown.borrow() {
+            break;
+        }
+        let (next, wait) = if estop_latched(&ctx) {
+            (None, None)
+        } else {
+            next_runnable(&ctx)
+        };
+        if let Some(scan) = next {
+            run_capture(&ctx, scan).await;
+            continue;
+        }
+        let wait = wait
+            .unwrap_or(Duration::from_secs(5))
+            .min(Duration::from_secs(5));
+        tokio::select! {
+            () = ctx.wake.notified() => {}
+            () = tokio::time::sleep(wait) => {}
+            _ = shutdown.changed() => {}
+        }
+    }
+}
+
+fn progress_sink(ctx: &Arc<Ctx>, id: &str) -> ProgressSink {
+    let ctx = ctx.clone();
+    let id = id.to_string();
+    Arc::new(move |p: Progress| {
+        if p.stage == "capture" {
+            ctx.update_rig(|r| {
+                r.frame = p.frame.or(r.frame);
+                r.height = p.height.or(r.height);
+                r.angle_deg = p.angle_deg.or(r.angle_deg);
+            });
+        }
+        log_store(ctx.store.progress(&id, p), &ctx);
+    })
+}
+
+async fn run_capture(ctx: &Arc<Ctx>, scan: Scan) {
+    let id = scan.id.clone();
+    if scan.attempts >= MAX_ATTEMPTS {
+        let reason = format!("capture interrupted {} times; giving up", scan.attempts);
+        finish(ctx, &id, ScanState::Failed, Some(reason));
+        return;
+    }
+    let config = match scan_config(ctx, &scan) {
+        Ok(c) => c,
+        Err(e) => {
+            finish(
+                ctx,
+                &id,
+                ScanState::Failed,
+                Some(format!("configuration: {e}")),
+            );
+            return;
+        }
+    };
+    let session_dir = ctx.session_dir(&id);
+    let resume = session_dir.join("session.json").is_file();
+    if !resume && session_dir.exists() {
+        if let Err(e) = set_aside(&session_dir) {
+            finish(ctx, &id, ScanState::Failed, Some(e));
+            return;
+        }
+    }
+    if let Err(e) = std::fs::create_dir_all(ctx.scan_dir(&id)) {
+        finish(
+            ctx,
+            &id,
+            ScanState::Failed,
+            Some(format!("scan directory: {e}")),
+        );
+        return;
+    }
+    let (cancel_tx, cancel_rx) = watch::channel(false);
+    *ctx.running.lock().unwrap_or_else(|p| p.into_inner()) = Some(Running {
+        id: id.clone(),
+        cancel: cancel_tx,
+        reason: None,
+    });
+    log_store(
+        ctx.store.update(&id, |s| {
+            s.state = ScanState::Capturing;
+            s.attempts += 1;
+            s.started.get_or_insert_with(now_rfc3339);
+            s.progress = Some(Progress {
+                stage: "capture".into(),
+                message: resume.then(|| "resuming".to_string()),
+                ..Progress::default()
+            });
+        }),
+        ctx,
+    );
+    ctx.update_rig(|r| {
+        r.state = "capturing".into();
+        r.scan = Some(id.clone());
+    });
+    tracing::info!(scan = %id, resume, "capture starting");
+    let job = CaptureJob {
+        config,
+        session_dir,
+        resume,
+        progress: progress_sink(ctx, &id),
+        cancel: cancel_rx,
+    };
+    let capture = ctx.pipeline.capture(job);
+    tokio::pin!(capture);
+    let mut shutdown = ctx.shutdown.clone();
+    let result = tokio::select! {
+        r = &mut capture => r,
+        () = stopped(&mut shutdown) => {
+            request_stop(ctx, StopReason::Shutdown);
+            match tokio::time::timeout(STOP_GRACE, &mut capture).await {
+                Ok(r) => r,
+                Err(_) => Err(PipelineError::Failed("capture did not stop within 10 s of shutdown".into())),
+            }
+        }
+    };
+    let reason = ctx
+        .running
+        .lock()
+        .unwrap_or_else(|p| p.into_inner())
+        .take()
+        .and_then(|r| r.reason);
+    tracing::info!(scan = %id, ?result, ?reason, "capture ended");
+    match (result, reason) {
+        (_, Some(StopReason::Cancel)) => finish(ctx, &id, ScanState::Cancelled, None),
+        (_, Some(StopReason::Shutdown)) => log_store(
+            ctx.store.update(&id, |s| {
+                s.state = ScanState::Queued;
+                s.note = Some(
+                    "capture interrupted by daemon shutdown; resumes on the next start".into(),
+                );
+            }),
+            ctx,
+        ),
+        (Ok(()), _) => {
+            log_store(
+                ctx.store.update(&id, |s| {
+                    s.state = ScanState::Fitting;
+                    s.progress = Some(Progress {
+                        stage: "fit".into(),
+                        message: Some("waiting for the fit worker".into()),
+                        ..Progress::default()
+                    });
+                }),
+                ctx,
+            );
+            let _ = ctx.fit_tx.send(id.clone());
+        }
+        (Err(_), Some(StopReason::EmergencyStop)) => finish(
+            ctx,
+            &id,
+            ScanState::Failed,
+            Some("emergency stop during capture".into()),
+        ),
+        (Err(PipelineError::Cancelled), None) => finish(
+            ctx,
+            &id,
+            ScanState::Failed,
+            Some("capture stopped without a request".into()),
+        ),
+        (Err(PipelineError::Failed(m)), None) => {
+            finish(ctx, &id, ScanState::Failed, Some(format!("capture: {m}")))
+        }
+    }
+    ctx.update_rig(|r| {
+        r.state = if r.estop { "stopped" } else { "idle" }.into();
+        r.scan = None;
+    });
+}
+
+/// Raise the running capture's cancel flag, remembering why. Returns the scan stopped.
+pub fn request_stop(ctx: &Ctx, reason: StopReason) -> Option<String> {
+    let mut running = ctx.running.lock().unwrap_or_else(|p| p.into_inner());
+    let r = running.as_mut()?;
+    // The strongest reason wins: an emergency stop is not downgraded to a cancel.
+    if r.reason != Some(StopReason::EmergencyStop) {
+        r.reason = Some(reason);
+    }
+    let _ = r.cancel.send(true);
+    Some(r.id.clone())
+}
+
+/// Latch or clear the emergency stop (persisted: it survives a restart).
+pub fn set_estop(ctx: &Ctx, on: bool) -> Result<(), StoreError> {
+    ctx.store.set_meta(ESTOP_KEY, if on { "1" } else { "0" })?;
+    ctx.update_rig(|r| {
+        r.estop = on;
+        r.state = if on {
+            "stopped"
+        } else if r.scan.is_some() {
+            "capturing"
+        } else {
+            "idle"
+        }
+        .into();
+    });
+    if !on {
+        ctx.wake.notify_one();
+    }
+    Ok(())
+}
+
+/// The fit worker: fits scans in the order their captures finished, one at a time.
+pub async fn fit_loop(ctx: Arc<Ctx>, mut rx: mpsc::UnboundedReceiver<String>) {
+    let mut shutdown = ctx.shutdown.clone();
+    loop {
+        let id = tokio::select! {
+            id = rx.recv() => match id { Some(id) => id, None => break },
+            () = stopped(&mut shutdown) => break,
+        };
+        if ctx.store.get(&id).map(|s| s.state) != Some(ScanState::Fitting) {
+            continue; // cancelled while waiting
+        }
+        let options = ctx
+            .store
+            .get(&id)
+            .and_then(|s| s.request.fit)
+            .map_or_else(|| serde_json::json!({}), serde_json::Value::Object);
+        let job = FitJob {
+            session_dir: ctx.session_dir(&id),
+            out_dir: ctx.fit_dir(&id),
+            options,
+            progress: progress_sink(&ctx, &id),
+        };
+        let pipeline = ctx.pipeline.clone();
+        tracing::info!(scan = %id, "fit starting");
+        let handle = tokio::task::spawn_blocking(move || pipeline.fit(job));
+        let joined = tokio::select! {
+            r = handle => r,
+            // The fit thread cannot be interrupted; the scan stays `fitting` and is refitted on
+            // the next start.
+            () = stopped(&mut shutdown) => break,
+        };
+        if ctx.store.get(&id).map(|s| s.state) != Some(ScanState::Fitting) {
+            continue; // cancelled during the fit: the result is discarded
+        }
+        match joined {
+            Ok(Ok(report)) => match store_report(&ctx, &id, &report) {
+                Ok(()) => finish(&ctx, &id, ScanState::Done, None),
+                Err(e) => finish(&ctx, &id, ScanState::Failed, Some(e)),
+            },
+            Ok(Err(e)) => finish(&ctx, &id, ScanState::Failed, Some(format!("fit: {e}"))),
+            Err(e) => finish(
+                &ctx,
+                &id,
+                ScanState::Failed,
+                Some(format!("fit panicked: {e}")),
+            ),
+        }
+        tracing::info!(scan = %id, "fit ended");
+    }
+}
+
+/// Write report.json (unless the fit wrote it) and keep its refined calibration.
+fn store_report(ctx: &Ctx, id: &str, report: &serde_json::Value) -> Result<(), String> {
+    let dir = ctx.fit_dir(id);
+    std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    let path = dir.join("report.json");
+    if !path.is_file() {
+        let text = serde_json::to_vec_pretty(report).map_err(|e| e.to_string())?;
+        crate::session::atomic::write_atomic(&path, &text)
+            .map_err(|e| format!("{}: {e}", path.display()))?;
+    }
+    if let Some(cal) = report.get("calibration") {
+        if serde_json::from_value::<crate::config::CalibrationConfig>(cal.clone()).is_ok() {
+            ctx.store
+                .add_calibration(id, &now_rfc3339(), cal)
+                .map_err(|e| e.to_string())?;
+        } else {
+            tracing::warn!(scan = %id, "report.json calibration is not {{q, t, eta}}; not kept");
+        }
+    }
+    Ok(())
+}
+
+/// Rename a partial session directory aside (`session.aside-N`); nothing recorded is deleted.
+fn set_aside(dir: &Path) -> Result<(), String> {
+    for n in 1..1000 {
+        let aside = dir.with_extension(format!("aside-{n}"));
+        if !aside.exists() {
+            return std::fs::rename(dir, &aside).map_err(|e| format!("{}: {e}", dir.display()));
+        }
+    }
+    Err(format!(
+        "{}: too many partial sessions set aside",
+        dir.display()
+    ))
+}
