@@ -532,21 +532,18 @@ fn serve(
     }
     let rt = runtime()?;
     let result = rt.block_on(async move {
-        let listener = tokio::net::TcpListener::bind(addr)
-            .await
-            .with_context(|| format!("listening on {addr}"))?;
+        let listener = btfrig::server::bind(addr).with_context(|| format!("listening on {addr}"))?;
         let local = listener.local_addr().context("reading the bound address")?;
         if !local.ip().is_loopback() {
             tracing::warn!(%local, "listening beyond loopback: the API is reachable from the network");
         }
         write_stdout(&format!("listening on http://{local}\n"))?;
         tracing::info!(%local, state_dir = %state_dir.display(), "scan service running");
-        // TEMPORARY: the synthetic pipeline until the real capture and fit are wired in.
         let options = btfrig::server::ServeOptions {
             config,
             state_dir,
             token,
-            pipeline: std::sync::Arc::new(btfrig::server::pipeline::SynthPipeline),
+            pipeline: btfrig::server::pipeline::default_pipeline(),
         };
         btfrig::server::serve(listener, options, shutdown_signal()).await?;
         anyhow::Ok(())

@@ -53,11 +53,20 @@ pub fn app(ctx: Arc<Ctx>) -> Router {
         .route("/events", get(all_events))
         .fallback(|| async { ApiError::NotFound("no such endpoint".into()) });
     Router::new()
-        .route("/", get(|| async { Html(DASHBOARD) }))
+        .route("/", get(dashboard))
         .nest("/api", api)
         .layer(middleware::from_fn_with_state(ctx.clone(), require_token))
         .layer(DefaultBodyLimit::max(BODY_LIMIT))
         .with_state(ctx)
+}
+
+/// The dashboard with the current queue and rig state embedded. `<` is escaped in the JSON so
+/// that no scan name can close the script element.
+async fn dashboard(State(ctx): State<Arc<Ctx>>) -> Html<String> {
+    let initial = json!({"scans": ctx.store.list(), "rig": rig_snapshot(&ctx)})
+        .to_string()
+        .replace('<', "\\u003c");
+    Html(DASHBOARD.replacen("/*INITIAL*/null", &initial, 1))
 }
 
 /// Mutating requests need `Authorization: Bearer <token>`.

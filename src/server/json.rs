@@ -44,8 +44,24 @@ impl<S: Send + Sync, T: DeserializeOwned> FromRequest<S> for StrictJson<T> {
     }
 }
 
-/// Parse `bytes` as `T`, naming the field of the first error.
+/// Parse `bytes` as `T`, naming the field of the first error. The body must be a JSON object
+/// (serde would otherwise accept a struct written as an array).
 pub fn parse<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
+    match bytes.iter().find(|b| !b.is_ascii_whitespace()) {
+        Some(b'{') => {}
+        Some(b'[' | b'"' | b'0'..=b'9' | b'-' | b't' | b'f' | b'n') => {
+            return Err(ApiError::Unprocessable {
+                field: "(body)".into(),
+                message: "must be a JSON object".into(),
+            })
+        }
+        _ => {
+            return Err(ApiError::BadRequest {
+                field: None,
+                message: "malformed JSON: expected an object".into(),
+            })
+        }
+    }
     let mut de = serde_json::Deserializer::from_slice(bytes);
     let value = serde_path_to_error::deserialize(&mut de).map_err(|e| {
         let path = e.path().to_string();

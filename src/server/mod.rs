@@ -99,6 +99,8 @@ pub struct RigStatus {
     pub estop: bool,
     /// The scan on the rig.
     pub scan: Option<String>,
+    /// The scan the rig captured for last (its frames are the latest).
+    pub last_scan: Option<String>,
     /// Last frame captured (plan index).
     pub frame: Option<usize>,
     /// Lamp height of the last position.
@@ -246,6 +248,22 @@ pub async fn serve(
     // next start.
     let _ = tokio::time::timeout(Duration::from_secs(1), fit).await;
     result
+}
+
+/// Listen backlog: bursts of new connections (hundreds of pollers) must queue, not be dropped
+/// into the client's 1 s SYN retransmit.
+pub const LISTEN_BACKLOG: u32 = 4096;
+
+/// Bind a listener with [`LISTEN_BACKLOG`] (the kernel caps it at `net.core.somaxconn`).
+pub fn bind(addr: std::net::SocketAddr) -> std::io::Result<TcpListener> {
+    let socket = if addr.is_ipv4() {
+        tokio::net::TcpSocket::new_v4()?
+    } else {
+        tokio::net::TcpSocket::new_v6()?
+    };
+    socket.set_reuseaddr(true)?;
+    socket.bind(addr)?;
+    socket.listen(LISTEN_BACKLOG)
 }
 
 /// Whether `path` is inside `root` after resolving symlinks.

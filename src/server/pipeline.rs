@@ -95,6 +95,12 @@ pub trait Pipeline: Send + Sync + 'static {
     fn describe(&self) -> Value;
 }
 
+/// The pipeline `btfrig serve` and the server tests use. TEMPORARY: the synthetic stand-in; at
+/// merge this returns the real capture-and-fit pipeline.
+pub fn default_pipeline() -> Arc<dyn Pipeline> {
+    Arc::new(SynthPipeline)
+}
+
 // ---------------------------------------------------------------------------------------------
 // TEMPORARY: `SynthPipeline` stands in for the real capture and fit until they are merged. The
 // lead replaces it with a pipeline calling `capture::run::capture` and `fit::run::fit_session`;

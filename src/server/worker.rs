@@ -218,6 +218,8 @@ async fn run_capture(ctx: &Arc<Ctx>, scan: Scan) {
     ctx.update_rig(|r| {
         r.state = "capturing".into();
         r.scan = Some(id.clone());
+        r.last_scan = Some(id.clone());
+        r.frame = None;
     });
     tracing::info!(scan = %id, resume, "capture starting");
     let job = CaptureJob {

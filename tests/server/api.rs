@@ -1,0 +1,507 @@
+//! The API on a real socket: flow, auth, bodies, traversal, cancel, emergency stop.
+
+use std::time::Duration;
+
+use btfrig::server::client::{self, Request};
+use serde_json::Value;
+
+use crate::common::*;
+
+const LONG: Duration = Duration::from_secs(40);
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn submit_capture_fit_and_download() {
+    let ts = TestServer::start(25.0).await;
+    let s = &ts.server;
+
+    // Only a name is a valid scan: 201 with an id and a Location.
+    let r = post(
+        s,
+        "/api/scans",
+        Some(r#"{"name": "vase run"}"#),
+        Some(TOKEN),
+    )
+    .await;
+    assert_eq!(r.status, 201, "{}", r.text());
+    let created = r.json().expect("json");
+    let id = created["id"].as_str().expect("id").to_string();
+    assert_eq!(
+        r.header("location"),
+        Some(format!("/api/scans/{id}").as_str())
+    );
+    assert!(
+        matches!(state(&created), "queued" | "capturing"),
+        "{created}"
+    );
+
+    // Follow it over SSE to its end; states only move forward.
+    let path = format!("/api/scans/{id}/events");
+    let mut events = client::stream(
+        s,
+        &Request {
+            method: "GET",
+            path: &path,
+            ..Request::default()
+        },
+    )
+    .await
+    .expect("sse");
+    assert_eq!(events.status, 200);
+    assert!(events
+        .headers
+        .iter()
+        .any(|(n, v)| n == "content-type" && v.starts_with("text/event-stream")));
+    let order = ["queued", "capturing", "fitting", "done"];
+    let mut rank = 0;
+    let mut max_frames = 0;
+    let last = tokio::time::timeout(LONG, async {
+        loop {
+            let (event, data) = events
+                .next_event()
+                .await
+                .expect("event")
+                .expect("stream ended early");
+            assert_eq!(event, "scan");
+            let v: Value = serde_json::from_str(&data).expect("event json");
+            let r = order
+                .iter()
+                .position(|o| *o == state(&v))
+                .unwrap_or_else(|| panic!("{v}"));
+            assert!(r >= rank, "state went back: {v}");
+            rank = r;
+            max_frames = max_frames.max(frames_done(&v));
+            if is_terminal(&v) {
+                return v;
+            }
+        }
+    })
+    .await
+    .expect("scan done in time");
+    assert_eq!(state(&last), "done", "{last}");
+    assert!(
+        events.next_event().await.expect("end").is_none(),
+        "stream ends after done"
+    );
+    assert_eq!(max_frames, 18, "progress counted every frame");
+
+    let got = scan(s, &id).await;
+    assert_eq!(state(&got), "done");
+    assert_eq!(got["attempts"], 1);
+    assert!(got["finished"].is_string() && got["started"].is_string());
+
+    // Results: report.json, images, a frame, the session archive.
+    let r = get(s, &format!("/api/scans/{id}/report")).await;
+    assert_eq!(r.status, 200, "{}", r.text());
+    assert_eq!(r.header("content-type"), Some("application/json"));
+    let report = r.json().expect("report json");
+    assert!(
+        report.is_object() && report["solver"].is_string(),
+        "{report}"
+    );
+    let on_disk = std::fs::read(
+        ts.state_dir()
+            .join("scans")
+            .join(&id)
+            .join("fit/report.json"),
+    )
+    .expect("report on disk");
+    assert_eq!(r.body, on_disk);
+
+    let images = get(s, &format!("/api/scans/{id}/images"))
+        .await
+        .json()
+        .expect("json");
+    for im in images["images"].as_array().expect("images") {
+        let r = get(s, im["url"].as_str().expect("url")).await;
+        assert_eq!(r.status, 200);
+        assert!(r
+            .header("content-type")
+            .is_some_and(|t| t.starts_with("image/")));
+        assert!(!r.body.is_empty());
+    }
+
+    let r = get(s, &format!("/api/scans/{id}/frames/0")).await;
+    assert_eq!(r.status, 200);
+    assert!(
+        r.body.starts_with(b"\x89PNG")
+            || r.body.starts_with(b"II*\0")
+            || r.body.starts_with(b"MM\0*")
+    );
+
+    let r = get(s, &format!("/api/scans/{id}/session.tar")).await;
+    assert_eq!(r.status, 200);
+    assert_eq!(r.header("content-type"), Some("application/x-tar"));
+    let names = tar_names(&r.body);
+    let session_dir = ts.state_dir().join("scans").join(&id).join("session");
+    let expected: Vec<String> = files_under(&session_dir)
+        .iter()
+        .map(|f| format!("{id}-session/{f}"))
+        .collect();
+    for f in &expected {
+        assert!(names.contains(f), "{f} missing from the archive");
+    }
+    assert!(names.contains(&format!("{id}-session/session.json")));
+
+    // Listing, rig, calibration, OpenAPI.
+    let list = get(s, "/api/scans").await.json().expect("json");
+    assert!(list
+        .as_array()
+        .expect("list")
+        .iter()
+        .any(|x| x["id"] == id.as_str()));
+    let rig = get(s, "/api/rig").await.json().expect("json");
+    assert_eq!(rig["state"], "idle");
+    assert_eq!(rig["estop"], false);
+    let cal = get(s, "/api/calibration").await.json().expect("json");
+    assert_eq!(
+        cal["calibration"]["q"].as_array().map(Vec::len),
+        Some(4),
+        "{cal}"
+    );
+    let hist = get(s, "/api/calibration/history").await;
+    assert_eq!(hist.status, 200);
+    assert!(hist.json().expect("json")["history"].is_array());
+    let doc = get(s, "/api/openapi.json")
+        .await
+        .json()
+        .expect("openapi json");
+    assert_eq!(doc["openapi"], "3.1.0");
+    for p in [
+        "/api/scans",
+        "/api/scans/{id}",
+        "/api/scans/{id}/cancel",
+        "/api/scans/{id}/events",
+        "/api/scans/{id}/report",
+        "/api/scans/{id}/images",
+        "/api/scans/{id}/images/{name}",
+        "/api/scans/{id}/frames/{index}",
+        "/api/scans/{id}/session.tar",
+        "/api/rig",
+        "/api/rig/stop",
+        "/api/rig/reset",
+        "/api/rig/events",
+        "/api/calibration",
+        "/api/calibration/history",
+        "/api/events",
+    ] {
+        assert!(doc["paths"][p].is_object(), "openapi lacks {p}");
+    }
+    let page = get(s, "/").await;
+    assert_eq!(page.status, 200);
+    assert!(page.text().contains("EMERGENCY STOP"));
+    ts.stop().await;
+}
+
+/// Entry names of a ustar archive.
+fn tar_names(bytes: &[u8]) -> Vec<String> {
+    let mut names = Vec::new();
+    let mut at = 0;
+    while at + 512 <= bytes.len() {
+        let h = &bytes[at..at + 512];
+        if h.iter().all(|&b| b == 0) {
+            break;
+        }
+        assert_eq!(&h[257..262], b"ustar", "ustar magic at {at}");
+        let field = |r: std::ops::Range<usize>| {
+            String::from_utf8_lossy(&h[r])
+                .trim_end_matches('\0')
+                .to_string()
+        };
+        let (name, prefix) = (field(0..100), field(345..500));
+        names.push(if prefix.is_empty() {
+            name
+        } else {
+            format!("{prefix}/{name}")
+        });
+        let size = u64::from_str_radix(field(124..135).trim(), 8).expect("size");
+        at += 512 + (size as usize).div_ceil(512) * 512;
+    }
+    names
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn auth_missing_wrong_right() {
+    let ts = TestServer::start(25.0).await;
+    let s = &ts.server;
+    let body = Some(r#"{"name": "a"}"#);
+    for (token, status, msg) in [
+        (None, 401, "missing"),
+        (Some("wrong"), 401, "wrong"),
+        (Some(""), 401, ""),
+    ] {
+        let r = post(s, "/api/scans", body, token).await;
+        assert_eq!(r.status, status, "{token:?}: {}", r.text());
+        assert_eq!(r.header("www-authenticate"), Some("Bearer"));
+        assert!(r.text().contains(msg));
+    }
+    // Other mutating endpoints too, and a token with a right prefix is still wrong.
+    for path in [
+        "/api/rig/stop",
+        "/api/rig/reset",
+        "/api/scans/0123456789abcdef/cancel",
+    ] {
+        assert_eq!(post(s, path, None, None).await.status, 401, "{path}");
+        assert_eq!(
+            post(s, path, None, Some(&TOKEN[..10])).await.status,
+            401,
+            "{path}"
+        );
+    }
+    assert!(get(s, "/api/scans")
+        .await
+        .json()
+        .expect("json")
+        .as_array()
+        .expect("list")
+        .is_empty());
+    let r = post(s, "/api/scans", body, Some(TOKEN)).await;
+    assert_eq!(r.status, 201, "{}", r.text());
+    // The token never appears in what the server wrote to disk besides nothing at all: it was
+    // given, not generated, so there is no token file.
+    assert!(!ts.state_dir().join("token").exists());
+    ts.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn malformed_and_oversized_bodies() {
+    let ts = TestServer::start(25.0).await;
+    let s = &ts.server;
+    let cases: &[(&str, u16, Option<&str>)] = &[
+        (r#"{"name": "#, 400, None),
+        (r#"{"name": "a"} trailing"#, 400, None),
+        (r#"{"name": "a", "colour": "red"}"#, 422, Some("colour")),
+        (r#"{}"#, 422, Some("name")),
+        (r#"{"name": 5}"#, 422, Some("name")),
+        (r#"{"name": ""}"#, 422, Some("name")),
+        (r#"{"name": "a\u0007"}"#, 422, Some("name")),
+        (
+            r#"{"name": "a", "plan": {"step": 5}}"#,
+            422,
+            Some("plan.step"),
+        ),
+        (
+            r#"{"name": "a", "plan": {"heights": ["x"]}}"#,
+            422,
+            Some("plan.heights[0]"),
+        ),
+        (
+            r#"{"name": "a", "plan": {"heights": [9]}}"#,
+            422,
+            Some("plan.heights"),
+        ),
+        (
+            r#"{"name": "a", "plan": {"step_deg": 0.0}}"#,
+            422,
+            Some("plan.step_deg"),
+        ),
+        (
+            r#"{"name": "a", "not_before": "tomorrow"}"#,
+            422,
+            Some("not_before"),
+        ),
+        (
+            r#"{"name": "a", "fit": {"no_such_option_xyz": 1}}"#,
+            422,
+            Some("fit"),
+        ),
+        (r#"{"name": "a", "fit": 3}"#, 422, Some("fit")),
+        (r#"[1, 2]"#, 422, Some("(body)")),
+    ];
+    for (body, status, field) in cases {
+        let r = post(s, "/api/scans", Some(body), Some(TOKEN)).await;
+        assert_eq!(r.status, *status, "{body}: {}", r.text());
+        let v = r.json().expect("error json");
+        assert!(v["error"].is_string(), "{v}");
+        if let Some(field) = field {
+            let got = v["field"].as_str().unwrap_or("");
+            assert!(
+                got.starts_with(field),
+                "{body}: field {got:?}, want {field:?} ({v})"
+            );
+            assert!(
+                v["error"].as_str().unwrap_or("").contains(got),
+                "message names the field: {v}"
+            );
+        }
+    }
+    let long_name = format!(r#"{{"name": "{}"}}"#, "n".repeat(101));
+    let r = post(s, "/api/scans", Some(&long_name), Some(TOKEN)).await;
+    assert_eq!(
+        (r.status, r.json().expect("json")["field"].as_str()),
+        (422, Some("name"))
+    );
+
+    // Over the 16 KiB limit: 413, whatever its content.
+    let big = format!(r#"{{"name": "{}"}}"#, "x".repeat(20 * 1024));
+    let r = post(s, "/api/scans", Some(&big), Some(TOKEN)).await;
+    assert_eq!(r.status, 413, "{}", r.text());
+    assert!(r.text().contains("16384"), "{}", r.text());
+
+    // Not JSON at all.
+    let r = raw(s, &format!("POST /api/scans HTTP/1.1\r\nHost: x\r\nConnection: close\r\nAuthorization: Bearer {TOKEN}\r\nContent-Type: text/plain\r\nContent-Length: 12\r\n\r\n{{\"name\":\"a\"}}")).await;
+    assert!(r.starts_with("HTTP/1.1 415"), "{r}");
+    assert!(
+        get(s, "/api/scans")
+            .await
+            .json()
+            .expect("json")
+            .as_array()
+            .expect("list")
+            .is_empty(),
+        "no scan from bad bodies"
+    );
+    ts.stop().await;
+}
+
+/// Send raw bytes and read the raw answer.
+async fn raw(s: &btfrig::server::client::Server, text: &str) -> String {
+    use tokio::io::{AsyncReadExt as _, AsyncWriteExt as _};
+    let mut c = tokio::net::TcpStream::connect(&s.authority)
+        .await
+        .expect("connect");
+    c.write_all(text.as_bytes()).await.expect("write");
+    let mut out = Vec::new();
+    let _ = tokio::time::timeout(Duration::from_secs(10), c.read_to_end(&mut out)).await;
+    String::from_utf8_lossy(&out).into_owned()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn path_traversal_is_refused() {
+    let ts = TestServer::start(50.0).await;
+    let s = &ts.server;
+    let id = submit(s, r#"{"name": "t"}"#).await;
+    wait_for(s, &id, LONG, is_terminal).await;
+    let scan_dir = ts.state_dir().join("scans").join(&id);
+    // A secret outside the scan's directories, and traps inside them.
+    let secret = "SECRET-outside-the-scan-0xdeadbeef";
+    std::fs::write(ts.state_dir().join("secret.png"), secret).expect("write");
+    std::fs::write(ts.dir.path().join("secret.png"), secret).expect("write");
+    std::os::unix::fs::symlink(
+        ts.state_dir().join("secret.png"),
+        scan_dir.join("fit/link.png"),
+    )
+    .expect("symlink");
+    let manifest_path = scan_dir.join("session/session.json");
+    let mut manifest: Value =
+        serde_json::from_slice(&std::fs::read(&manifest_path).expect("read")).expect("json");
+    manifest["frames"][1]["file"] = "../../../secret.png".into();
+    manifest["frames"][2]["file"] = ts
+        .state_dir()
+        .join("secret.png")
+        .display()
+        .to_string()
+        .into();
+    std::fs::write(&manifest_path, serde_json::to_vec(&manifest).expect("ser")).expect("write");
+
+    let attempts = [
+        "/api/scans/../secret.png".to_string(),
+        "/api/scans/..%2Fsecret.png".to_string(),
+        "/api/scans/%2e%2e/report".to_string(),
+        "/api/scans/..%2F..%2Fstate/report".to_string(),
+        format!("/api/scans/{}/report", id.to_uppercase()),
+        format!("/api/scans/{id}x/report"),
+        format!("/api/scans/{id}/images/..%2F..%2F..%2Fsecret.png"),
+        format!("/api/scans/{id}/images/..%2F..%2Fqueue.sqlite3"),
+        format!("/api/scans/{id}/images/%2e%2e"),
+        format!("/api/scans/{id}/images/.hidden.png"),
+        format!("/api/scans/{id}/images/link.png"),
+        format!("/api/scans/{id}/images/report.json"),
+        format!("/api/scans/{id}/images/%2Fetc%2Fpasswd"),
+        format!("/api/scans/{id}/frames/1"),
+        format!("/api/scans/{id}/frames/2"),
+        format!("/api/scans/{id}/frames/..%2F1"),
+        format!("/api/scans/{id}/frames/-1"),
+        format!("/api/scans/{id}/frames/99999"),
+        "/api/../state/secret.png".to_string(),
+        "/api/scans/0123456789abcdef/session.tar".to_string(),
+        "/secret.png".to_string(),
+        "/api/secret.png".to_string(),
+    ];
+    for path in &attempts {
+        let r = get(s, path).await;
+        assert!(
+            matches!(r.status, 400 | 404),
+            "{path}: {} {}",
+            r.status,
+            r.text()
+        );
+        assert!(!r.text().contains(secret), "{path} leaked the secret");
+        assert!(
+            !r.text().contains("SQLite format"),
+            "{path} leaked the database"
+        );
+    }
+    // The good frame and image still work; the archive skips the symlink-free tree as is.
+    assert_eq!(
+        get(s, &format!("/api/scans/{id}/frames/0")).await.status,
+        200
+    );
+    let tar = get(s, &format!("/api/scans/{id}/session.tar")).await;
+    assert_eq!(tar.status, 200);
+    assert!(!String::from_utf8_lossy(&tar.body).contains(secret));
+    ts.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cancel_and_emergency_stop() {
+    let ts = TestServer::start(5.0).await; // 100 ms a frame
+    let s = &ts.server;
+    let a = submit(s, r#"{"name": "a"}"#).await;
+    let later = submit(
+        s,
+        r#"{"name": "later", "not_before": "2999-01-01T00:00:00Z"}"#,
+    )
+    .await;
+    wait_for(s, &a, LONG, |v| frames_done(v) >= 2).await;
+    // A queued scan is cancelled at once; the capturing one stops at its next frame.
+    let r = post(
+        s,
+        &format!("/api/scans/{later}/cancel"),
+        Some(""),
+        Some(TOKEN),
+    )
+    .await;
+    assert_eq!(
+        (r.status, state(&r.json().expect("json"))),
+        (200, "cancelled")
+    );
+    let r = post(s, &format!("/api/scans/{a}/cancel"), None, Some(TOKEN)).await;
+    assert_eq!(r.status, 202, "{}", r.text());
+    let v = wait_for(s, &a, LONG, is_terminal).await;
+    assert_eq!(state(&v), "cancelled", "{v}");
+    assert!(frames_done(&v) < 18, "stopped before the end: {v}");
+    let r = post(s, &format!("/api/scans/{a}/cancel"), None, Some(TOKEN)).await;
+    assert_eq!(r.status, 409);
+
+    // Emergency stop: the capture fails with the reason, nothing starts until reset.
+    let b = submit(s, r#"{"name": "b"}"#).await;
+    wait_for(s, &b, LONG, |v| frames_done(v) >= 1).await;
+    let r = post(s, "/api/rig/stop", None, Some(TOKEN)).await;
+    assert_eq!(r.status, 200, "{}", r.text());
+    assert_eq!(r.json().expect("json")["stopped_scan"], b.as_str());
+    let v = wait_for(s, &b, LONG, is_terminal).await;
+    assert_eq!(state(&v), "failed");
+    assert!(
+        v["error"].as_str().unwrap_or("").contains("emergency stop"),
+        "{v}"
+    );
+    let rig = get(s, "/api/rig").await.json().expect("json");
+    assert_eq!(
+        (rig["estop"].as_bool(), rig["state"].as_str()),
+        (Some(true), Some("stopped"))
+    );
+    let c = submit(s, r#"{"name": "c"}"#).await;
+    tokio::time::sleep(Duration::from_millis(400)).await;
+    assert_eq!(
+        state(&scan(s, &c).await),
+        "queued",
+        "no capture while the stop is latched"
+    );
+    let r = post(s, "/api/rig/reset", None, Some(TOKEN)).await;
+    assert_eq!(r.status, 200);
+    let v = wait_for(s, &c, LONG, |v| frames_done(v) >= 1 || is_terminal(v)).await;
+    assert_ne!(state(&v), "queued");
+    post(s, &format!("/api/scans/{c}/cancel"), None, Some(TOKEN)).await;
+    wait_for(s, &c, LONG, is_terminal).await;
+    ts.stop().await;
+}

@@ -1,0 +1,159 @@
+//! The real `btfrig serve` binary killed with SIGKILL in the middle of a capture, then stopped
+//! with SIGTERM in the middle of another: on every restart on the same state directory each
+//! scan is still there and the interrupted one resumes to done (or fails with its reason).
+
+use std::io::BufRead as _;
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use btfrig::server::client::Server;
+
+use crate::common::*;
+
+const LONG: Duration = Duration::from_secs(40);
+
+struct Daemon {
+    child: Child,
+    server: Server,
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        // A failing test must not leave a daemon behind.
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn start(dir: &Path, run: usize) -> Daemon {
+    let log = std::fs::File::create(dir.join(format!("serve-{run}.log"))).expect("log file");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_btfrig"))
+        .args(["serve", "--listen", "127.0.0.1:0", "--config"])
+        .arg(dir.join("config.toml"))
+        .arg("--state-dir")
+        .arg(dir.join("state"))
+        .env("BTFRIG_TOKEN", TOKEN)
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::piped())
+        .stderr(log)
+        .spawn()
+        .expect("spawn btfrig serve");
+    let stdout = child.stdout.take().expect("stdout");
+    let mut line = String::new();
+    std::io::BufReader::new(stdout)
+        .read_line(&mut line)
+        .expect("first line");
+    let url = line
+        .trim()
+        .strip_prefix("listening on ")
+        .unwrap_or_else(|| panic!("unexpected first line {line:?}"))
+        .to_string();
+    Daemon {
+        child,
+        server: Server::parse(&url).expect("url"),
+    }
+}
+
+async fn wait_exit(child: &mut Child, within: Duration) -> std::process::ExitStatus {
+    let start = Instant::now();
+    loop {
+        if let Some(status) = child.try_wait().expect("wait") {
+            return status;
+        }
+        assert!(
+            start.elapsed() < within,
+            "btfrig serve did not exit within {within:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn restart_mid_scan_resumes_and_loses_nothing() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    std::fs::write(dir.path().join("config.toml"), small_config(5.0)).expect("config"); // 100 ms a frame
+
+    // Run 1: two scans queued, killed -9 while the first is capturing.
+    let mut d = start(dir.path(), 1);
+    let a = submit(&d.server, r#"{"name": "interrupted"}"#).await;
+    let b = submit(&d.server, r#"{"name": "waiting"}"#).await;
+    wait_for(&d.server, &a, LONG, |v| frames_done(v) >= 3).await;
+    d.child.kill().expect("SIGKILL");
+    let status = wait_exit(&mut d.child, Duration::from_secs(10)).await;
+    assert!(!status.success(), "killed: {status:?}");
+
+    // Run 2: both scans are there; the interrupted one resumes and both finish.
+    let mut d = start(dir.path(), 2);
+    let list = get(&d.server, "/api/scans").await.json().expect("json");
+    let ids: Vec<&str> = list
+        .as_array()
+        .expect("list")
+        .iter()
+        .filter_map(|s| s["id"].as_str())
+        .collect();
+    assert_eq!(
+        ids,
+        [a.as_str(), b.as_str()],
+        "every scan survives, in order"
+    );
+    let va = wait_for(&d.server, &a, LONG, is_terminal).await;
+    match state(&va) {
+        "done" => {
+            assert_eq!(va["attempts"], 2, "{va}");
+            assert!(
+                va["note"].as_str().unwrap_or("").contains("interrupted"),
+                "{va}"
+            );
+        }
+        "failed" => assert!(
+            va["error"].as_str().is_some_and(|e| !e.is_empty()),
+            "failed with a reason: {va}"
+        ),
+        other => panic!("interrupted scan ended {other}: {va}"),
+    }
+    let vb = wait_for(&d.server, &b, LONG, is_terminal).await;
+    assert_eq!(state(&vb), "done", "{vb}");
+    assert_eq!(vb["attempts"], 1);
+    for id in [&a, &b] {
+        if state(&scan(&d.server, id).await) == "done" {
+            assert_eq!(
+                get(&d.server, &format!("/api/scans/{id}/report"))
+                    .await
+                    .status,
+                200
+            );
+        }
+    }
+
+    // Run 2 stopped by SIGTERM mid-capture: a clean exit, the scan queued again.
+    let c = submit(&d.server, r#"{"name": "terminated"}"#).await;
+    wait_for(&d.server, &c, LONG, |v| frames_done(v) >= 2).await;
+    let pid = d.child.id().to_string();
+    let kill = Command::new("kill")
+        .args(["-TERM", &pid])
+        .status()
+        .expect("kill");
+    assert!(kill.success());
+    let status = wait_exit(&mut d.child, Duration::from_secs(15)).await;
+    assert!(status.success(), "graceful exit: {status:?}");
+
+    // Run 3: the terminated scan resumes; the finished ones are untouched.
+    let before = files_under(&dir.path().join("state/scans").join(&b));
+    let mut d = start(dir.path(), 3);
+    let vc = scan(&d.server, &c).await;
+    assert!(
+        vc["note"].as_str().unwrap_or("").contains("shutdown"),
+        "{vc}"
+    );
+    let vc = wait_for(&d.server, &c, LONG, is_terminal).await;
+    assert_eq!(state(&vc), "done", "{vc}");
+    assert_eq!(state(&scan(&d.server, &b).await), "done");
+    assert_eq!(
+        files_under(&dir.path().join("state/scans").join(&b)),
+        before,
+        "a done scan's files stay"
+    );
+    d.child.kill().expect("kill");
+    wait_exit(&mut d.child, Duration::from_secs(10)).await;
+}
