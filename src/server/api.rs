@@ -162,7 +162,7 @@ async fn create_scan(
         .insert(id, req, now_rfc3339())
         .map_err(ApiError::internal)?;
     tracing::info!(scan = %scan.id, name = %scan.name, "scan queued");
-    ctx.publish(Event::Scan(scan.clone()));
+    ctx.publish(Event::Scan(Box::new(scan.clone())));
     ctx.wake.notify_one();
     let location = format!("/api/scans/{}", scan.id);
     Ok((
@@ -213,7 +213,7 @@ async fn cancel_scan(
                 })
                 .map_err(ApiError::internal)?
                 .ok_or_else(|| ApiError::NotFound(format!("no scan {id}")))?;
-            ctx.publish(Event::Scan(updated.clone()));
+            ctx.publish(Event::Scan(Box::new(updated.clone())));
             Ok((StatusCode::OK, Json(updated)).into_response())
         }
         ScanState::Capturing => {
@@ -233,7 +233,7 @@ async fn scan_events(
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
     let scan = scan_of(&ctx, &id)?;
-    Ok(events::sse(&ctx, vec![Event::Scan(scan)], Filter::Scan(id)).into_response())
+    Ok(events::sse(&ctx, vec![Event::Scan(Box::new(scan))], Filter::Scan(id)).into_response())
 }
 
 async fn all_events(State(ctx): State<Arc<Ctx>>) -> Response {
@@ -243,7 +243,7 @@ async fn all_events(State(ctx): State<Arc<Ctx>>) -> Response {
             .list()
             .into_iter()
             .filter(|s| !s.state.is_terminal())
-            .map(Event::Scan),
+            .map(|s| Event::Scan(Box::new(s))),
     );
     events::sse(&ctx, initial, Filter::All).into_response()
 }

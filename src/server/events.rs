@@ -19,7 +19,7 @@ use super::{Ctx, RigStatus};
 #[serde(tag = "type", content = "data", rename_all = "snake_case")]
 pub enum Event {
     /// A scan changed (state or progress): the whole record.
-    Scan(Scan),
+    Scan(Box<Scan>),
     /// The rig changed.
     Rig(RigStatus),
 }

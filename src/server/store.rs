@@ -251,3 +251,60 @@ impl Store {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn request(name: &str) -> ScanRequest {
+        ScanRequest {
+            name: name.into(),
+            plan: None,
+            fit: None,
+            not_before: None,
+        }
+    }
+
+    #[test]
+    fn scans_survive_reopening_in_order() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("q.sqlite3");
+        {
+            let store = Store::open(&path).expect("open");
+            let a = store
+                .insert("a".repeat(16), request("a"), "t0".into())
+                .expect("insert");
+            let b = store
+                .insert("b".repeat(16), request("b"), "t1".into())
+                .expect("insert");
+            assert_eq!((a.seq, b.seq), (1, 2));
+            store
+                .update(&a.id, |s| s.state = ScanState::Capturing)
+                .expect("update");
+            let p = Progress {
+                stage: "capture".into(),
+                done: 3,
+                total: 9,
+                ..Progress::default()
+            };
+            store.progress(&a.id, p).expect("progress");
+            store.set_meta("estop", "1").expect("meta");
+            store
+                .add_calibration(&a.id, "t2", &serde_json::json!({"q": [1, 0, 0, 0]}))
+                .expect("calibration");
+            assert!(store.update("nope", |_| {}).expect("update").is_none());
+        }
+        let store = Store::open(&path).expect("reopen");
+        let scans = store.list();
+        assert_eq!(scans.len(), 2);
+        assert_eq!(scans[0].state, ScanState::Capturing);
+        assert_eq!(scans[0].progress.as_ref().map(|p| p.done), Some(3));
+        assert_eq!(scans[1].name, "b");
+        assert_eq!(store.meta("estop").expect("meta").as_deref(), Some("1"));
+        assert_eq!(store.calibrations().expect("calibrations").len(), 1);
+        let c = store
+            .insert("c".repeat(16), request("c"), "t3".into())
+            .expect("insert");
+        assert_eq!(c.seq, 3, "sequence continues after a restart");
+    }
+}

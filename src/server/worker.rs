@@ -77,7 +77,7 @@ pub fn scan_config(ctx: &Ctx, scan: &Scan) -> Result<Config, String> {
 
 fn log_store(result: Result<Option<Scan>, StoreError>, ctx: &Ctx) {
     match result {
-        Ok(Some(scan)) => ctx.publish(Event::Scan(scan)),
+        Ok(Some(scan)) => ctx.publish(Event::Scan(Box::new(scan))),
         Ok(None) => {}
         Err(e) => tracing::error!(error = %e, "cannot record a scan's state"),
     }

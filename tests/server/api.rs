@@ -13,6 +13,17 @@ const LONG: Duration = Duration::from_secs(40);
 async fn submit_capture_fit_and_download() {
     let ts = TestServer::start(25.0).await;
     let s = &ts.server;
+    let mut rig_events = client::stream(
+        s,
+        &Request {
+            method: "GET",
+            path: "/api/rig/events",
+            ..Request::default()
+        },
+    )
+    .await
+    .expect("rig sse");
+    assert_eq!(rig_events.status, 200);
 
     // Only a name is a valid scan: 201 with an id and a Location.
     let r = post(
@@ -83,6 +94,34 @@ async fn submit_capture_fit_and_download() {
         "stream ends after done"
     );
     assert_eq!(max_frames, 18, "progress counted every frame");
+
+    // The rig's stream showed it idle, then capturing this scan frame by frame, then idle.
+    let mut seen = Vec::new();
+    tokio::time::timeout(Duration::from_secs(10), async {
+        loop {
+            let (event, data) = rig_events
+                .next_event()
+                .await
+                .expect("rig event")
+                .expect("rig stream open");
+            assert_eq!(event, "rig");
+            let v: Value = serde_json::from_str(&data).expect("rig json");
+            seen.push((
+                v["state"].as_str().unwrap_or("?").to_string(),
+                v["frame"].as_u64(),
+            ));
+            if seen.len() > 2 && v["state"] == "idle" {
+                break;
+            }
+        }
+    })
+    .await
+    .expect("rig events");
+    assert_eq!(seen[0].0, "idle", "{seen:?}");
+    assert!(
+        seen.iter().any(|(st, f)| st == "capturing" && f.is_some()),
+        "{seen:?}"
+    );
 
     let got = scan(s, &id).await;
     assert_eq!(state(&got), "done");
