@@ -548,8 +548,9 @@ fn serve(
         btfrig::server::serve(listener, options, shutdown_signal()).await?;
         anyhow::Ok(())
     });
-    // A fit thread cannot be interrupted; do not wait for it (its scan is refitted on restart).
-    rt.shutdown_timeout(Duration::from_secs(1));
+    // `serve` has stopped the capture and closed the queue; a fit thread cannot be interrupted,
+    // so do not wait for it (its scan is still `fitting` and is refitted on the next start).
+    rt.shutdown_background();
     result
 }
 

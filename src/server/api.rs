@@ -203,23 +203,43 @@ async fn cancel_scan(
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
     let scan = scan_of(&ctx, &id)?;
+    // Atomic against the workers: a scan picked up in the meantime is stopped instead.
+    let cancelled = ctx
+        .store
+        .transition(&id, &[ScanState::Queued, ScanState::Fitting], |s| {
+            s.state = ScanState::Cancelled;
+            s.finished = Some(now_rfc3339());
+        })
+        .map_err(ApiError::internal)?;
+    if let Some(updated) = cancelled {
+        ctx.publish(Event::Scan(Box::new(updated.clone())));
+        return Ok((StatusCode::OK, Json(updated)).into_response());
+    }
+    let scan = ctx.store.get(&id).unwrap_or(scan);
     match scan.state {
-        ScanState::Queued | ScanState::Fitting => {
+        ScanState::Capturing => {
+            // The capture stops at its next cancel check with the rig safe; the state follows.
+            if worker::request_stop(&ctx, StopReason::Cancel, Some(&id)).as_deref()
+                == Some(id.as_str())
+            {
+                return Ok((StatusCode::ACCEPTED, Json(scan)).into_response());
+            }
+            // Its capture ended just now: it is (about to be) fitting; cancel that instead.
+            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
             let updated = ctx
                 .store
-                .update(&id, |s| {
+                .transition(&id, &[ScanState::Fitting], |s| {
                     s.state = ScanState::Cancelled;
                     s.finished = Some(now_rfc3339());
                 })
                 .map_err(ApiError::internal)?
-                .ok_or_else(|| ApiError::NotFound(format!("no scan {id}")))?;
+                .ok_or_else(|| {
+                    ApiError::Conflict(format!(
+                        "scan {id} finished its capture while being cancelled"
+                    ))
+                })?;
             ctx.publish(Event::Scan(Box::new(updated.clone())));
             Ok((StatusCode::OK, Json(updated)).into_response())
-        }
-        ScanState::Capturing => {
-            // The capture stops at its next cancel check with the rig safe; the state follows.
-            worker::request_stop(&ctx, StopReason::Cancel);
-            Ok((StatusCode::ACCEPTED, Json(scan)).into_response())
         }
         state => Err(ApiError::Conflict(format!(
             "scan {id} is already {}",
@@ -420,7 +440,7 @@ async fn rig_status(State(ctx): State<Arc<Ctx>>) -> Json<super::RigStatus> {
 async fn rig_stop(State(ctx): State<Arc<Ctx>>) -> Result<Json<Value>, ApiError> {
     // Rig safe first, then the capture's cancel, then the latch.
     let hardware = ctx.pipeline.emergency_stop().await;
-    let stopped = worker::request_stop(&ctx, StopReason::EmergencyStop);
+    let stopped = worker::request_stop(&ctx, StopReason::EmergencyStop, None);
     worker::set_estop(&ctx, true).map_err(ApiError::internal)?;
     tracing::warn!(scan = ?stopped, "emergency stop");
     if let Err(e) = &hardware {

@@ -237,6 +237,7 @@ pub async fn serve(
         })
         .await
         .map_err(ServerError::Serve);
+    tracing::debug!("http server closed");
     // The capture worker stops its capture and records the scan as queued (resumable).
     if tokio::time::timeout(Duration::from_secs(15), capture)
         .await
@@ -247,6 +248,7 @@ pub async fn serve(
     // A fit in progress cannot be interrupted; its scan stays `fitting` and is refitted on the
     // next start.
     let _ = tokio::time::timeout(Duration::from_secs(1), fit).await;
+    tracing::info!("scan service stopped; queue consistent");
     result
 }
 

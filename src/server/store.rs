@@ -155,8 +155,23 @@ impl Store {
 
     /// Change a scan with `f` and persist it; `None` if there is no such scan.
     pub fn update(&self, id: &str, f: impl FnOnce(&mut Scan)) -> Result<Option<Scan>, StoreError> {
+        self.transition(id, &[], f)
+    }
+
+    /// Change a scan only if it is in one of `from` (any state when empty), atomically with
+    /// respect to other changes: a cancel and a worker cannot both win. `None` if there is no
+    /// such scan or it is in another state.
+    pub fn transition(
+        &self,
+        id: &str,
+        from: &[ScanState],
+        f: impl FnOnce(&mut Scan),
+    ) -> Result<Option<Scan>, StoreError> {
         let mut cache = self.cache.write().unwrap_or_else(|p| p.into_inner());
-        let Some(scan) = cache.iter_mut().find(|s| s.id == id) else {
+        let Some(scan) = cache
+            .iter_mut()
+            .find(|s| s.id == id && (from.is_empty() || from.contains(&s.state)))
+        else {
             return Ok(None);
         };
         let mut changed = scan.clone();

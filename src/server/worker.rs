@@ -83,9 +83,11 @@ fn log_store(result: Result<Option<Scan>, StoreError>, ctx: &Ctx) {
     }
 }
 
+/// Move a scan to a terminal state, unless it already left the non-terminal states (a cancel won).
 fn finish(ctx: &Ctx, id: &str, state: ScanState, error: Option<String>) {
+    let live = [ScanState::Queued, ScanState::Capturing, ScanState::Fitting];
     log_store(
-        ctx.store.update(id, |s| {
+        ctx.store.transition(id, &live, |s| {
             s.state = state;
             s.error = error;
             s.finished = Some(now_rfc3339());
@@ -202,19 +204,29 @@ async fn run_capture(ctx: &Arc<Ctx>, scan: Scan) {
         cancel: cancel_tx,
         reason: None,
     });
-    log_store(
-        ctx.store.update(&id, |s| {
-            s.state = ScanState::Capturing;
-            s.attempts += 1;
-            s.started.get_or_insert_with(now_rfc3339);
-            s.progress = Some(Progress {
-                stage: "capture".into(),
-                message: resume.then(|| "resuming".to_string()),
-                ..Progress::default()
-            });
-        }),
-        ctx,
-    );
+    let started = ctx.store.transition(&id, &[ScanState::Queued], |s| {
+        s.state = ScanState::Capturing;
+        s.attempts += 1;
+        s.started.get_or_insert_with(now_rfc3339);
+        s.progress = Some(Progress {
+            stage: "capture".into(),
+            message: resume.then(|| "resuming".to_string()),
+            ..Progress::default()
+        });
+    });
+    match started {
+        Ok(Some(scan)) => ctx.publish(Event::Scan(Box::new(scan))),
+        Ok(None) => {
+            // Cancelled between being picked and starting.
+            ctx.running.lock().unwrap_or_else(|p| p.into_inner()).take();
+            return;
+        }
+        Err(e) => {
+            tracing::error!(error = %e, "cannot record a scan's state");
+            ctx.running.lock().unwrap_or_else(|p| p.into_inner()).take();
+            return;
+        }
+    }
     ctx.update_rig(|r| {
         r.state = "capturing".into();
         r.scan = Some(id.clone());
@@ -235,7 +247,7 @@ async fn run_capture(ctx: &Arc<Ctx>, scan: Scan) {
     let result = tokio::select! {
         r = &mut capture => r,
         () = stopped(&mut shutdown) => {
-            request_stop(ctx, StopReason::Shutdown);
+            request_stop(ctx, StopReason::Shutdown, None);
             match tokio::time::timeout(STOP_GRACE, &mut capture).await {
                 Ok(r) => r,
                 Err(_) => Err(PipelineError::Failed("capture did not stop within 10 s of shutdown".into())),
@@ -252,7 +264,7 @@ async fn run_capture(ctx: &Arc<Ctx>, scan: Scan) {
     match (result, reason) {
         (_, Some(StopReason::Cancel)) => finish(ctx, &id, ScanState::Cancelled, None),
         (_, Some(StopReason::Shutdown)) => log_store(
-            ctx.store.update(&id, |s| {
+            ctx.store.transition(&id, &[ScanState::Capturing], |s| {
                 s.state = ScanState::Queued;
                 s.note = Some(
                     "capture interrupted by daemon shutdown; resumes on the next start".into(),
@@ -262,7 +274,7 @@ async fn run_capture(ctx: &Arc<Ctx>, scan: Scan) {
         ),
         (Ok(()), _) => {
             log_store(
-                ctx.store.update(&id, |s| {
+                ctx.store.transition(&id, &[ScanState::Capturing], |s| {
                     s.state = ScanState::Fitting;
                     s.progress = Some(Progress {
                         stage: "fit".into(),
@@ -296,10 +308,13 @@ async fn run_capture(ctx: &Arc<Ctx>, scan: Scan) {
     });
 }
 
-/// Raise the running capture's cancel flag, remembering why. Returns the scan stopped.
-pub fn request_stop(ctx: &Ctx, reason: StopReason) -> Option<String> {
+/// Raise the running capture's cancel flag (only if it is scan `only`, when given), remembering
+/// why. Returns the scan stopped.
+pub fn request_stop(ctx: &Ctx, reason: StopReason, only: Option<&str>) -> Option<String> {
     let mut running = ctx.running.lock().unwrap_or_else(|p| p.into_inner());
-    let r = running.as_mut()?;
+    let r = running
+        .as_mut()
+        .filter(|r| only.is_none_or(|id| r.id == id))?;
     // The strongest reason wins: an emergency stop is not downgraded to a cancel.
     if r.reason != Some(StopReason::EmergencyStop) {
         r.reason = Some(reason);
