@@ -10,3 +10,4 @@ mod common;
 mod dashboard;
 mod load;
 mod restart;
+mod scheduling;
