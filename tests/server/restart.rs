@@ -157,3 +157,37 @@ async fn restart_mid_scan_resumes_and_loses_nothing() {
     d.child.kill().expect("kill");
     wait_exit(&mut d.child, Duration::from_secs(10)).await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_scan_interrupted_three_times_fails_with_the_reason() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    std::fs::write(dir.path().join("config.toml"), small_config(5.0)).expect("config");
+    let mut id = String::new();
+    for run in 1..=3 {
+        let mut d = start(dir.path(), run);
+        if run == 1 {
+            id = submit(&d.server, r#"{"name": "unlucky"}"#).await;
+        }
+        let v = wait_for(&d.server, &id, LONG, |v| frames_done(v) >= 1).await;
+        assert_eq!(v["attempts"], run, "{v}");
+        d.child.kill().expect("SIGKILL");
+        wait_exit(&mut d.child, Duration::from_secs(10)).await;
+    }
+    let d = start(dir.path(), 4);
+    let v = wait_for(&d.server, &id, LONG, is_terminal).await;
+    assert_eq!(state(&v), "failed", "{v}");
+    assert!(
+        v["error"]
+            .as_str()
+            .unwrap_or("")
+            .contains("interrupted 3 times"),
+        "{v}"
+    );
+    // Its session is still there for a look.
+    assert!(dir
+        .path()
+        .join("state/scans")
+        .join(&id)
+        .join("session/session.json")
+        .is_file());
+}
