@@ -18,7 +18,8 @@ use super::events::{self, Event, Filter};
 use super::files;
 use super::json::{StrictJson, BODY_LIMIT};
 use super::model::{
-    is_valid_id, new_id, now_rfc3339, parse_time, Scan, ScanRequest, ScanState, MAX_NAME_CHARS,
+    is_valid_id, merged_plan, new_id, now_rfc3339, parse_time, Scan, ScanRequest, ScanState,
+    MAX_NAME_CHARS,
 };
 use super::worker;
 use super::{Ctx, StopReason};
@@ -123,9 +124,10 @@ fn validate_request(ctx: &Ctx, req: &ScanRequest) -> Result<(), ApiError> {
             ));
         }
     }
-    if let Some(plan) = &req.plan {
+    if let Some(overrides) = &req.plan {
         let mut config = ctx.config.clone();
-        config.plan = plan.clone();
+        config.plan = merged_plan(&ctx.config.plan, overrides)
+            .map_err(|(field, message)| ApiError::Unprocessable { field, message })?;
         config
             .validate()
             .map_err(|e| unprocessable(&e.field, e.problem))?;

@@ -68,15 +68,38 @@ impl ScanState {
 pub struct ScanRequest {
     /// A label for people (1..=100 characters, no control characters).
     pub name: String,
-    /// Overrides of `[plan]` (any subset of its fields).
+    /// Overrides of the daemon's `[plan]`: any subset of its fields (see [`merged_plan`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub plan: Option<PlanConfig>,
+    pub plan: Option<Map<String, Value>>,
     /// Fit options, checked by the pipeline.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fit: Option<Map<String, Value>>,
     /// Do not start before this RFC 3339 time (UTC, e.g. `2026-12-15T18:00:00Z`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub not_before: Option<String>,
+}
+
+/// The daemon's `[plan]` with a request's overrides on top, checked field by field like the
+/// config file (`deny_unknown_fields`). The error is `(field path, message)`.
+pub fn merged_plan(
+    base: &PlanConfig,
+    overrides: &Map<String, Value>,
+) -> Result<PlanConfig, (String, String)> {
+    let mut merged = match serde_json::to_value(base) {
+        Ok(Value::Object(m)) => m,
+        _ => Map::new(),
+    };
+    for (k, v) in overrides {
+        merged.insert(k.clone(), v.clone());
+    }
+    serde_path_to_error::deserialize(Value::Object(merged)).map_err(|e| {
+        let path = match e.path().to_string().as_str() {
+            "." => "plan".to_string(),
+            p => format!("plan.{p}"),
+        };
+        let message = e.into_inner().to_string();
+        (super::json::field_of(&path, &message), message)
+    })
 }
 
 /// Longest accepted scan name.
@@ -149,4 +172,52 @@ pub fn now_rfc3339() -> String {
 /// Parse an RFC 3339 time.
 pub fn parse_time(s: &str) -> Option<SystemTime> {
     humantime::parse_rfc3339_weak(s).ok()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn merge(json: &str) -> Result<PlanConfig, (String, String)> {
+        let base = PlanConfig {
+            heights: vec![2, 3],
+            ..PlanConfig::default()
+        };
+        let overrides: Map<String, Value> = serde_json::from_str(json).expect("json");
+        merged_plan(&base, &overrides)
+    }
+
+    #[test]
+    fn plan_overrides_keep_the_base_and_name_bad_fields() {
+        let p = merge(r#"{"step_deg": 10.0}"#).expect("merge");
+        assert_eq!((p.heights.as_slice(), p.step_deg), (&[2, 3][..], 10.0));
+        assert_eq!(
+            merge(r#"{"step": 1}"#).map_err(|e| e.0),
+            Err("plan.step".into())
+        );
+        assert_eq!(
+            merge(r#"{"heights": ["x"]}"#).map_err(|e| e.0),
+            Err("plan.heights[0]".into())
+        );
+        assert_eq!(
+            merge(r#"{"order": "zigzag"}"#).map_err(|e| e.0),
+            Err("plan.order".into())
+        );
+    }
+
+    #[test]
+    fn ids() {
+        let id = new_id().expect("id");
+        assert!(is_valid_id(&id), "{id}");
+        for bad in [
+            "",
+            "..",
+            "0123456789ABCDEF",
+            "0123456789abcde",
+            "0123456789abcdefa",
+            "../../etc/passwd",
+        ] {
+            assert!(!is_valid_id(bad), "{bad}");
+        }
+    }
 }

@@ -66,8 +66,9 @@ pub fn recover(ctx: &Arc<Ctx>) -> Result<(), StoreError> {
 /// in force now.
 pub fn scan_config(ctx: &Ctx, scan: &Scan) -> Result<Config, String> {
     let mut config = ctx.config.clone();
-    if let Some(plan) = &scan.request.plan {
-        config.plan = plan.clone();
+    if let Some(overrides) = &scan.request.plan {
+        config.plan = super::model::merged_plan(&ctx.config.plan, overrides)
+            .map_err(|(field, message)| format!("{field}: {message}"))?;
     }
     let (calibration, _) = ctx.calibration_in_force().map_err(|e| e.to_string())?;
     config.calibration = calibration;

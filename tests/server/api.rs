@@ -544,3 +544,34 @@ async fn cancel_and_emergency_stop() {
     wait_for(s, &c, LONG, is_terminal).await;
     ts.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn plan_overrides_merge_onto_the_daemons_plan() {
+    let ts = TestServer::start(50.0).await;
+    let s = &ts.server;
+    // The daemon's plan has heights [2, 3] and 20-degree steps (9 angles): 18 positions. Only the
+    // step changes here: 40 degrees gives 5 angles on each of the daemon's two heights.
+    let id = submit(s, r#"{"name": "coarse", "plan": {"step_deg": 40.0}}"#).await;
+    let v = wait_for(s, &id, LONG, is_terminal).await;
+    assert_eq!(state(&v), "done", "{v}");
+    let manifest: Value = serde_json::from_slice(
+        &std::fs::read(
+            ts.state_dir()
+                .join("scans")
+                .join(&id)
+                .join("session/session.json"),
+        )
+        .expect("manifest"),
+    )
+    .expect("json");
+    let frames = manifest["frames"].as_array().expect("frames");
+    assert_eq!(frames.len(), 10, "2 heights x 5 angles");
+    assert!(frames
+        .iter()
+        .all(|f| matches!(f["height"].as_u64(), Some(2 | 3))));
+    assert_eq!(
+        v["request"]["plan"]["step_deg"], 40.0,
+        "the request is kept as submitted"
+    );
+    ts.stop().await;
+}
