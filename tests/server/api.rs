@@ -575,3 +575,78 @@ async fn plan_overrides_merge_onto_the_daemons_plan() {
     );
     ts.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn scan_client_submit_watch_list_cancel() {
+    let ts = TestServer::start(25.0).await;
+    let url = format!("http://{}", ts.server.authority);
+    let run = |args: Vec<String>, token: Option<&'static str>| {
+        let url = url.clone();
+        tokio::task::spawn_blocking(move || {
+            let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_btfrig"));
+            cmd.arg("scan")
+                .args(&args)
+                .args(["--server", &url])
+                .env_remove("BTFRIG_TOKEN");
+            if let Some(t) = token {
+                cmd.env("BTFRIG_TOKEN", t);
+            }
+            cmd.output().expect("run btfrig scan")
+        })
+    };
+    let out = run(
+        vec![
+            "submit".into(),
+            "--name".into(),
+            "from the cli".into(),
+            "--watch".into(),
+        ],
+        Some(TOKEN),
+    )
+    .await
+    .expect("join");
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let id = stdout.lines().next().expect("id line").trim().to_string();
+    assert!(btfrig::server::model::is_valid_id(&id), "{stdout}");
+    assert!(
+        stdout
+            .lines()
+            .any(|l| l.contains("capturing capture 18/18")),
+        "{stdout}"
+    );
+    assert!(
+        stdout.trim_end().ends_with("done fit 1/1") || stdout.contains(" done "),
+        "{stdout}"
+    );
+
+    let out = run(vec!["list".into()], None).await.expect("join");
+    let listing = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(out.status.success());
+    assert!(
+        listing
+            .lines()
+            .any(|l| l.starts_with(&id) && l.contains("done") && l.contains("from the cli")),
+        "{listing}"
+    );
+
+    let out = run(vec!["cancel".into(), id.clone()], Some(TOKEN))
+        .await
+        .expect("join");
+    assert!(!out.status.success(), "cancelling a done scan fails");
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("409"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = run(vec!["submit".into(), "--name".into(), "x".into()], None)
+        .await
+        .expect("join");
+    assert!(!out.status.success(), "no token, no scan");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("401"));
+    ts.stop().await;
+}
