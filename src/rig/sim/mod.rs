@@ -162,9 +162,7 @@ impl SimOptions {
             } else {
                 Err(SimError::Option {
                     field,
-                    problem: format!(
-                        "gives {v} deg/s(²) in real time, which the wire cannot carry"
-                    ),
+                    problem: format!("gives {v} deg/s(²) in real time, which the wire cannot carry"),
                 })
             }
         };
