@@ -95,10 +95,101 @@ pub trait Pipeline: Send + Sync + 'static {
     fn describe(&self) -> Value;
 }
 
-/// The pipeline `btfrig serve` and the server tests use. TEMPORARY: the synthetic stand-in; at
-/// merge this returns the real capture-and-fit pipeline.
+/// The pipeline `btfrig serve` and the server tests use: the real capture on the rig (or the
+/// simulated rig over a pseudo-terminal when `rig.port = "sim"`), with the fit still TEMPORARY.
 pub fn default_pipeline() -> Arc<dyn Pipeline> {
-    Arc::new(SynthPipeline)
+    Arc::new(RigPipeline)
+}
+
+/// The real capture (`capture::run::capture`). Its cancel path stops motion and switches the
+/// lamps off before returning, so cancel, emergency stop and shutdown all leave the rig safe.
+/// The fit is TEMPORARY ([`placeholder_fit`]) until `fit::run::fit_session` exists.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct RigPipeline;
+
+impl Pipeline for RigPipeline {
+    fn capture(&self, job: CaptureJob) -> BoxFuture<'_, Result<(), PipelineError>> {
+        Box::pin(async move {
+            use crate::capture::run::{capture, CaptureError, CaptureProgress};
+            let sink = job.progress.clone();
+            let progress = move |p: &CaptureProgress| {
+                sink(Progress {
+                    stage: "capture".into(),
+                    done: p.done as u64,
+                    total: p.total as u64,
+                    frame: p.index,
+                    height: p.height,
+                    angle_deg: p.angle_deg,
+                    message: Some(p.message.clone()).filter(|m| !m.is_empty()),
+                    ..Progress::default()
+                });
+            };
+            match capture(
+                &job.config,
+                &job.session_dir,
+                job.resume,
+                &progress,
+                job.cancel,
+            )
+            .await
+            {
+                Ok(summary) if summary.complete => Ok(()),
+                Ok(summary) => Err(PipelineError::Failed(format!("incomplete: {summary}"))),
+                Err(CaptureError::Interrupted { .. }) => Err(PipelineError::Cancelled),
+                Err(e) => Err(PipelineError::Failed(e.to_string())),
+            }
+        })
+    }
+
+    fn fit(&self, job: FitJob) -> Result<Value, PipelineError> {
+        placeholder_fit(&job)
+    }
+
+    fn check_fit_options(&self, options: &Value) -> Result<(), String> {
+        no_fit_options(options)
+    }
+
+    fn emergency_stop(&self) -> BoxFuture<'_, Result<(), String>> {
+        // The rig port belongs to the running capture; its cancel (raised right after this)
+        // stops motion and lamps. A real rig's hardware E-stop stays the primary safety.
+        Box::pin(async { Ok(()) })
+    }
+
+    fn describe(&self) -> Value {
+        json!({"capture": "capture::run (rig or simulated rig)", "fit": "none (TEMPORARY)"})
+    }
+}
+
+/// TEMPORARY fit: writes no model, reports that, and copies the first frame as `observed.png`.
+pub fn placeholder_fit(job: &FitJob) -> Result<Value, PipelineError> {
+    let manifest = read_manifest(&job.session_dir)?;
+    let frames = manifest_frames(&manifest);
+    (job.progress)(Progress {
+        stage: "fit".into(),
+        done: 1,
+        total: 1,
+        message: Some("fit not wired".into()),
+        ..Progress::default()
+    });
+    std::fs::create_dir_all(&job.out_dir).map_err(|e| io_failed(&job.out_dir, &e))?;
+    if let Some(file) = manifest["frames"][0]["file"].as_str() {
+        let from = job.session_dir.join(file);
+        let to = job.out_dir.join("observed.png");
+        std::fs::copy(&from, &to).map_err(|e| io_failed(&from, &e))?;
+    }
+    Ok(json!({
+        "solver": "none",
+        "note": "fit not wired (TEMPORARY placeholder); observed.png is the first frame",
+        "frames": frames.len(),
+    }))
+}
+
+/// TEMPORARY: with no fit wired, every fit option is unknown.
+fn no_fit_options(options: &Value) -> Result<(), String> {
+    match options.as_object().and_then(|o| o.keys().next()) {
+        Some(key) => Err(format!("fit.{key}: unknown fit option (no fit is wired)")),
+        None => Ok(()),
+    }
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -120,33 +211,11 @@ impl Pipeline for SynthPipeline {
     }
 
     fn fit(&self, job: FitJob) -> Result<Value, PipelineError> {
-        let manifest = read_manifest(&job.session_dir)?;
-        let frames = manifest_frames(&manifest);
-        (job.progress)(Progress {
-            stage: "fit".into(),
-            done: 1,
-            total: 1,
-            message: Some("fit not wired".into()),
-            ..Progress::default()
-        });
-        std::fs::create_dir_all(&job.out_dir).map_err(|e| io_failed(&job.out_dir, &e))?;
-        if let Some(file) = manifest["frames"][0]["file"].as_str() {
-            let from = job.session_dir.join(file);
-            let to = job.out_dir.join("observed.png");
-            std::fs::copy(&from, &to).map_err(|e| io_failed(&from, &e))?;
-        }
-        Ok(json!({
-            "solver": "none",
-            "note": "fit not wired (TEMPORARY SynthPipeline); observed.png is the first frame",
-            "frames": frames.len(),
-        }))
+        placeholder_fit(&job)
     }
 
     fn check_fit_options(&self, options: &Value) -> Result<(), String> {
-        match options.as_object().and_then(|o| o.keys().next()) {
-            Some(key) => Err(format!("fit.{key}: unknown fit option (no fit is wired)")),
-            None => Ok(()),
-        }
+        no_fit_options(options)
     }
 
     fn emergency_stop(&self) -> BoxFuture<'_, Result<(), String>> {
