@@ -72,7 +72,7 @@ async fn wait_exit(child: &mut Child, within: Duration) -> std::process::ExitSta
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn restart_mid_scan_resumes_and_loses_nothing() {
     let dir = tempfile::tempdir().expect("tempdir");
-    std::fs::write(dir.path().join("config.toml"), small_config(5.0)).expect("config"); // 100 ms a frame
+    std::fs::write(dir.path().join("config.toml"), small_config(10.0)).expect("config");
 
     // Run 1: two scans queued, killed -9 while the first is capturing.
     let mut d = start(dir.path(), 1);
@@ -98,6 +98,13 @@ async fn restart_mid_scan_resumes_and_loses_nothing() {
         "every scan survives, in order"
     );
     let va = wait_for(&d.server, &a, LONG, is_terminal).await;
+    println!(
+        "after kill -9: {} (attempts {}, note {}, error {})",
+        state(&va),
+        va["attempts"],
+        va["note"],
+        va["error"]
+    );
     match state(&va) {
         "done" => {
             assert_eq!(va["attempts"], 2, "{va}");
@@ -161,7 +168,7 @@ async fn restart_mid_scan_resumes_and_loses_nothing() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_scan_interrupted_three_times_fails_with_the_reason() {
     let dir = tempfile::tempdir().expect("tempdir");
-    std::fs::write(dir.path().join("config.toml"), small_config(5.0)).expect("config");
+    std::fs::write(dir.path().join("config.toml"), small_config(10.0)).expect("config");
     let mut id = String::new();
     for run in 1..=3 {
         let mut d = start(dir.path(), run);
