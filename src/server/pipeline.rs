@@ -1,7 +1,9 @@
 //! The seam between the scan service and the work it schedules: a [`Pipeline`] captures a
-//! session on the rig and fits it. The server only ever calls these two functions, so the lead
-//! can swap [`SynthPipeline`] for the real capture (`capture::run::capture`) and fit
-//! (`fit::run::fit_session`) without touching the queue, the workers or the HTTP layer.
+//! session on the rig and fits it. The server only ever calls these functions, so the capture
+//! and the fit can change without touching the queue, the workers or the HTTP layer.
+//! [`RigPipeline`] (the default) runs the real capture (`capture::run::capture`); its fit is a
+//! TEMPORARY placeholder until `fit::run::fit_session` exists. [`SynthPipeline`] is the
+//! TEMPORARY stand-in written before the capture existed (no rig, no pty).
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
