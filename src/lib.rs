@@ -3,6 +3,7 @@
 //! See ARCHITECTURE.md for the map of modules and their invariants.
 
 pub mod config;
+pub mod fit;
 pub mod geometry;
 pub mod model;
 pub mod rig;

@@ -1,0 +1,502 @@
+//! The reflectance problem (shape, lights and eta fixed): the parameter blocks (reflection
+//! parameters θ of the bases, per-pixel weights), the per-observation shading precomputed once,
+//! and the cost kernel — one pass over all observations that, per pixel, accumulates a small
+//! Gram matrix and turns it into the cost, eq 7's weights and the θ-Jacobian products.
+//!
+//! # Model and derivatives (eq 2 with eq 18)
+//! Per observation `o` of pixel `p`: `a = eta cos beta`, `b = eta / cos gamma`, `alpha^2`
+//! (precomputed, [`ShadingTable`]); per basis `e_m = exp(rho_m alpha^2)` and
+//! `M_m = d_m a + s_m b e_m` (RGB). Free θ entries and their columns `D_j = dM_m/dθ_j`:
+//! `d_m,c -> a u_c`, `s_m,c -> b e_m u_c`, `rho_m -> s_m b alpha^2 e_m` (`u_c` the unit RGB vector).
+//!
+//! # Pixel Gram (the layout the solvers read)
+//! Columns `[M_1..M_N | D_1..D_T | i]` (RGB rows of all of the pixel's observations stacked);
+//! `Γ = Xᵀ X` (upper triangle). Then `A = Γ[M, M]`, `b = Γ[M, i]` (eq 7's normal equations),
+//! `E_p = Γ[i, i] − 2 wᵀ b + wᵀ A w`, and with `G = ∂(M w)/∂θ` (column `j` is `w_m(j) D_j`):
+//! `GᵀG = W Γ[D, D] W`, `Mᵀ G = Γ[M, D] W`, `Gᵀ r = W (Γ[D, M] w − Γ[D, i])`.
+//! Alternation uses `J = G` (weights fixed); variable projection uses Kaufman's
+//! `J = (I − P) G`, `JᵀJ = GᵀG − (MᵀG)ᵀ A⁺ (MᵀG)`, and `Jᵀr = Gᵀr` (since `r ⊥ range M`).
+
+use nalgebra::Vector3;
+use rayon::prelude::*;
+use serde::Serialize;
+
+use super::linear::{solve_weights, SolveStatus, MAX_BASES};
+use super::observations::Observations;
+use crate::model::{shading, Basis};
+
+/// Largest number of Gram columns (`N + T + 1`).
+pub const MAX_COLUMNS: usize = 32;
+
+/// Which reflection parameters of a basis the fit may change.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+pub struct Free {
+    /// `d_m` (RGB).
+    pub diffuse: bool,
+    /// `s_m` (RGB).
+    pub specular: bool,
+    /// `rho_m`.
+    pub rho: bool,
+}
+
+/// The bases of eq 1 and which of their parameters are free.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BasisSet {
+    /// Current reflection parameters.
+    pub bases: Vec<Basis>,
+    /// What the fit may change, per basis.
+    pub free: Vec<Free>,
+}
+
+/// One free θ entry.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Param {
+    Diffuse(usize, usize),
+    Specular(usize, usize),
+    Rho(usize),
+}
+
+impl BasisSet {
+    /// The paper's generic setup (section 2.2.1): three diffuse bases fixed at unit R, G, B, then
+    /// `specular` bases with `s = (1, 1, 1)` free and `rho` free, starting at `-10` (the paper's
+    /// value) for the first and `-10 * 4^k` for the k-th further one (distinct lobes, so two
+    /// specular bases do not start as duplicated columns).
+    pub fn generic(specular: usize) -> BasisSet {
+        let mut bases = vec![
+            Basis::diffuse(Vector3::x()),
+            Basis::diffuse(Vector3::y()),
+            Basis::diffuse(Vector3::z()),
+        ];
+        let mut free = vec![Free::default(); 3];
+        for k in 0..specular {
+            bases.push(Basis::specular(
+                Vector3::repeat(1.0),
+                -10.0 * 4f64.powi(k as i32),
+            ));
+            free.push(Free {
+                diffuse: false,
+                specular: true,
+                rho: true,
+            });
+        }
+        BasisSet { bases, free }
+    }
+
+    /// Number of bases `N`.
+    pub fn len(&self) -> usize {
+        self.bases.len()
+    }
+
+    /// Whether there is no basis.
+    pub fn is_empty(&self) -> bool {
+        self.bases.is_empty()
+    }
+
+    fn params(&self) -> Vec<Param> {
+        let mut out = Vec::new();
+        for (m, f) in self.free.iter().enumerate() {
+            if f.diffuse {
+                out.extend((0..3).map(|c| Param::Diffuse(m, c)));
+            }
+            if f.specular {
+                out.extend((0..3).map(|c| Param::Specular(m, c)));
+            }
+            if f.rho {
+                out.push(Param::Rho(m));
+            }
+        }
+        out
+    }
+
+    /// Number of free θ entries `T`.
+    pub fn parameter_count(&self) -> usize {
+        self.params().len()
+    }
+
+    /// θ in layout order (per basis: `d` if free, `s` if free, `rho` if free).
+    pub fn theta(&self) -> Vec<f64> {
+        self.params()
+            .iter()
+            .map(|p| match *p {
+                Param::Diffuse(m, c) => self.bases[m].diffuse[c],
+                Param::Specular(m, c) => self.bases[m].specular[c],
+                Param::Rho(m) => self.bases[m].rho,
+            })
+            .collect()
+    }
+
+    /// The same set with θ replaced.
+    pub fn with_theta(&self, theta: &[f64]) -> BasisSet {
+        let mut out = self.clone();
+        for (p, &v) in self.params().iter().zip(theta) {
+            match *p {
+                Param::Diffuse(m, c) => out.bases[m].diffuse[c] = v,
+                Param::Specular(m, c) => out.bases[m].specular[c] = v,
+                Param::Rho(m) => out.bases[m].rho = v,
+            }
+        }
+        out
+    }
+
+    /// Indices of θ entries that are `rho`s (kept negative by the solvers).
+    pub fn rho_indices(&self) -> Vec<usize> {
+        self.params()
+            .iter()
+            .enumerate()
+            .filter_map(|(j, p)| matches!(p, Param::Rho(_)).then_some(j))
+            .collect()
+    }
+
+    /// Sizes within the kernel's limits, lengths agree, every basis valid.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.bases.is_empty() || self.bases.len() > MAX_BASES {
+            return Err(format!("bases: need 1..={MAX_BASES} bases"));
+        }
+        if self.free.len() != self.bases.len() {
+            return Err("bases: one free-flag set per basis".into());
+        }
+        if self.len() + self.parameter_count() + 1 > MAX_COLUMNS {
+            return Err(format!(
+                "bases: {} bases with {} free parameters exceed {MAX_COLUMNS} kernel columns",
+                self.len(),
+                self.parameter_count()
+            ));
+        }
+        for (m, b) in self.bases.iter().enumerate() {
+            b.validate().map_err(|e| format!("bases[{m}]: {e}"))?;
+        }
+        Ok(())
+    }
+}
+
+/// Per observation `(eta cos beta, eta / cos gamma, alpha^2)`, computed once for fixed shape and
+/// lights.
+#[derive(Debug, Clone)]
+pub struct ShadingTable {
+    /// Indexed like `Observations::rgb`.
+    pub abq: Vec<[f64; 3]>,
+}
+
+impl ShadingTable {
+    /// Shading of every observation under its frame's light.
+    pub fn new(obs: &Observations) -> ShadingTable {
+        let mut abq = vec![[0.0; 3]; obs.len()];
+        let mut chunks: Vec<(usize, &mut [[f64; 3]])> = Vec::new();
+        let mut rest: &mut [[f64; 3]] = &mut abq;
+        for p in 0..obs.pixel_count() {
+            let (head, tail) = rest.split_at_mut(obs.range(p).len());
+            chunks.push((p, head));
+            rest = tail;
+        }
+        chunks.into_par_iter().for_each(|(p, out)| {
+            let pt = &obs.pixels[p].point;
+            for (k, o) in obs.range(p).zip(out.iter_mut()) {
+                let light = &obs.frames[obs.frame_of[k] as usize].light;
+                let s = shading(&pt.n, &pt.x, &pt.camera, &light.position);
+                *o = [
+                    light.eta * s.cos_beta,
+                    light.eta / s.cos_gamma,
+                    s.alpha2,
+                ];
+            }
+        });
+        ShadingTable { abq }
+    }
+}
+
+/// What a pass computes per pixel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    /// Cost only, with the given weights.
+    CostFixed,
+    /// Solve eq 7 for the weights, then cost.
+    CostSolve,
+    /// Weights fixed; cost, `GᵀG` and `Gᵀr` (alternation's θ step).
+    JacobianFixed,
+    /// Solve eq 7, then cost, `GᵀG` and `Gᵀr` with the new weights (alternation's w step).
+    JacobianSolve,
+    /// Solve eq 7, then cost and Kaufman's projected `JᵀJ`, `Jᵀr` (variable projection).
+    Projected,
+}
+
+impl Mode {
+    /// Whether the pass solves eq 7 (writes weights and statuses).
+    pub fn solves(self) -> bool {
+        matches!(self, Mode::CostSolve | Mode::JacobianSolve | Mode::Projected)
+    }
+    fn jacobian(self) -> bool {
+        matches!(
+            self,
+            Mode::JacobianFixed | Mode::JacobianSolve | Mode::Projected
+        )
+    }
+}
+
+/// The sums of one pass.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PassResult {
+    /// `E = sum r^T r`.
+    pub cost: f64,
+    /// `JᵀJ` (`T x T`, row-major, full) when the mode computes it.
+    pub jtj: Vec<f64>,
+    /// `Jᵀr`.
+    pub jtr: Vec<f64>,
+    /// Pixels where eq 7 held some weight.
+    pub held_pixels: usize,
+    /// Pixels where eq 7 was rank-deficient.
+    pub regularised_pixels: usize,
+}
+
+/// The problem: observations, their shading, and the evaluation pass.
+pub struct Problem<'a> {
+    /// The observations (geometry and samples).
+    pub obs: &'a Observations,
+    /// Their precomputed shading.
+    pub shading: &'a ShadingTable,
+}
+
+/// Pixels per parallel task.
+const CHUNK: usize = 64;
+
+impl Problem<'_> {
+    /// One pass over all observations with `set`'s parameters. `w_in` (`P x N`) are the current
+    /// weights (used as is, or as eq 7's prior for held directions); solving modes write the new
+    /// weights into `w_out` and per-pixel statuses into `status`.
+    pub fn pass(
+        &self,
+        set: &BasisSet,
+        mode: Mode,
+        w_in: &[f64],
+        w_out: &mut [f64],
+        status: &mut [SolveStatus],
+    ) -> PassResult {
+        let n = set.len();
+        let params = set.params();
+        let t = params.len();
+        let np = self.obs.pixel_count();
+        assert!(w_in.len() == np * n && w_out.len() == np * n && status.len() == np);
+        let partials: Vec<PassResult> = w_out
+            .par_chunks_mut(CHUNK * n)
+            .zip(status.par_chunks_mut(CHUNK))
+            .enumerate()
+            .map(|(chunk, (w_chunk, st_chunk))| {
+                let mut acc = PassResult {
+                    cost: 0.0,
+                    jtj: vec![0.0; if mode.jacobian() { t * t } else { 0 }],
+                    jtr: vec![0.0; if mode.jacobian() { t } else { 0 }],
+                    held_pixels: 0,
+                    regularised_pixels: 0,
+                };
+                let mut gram = [0.0; MAX_COLUMNS * MAX_COLUMNS];
+                for (k, (w_px, st)) in w_chunk.chunks_mut(n).zip(st_chunk.iter_mut()).enumerate() {
+                    let p = chunk * CHUNK + k;
+                    let w0 = &w_in[p * n..(p + 1) * n];
+                    self.pixel(set, &params, mode, p, w0, w_px, st, &mut gram, &mut acc);
+                }
+                acc
+            })
+            .collect();
+        let mut total = PassResult {
+            cost: 0.0,
+            jtj: vec![0.0; if mode.jacobian() { t * t } else { 0 }],
+            jtr: vec![0.0; if mode.jacobian() { t } else { 0 }],
+            held_pixels: 0,
+            regularised_pixels: 0,
+        };
+        for part in partials {
+            total.cost += part.cost;
+            total.held_pixels += part.held_pixels;
+            total.regularised_pixels += part.regularised_pixels;
+            for (a, b) in total.jtj.iter_mut().zip(&part.jtj) {
+                *a += b;
+            }
+            for (a, b) in total.jtr.iter_mut().zip(&part.jtr) {
+                *a += b;
+            }
+        }
+        total
+    }
+
+    /// One pixel: Gram, weights, cost and Jacobian products (see the module docs).
+    #[allow(clippy::too_many_arguments)] // a kernel with its scratch and outputs spelled out
+    #[inline]
+    fn pixel(
+        &self,
+        set: &BasisSet,
+        params: &[Param],
+        mode: Mode,
+        p: usize,
+        w0: &[f64],
+        w_out: &mut [f64],
+        status: &mut SolveStatus,
+        gram: &mut [f64; MAX_COLUMNS * MAX_COLUMNS],
+        acc: &mut PassResult,
+    ) {
+        let n = set.len();
+        let t = if mode.jacobian() { params.len() } else { 0 };
+        let c = n + t + 1;
+        let ic = n + t;
+        gram[..c * c].fill(0.0);
+        let bases = &set.bases;
+        let has_spec: [bool; MAX_BASES] = std::array::from_fn(|m| {
+            m < n && (bases[m].specular != Vector3::zeros() || set.free[m].specular)
+        });
+        let mut cols = [[0.0f64; 3]; MAX_COLUMNS];
+        for k in self.obs.range(p) {
+            let [a, b, q] = self.shading.abq[k];
+            let mut e = [0.0; MAX_BASES];
+            for m in 0..n {
+                let bm = &bases[m];
+                let mut col = [bm.diffuse.x * a, bm.diffuse.y * a, bm.diffuse.z * a];
+                if has_spec[m] {
+                    e[m] = (bm.rho * q).exp() * b;
+                    for ch in 0..3 {
+                        col[ch] += bm.specular[ch] * e[m];
+                    }
+                }
+                cols[m] = col;
+            }
+            for (j, prm) in params.iter().take(t).enumerate() {
+                cols[n + j] = match *prm {
+                    Param::Diffuse(_, ch) => unit(ch, a),
+                    Param::Specular(m, ch) => unit(ch, e[m]),
+                    Param::Rho(m) => {
+                        let s = &bases[m].specular;
+                        let f = q * e[m];
+                        [s.x * f, s.y * f, s.z * f]
+                    }
+                };
+            }
+            let i = self.obs.rgb[k];
+            cols[ic] = [f64::from(i[0]), f64::from(i[1]), f64::from(i[2])];
+            for r in 0..c {
+                let x = cols[r];
+                if x == [0.0; 3] {
+                    continue;
+                }
+                for s in r..c {
+                    let y = cols[s];
+                    gram[r * c + s] += x[0] * y[0] + x[1] * y[1] + x[2] * y[2];
+                }
+            }
+        }
+        let g = |r: usize, s: usize| {
+            if r <= s {
+                gram[r * c + s]
+            } else {
+                gram[s * c + r]
+            }
+        };
+        let mut a_mat = [0.0; MAX_BASES * MAX_BASES];
+        let mut bv = [0.0; MAX_BASES];
+        for r in 0..n {
+            for s in 0..n {
+                a_mat[r * n + s] = g(r, s);
+            }
+            bv[r] = g(r, ic);
+        }
+        let pseudo = if mode.solves() {
+            let ps = solve_weights(n, &a_mat, &bv, w0, w_out);
+            *status = ps.status();
+            acc.held_pixels += usize::from(status.is_held());
+            acc.regularised_pixels += usize::from(status.is_regularised());
+            Some(ps)
+        } else {
+            w_out.copy_from_slice(w0);
+            None
+        };
+        let w = &*w_out;
+        let mut cost = g(ic, ic);
+        for r in 0..n {
+            cost -= 2.0 * w[r] * bv[r];
+            for s in 0..n {
+                cost += w[r] * a_mat[r * n + s] * w[s];
+            }
+        }
+        acc.cost += cost.max(0.0);
+        if t == 0 {
+            return;
+        }
+        let wj: [f64; MAX_COLUMNS] = std::array::from_fn(|j| {
+            if j < t {
+                w[match params[j] {
+                    Param::Diffuse(m, _) | Param::Specular(m, _) | Param::Rho(m) => m,
+                }]
+            } else {
+                0.0
+            }
+        });
+        for j in 0..t {
+            let dj = n + j;
+            let mut gr = -g(dj, ic);
+            for r in 0..n {
+                gr += g(r, dj) * w[r];
+            }
+            acc.jtr[j] += wj[j] * gr;
+            for k in 0..t {
+                acc.jtj[j * t + k] += wj[j] * wj[k] * g(dj, n + k);
+            }
+        }
+        if let (Mode::Projected, Some(ps)) = (mode, pseudo) {
+            // JᵀJ -= Cᵀ A⁺ C with C = Mᵀ G (n x t).
+            let mut cmat = [[0.0; MAX_BASES]; MAX_COLUMNS];
+            let mut ac = [[0.0; MAX_BASES]; MAX_COLUMNS];
+            for j in 0..t {
+                for r in 0..n {
+                    cmat[j][r] = g(r, n + j) * wj[j];
+                }
+                ps.apply(&cmat[j][..n], &mut ac[j][..n]);
+            }
+            for j in 0..t {
+                for k in 0..t {
+                    let dot: f64 = (0..n).map(|r| cmat[j][r] * ac[k][r]).sum();
+                    acc.jtj[j * t + k] -= dot;
+                }
+            }
+        }
+    }
+}
+
+impl Problem<'_> {
+    /// Per pixel and basis the column energy `A_mm = sum_o |M_m|^2` (`P x N`): how much signal
+    /// basis `m` has at the pixel (the gauge's notion of "active").
+    pub fn basis_energy(&self, set: &BasisSet) -> Vec<f64> {
+        let n = set.len();
+        let mut out = vec![0.0; self.obs.pixel_count() * n];
+        out.par_chunks_mut(n).enumerate().for_each(|(p, e)| {
+            for k in self.obs.range(p) {
+                let [a, b, q] = self.shading.abq[k];
+                for (m, bm) in set.bases.iter().enumerate() {
+                    let mut col = bm.diffuse * a;
+                    if bm.specular != Vector3::zeros() {
+                        col += bm.specular * ((bm.rho * q).exp() * b);
+                    }
+                    e[m] += col.norm_squared();
+                }
+            }
+        });
+        out
+    }
+}
+
+#[inline]
+fn unit(ch: usize, v: f64) -> [f64; 3] {
+    let mut out = [0.0; 3];
+    out[ch] = v;
+    out
+}
+
+/// The model's prediction of one observation from the precomputed shading (RGB, 8-bit units).
+#[inline]
+pub fn predict_fast(bases: &[Basis], weights: &[f64], abq: &[f64; 3]) -> Vector3<f64> {
+    let [a, b, q] = *abq;
+    let mut rgb = Vector3::zeros();
+    for (bm, w) in bases.iter().zip(weights) {
+        let mut m = bm.diffuse * a;
+        if bm.specular != Vector3::zeros() {
+            m += bm.specular * ((bm.rho * q).exp() * b);
+        }
+        rgb += m * *w;
+    }
+    rgb
+}
