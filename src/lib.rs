@@ -2,9 +2,12 @@
 //!
 //! See ARCHITECTURE.md for the map of modules and their invariants.
 
+pub mod camera;
+pub mod capture;
 pub mod config;
 pub mod fit;
 pub mod geometry;
 pub mod model;
 pub mod rig;
 pub mod session;
+pub mod synth;
