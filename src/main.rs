@@ -7,12 +7,12 @@ use anyhow::Context as _;
 use clap::{Args, Parser, Subcommand};
 use tracing_subscriber::EnvFilter;
 
+use btfrig::config::{CalibrationError, Config, RangeNoiseKind, SceneKind};
 use btfrig::rig::driver::{Rig, RigOptions};
 use btfrig::rig::plan::Plan;
 use btfrig::rig::sim::faults::{Fault, FAULT_HELP};
 use btfrig::rig::sim::{SimOptions, Simulator};
 use btfrig::rig::transport::Connector;
-use btfrig::config::{CalibrationError, Config, RangeNoiseKind, SceneKind};
 use btfrig::synth::{Scene, Size};
 
 /// Lighting-rig control and BTF acquisition-and-fit.
@@ -224,7 +224,9 @@ fn rig_sim(
     let sim = Simulator::start(options).context("starting the simulated rig")?;
     write_stdout(&format!("{}\n", sim.path().display()))?;
     tracing::info!(path = %sim.path().display(), caps = ?sim.handle().capabilities(), "simulated rig running; Ctrl-C to stop");
-    runtime()?.block_on(tokio::signal::ctrl_c()).context("waiting for Ctrl-C")?;
+    runtime()?
+        .block_on(tokio::signal::ctrl_c())
+        .context("waiting for Ctrl-C")?;
     drop(sim);
     Ok(())
 }

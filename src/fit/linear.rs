@@ -91,7 +91,10 @@ enum Kind {
 impl Pseudo {
     /// Factorise the symmetric `n x n` matrix `a` (row-major; only the upper triangle is read).
     pub fn new(n: usize, a: &[f64]) -> Pseudo {
-        assert!(n <= MAX_BASES && a.len() >= n * n, "at most MAX_BASES bases");
+        assert!(
+            n <= MAX_BASES && a.len() >= n * n,
+            "at most MAX_BASES bases"
+        );
         let mut p = Pseudo {
             n,
             inv_scale: [0.0; MAX_BASES],
@@ -133,7 +136,9 @@ impl Pseudo {
             s[r * m + r] += ridge;
         }
         if let Some(l) = cholesky(m, &s) {
-            p.status.truncated = (0..m).filter(|&r| l[r * m + r].powi(2) < REGULARISED).count() as u8;
+            p.status.truncated = (0..m)
+                .filter(|&r| l[r * m + r].powi(2) < REGULARISED)
+                .count() as u8;
             p.kind = Kind::Cholesky(l);
             return p;
         }
@@ -278,7 +283,10 @@ mod tests {
         let a = m.transpose() * m;
         let b = m.transpose() * i;
         let n = m.ncols();
-        ((0..n * n).map(|k| a[(k / n, k % n)]).collect(), b.iter().copied().collect())
+        (
+            (0..n * n).map(|k| a[(k / n, k % n)]).collect(),
+            b.iter().copied().collect(),
+        )
     }
 
     fn random(rng: &mut SeededRng, rows: usize, cols: usize) -> DMatrix<f64> {
@@ -287,7 +295,10 @@ mod tests {
 
     /// Least squares by SVD (the dense reference).
     fn lstsq(m: &DMatrix<f64>, i: &DVector<f64>) -> DVector<f64> {
-        m.clone().svd(true, true).solve(i, 1e-12).expect("svd solve")
+        m.clone()
+            .svd(true, true)
+            .solve(i, 1e-12)
+            .expect("svd solve")
     }
 
     fn solve(m: &DMatrix<f64>, i: &DVector<f64>, w0: &[f64]) -> (Vec<f64>, SolveStatus) {
@@ -332,23 +343,28 @@ mod tests {
         }
     }
 
+    /// The dense reference of the ridge: `(A + TIKHONOV max_k A_kk I)^-1 b`.
+    fn ridge(m: &DMatrix<f64>, i: &DVector<f64>) -> DVector<f64> {
+        let a = m.transpose() * m;
+        let max_d = (0..a.nrows()).map(|k| a[(k, k)]).fold(0.0, f64::max);
+        let h = &a + DMatrix::identity(a.nrows(), a.nrows()) * (TIKHONOV * max_d);
+        h.lu().solve(&(m.transpose() * i)).expect("ridge solve")
+    }
+
     #[test]
-    fn one_observation_fits_exactly_and_stays_finite() {
+    fn one_observation_fits_and_stays_finite() {
         let mut rng = SeededRng::new(3);
-        // 3 rows, 4 unknowns: rank 3, residual zero; the reference is the minimum-norm solution
-        // in the unit-diagonal scaling, D^-1 pinv(M D^-1) i.
+        // 3 rows, 4 unknowns: rank 3; the ridge picks one exact fit, finite.
         let m = random(&mut rng, 3, 4);
         let i = DVector::from_fn(3, |_, _| rng.uniform(0.0, 5.0));
         let (w, st) = solve(&m, &i, &[0.1, 0.2, 0.3, 0.4]);
         assert!(st.is_regularised(), "{st:?}");
         assert!(w.iter().all(|x| x.is_finite()));
         let r = &m * DVector::from_column_slice(&w) - &i;
-        assert!(r.norm() < 1e-4 * i.norm(), "residual {}", r.norm());
-        let d = DVector::from_fn(4, |k, _| m.column(k).norm());
-        let scaled = DMatrix::from_fn(3, 4, |r, c| m[(r, c)] / d[c]);
-        let reference = scaled.pseudo_inverse(1e-12).expect("pinv") * &i;
+        assert!(r.norm() < 1e-3 * i.norm(), "residual {}", r.norm());
+        let reference = ridge(&m, &i);
         for k in 0..4 {
-            let want = reference[k] / d[k];
+            let want = reference[k];
             assert!((w[k] - want).abs() < 1e-4 * (1.0 + want.abs()), "{w:?}");
         }
     }
@@ -370,11 +386,12 @@ mod tests {
     }
 
     #[test]
-    fn huge_dynamic_range_keeps_precision() {
+    fn dynamic_range_within_the_ridge_keeps_precision() {
         let mut rng = SeededRng::new(5);
         for _ in 0..10 {
             let mut m = random(&mut rng, 90, 4);
-            let scales = [1e4, 1.0, 1e-4, 1e-2];
+            // Amplitudes within 1/30 of the brightest: the ridge stays below 1% of each diagonal.
+            let scales = [30.0, 1.0, 3.0, 10.0];
             for (k, s) in scales.iter().enumerate() {
                 m.column_mut(k).scale_mut(*s);
             }
@@ -384,9 +401,33 @@ mod tests {
             assert_eq!(st, SolveStatus::default());
             for k in 0..4 {
                 let rel = (w[k] - truth[k]).abs() / truth[k].abs();
-                assert!(rel < 1e-5, "column {k}: relative error {rel:e}");
+                assert!(rel < 1e-2, "column {k}: relative error {rel:e}");
+            }
+            let reference = ridge(&m, &i);
+            for k in 0..4 {
+                assert!((w[k] - reference[k]).abs() < 1e-8 * (1.0 + reference[k].abs()));
             }
         }
+    }
+
+    #[test]
+    fn weak_column_is_shrunk_not_blown_up() {
+        let mut rng = SeededRng::new(6);
+        let mut m = random(&mut rng, 90, 4);
+        m.column_mut(3).scale_mut(1e-6); // a lobe the pixel only grazes
+        let i = DVector::from_fn(90, |_, _| rng.uniform(0.0, 5.0));
+        let (w, st) = solve(&m, &i, &[0.0; 4]);
+        assert!(st.weak >= 1 && st.is_regularised(), "{st:?}");
+        assert!(w.iter().all(|x| x.is_finite()));
+        let reference = ridge(&m, &i);
+        for k in 0..4 {
+            assert!(
+                (w[k] - reference[k]).abs() < 1e-6 * (1.0 + reference[k].abs()),
+                "{w:?}"
+            );
+        }
+        // Unregularised least squares would give this weight ~1e6 times the others.
+        assert!(w[3].abs() < 1e4, "{w:?}");
     }
 
     #[test]

@@ -238,13 +238,24 @@ impl Selection {
     /// The second step: `samples[f][k]` is the linear RGB (8-bit units) of pixel
     /// `frame_pixels(f)[k]` in frame `f`, `None` if saturated. Panics if the shapes disagree.
     pub fn assemble(self, samples: Vec<Vec<Option<[f32; 3]>>>) -> Observations {
-        assert_eq!(samples.len(), self.frames.len(), "one sample list per frame");
-        assert!(self.frames.len() <= usize::from(u16::MAX), "frame index fits u16");
+        assert_eq!(
+            samples.len(),
+            self.frames.len(),
+            "one sample list per frame"
+        );
+        assert!(
+            self.frames.len() <= usize::from(u16::MAX),
+            "frame index fits u16"
+        );
         let np = self.pixels.len();
         let mut count = vec![0u32; np];
         let mut counts = self.counts;
         for (f, s) in samples.iter().enumerate() {
-            assert_eq!(s.len(), self.by_frame[f].len(), "one sample per selected pixel");
+            assert_eq!(
+                s.len(),
+                self.by_frame[f].len(),
+                "one sample per selected pixel"
+            );
             for (&p, v) in self.by_frame[f].iter().zip(s) {
                 match v {
                     Some(_) => count[p as usize] += 1,

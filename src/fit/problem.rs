@@ -193,11 +193,7 @@ impl ShadingTable {
             for (k, o) in obs.range(p).zip(out.iter_mut()) {
                 let light = &obs.frames[obs.frame_of[k] as usize].light;
                 let s = shading(&pt.n, &pt.x, &pt.camera, &light.position);
-                *o = [
-                    light.eta * s.cos_beta,
-                    light.eta / s.cos_gamma,
-                    s.alpha2,
-                ];
+                *o = [light.eta * s.cos_beta, light.eta / s.cos_gamma, s.alpha2];
             }
         });
         ShadingTable { abq }
@@ -222,7 +218,10 @@ pub enum Mode {
 impl Mode {
     /// Whether the pass solves eq 7 (writes weights and statuses).
     pub fn solves(self) -> bool {
-        matches!(self, Mode::CostSolve | Mode::JacobianSolve | Mode::Projected)
+        matches!(
+            self,
+            Mode::CostSolve | Mode::JacobianSolve | Mode::Projected
+        )
     }
     fn jacobian(self) -> bool {
         matches!(

@@ -581,7 +581,11 @@ impl Port {
                     if let Some(r) = self.settled(&s, target, res, what) {
                         return r;
                     }
-                    tracing::warn!(what, ms, "motion did not complete in time; stopping the rig");
+                    tracing::warn!(
+                        what,
+                        ms,
+                        "motion did not complete in time; stopping the rig"
+                    );
                     let _ = self.stop().await;
                     return Err(RigError::NotCompleted {
                         what,
@@ -1019,7 +1023,10 @@ impl Actor {
         }
         let Some(f) = self.inflight.take_if(|f| f.seq == r.seq) else {
             self.stats().stats.stale_replies += 1;
-            tracing::debug!(seq = r.seq, "reply for no command in flight (late duplicate)");
+            tracing::debug!(
+                seq = r.seq,
+                "reply for no command in flight (late duplicate)"
+            );
             return;
         };
         let cmd = f.command.verb();
@@ -1151,7 +1158,11 @@ impl Actor {
                         Command::Trigger { ms } => timeout + Duration::from_millis(u64::from(ms)),
                         _ => timeout,
                     };
-                tracing::debug!(seq = f.seq, attempt = f.attempts, "reply timeout; resending");
+                tracing::debug!(
+                    seq = f.seq,
+                    attempt = f.attempts,
+                    "reply timeout; resending"
+                );
                 lines.push(f.bytes.clone());
             }
         }

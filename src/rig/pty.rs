@@ -154,7 +154,9 @@ mod tests {
                 .expect("open slave");
             client.write_all(&[b'a' + round]).expect("write");
             let mut b = [0u8; 1];
-            master.set_timeout(Duration::from_millis(500)).expect("timeout");
+            master
+                .set_timeout(Duration::from_millis(500))
+                .expect("timeout");
             master.read_exact(&mut b).expect("master read");
             assert_eq!(b[0], b'a' + round);
         }

@@ -132,7 +132,9 @@ impl Link {
                 r_stop.store(true, Ordering::Relaxed);
                 let _ = r_events.send(LinkEvent::Closed(reason));
             })
-            .map_err(|e| serialport::Error::new(serialport::ErrorKind::Io(e.kind()), e.to_string()))?;
+            .map_err(|e| {
+                serialport::Error::new(serialport::ErrorKind::Io(e.kind()), e.to_string())
+            })?;
         let w_stop = shutdown.clone();
         let writer_thread = std::thread::Builder::new()
             .name("btfrig-serial-tx".into())
@@ -152,7 +154,9 @@ impl Link {
                     let _ = writer.set_exclusive(false);
                 }
             })
-            .map_err(|e| serialport::Error::new(serialport::ErrorKind::Io(e.kind()), e.to_string()))?;
+            .map_err(|e| {
+                serialport::Error::new(serialport::ErrorKind::Io(e.kind()), e.to_string())
+            })?;
         Ok(Link {
             tx,
             rx: ev_rx,

@@ -48,7 +48,11 @@ pub fn range_map(scene: &Scene, truth: &GroundTruth) -> Vec<f64> {
             .map(|_| {
                 let dir = s.uniform(0.0, std::f64::consts::TAU);
                 let k = std::f64::consts::TAU / (s.uniform(0.05, 0.15) * w as f64);
-                (k * dir.cos(), k * dir.sin(), s.uniform(0.0, std::f64::consts::TAU))
+                (
+                    k * dir.cos(),
+                    k * dir.sin(),
+                    s.uniform(0.0, std::f64::consts::TAU),
+                )
             })
             .collect();
         let white = key(&[base, 2]);

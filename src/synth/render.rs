@@ -155,7 +155,9 @@ pub fn render_frame(
             let mut stats = FrameStats::default();
             for u in 0..w {
                 let i = v * w + u;
-                let mut s = Stream::new(mix(noise_key ^ (i as u64).wrapping_mul(0xD6E8_FEB8_6659_FD93)));
+                let mut s = Stream::new(mix(
+                    noise_key ^ (i as u64).wrapping_mul(0xD6E8_FEB8_6659_FD93)
+                ));
                 let (z0, z1) = s.gaussian_pair();
                 let z2 = s.gaussian();
                 let slot = truth.slot[i];

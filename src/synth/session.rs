@@ -219,11 +219,7 @@ fn write_file(path: &Path, bytes: &[u8]) -> Result<(), SynthError> {
 }
 
 /// Per-pixel vectors as a float32 `[H, W, C]` array, NaN outside the mask.
-fn pixel_array(
-    cam: &SyntheticCamera,
-    channels: usize,
-    value: impl Fn(usize) -> Vec<f64>,
-) -> Array {
+fn pixel_array(cam: &SyntheticCamera, channels: usize, value: impl Fn(usize) -> Vec<f64>) -> Array {
     let t = cam.truth();
     let mut a = Array::filled(&[t.height, t.width, channels], f32::NAN);
     for (k, &i) in t.pixels.iter().enumerate() {
@@ -309,7 +305,11 @@ pub fn write_session(
     let truth = cam.truth();
     let (w, h) = (truth.width as u32, truth.height as u32);
     let mask = GrayImage::from_fn(w, h, |u, v| {
-        image::Luma([if truth.mask[(v * w + u) as usize] { 255 } else { 0 }])
+        image::Luma([if truth.mask[(v * w + u) as usize] {
+            255
+        } else {
+            0
+        }])
     });
     let mask_path = out_dir.join("mask.png");
     let mut mask_bytes = Vec::new();
@@ -391,7 +391,9 @@ pub fn write_session(
         format_version: FORMAT_VERSION,
         name: format!(
             "synth-{}-seed{}",
-            serde_json::to_value(scene.kind)?.as_str().unwrap_or("scene"),
+            serde_json::to_value(scene.kind)?
+                .as_str()
+                .unwrap_or("scene"),
             scene.seed
         ),
         created: None,

@@ -342,7 +342,10 @@ mod tests {
                     assert!(shape.implicit(&cam.point(uf, vf, lambda - 0.01)) > 0.0);
                     let n = shape.normal(&x);
                     assert!((n.norm() - 1.0).abs() < 1e-12);
-                    assert!(n.dot(&ray) < 1e-9, "{kind:?} normal faces away at ({u}, {v})");
+                    assert!(
+                        n.dot(&ray) < 1e-9,
+                        "{kind:?} normal faces away at ({u}, {v})"
+                    );
                 }
             }
             assert!(hits > 1000, "{kind:?}: {hits} hits");
@@ -360,7 +363,10 @@ mod tests {
         }
         let (belly, _) = v.profile(-90.0 + 0.38 * 180.0);
         let (neck, _) = v.profile(-90.0 + 0.8 * 180.0);
-        assert!(belly > 84.0 && belly < 86.0 && neck < 40.0, "{belly} {neck}");
+        assert!(
+            belly > 84.0 && belly < 86.0 && neck < 40.0,
+            "{belly} {neck}"
+        );
         let tile = Tile::bumpy();
         let (_, hy, hz) = tile.height(3.0, -7.0);
         let d = 1e-6;

@@ -75,7 +75,8 @@ impl GroundTruth {
                 }
             }
             if !dropped {
-                let (s, p): (Vec<Stencil>, Vec<SurfacePoint>) = geometry.into_iter().flatten().unzip();
+                let (s, p): (Vec<Stencil>, Vec<SurfacePoint>) =
+                    geometry.into_iter().flatten().unzip();
                 break (s, p);
             }
         };
@@ -129,7 +130,10 @@ impl GroundTruth {
 
 /// Whether pixel `(u + du, v + dv)` exists and is in the mask.
 fn inside(mask: &[bool], w: usize, h: usize, i: usize, (du, dv): (i32, i32)) -> bool {
-    let (u, v) = ((i % w) as i64 + i64::from(du), (i / w) as i64 + i64::from(dv));
+    let (u, v) = (
+        (i % w) as i64 + i64::from(du),
+        (i / w) as i64 + i64::from(dv),
+    );
     u >= 0 && v >= 0 && (u as usize) < w && (v as usize) < h && mask[v as usize * w + u as usize]
 }
 
@@ -170,7 +174,8 @@ pub fn pixel_point(
     let mut lambdas = [f64::NAN; 5];
     for (k, (du, dv)) in NEIGHBOUR_OFFSETS.iter().enumerate() {
         if k == 0 || stencil.uses(k) {
-            let j = ((v as i64 + i64::from(*dv)) as usize) * w + (u as i64 + i64::from(*du)) as usize;
+            let j =
+                ((v as i64 + i64::from(*dv)) as usize) * w + (u as i64 + i64::from(*du)) as usize;
             lambdas[k] = lambda[j];
             if !lambdas[k].is_finite() {
                 return None;
@@ -220,7 +225,10 @@ mod tests {
                 // Fixed point: the stencil from the final mask is the one used.
                 assert_eq!(stencil_of(&t.mask, w, h, i), Some(t.stencils[k]));
                 let p = &t.points[k];
-                assert!((p.x - cam.point((i % w) as f64, (i / w) as f64, t.hit_lambda[i])).norm() < 1e-9);
+                assert!(
+                    (p.x - cam.point((i % w) as f64, (i / w) as f64, t.hit_lambda[i])).norm()
+                        < 1e-9
+                );
                 assert!(scene.shape.implicit(&p.x).abs() < 1e-6);
                 let view = (c - p.x).normalize();
                 let n_true = t.analytic_normals[k];

@@ -97,7 +97,10 @@ impl FromStr for Fault {
         let kind = parts.next().unwrap_or("");
         let args: Vec<&str> = parts.collect();
         let arg = |i: usize| args.get(i).copied().ok_or_else(|| bad("missing argument"));
-        let count = |s: &str| s.parse::<u32>().map_err(|_| bad("count must be an integer"));
+        let count = |s: &str| {
+            s.parse::<u32>()
+                .map_err(|_| bad("count must be an integer"))
+        };
         let prob = |s: &str| match s.parse::<f64>() {
             Ok(p) if (0.0..=1.0).contains(&p) => Ok(p),
             _ => Err(bad("probability must be in 0..=1")),
@@ -172,7 +175,11 @@ pub struct Rng(u64);
 impl Rng {
     /// A generator from `seed` (0 is replaced by a fixed odd constant).
     pub fn new(seed: u64) -> Self {
-        Rng(if seed == 0 { 0x9E37_79B9_7F4A_7C15 } else { seed })
+        Rng(if seed == 0 {
+            0x9E37_79B9_7F4A_7C15
+        } else {
+            seed
+        })
     }
 
     /// The next 64 random bits.
@@ -247,7 +254,11 @@ impl LinkFaults {
             Fault::FlipEvents(n) => self.flip_events = self.flip_events.saturating_add(n),
             Fault::FlipProb(p) => self.flip_p = p,
             Fault::Delay { by, count } => {
-                self.delay = if by.is_zero() { None } else { Some((by, count)) }
+                self.delay = if by.is_zero() {
+                    None
+                } else {
+                    Some((by, count))
+                }
             }
             Fault::Lose(n) => self.lose = self.lose.saturating_add(n),
             Fault::Seed(s) => self.rng = Rng::new(s),
@@ -380,11 +391,7 @@ mod tests {
         }
         match f.filter_tx(line.clone(), true) {
             TxAction::Send(l, _) => {
-                let diff: u32 = l
-                    .iter()
-                    .zip(&line)
-                    .map(|(a, b)| (a ^ b).count_ones())
-                    .sum();
+                let diff: u32 = l.iter().zip(&line).map(|(a, b)| (a ^ b).count_ones()).sum();
                 assert_eq!(diff, 1, "exactly one bit flipped");
                 assert_eq!(l.last(), Some(&b'\n'));
             }

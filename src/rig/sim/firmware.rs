@@ -490,7 +490,9 @@ mod tests {
     use crate::rig::sim::faults::Fault;
     use crate::rig::sim::mechanics::StallMode;
     use crate::rig::sim::SimOptions;
-    use firmware_protocol::vectors::{parse_exchanges, parse_malformed, Direction, Step, EXCHANGES};
+    use firmware_protocol::vectors::{
+        parse_exchanges, parse_malformed, Direction, Step, EXCHANGES,
+    };
 
     /// The faults an exchange's title calls for.
     pub(crate) fn faults_for(title: &str) -> Vec<Fault> {
@@ -529,11 +531,7 @@ mod tests {
         let exchanges = parse_exchanges(EXCHANGES).expect("vectors parse");
         let mut replayed = 0;
         for ex in &exchanges {
-            if ex
-                .steps
-                .iter()
-                .any(|s| matches!(s, Step::Tolerate { .. }))
-            {
+            if ex.steps.iter().any(|s| matches!(s, Step::Tolerate { .. })) {
                 continue; // a foreign device's lines: host-side only
             }
             let mut fw = firmware_for(&ex.title);
@@ -575,7 +573,11 @@ mod tests {
             assert!(extra.is_empty(), "{}: unexpected {extra:?}", ex.title);
             replayed += 1;
         }
-        assert_eq!(replayed, exchanges.len() - 1, "all device-side exchanges ran");
+        assert_eq!(
+            replayed,
+            exchanges.len() - 1,
+            "all device-side exchanges ran"
+        );
     }
 
     #[test]

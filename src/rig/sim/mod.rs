@@ -162,7 +162,9 @@ impl SimOptions {
             } else {
                 Err(SimError::Option {
                     field,
-                    problem: format!("gives {v} deg/s(²) in real time, which the wire cannot carry"),
+                    problem: format!(
+                        "gives {v} deg/s(²) in real time, which the wire cannot carry"
+                    ),
                 })
             }
         };
