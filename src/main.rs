@@ -36,6 +36,11 @@ enum Command {
     },
     /// Write a synthetic session with full ground truth (frames for every plan position).
     Synth(SynthArgs),
+    /// Fit the reflectance of a recorded session: report.json, weights.npy and images in --out.
+    Fit(FitArgs),
+    /// Benchmark both reflectance solvers on a synthetic scene (or a given session).
+    #[command(hide = true)]
+    FitBench(FitBenchArgs),
     /// Talk to the rig's firmware (or the simulated one with --port sim).
     Rig(RigCli),
     /// Run the simulated rig firmware on a pseudo-terminal and print its device path.
@@ -160,6 +165,64 @@ struct SynthArgs {
     config: Option<PathBuf>,
 }
 
+/// Arguments of `btfrig fit`.
+#[derive(Debug, clap::Args)]
+struct FitArgs {
+    /// The session directory (docs/session-format.md).
+    session: PathBuf,
+    /// Output directory (created if needed).
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Parameter groups: `full` and `auto` fall back to `reflectance` until the joint fit exists.
+    #[arg(long, value_enum, default_value = "reflectance")]
+    estimate: EstimateArg,
+    /// The minimiser.
+    #[arg(long, value_enum, default_value = "varpro")]
+    solver: SolverArg,
+    /// Outer iterations at most.
+    #[arg(long, value_name = "N")]
+    max_iterations: Option<usize>,
+    /// Specular bases besides the three diffuse ones.
+    #[arg(long, default_value_t = 1)]
+    specular_bases: usize,
+    /// Skip the images.
+    #[arg(long)]
+    no_images: bool,
+}
+
+/// Arguments of `btfrig fit-bench`.
+#[derive(Debug, clap::Args)]
+struct FitBenchArgs {
+    /// The scene synthesised (lights and shape exact) when no --session is given.
+    #[arg(long, value_enum, default_value = "vase")]
+    scene: SceneArg,
+    /// Image size of the synthesised scene.
+    #[arg(long, value_enum, default_value = "paper")]
+    size: SizeArg,
+    /// Seed of the synthesised scene.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Benchmark this session instead of synthesising one.
+    #[arg(long, value_name = "DIR")]
+    session: Option<PathBuf>,
+    /// Outer iterations at most, per solver.
+    #[arg(long, default_value_t = 200)]
+    max_iterations: usize,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum EstimateArg {
+    Reflectance,
+    Full,
+    Auto,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum SolverArg {
+    Varpro,
+    Alternation,
+}
+
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
 enum SceneArg {
     Sphere,
@@ -197,6 +260,8 @@ fn main() -> anyhow::Result<()> {
             seed,
         } => rig_sim(config, speedup, faults, seed),
         Command::Synth(args) => synth(args),
+        Command::Fit(args) => fit(args),
+        Command::FitBench(args) => fit_bench(args),
     }
 }
 
@@ -369,6 +434,101 @@ fn write_stdout(text: &str) -> anyhow::Result<()> {
         Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
         other => other.context("writing to stdout"),
     }
+}
+
+fn fit(args: FitArgs) -> anyhow::Result<()> {
+    use btfrig::fit::run::{fit_session, Estimate, FitOptions, FitProgress};
+    use btfrig::fit::SolverKind;
+    let mut options = FitOptions {
+        estimate: match args.estimate {
+            EstimateArg::Reflectance => Estimate::Reflectance,
+            EstimateArg::Full => Estimate::Full,
+            EstimateArg::Auto => Estimate::Auto,
+        },
+        solver: match args.solver {
+            SolverArg::Varpro => SolverKind::VarPro,
+            SolverArg::Alternation => SolverKind::Alternation,
+        },
+        specular_bases: args.specular_bases,
+        images: !args.no_images,
+        ..FitOptions::default()
+    };
+    if let Some(n) = args.max_iterations {
+        options.max_iterations = n;
+    }
+    // Hidden automatically when stderr is not a terminal.
+    let bar = indicatif::ProgressBar::new_spinner();
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{spinner} {elapsed} fitting: {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_spinner()),
+    );
+    bar.enable_steady_tick(Duration::from_millis(200));
+    bar.set_message("loading the session");
+    let progress = |p: &FitProgress| {
+        bar.set_message(format!(
+            "iteration {}, rms {:.4}, {:.1} s",
+            p.iteration, p.rms, p.seconds
+        ))
+    };
+    let result = fit_session(&args.session, &args.out, &options, &progress);
+    bar.finish_and_clear();
+    let report = result.with_context(|| format!("fitting {}", args.session.display()))?;
+    let mut text = format!(
+        "{} ({}): {} frames, {} pixels, {} parameters, rms {:.3} -> {:.3} in {} iterations, {:.1} s\n",
+        report.session,
+        report.solver,
+        report.frames,
+        report.counts.pixels,
+        report.parameters,
+        report.rms_initial,
+        report.rms,
+        report.iterations,
+        report.wall_seconds
+    );
+    if let Some(t) = &report.truth {
+        text.push_str(&format!(
+            "vs truth: rms at truth {:.3} (ratio {:.4}), rho error {:?}, s error {:?}, median albedo error {:.4}\n",
+            t.rms_at_truth, t.rms_ratio, t.rho_relative_error, t.s_relative_error,
+            t.albedo_relative_error_median
+        ));
+    }
+    for w in &report.warnings {
+        text.push_str(&format!("warning: {w}\n"));
+    }
+    text.push_str(&format!(
+        "wrote {}\n",
+        args.out.join("report.json").display()
+    ));
+    write_stdout(&text)
+}
+
+fn fit_bench(args: FitBenchArgs) -> anyhow::Result<()> {
+    let (dir, temporary) = match args.session {
+        Some(dir) => (dir, false),
+        None => {
+            let dir = std::env::temp_dir().join(format!("btfrig-fit-bench-{}", std::process::id()));
+            synth(SynthArgs {
+                scene: args.scene,
+                out: dir.clone(),
+                size: args.size,
+                calibration_error: Some(LevelArg::None),
+                range_noise: Some(LevelArg::None),
+                seed: Some(args.seed),
+                range_holes: false,
+                range_spikes: false,
+                cast_shadows: false,
+                config: None,
+            })?;
+            (dir, true)
+        }
+    };
+    let result = btfrig::fit::bench::bench_session(&dir, args.max_iterations);
+    if temporary {
+        std::fs::remove_dir_all(&dir)
+            .with_context(|| format!("removing the temporary session {}", dir.display()))?;
+    }
+    let report = result.context("benchmarking the fit")?;
+    write_stdout(&format!("{}\n", serde_json::to_string_pretty(&report)?))
 }
 
 fn synth(args: SynthArgs) -> anyhow::Result<()> {

@@ -11,16 +11,17 @@
 //! Architecture Invariant: `observations`, `problem`, `linear` and `solver` do no I/O and know no
 //! tokio or paths; only `load`, `truth`, `report`, `images` and `run` touch files.
 
+pub mod bench;
 pub mod fixture;
-// pub mod images;
+pub mod images;
 pub mod linear;
-// pub mod load;
+pub mod load;
 pub mod observations;
 pub mod problem;
-// pub mod report;
-// pub mod run;
+pub mod report;
+pub mod run;
 pub mod solver;
-// pub mod truth;
+pub mod truth;
 
 use std::path::PathBuf;
 

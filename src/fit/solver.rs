@@ -28,7 +28,7 @@ use super::problem::{BasisSet, Mode, PassResult, Problem};
 use super::FitError;
 
 /// Which minimiser.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum SolverKind {
     /// Variable projection (weights eliminated, LM on θ).
@@ -213,6 +213,9 @@ pub fn solve(
     Ok(state.finish(termination))
 }
 
+/// Failed LM tries (damping times 8 each) before a step is given up as converged.
+const MAX_REJECTIONS: usize = 12;
+
 /// Working state shared by both minimisers.
 struct State<'p, 'o> {
     problem: &'p Problem<'p>,
@@ -229,8 +232,6 @@ struct State<'p, 'o> {
     passes: usize,
     iterations: usize,
     mu: f64,
-    /// Initial colour norm per basis (variable projection holds it).
-    norms: Vec<f64>,
 }
 
 impl<'p, 'o> State<'p, 'o> {
@@ -263,11 +264,6 @@ impl<'p, 'o> State<'p, 'o> {
             passes: 0,
             iterations: 0,
             mu: options.initial_damping,
-            norms: initial
-                .bases
-                .iter()
-                .map(|b| (b.specular.norm_squared() + b.diffuse.norm_squared()).sqrt())
-                .collect(),
         }
     }
 
@@ -306,17 +302,31 @@ impl<'p, 'o> State<'p, 'o> {
         self.last = result;
     }
 
-    /// LM steps on θ from `self.last` (which must carry `JᵀJ`, `Jᵀr` for `mode`) until one
-    /// decreases E: `Some(relative decrease)`, or `None` if no step can.
-    fn lm_step(&mut self, mode: Mode) -> Option<f64> {
+    /// A full pass at the current point in `mode` (which computes `JᵀJ`, `Jᵀr`), accepted.
+    fn refresh(&mut self, mode: Mode) -> bool {
+        let set = self.set.clone();
+        let r = self.trial(&set, mode);
+        let ok = r.cost.is_finite();
+        self.accept(set, r, mode);
+        ok
+    }
+
+    /// LM steps on θ from `self.last` (which must carry `JᵀJ`, `Jᵀr`) until one decreases E:
+    /// `Some(relative decrease)`, or `None` if none of [`MAX_REJECTIONS`] tries does. Trials are
+    /// cost-only passes in `trial_mode` (a third of a Jacobian pass); the caller refreshes the
+    /// Jacobian at the accepted point only when another step follows.
+    fn lm_step(&mut self, trial_mode: Mode) -> Option<f64> {
         let t = self.set.parameter_count();
         let theta = self.set.theta();
         let rhos = self.set.rho_indices();
         let cost = self.last.cost;
-        let jtj = self.last.jtj.clone();
-        let jtr = self.last.jtr.clone();
+        let jtj = std::mem::take(&mut self.last.jtj);
+        let jtr = std::mem::take(&mut self.last.jtr);
+        if jtj.len() != t * t || jtr.len() != t {
+            return None;
+        }
         let max_diag = (0..t).map(|j| jtj[j * t + j]).fold(0.0f64, f64::max);
-        for _ in 0..40 {
+        for _ in 0..MAX_REJECTIONS {
             let mut h = nalgebra::DMatrix::from_fn(t, t, |r, c| jtj[r * t + c]);
             for j in 0..t {
                 let d = jtj[j * t + j].max(1e-12 * max_diag).max(1e-300);
@@ -331,44 +341,21 @@ impl<'p, 'o> State<'p, 'o> {
             let valid = cand.iter().all(|v| v.is_finite()) && rhos.iter().all(|&j| cand[j] < 0.0);
             if valid {
                 let set = self.set.with_theta(&cand);
-                let result = self.trial(&set, mode);
+                let result = self.trial(&set, trial_mode);
                 if result.cost.is_finite() && result.cost < cost {
                     let rel = (cost - result.cost) / cost.max(f64::MIN_POSITIVE);
-                    self.accept(set, result, mode);
+                    self.accept(set, result, trial_mode);
                     self.mu = (self.mu / 3.0).max(1e-12);
                     return Some(rel);
                 }
             }
-            self.mu *= 4.0;
-            if self.mu > 1e16 {
-                break;
-            }
+            self.mu *= 8.0;
         }
         None
     }
 
-    /// A free colour's scale is a flat direction (the weights absorb it; variable projection
-    /// cannot see it at all): hold each at its initial norm so neither minimiser drifts along it
-    /// (the cost is unchanged, the weights are rescaled with it).
-    fn normalise_colours(&mut self) {
-        for m in 0..self.set.len() {
-            let f = self.set.free[m];
-            if !(f.specular || f.diffuse) {
-                continue;
-            }
-            let b = &self.set.bases[m];
-            let norm = (b.specular.norm_squared() + b.diffuse.norm_squared()).sqrt();
-            let target = self.norms[m];
-            if norm > 0.0 && target > 0.0 && norm.is_finite() {
-                rescale(&mut self.set, &mut self.weights, m, target / norm);
-            }
-        }
-    }
-
     fn varpro(&mut self, cancel: &AtomicBool) -> Termination {
-        let r = self.trial(&self.set.clone(), Mode::Projected);
-        self.accept(self.set.clone(), r, Mode::Projected);
-        if !self.last.cost.is_finite() {
+        if !self.refresh(Mode::Projected) {
             return Termination::NumericalFailure;
         }
         self.record();
@@ -376,29 +363,23 @@ impl<'p, 'o> State<'p, 'o> {
             if cancel.load(Ordering::Relaxed) {
                 return Termination::Cancelled;
             }
-            let step = self.lm_step(Mode::Projected);
-            self.normalise_colours();
+            let step = self.lm_step(Mode::CostSolve);
             self.iterations += 1;
+            self.record();
             match step {
-                Some(rel) => {
-                    self.record();
-                    if rel < self.options.function_tolerance {
-                        return Termination::Converged;
+                Some(rel) if rel >= self.options.function_tolerance => {
+                    if !self.refresh(Mode::Projected) {
+                        return Termination::NumericalFailure;
                     }
                 }
-                None => {
-                    self.record();
-                    return Termination::Converged;
-                }
+                _ => return Termination::Converged,
             }
         }
         Termination::NoConvergence
     }
 
     fn alternation(&mut self, cancel: &AtomicBool) -> Termination {
-        let r = self.trial(&self.set.clone(), Mode::JacobianSolve);
-        self.accept(self.set.clone(), r, Mode::JacobianSolve);
-        if !self.last.cost.is_finite() {
+        if !self.refresh(Mode::JacobianSolve) {
             return Termination::NumericalFailure;
         }
         self.record();
@@ -409,22 +390,20 @@ impl<'p, 'o> State<'p, 'o> {
             let before = self.last.cost;
             // θ with the weights fixed (eq 9, 10).
             for inner in 0..self.options.inner_iterations {
-                match self.lm_step(Mode::JacobianFixed) {
-                    Some(rel) if rel >= self.options.function_tolerance => {}
+                match self.lm_step(Mode::CostFixed) {
+                    Some(rel)
+                        if rel >= self.options.function_tolerance
+                            && inner + 1 < self.options.inner_iterations =>
+                    {
+                        self.refresh(Mode::JacobianFixed);
+                    }
                     _ => break,
                 }
-                if inner + 1 == self.options.inner_iterations {
-                    break;
-                }
             }
-            self.normalise_colours();
             // The weights by eq 7 (and the Jacobian at the new weights for the next θ step).
-            let set = self.set.clone();
-            let r = self.trial(&set, Mode::JacobianSolve);
-            if !r.cost.is_finite() {
+            if !self.refresh(Mode::JacobianSolve) {
                 return Termination::NumericalFailure;
             }
-            self.accept(set, r, Mode::JacobianSolve);
             self.iterations += 1;
             self.record();
             let rel = (before - self.last.cost) / before.max(f64::MIN_POSITIVE);

@@ -1,0 +1,149 @@
+//! The reflectance-fit benchmark (`btfrig fit-bench`): on one loaded session, the time of one
+//! model-evaluation pass over all observations, then both solvers from the same start in one
+//! run, each's time to reach 1% above its own final RMS, and the time of each to a common
+//! target (1% above the worse of the two finals) with the ratio alternation / varpro.
+
+use std::path::Path;
+use std::sync::atomic::AtomicBool;
+use std::time::Instant;
+
+use serde::Serialize;
+
+use super::linear::SolveStatus;
+use super::load::load_session;
+use super::problem::{BasisSet, Mode, Problem, ShadingTable};
+use super::solver::{solve, Options, Silent, SolverKind, Summary};
+use super::FitError;
+
+/// One solver's figures.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SolverBench {
+    /// `varpro` or `alternation`.
+    pub solver: &'static str,
+    /// Final RMS.
+    pub rms: f64,
+    /// Total solve time.
+    pub seconds: f64,
+    /// Outer iterations.
+    pub iterations: usize,
+    /// Passes over all observations.
+    pub passes: usize,
+    /// Seconds until the RMS is within 1% of its own final value.
+    pub seconds_to_1pct: f64,
+    /// Seconds until the RMS reaches the common target (NaN if never).
+    pub seconds_to_target: f64,
+}
+
+/// The benchmark's result.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct BenchReport {
+    /// The session.
+    pub session: String,
+    /// Rayon threads.
+    pub threads: usize,
+    /// Frames, pixels, observations.
+    pub frames: usize,
+    /// Pixels kept.
+    pub pixels: usize,
+    /// Observations kept.
+    pub observations: usize,
+    /// Loading the session (decode and check every frame).
+    pub load_seconds: f64,
+    /// Precomputing the shading of every observation (once per fit).
+    pub shading_seconds: f64,
+    /// One pass evaluating the model (cost with fixed weights) over all observations; median of 5.
+    pub eval_pass_seconds: f64,
+    /// One variable-projection pass (eq 7 per pixel, cost, reduced JᵀJ); median of 5.
+    pub varpro_pass_seconds: f64,
+    /// Per solver.
+    pub solvers: Vec<SolverBench>,
+    /// The common target: 1.01 times the larger final RMS.
+    pub target_rms: f64,
+    /// Alternation's time to the target divided by variable projection's.
+    pub speedup_varpro_vs_alternation: f64,
+}
+
+fn first_at(summary: &Summary, rms: f64) -> f64 {
+    summary
+        .history
+        .iter()
+        .find(|r| r.rms <= rms)
+        .map_or(f64::NAN, |r| r.seconds)
+}
+
+fn median_time(mut f: impl FnMut()) -> f64 {
+    let mut t: Vec<f64> = (0..5)
+        .map(|_| {
+            let s = Instant::now();
+            f();
+            s.elapsed().as_secs_f64()
+        })
+        .collect();
+    t.sort_by(f64::total_cmp);
+    t[2]
+}
+
+/// Run the benchmark on `session` (both solvers with `max_iterations` each).
+pub fn bench_session(session: &Path, max_iterations: usize) -> Result<BenchReport, FitError> {
+    let start = Instant::now();
+    let loaded = load_session(session, &|| {})?;
+    let load_seconds = start.elapsed().as_secs_f64();
+    let obs = &loaded.observations;
+    let t = Instant::now();
+    let shading = ShadingTable::new(obs);
+    let shading_seconds = t.elapsed().as_secs_f64();
+    let problem = Problem {
+        obs,
+        shading: &shading,
+    };
+    let set = BasisSet::generic(1);
+    let np = obs.pixel_count();
+    let n = set.len();
+    let w_in = vec![50.0; np * n];
+    let mut w_out = vec![0.0; np * n];
+    let mut status = vec![SolveStatus::default(); np];
+    let eval_pass_seconds = median_time(|| {
+        problem.pass(&set, Mode::CostFixed, &w_in, &mut w_out, &mut status);
+    });
+    let varpro_pass_seconds = median_time(|| {
+        problem.pass(&set, Mode::Projected, &w_in, &mut w_out, &mut status);
+    });
+    let cancel = AtomicBool::new(false);
+    let mut summaries = Vec::new();
+    for solver in [SolverKind::VarPro, SolverKind::Alternation] {
+        let options = Options {
+            solver,
+            max_iterations,
+            ..Options::default()
+        };
+        let (_, summary) = solve(&problem, &set, &options, &mut Silent, &cancel)?;
+        summaries.push(summary);
+    }
+    let target_rms = 1.01 * summaries.iter().map(|s| s.rms).fold(0.0, f64::max);
+    let solvers: Vec<SolverBench> = summaries
+        .iter()
+        .map(|s| SolverBench {
+            solver: s.solver.name(),
+            rms: s.rms,
+            seconds: s.wall_seconds,
+            iterations: s.iterations,
+            passes: s.passes,
+            seconds_to_1pct: first_at(s, 1.01 * s.rms),
+            seconds_to_target: first_at(s, target_rms),
+        })
+        .collect();
+    Ok(BenchReport {
+        session: session.display().to_string(),
+        threads: rayon::current_num_threads(),
+        frames: obs.frames.len(),
+        pixels: np,
+        observations: obs.len(),
+        load_seconds,
+        shading_seconds,
+        eval_pass_seconds,
+        varpro_pass_seconds,
+        speedup_varpro_vs_alternation: solvers[1].seconds_to_target / solvers[0].seconds_to_target,
+        solvers,
+        target_rms,
+    })
+}

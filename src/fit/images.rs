@@ -1,0 +1,195 @@
+//! The fit's pictures (the paper's figures 5 and 6): per chosen frame the input, the
+//! reconstruction, its diffuse-only and specular-only parts and a strip of the four side by side;
+//! per basis a weight map; a residual heat map. Rendering is pure ([`render_frame`],
+//! [`weight_map`], [`residual_map`]); [`write_png`] is the only I/O.
+//!
+//! Pixel values are linear 8-bit units clamped to 0..255, like the input frames; pixels outside
+//! the fit (background, excluded) are black, and so are pixels the frame's light does not reach
+//! usably (the model is not fitted there).
+
+use std::path::Path;
+
+use image::{Rgb, RgbImage};
+use nalgebra::Vector3;
+
+use super::observations::{Encoding, Observations};
+use super::problem::BasisSet;
+use super::FitError;
+use crate::model::shading;
+
+/// The reconstruction of one frame and its two parts.
+#[derive(Debug, Clone)]
+pub struct FrameRender {
+    /// Diffuse plus specular.
+    pub reconstruction: RgbImage,
+    /// `sum_m w_m d_m eta cos beta`.
+    pub diffuse: RgbImage,
+    /// `sum_m w_m s_m eta exp(rho alpha^2) / cos gamma`.
+    pub specular: RgbImage,
+}
+
+fn to_rgb(v: Vector3<f64>) -> Rgb<u8> {
+    Rgb([0, 1, 2].map(|c| v[c].round().clamp(0.0, 255.0) as u8))
+}
+
+/// Render frame `f` (index into `obs.frames`) with `set` and `weights` (`P x N`).
+pub fn render_frame(obs: &Observations, set: &BasisSet, weights: &[f64], f: usize) -> FrameRender {
+    let (w, h) = (obs.width, obs.height);
+    let mut out = FrameRender {
+        reconstruction: RgbImage::new(w, h),
+        diffuse: RgbImage::new(w, h),
+        specular: RgbImage::new(w, h),
+    };
+    let n = set.len();
+    let light = &obs.frames[f].light;
+    for (p, px) in obs.pixels.iter().enumerate() {
+        let pt = &px.point;
+        let s = shading(&pt.n, &pt.x, &pt.camera, &light.position);
+        if !s.usable() {
+            continue;
+        }
+        let (a, b) = (light.eta * s.cos_beta, light.eta / s.cos_gamma);
+        let mut diffuse = Vector3::zeros();
+        let mut specular = Vector3::zeros();
+        for (bm, wm) in set.bases.iter().zip(&weights[p * n..(p + 1) * n]) {
+            diffuse += bm.diffuse * (a * wm);
+            if bm.specular != Vector3::zeros() {
+                specular += bm.specular * ((bm.rho * s.alpha2).exp() * b * wm);
+            }
+        }
+        out.reconstruction
+            .put_pixel(px.u, px.v, to_rgb(diffuse + specular));
+        out.diffuse.put_pixel(px.u, px.v, to_rgb(diffuse));
+        out.specular.put_pixel(px.u, px.v, to_rgb(specular));
+    }
+    out
+}
+
+/// A decoded frame as a linear 8-bit image (the strip's input panel).
+pub fn input_image(
+    raw: super::observations::RawPixels<'_>,
+    encoding: &Encoding,
+    w: u32,
+    h: u32,
+) -> RgbImage {
+    let get = |k: usize| -> f64 {
+        match raw {
+            super::observations::RawPixels::U8(d) => f64::from(d[k]),
+            super::observations::RawPixels::U16(d) => f64::from(d[k]),
+            super::observations::RawPixels::F32(d) => f64::from(d[k]),
+        }
+    };
+    RgbImage::from_fn(w, h, |u, v| {
+        let k = 3 * (v as usize * w as usize + u as usize);
+        to_rgb(Vector3::from_fn(|c, _| encoding.linear(get(k + c))))
+    })
+}
+
+/// Images side by side, in order.
+pub fn strip(panels: &[&RgbImage]) -> RgbImage {
+    let h = panels.iter().map(|p| p.height()).max().unwrap_or(0);
+    let w: u32 = panels.iter().map(|p| p.width()).sum();
+    let mut out = RgbImage::new(w, h);
+    let mut x0 = 0;
+    for p in panels {
+        for (x, y, px) in p.enumerate_pixels() {
+            out.put_pixel(x0 + x, y, *px);
+        }
+        x0 += p.width();
+    }
+    out
+}
+
+/// The `q`-quantile of finite values (0 when there is none).
+fn quantile(mut v: Vec<f64>, q: f64) -> f64 {
+    v.retain(|x| x.is_finite());
+    if v.is_empty() {
+        return 0.0;
+    }
+    v.sort_by(f64::total_cmp);
+    v[((v.len() - 1) as f64 * q).round() as usize]
+}
+
+/// Basis `m`'s weights as a grey image, scaled so that the 99th percentile is white; also the
+/// scale (weight at white). The diffuse bases together are better seen as [`albedo_map`].
+pub fn weight_map(obs: &Observations, n: usize, weights: &[f64], m: usize) -> (RgbImage, f64) {
+    let wm: Vec<f64> = (0..obs.pixel_count()).map(|p| weights[p * n + m]).collect();
+    let top = quantile(wm.clone(), 0.99).max(1e-12);
+    let mut img = RgbImage::new(obs.width, obs.height);
+    for (px, w) in obs.pixels.iter().zip(&wm) {
+        let g = (255.0 * w / top).round().clamp(0.0, 255.0) as u8;
+        img.put_pixel(px.u, px.v, Rgb([g, g, g]));
+    }
+    (img, top)
+}
+
+/// The first three (diffuse R, G, B) weights as an RGB image in 8-bit units: the albedo seen
+/// under a unit-intensity head-on light.
+pub fn albedo_map(obs: &Observations, n: usize, weights: &[f64]) -> RgbImage {
+    let mut img = RgbImage::new(obs.width, obs.height);
+    for (p, px) in obs.pixels.iter().enumerate() {
+        let v = Vector3::from_fn(|c, _| if c < n { weights[p * n + c] } else { 0.0 });
+        img.put_pixel(px.u, px.v, to_rgb(v));
+    }
+    img
+}
+
+/// Per pixel RMS residual over its observations as a heat map (black, red, yellow, white at the
+/// returned scale: the 99th percentile, at least 1).
+pub fn residual_map(
+    obs: &Observations,
+    set: &BasisSet,
+    weights: &[f64],
+    abq: &[[f64; 3]],
+) -> (RgbImage, f64) {
+    let n = set.len();
+    let rms: Vec<f64> = (0..obs.pixel_count())
+        .map(|p| {
+            let r = obs.range(p);
+            let count = r.len().max(1) as f64;
+            let e: f64 = r
+                .map(|k| {
+                    let pred = super::problem::predict_fast(
+                        &set.bases,
+                        &weights[p * n..(p + 1) * n],
+                        &abq[k],
+                    );
+                    let i = obs.rgb[k];
+                    (pred - Vector3::new(f64::from(i[0]), f64::from(i[1]), f64::from(i[2])))
+                        .norm_squared()
+                })
+                .sum();
+            (e / (3.0 * count)).sqrt()
+        })
+        .collect();
+    let top = quantile(rms.clone(), 0.99).max(1.0);
+    let mut img = RgbImage::new(obs.width, obs.height);
+    for (px, r) in obs.pixels.iter().zip(&rms) {
+        let t = (r / top).clamp(0.0, 1.0) * 3.0;
+        let c = [
+            t.min(1.0),
+            (t - 1.0).clamp(0.0, 1.0),
+            (t - 2.0).clamp(0.0, 1.0),
+        ];
+        img.put_pixel(px.u, px.v, Rgb(c.map(|x| (255.0 * x).round() as u8)));
+    }
+    (img, top)
+}
+
+/// Write `image` as PNG at `path`.
+pub fn write_png(image: &RgbImage, path: &Path) -> Result<(), FitError> {
+    let mut bytes = Vec::new();
+    image
+        .write_to(
+            &mut std::io::Cursor::new(&mut bytes),
+            image::ImageFormat::Png,
+        )
+        .map_err(|e| FitError::File {
+            path: path.to_path_buf(),
+            why: e.to_string(),
+        })?;
+    crate::session::atomic::write_atomic(path, &bytes).map_err(|source| FitError::Io {
+        path: path.to_path_buf(),
+        source,
+    })
+}

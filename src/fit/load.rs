@@ -1,0 +1,310 @@
+//! Observations from a recorded session directory (docs/session-format.md): the manifest, the
+//! mask, the range map (the initial shape), and every frame checked (present, checksum, size, bit
+//! depth, finite samples) before its usable unsaturated samples are taken.
+//!
+//! The light of each frame is its COMMANDED position in the object frame (`light_object`, or
+//! `light_rig` through the calibration in force) with the `eta` of its height from that
+//! calibration: the reflectance fit takes the rig as recorded; refining it is the joint fit's job.
+//! Frames flagged `occluded` are skipped (the bulb or the arm is in the object region).
+
+use std::path::{Path, PathBuf};
+
+use nalgebra::{Matrix3x4, Vector3};
+use rayon::prelude::*;
+
+use super::observations::{
+    sample_frame, Encoding, FrameInfo, Observations, RawPixels, Selection, ShapeMaps,
+};
+use super::FitError;
+use crate::geometry::{Calibration, Camera};
+use crate::model::Light;
+use crate::session::format::{FrameRecord, Manifest};
+use crate::session::npy::Array;
+use crate::session::store::verify_frame;
+
+/// A loaded session, ready for [`super::problem::ShadingTable::new`].
+#[derive(Debug, Clone)]
+pub struct Loaded {
+    /// The session directory.
+    pub dir: PathBuf,
+    /// The validated manifest.
+    pub manifest: Manifest,
+    /// Mask and range (the shape the fit holds fixed).
+    pub maps: ShapeMaps,
+    /// The observations.
+    pub observations: Observations,
+    /// How the frames' samples map to linear 8-bit units.
+    pub encoding: Encoding,
+    /// Files of frames skipped because they are flagged `occluded`.
+    pub skipped_frames: Vec<String>,
+}
+
+/// A decoded frame: row-major RGB samples.
+#[derive(Debug, Clone)]
+pub enum Decoded {
+    /// 8-bit.
+    U8(Vec<u8>),
+    /// 16-bit.
+    U16(Vec<u16>),
+    /// 32-bit float (TIFF), full scale 1.0.
+    F32(Vec<f32>),
+}
+
+impl Decoded {
+    /// The samples as [`RawPixels`].
+    pub fn raw(&self) -> RawPixels<'_> {
+        match self {
+            Decoded::U8(d) => RawPixels::U8(d),
+            Decoded::U16(d) => RawPixels::U16(d),
+            Decoded::F32(d) => RawPixels::F32(d),
+        }
+    }
+
+    /// Bits per sample (8, 16 or 32 for float).
+    pub fn bit_depth(&self) -> u8 {
+        match self {
+            Decoded::U8(_) => 8,
+            Decoded::U16(_) => 16,
+            Decoded::F32(_) => 32,
+        }
+    }
+}
+
+/// Load `dir`: manifest, mask, range and every frame (in parallel); `frame_done` is called once
+/// per frame read (for progress).
+pub fn load_session(dir: &Path, frame_done: &(dyn Fn() + Sync)) -> Result<Loaded, FitError> {
+    let manifest = Manifest::load(dir)?;
+    let cam = &manifest.camera;
+    let p = Matrix3x4::from_fn(|r, c| cam.projection[r][c]);
+    let camera = Camera::new(p, cam.width, cam.height).map_err(|e| FitError::File {
+        path: dir.join(crate::session::format::MANIFEST),
+        why: format!("camera.projection: {e}"),
+    })?;
+    let mask = read_mask(&dir.join(&manifest.mask), cam.width, cam.height)?;
+    let Some(range_rel) = &manifest.range else {
+        return Err(FitError::File {
+            path: dir.join(crate::session::format::MANIFEST),
+            why: "range: missing; the reflectance fit needs an initial shape (range.npy)".into(),
+        });
+    };
+    let range = read_range(&dir.join(range_rel), cam.width, cam.height)?;
+    let maps = ShapeMaps {
+        camera,
+        mask,
+        range,
+    };
+
+    let calibration = manifest.calibration;
+    let mut records: Vec<&FrameRecord> = Vec::new();
+    let mut skipped_frames = Vec::new();
+    for f in &manifest.frames {
+        if f.flags.iter().any(|x| x == "occluded") {
+            skipped_frames.push(f.file.clone());
+        } else {
+            records.push(f);
+        }
+    }
+    if records.is_empty() {
+        return Err(FitError::Data(format!(
+            "{}: the session lists no usable frame",
+            dir.display()
+        )));
+    }
+    let frames: Vec<FrameInfo> = records
+        .iter()
+        .map(|f| frame_info(f, &calibration))
+        .collect();
+    let selection = Selection::new(&maps, frames);
+
+    // Decode and check every frame; all must share one bit depth (the manifest's if given).
+    let decoded: Vec<(usize, u8, Vec<Option<[f32; 3]>>)> = records
+        .par_iter()
+        .enumerate()
+        .map(|(f, record)| {
+            let frame = read_frame(dir, record, cam.width, cam.height)?;
+            let depth = frame.bit_depth();
+            if let Some(want) = cam.bit_depth {
+                if depth != 32 && depth != want {
+                    return Err(FitError::Frame {
+                        file: dir.join(&record.file),
+                        why: format!("is {depth}-bit, session.json says camera.bit_depth {want}"),
+                    });
+                }
+            }
+            let encoding = encoding_for(&manifest, depth);
+            let samples = sample_frame(&selection, f, frame.raw(), &encoding).map_err(|nf| {
+                FitError::FramePixel {
+                    file: dir.join(&record.file),
+                    u: nf.u,
+                    v: nf.v,
+                    why: "sample is NaN or infinite".into(),
+                }
+            })?;
+            frame_done();
+            Ok((f, depth, samples))
+        })
+        .collect::<Result<_, FitError>>()?;
+    let depth = decoded[0].1;
+    if let Some((f, d, _)) = decoded.iter().find(|(_, d, _)| *d != depth) {
+        return Err(FitError::Frame {
+            file: dir.join(&records[*f].file),
+            why: format!(
+                "is {d}-bit, {} is {depth}-bit: all frames must share one bit depth",
+                records[0].file
+            ),
+        });
+    }
+    let encoding = encoding_for(&manifest, depth);
+    let samples = decoded.into_iter().map(|(_, _, s)| s).collect();
+    let observations = selection.assemble(samples);
+    Ok(Loaded {
+        dir: dir.to_path_buf(),
+        manifest,
+        maps,
+        observations,
+        encoding,
+        skipped_frames,
+    })
+}
+
+/// The fit's view of a frame record under `calibration`.
+pub fn frame_info(f: &FrameRecord, calibration: &Calibration) -> FrameInfo {
+    let position = Vector3::from(f.light_object(calibration));
+    let rig = Vector3::from(f.light_rig(calibration));
+    let d_position_dq = if rig.iter().all(|x| x.is_finite()) {
+        calibration.apply_jacobian_q(rig)
+    } else {
+        Matrix3x4::zeros()
+    };
+    FrameInfo {
+        index: f.index,
+        file: f.file.clone(),
+        height: f.height,
+        light: Light {
+            position,
+            d_position_dq,
+            // Manifest validation keeps `height` below the number of heights.
+            eta: calibration.eta[f.height],
+        },
+    }
+}
+
+/// The encoding of frames of `depth` bits under the manifest's camera record.
+pub fn encoding_for(manifest: &Manifest, depth: u8) -> Encoding {
+    let cam = &manifest.camera;
+    let (full_scale, default_saturation) = match depth {
+        8 => (255.0, 255.0),
+        16 => (65535.0, 65535.0),
+        // Float frames: full scale 1.0; values at or above it are clipped by the sensor.
+        _ => (1.0, 1.0),
+    };
+    let saturation = match (depth, cam.saturation) {
+        (8 | 16, Some(s)) => f64::from(s),
+        _ => default_saturation,
+    };
+    Encoding {
+        full_scale,
+        saturation,
+        response: cam.response,
+    }
+}
+
+/// Read, verify (checksum when recorded) and decode one frame; check its size and that every
+/// float sample is finite. Errors name the file (and the pixel).
+pub fn read_frame(
+    dir: &Path,
+    record: &FrameRecord,
+    width: u32,
+    height: u32,
+) -> Result<Decoded, FitError> {
+    let path = dir.join(&record.file);
+    let bad = |why: String| FitError::Frame {
+        file: path.clone(),
+        why,
+    };
+    let bytes = std::fs::read(&path).map_err(|e| bad(format!("cannot read: {e}")))?;
+    if record.sha256.is_some() {
+        // verify_frame re-reads the file; cheap next to decoding, and one rule for resume and fit.
+        verify_frame(dir, record).map_err(|why| {
+            bad(why
+                .strip_prefix(&format!("{}: ", record.file))
+                .unwrap_or(&why)
+                .to_string())
+        })?;
+    }
+    let image =
+        image::load_from_memory(&bytes).map_err(|e| bad(format!("does not decode: {e}")))?;
+    if (image.width(), image.height()) != (width, height) {
+        return Err(bad(format!(
+            "is {}x{}, session.json says the camera is {width}x{height}",
+            image.width(),
+            image.height()
+        )));
+    }
+    use image::ColorType as C;
+    let decoded = match image.color() {
+        C::Rgb8 | C::Rgba8 | C::L8 | C::La8 => Decoded::U8(image.to_rgb8().into_raw()),
+        C::Rgb16 | C::Rgba16 | C::L16 | C::La16 => Decoded::U16(image.to_rgb16().into_raw()),
+        C::Rgb32F | C::Rgba32F => Decoded::F32(image.to_rgb32f().into_raw()),
+        other => return Err(bad(format!("colour type {other:?} is not supported"))),
+    };
+    if let Decoded::F32(d) = &decoded {
+        if let Some(k) = d.iter().position(|x| !x.is_finite()) {
+            let px = (k / 3) as u32;
+            return Err(FitError::FramePixel {
+                file: path.clone(),
+                u: px % width,
+                v: px / width,
+                why: format!("sample is {} (channel {})", d[k], k % 3),
+            });
+        }
+    }
+    Ok(decoded)
+}
+
+/// The object mask: 8-bit greyscale (any image is converted), non-zero = object.
+pub fn read_mask(path: &Path, width: u32, height: u32) -> Result<Vec<bool>, FitError> {
+    let bad = |why: String| FitError::File {
+        path: path.to_path_buf(),
+        why,
+    };
+    let bytes = std::fs::read(path).map_err(|e| bad(format!("cannot read: {e}")))?;
+    let image =
+        image::load_from_memory(&bytes).map_err(|e| bad(format!("does not decode: {e}")))?;
+    if (image.width(), image.height()) != (width, height) {
+        return Err(bad(format!(
+            "mask is {}x{}, the frames are {width}x{height}",
+            image.width(),
+            image.height()
+        )));
+    }
+    Ok(image.to_luma8().into_raw().iter().map(|&x| x > 0).collect())
+}
+
+/// The range map: float32 `[height, width]`, NaN where unknown; infinite values are an error
+/// naming the pixel.
+pub fn read_range(path: &Path, width: u32, height: u32) -> Result<Vec<f32>, FitError> {
+    let bad = |why: String| FitError::File {
+        path: path.to_path_buf(),
+        why,
+    };
+    let array = Array::read(path).map_err(|e| bad(e.to_string()))?;
+    if array.shape != [height as usize, width as usize] {
+        return Err(bad(format!(
+            "shape {:?}, want [{height}, {width}] (height, width)",
+            array.shape
+        )));
+    }
+    if let Some(k) = array.data.iter().position(|x| x.is_infinite()) {
+        return Err(FitError::FramePixel {
+            file: path.to_path_buf(),
+            u: k as u32 % width,
+            v: k as u32 / width,
+            why: format!(
+                "range is {} (NaN marks no data; infinity is invalid)",
+                array.data[k]
+            ),
+        });
+    }
+    Ok(array.data)
+}

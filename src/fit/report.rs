@@ -1,0 +1,108 @@
+//! `report.json`: what a fit estimated, how well, and how fast (the keys of ../shared/DESIGN.md
+//! plus counts and truth comparison). The types serialise to exactly the file's content.
+
+use std::path::Path;
+
+use serde::Serialize;
+
+use super::observations::Counts;
+use super::problem::BasisSet;
+use super::run::Estimate;
+use super::solver::{IterationRecord, Summary, Termination};
+use super::truth::TruthReport;
+use super::FitError;
+use crate::geometry::Calibration;
+
+/// One basis as reported.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct BasisReport {
+    /// Diffuse colour `d_m`.
+    pub d: [f64; 3],
+    /// Specular colour `s_m`.
+    pub s: [f64; 3],
+    /// Roughness `rho_m` (meaningless when `s = 0`).
+    pub rho: f64,
+}
+
+/// The content of `report.json`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Report {
+    /// The session directory fitted.
+    pub session: String,
+    /// The minimiser (`varpro` or `alternation`).
+    pub solver: &'static str,
+    /// The parameter groups that were free.
+    pub estimate: Vec<&'static str>,
+    /// What was asked for (`full` and `auto` fall back to `reflectance` until the joint fit).
+    pub estimate_requested: Estimate,
+    /// Anything the user should know (fallbacks, skipped frames).
+    pub warnings: Vec<String>,
+    /// Why the solver stopped.
+    pub termination: Termination,
+    /// Free parameters: θ plus one weight per basis and pixel.
+    pub parameters: usize,
+    /// Residuals: 3 per observation.
+    pub residuals: usize,
+    /// RMS (8-bit) at the start: initial θ, weights by eq 7.
+    pub rms_initial: f64,
+    /// Final RMS, `sqrt(E / residuals)`.
+    pub rms: f64,
+    /// Wall time of the whole fit (load, solve, outputs).
+    pub wall_seconds: f64,
+    /// Of which loading the session.
+    pub load_seconds: f64,
+    /// Of which the solve.
+    pub solve_seconds: f64,
+    /// Outer iterations.
+    pub iterations: usize,
+    /// Passes over all observations.
+    pub passes: usize,
+    /// `(iteration, seconds, rms)` per iteration, seconds since the solve began.
+    pub history: Vec<IterationRecord>,
+    /// The fitted bases (in the solver's gauge).
+    pub bases: Vec<BasisReport>,
+    /// The calibration used (in force; unchanged by a reflectance fit).
+    pub calibration: Calibration,
+    /// Frames used.
+    pub frames: usize,
+    /// Pixels and observations kept and excluded.
+    pub counts: Counts,
+    /// Pixels where eq 7 held a weight (a basis with no signal there).
+    pub held_pixels: usize,
+    /// Pixels where eq 7 was regularised (rank-deficient or a weak basis).
+    pub regularised_pixels: usize,
+    /// Images written, relative to the output directory.
+    pub images: Vec<String>,
+    /// Comparison with the ground truth (synthetic sessions).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub truth: Option<TruthReport>,
+}
+
+/// The bases of `set` as reported.
+pub fn bases_of(set: &BasisSet) -> Vec<BasisReport> {
+    set.bases
+        .iter()
+        .map(|b| BasisReport {
+            d: b.diffuse.into(),
+            s: b.specular.into(),
+            rho: b.rho,
+        })
+        .collect()
+}
+
+/// The history with the summary's figures (shared by the report and the benchmark).
+pub fn history(summary: &Summary) -> Vec<IterationRecord> {
+    summary.history.clone()
+}
+
+/// Write `report` as `dir/report.json` (atomically).
+pub fn write(report: &Report, dir: &Path) -> Result<(), FitError> {
+    let path = dir.join("report.json");
+    let mut text = serde_json::to_string_pretty(report).map_err(|e| FitError::File {
+        path: path.clone(),
+        why: e.to_string(),
+    })?;
+    text.push('\n');
+    crate::session::atomic::write_atomic(&path, text.as_bytes())
+        .map_err(|source| FitError::Io { path, source })
+}

@@ -1,0 +1,259 @@
+//! Comparison with the ground truth of a synthetic session (`truth/`, see src/synth/session.rs):
+//! the RMS the model reaches at the truth (true shape, lights, bases and weights over the fit's
+//! own observations), and the errors of the estimate.
+//!
+//! Bases are compared in the solver's gauge ([`super::solver::gauge`]): the truth is rescaled by
+//! the same rule before `s` and the weights are compared. Specular bases are matched in order.
+
+use std::path::Path;
+
+use nalgebra::Vector3;
+use serde::Serialize;
+
+use super::linear::SolveStatus;
+use super::observations::Observations;
+use super::problem::{BasisSet, Free, Mode, Problem, ShadingTable};
+use super::solver::gauge;
+use super::FitError;
+use crate::geometry::Camera;
+use crate::model::{Basis, SurfacePoint};
+use crate::session::npy::Array;
+use crate::synth::TruthManifest;
+
+/// The truth arrays of a session.
+#[derive(Debug, Clone)]
+pub struct Truth {
+    /// `truth.json`.
+    pub manifest: TruthManifest,
+    /// True distance along each ray, `[H, W]`.
+    pub distance: Array,
+    /// True weights, `[H, W, N]`.
+    pub weights: Array,
+    /// True (stencil) normals, `[H, W, 3]`.
+    pub normals: Array,
+}
+
+/// `report.json`'s `truth` block.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TruthReport {
+    /// RMS (8-bit) of the true model over the fit's observations.
+    pub rms_at_truth: f64,
+    /// What the synthesis expects there (`sqrt(sigma^2 + 1/12)`).
+    pub expected_rms_at_truth: f64,
+    /// `rms / rms_at_truth`.
+    pub rms_ratio: f64,
+    /// Median angle between the fit's normals and the true ones (degrees).
+    pub normal_error_deg_median: f64,
+    /// Largest distance between a frame's light used by the fit and its true light (mm).
+    pub light_position_error_mm_max: f64,
+    /// Largest `|eta_used - eta_true|` over the frames.
+    pub eta_error_max: f64,
+    /// Per specular basis (in order): `|rho - rho_true| / |rho_true|`.
+    pub rho_relative_error: Vec<f64>,
+    /// Per specular basis: the largest channel's `|s - s_true| / s_true` (in the gauge).
+    pub s_relative_error: Vec<f64>,
+    /// Median over pixels and RGB of `|w - w_true| / w_true` of the diffuse (albedo) weights.
+    pub albedo_relative_error_median: f64,
+    /// Pixels compared.
+    pub pixels: usize,
+}
+
+fn file_err(path: &Path, why: impl std::fmt::Display) -> FitError {
+    FitError::File {
+        path: path.to_path_buf(),
+        why: why.to_string(),
+    }
+}
+
+fn read_array(path: &Path, shape: &[usize]) -> Result<Array, FitError> {
+    let a = Array::read(path).map_err(|e| file_err(path, e))?;
+    if a.shape != shape {
+        return Err(file_err(
+            path,
+            format!("shape {:?}, want {shape:?}", a.shape),
+        ));
+    }
+    Ok(a)
+}
+
+/// Read `truth.json` (path relative to the session `dir`) and its arrays.
+pub fn read_truth(dir: &Path, rel: &str, width: u32, height: u32) -> Result<Truth, FitError> {
+    let path = dir.join(rel);
+    let manifest = TruthManifest::read(&path).map_err(|e| file_err(&path, e))?;
+    let base = path.parent().unwrap_or(dir);
+    let (w, h) = (width as usize, height as usize);
+    let n = manifest.bases.len();
+    Ok(Truth {
+        distance: read_array(&base.join(&manifest.distance), &[h, w])?,
+        weights: read_array(&base.join(&manifest.weights), &[h, w, n])?,
+        normals: read_array(&base.join(&manifest.normals), &[h, w, 3])?,
+        manifest,
+    })
+}
+
+impl Truth {
+    /// The true bases, free flags as the generic layout (diffuse fixed, specular free).
+    pub fn basis_set(&self) -> BasisSet {
+        let bases: Vec<Basis> = self
+            .manifest
+            .bases
+            .iter()
+            .map(|b| Basis {
+                diffuse: Vector3::from(b.d),
+                specular: Vector3::from(b.s),
+                rho: b.rho,
+            })
+            .collect();
+        let free = bases
+            .iter()
+            .map(|b| Free {
+                diffuse: false,
+                specular: b.specular != Vector3::zeros(),
+                rho: b.specular != Vector3::zeros(),
+            })
+            .collect();
+        BasisSet { bases, free }
+    }
+
+    /// True weights of the fit's pixels (`P x N_true`) in the fit's 8-bit units (truth.json's
+    /// weights are on a 0..1 scale times `intensity_scale`); NaN becomes 0.
+    pub fn pixel_weights(&self, obs: &Observations) -> Vec<f64> {
+        let n = self.manifest.bases.len();
+        let scale = self.manifest.intensity_scale;
+        let w = obs.width as usize;
+        obs.pixels
+            .iter()
+            .flat_map(|px| {
+                let k = px.v as usize * w + px.u as usize;
+                (0..n).map(move |m| {
+                    let x = f64::from(self.weights.data[k * n + m]) * scale;
+                    if x.is_finite() {
+                        x
+                    } else {
+                        0.0
+                    }
+                })
+            })
+            .collect()
+    }
+
+    /// The fit's observations with the TRUE geometry and lights (samples unchanged).
+    pub fn true_observations(&self, obs: &Observations, camera: &Camera) -> Observations {
+        let mut out = obs.clone();
+        let w = obs.width as usize;
+        let centre = camera.centre();
+        for px in &mut out.pixels {
+            let k = px.v as usize * w + px.u as usize;
+            let lambda = f64::from(self.distance.data[k]);
+            let n = Vector3::from_fn(|c, _| f64::from(self.normals.data[3 * k + c]));
+            if lambda.is_finite() && n.iter().all(|x| x.is_finite()) {
+                px.point = SurfacePoint {
+                    x: camera.point(f64::from(px.u), f64::from(px.v), lambda),
+                    n,
+                    camera: centre,
+                };
+            }
+        }
+        for f in &mut out.frames {
+            if let Some(l) = self.manifest.lights.iter().find(|l| l.index == f.index) {
+                f.light.position = Vector3::from(l.light_object);
+                f.light.eta = l.eta;
+            }
+        }
+        out
+    }
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Compare the estimate (`set`, `weights` in the solver's gauge, over `obs`) with `truth`.
+pub fn compare(
+    truth: &Truth,
+    obs: &Observations,
+    camera: &Camera,
+    set: &BasisSet,
+    weights: &[f64],
+    rms: f64,
+) -> TruthReport {
+    let true_obs = truth.true_observations(obs, camera);
+    let shading = ShadingTable::new(&true_obs);
+    let problem = Problem {
+        obs: &true_obs,
+        shading: &shading,
+    };
+    let mut tset = truth.basis_set();
+    let nt = tset.len();
+    let mut tw = truth.pixel_weights(obs);
+    let np = obs.pixel_count();
+    let mut scratch = vec![0.0; tw.len()];
+    let mut status = vec![SolveStatus::default(); np];
+    let cost = problem
+        .pass(&tset, Mode::CostFixed, &tw, &mut scratch, &mut status)
+        .cost;
+    let rms_at_truth = (cost / obs.residuals().max(1) as f64).sqrt();
+    let energy = problem.basis_energy(&tset);
+    gauge(&mut tset, &mut tw, &energy);
+
+    let w = obs.width as usize;
+    let angles: Vec<f64> = obs
+        .pixels
+        .iter()
+        .filter_map(|px| {
+            let k = px.v as usize * w + px.u as usize;
+            let n = Vector3::from_fn(|c, _| f64::from(truth.normals.data[3 * k + c]));
+            let cos = px.point.n.dot(&n).clamp(-1.0, 1.0);
+            cos.is_finite().then(|| cos.acos().to_degrees())
+        })
+        .collect();
+    let mut light_err = 0.0f64;
+    let mut eta_err = 0.0f64;
+    for (f, t) in obs.frames.iter().zip(&true_obs.frames) {
+        light_err = light_err.max((f.light.position - t.light.position).norm());
+        eta_err = eta_err.max((f.light.eta - t.light.eta).abs());
+    }
+    let spec = |s: &BasisSet| -> Vec<usize> {
+        (0..s.len())
+            .filter(|&m| s.bases[m].specular != Vector3::zeros())
+            .collect()
+    };
+    let (fs, ts) = (spec(set), spec(&tset));
+    let mut rho_err = Vec::new();
+    let mut s_err = Vec::new();
+    for (&m, &mt) in fs.iter().zip(&ts) {
+        let (b, t) = (&set.bases[m], &tset.bases[mt]);
+        rho_err.push((b.rho - t.rho).abs() / t.rho.abs());
+        s_err.push(
+            (0..3)
+                .map(|c| (b.specular[c] - t.specular[c]).abs() / t.specular[c].abs())
+                .fold(0.0, f64::max),
+        );
+    }
+    let n = set.len();
+    let mut albedo = Vec::new();
+    for p in 0..np {
+        for c in 0..3.min(n).min(nt) {
+            let want = tw[p * nt + c];
+            if want > 1.0 {
+                albedo.push((weights[p * n + c] - want).abs() / want);
+            }
+        }
+    }
+    TruthReport {
+        rms_at_truth,
+        expected_rms_at_truth: truth.manifest.expected_rms_at_truth,
+        rms_ratio: rms / rms_at_truth,
+        normal_error_deg_median: median(angles),
+        light_position_error_mm_max: light_err,
+        eta_error_max: eta_err,
+        rho_relative_error: rho_err,
+        s_relative_error: s_err,
+        albedo_relative_error_median: median(albedo),
+        pixels: np,
+    }
+}
