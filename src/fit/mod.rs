@@ -58,3 +58,6 @@ pub enum FitError {
         source: std::io::Error,
     },
 }
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,285 @@
+//! End-to-end tests of the fit on sessions on disk written by `synth` (the small vase, lights and
+//! shape exact), and of the loader's checks on damaged copies of that session.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+use std::sync::{Mutex, OnceLock};
+
+use super::fixture::{sphere, SphereSpec};
+use super::load::load_session;
+use super::problem::{BasisSet, Problem, ShadingTable};
+use super::run::{fit_session, Estimate, FitOptions, FitProgress};
+use super::solver::{solve, Options, Silent, SolverKind};
+use super::FitError;
+use crate::config::{CalibrationError, Config, RangeNoiseKind, SceneKind};
+use crate::session::Manifest;
+use crate::synth::{write_session, Scene, Size};
+
+/// A directory of this test process under the system temp dir.
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir()
+        .join(format!("btfrig-fit-tests-{}", std::process::id()))
+        .join(name);
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(dir.parent().expect("has a parent")).expect("temp dir");
+    dir
+}
+
+/// The small vase session (seed 1, calibration and range exact), written once per process.
+fn small_vase() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = scratch("vase-small");
+        let mut config = Config::embedded_default().expect("embedded config");
+        let spec = &mut config.camera.synthetic;
+        spec.scene = SceneKind::Vase;
+        spec.calibration_error = CalibrationError::None;
+        spec.range_noise = RangeNoiseKind::None;
+        spec.seed = 1;
+        Size::Small.apply(&mut config.camera);
+        let scene = Scene::from_config(&config);
+        write_session(&scene, &config, &dir).expect("synthetic session");
+        dir
+    })
+}
+
+/// A copy of the small vase session to damage.
+fn copy_of_small_vase(name: &str) -> PathBuf {
+    let src = small_vase();
+    let dst = scratch(name);
+    for sub in ["", "frames"] {
+        std::fs::create_dir_all(dst.join(sub)).expect("mkdir");
+        for entry in std::fs::read_dir(src.join(sub)).expect("read_dir") {
+            let entry = entry.expect("entry");
+            if entry.file_type().expect("type").is_file() {
+                std::fs::copy(entry.path(), dst.join(sub).join(entry.file_name())).expect("copy");
+            }
+        }
+    }
+    dst
+}
+
+fn edit_manifest(dir: &Path, edit: impl FnOnce(&mut Manifest)) {
+    let mut m = Manifest::load(dir).expect("manifest");
+    edit(&mut m);
+    m.save(dir).expect("save manifest");
+}
+
+#[test]
+fn small_vase_fit_meets_the_accuracy_targets() {
+    let out = scratch("fit-small");
+    // `full` falls back to the reflectance fit with a warning (the joint fit is a later issue).
+    let options = FitOptions {
+        estimate: Estimate::Full,
+        ..FitOptions::default()
+    };
+    let seen = Mutex::new(Vec::<FitProgress>::new());
+    let progress = |p: &FitProgress| seen.lock().expect("lock").push(*p);
+    let report = fit_session(small_vase(), &out, &options, &progress).expect("fit");
+    let truth = report.truth.as_ref().expect("truth block");
+    assert!(
+        report.rms <= 1.02 * truth.rms_at_truth,
+        "rms {} vs {} at truth",
+        report.rms,
+        truth.rms_at_truth
+    );
+    // The truth is exact here: the model at the truth is the image noise (sigma 2, quantised).
+    assert!(
+        (truth.rms_at_truth - truth.expected_rms_at_truth).abs() < 0.05,
+        "{truth:?}"
+    );
+    assert_eq!(truth.rho_relative_error.len(), 1);
+    assert!(truth.rho_relative_error[0] < 0.02, "{truth:?}");
+    assert!(truth.s_relative_error[0] < 0.02, "{truth:?}");
+    assert!(truth.albedo_relative_error_median < 0.02, "{truth:?}");
+    assert!(truth.normal_error_deg_median < 1e-3 && truth.light_position_error_mm_max < 1e-6);
+    assert!(report.rms_initial > 2.0 * report.rms, "{report:?}");
+    assert_eq!(report.estimate, ["reflection", "weights"]);
+    assert!(
+        report
+            .warnings
+            .iter()
+            .any(|w| w.contains("not implemented")),
+        "{:?}",
+        report.warnings
+    );
+    // Progress: once at the start and per iteration, as in the history.
+    let seen = seen.into_inner().expect("lock");
+    assert_eq!(seen.len(), report.history.len());
+    assert!(seen
+        .windows(2)
+        .all(|w| w[1].iteration == w[0].iteration + 1));
+    // The file on disk has the contract's keys.
+    let text = std::fs::read_to_string(out.join("report.json")).expect("report.json");
+    let json: serde_json::Value = serde_json::from_str(&text).expect("json");
+    for key in [
+        "solver",
+        "estimate",
+        "parameters",
+        "residuals",
+        "rms_initial",
+        "rms",
+        "wall_seconds",
+        "iterations",
+        "history",
+        "bases",
+        "calibration",
+        "truth",
+    ] {
+        assert!(json.get(key).is_some(), "report.json lacks {key}");
+    }
+    for key in [
+        "rms_at_truth",
+        "normal_error_deg_median",
+        "light_position_error_mm_max",
+        "eta_error_max",
+    ] {
+        assert!(
+            json["truth"].get(key).is_some_and(|v| v.is_number()),
+            "truth.{key}"
+        );
+    }
+    assert_eq!(json["solver"], "varpro");
+    assert_eq!(report.residuals, 3 * report.counts.observations);
+    for img in &report.images {
+        let decoded = image::open(out.join(img)).expect("image decodes");
+        assert!(decoded.width() > 0);
+    }
+    assert!(report.images.iter().any(|i| i.starts_with("images/strip_")));
+    assert!(report.images.iter().any(|i| i == "images/residuals.png"));
+    assert!(out.join("weights.npy").is_file());
+}
+
+#[test]
+fn damaged_frames_are_errors_naming_the_file() {
+    // A flipped byte: the checksum catches it.
+    let dir = copy_of_small_vase("corrupt");
+    let frame = dir.join("frames/0005.png");
+    let mut bytes = std::fs::read(&frame).expect("frame");
+    let k = bytes.len() / 2;
+    bytes[k] ^= 0xff;
+    std::fs::write(&frame, &bytes).expect("write");
+    let e = load_session(&dir, &|| {})
+        .expect_err("corrupt frame")
+        .to_string();
+    assert!(
+        e.contains("frames/0005.png") && e.contains("checksum"),
+        "{e}"
+    );
+
+    // Missing.
+    std::fs::remove_file(&frame).expect("rm");
+    let e = load_session(&dir, &|| {})
+        .expect_err("missing frame")
+        .to_string();
+    assert!(
+        e.contains("frames/0005.png") && e.contains("cannot read"),
+        "{e}"
+    );
+
+    // Wrong size and wrong bit depth (no checksum recorded, so the decoder sees them).
+    image::RgbImage::new(10, 10)
+        .save(&frame)
+        .expect("small png");
+    edit_manifest(&dir, |m| m.frames[5].sha256 = None);
+    let e = load_session(&dir, &|| {})
+        .expect_err("wrong size")
+        .to_string();
+    assert!(e.contains("frames/0005.png") && e.contains("10x10"), "{e}");
+    let m = Manifest::load(&dir).expect("manifest");
+    let img16 = image::ImageBuffer::<image::Rgb<u16>, _>::new(m.camera.width, m.camera.height);
+    img16.save(&frame).expect("16-bit png");
+    let e = load_session(&dir, &|| {})
+        .expect_err("wrong depth")
+        .to_string();
+    assert!(e.contains("frames/0005.png") && e.contains("16-bit"), "{e}");
+}
+
+#[test]
+fn non_finite_samples_are_errors_naming_frame_and_pixel() {
+    let dir = copy_of_small_vase("nan");
+    let m = Manifest::load(&dir).expect("manifest");
+    let (w, h) = (m.camera.width, m.camera.height);
+    let mut img = image::Rgb32FImage::new(w, h);
+    img.put_pixel(17, 9, image::Rgb([0.5, f32::NAN, 0.5]));
+    img.save(dir.join("frames/0003.tiff")).expect("float tiff");
+    edit_manifest(&dir, |m| {
+        m.camera.bit_depth = None;
+        m.frames[3].file = "frames/0003.tiff".into();
+        m.frames[3].sha256 = None;
+    });
+    let e = load_session(&dir, &|| {}).expect_err("NaN sample");
+    assert!(
+        matches!(&e, FitError::FramePixel { u: 17, v: 9, .. }),
+        "{e}"
+    );
+    assert!(e.to_string().contains("frames/0003.tiff"), "{e}");
+
+    // An infinite range (NaN there means "no data" and is allowed).
+    let dir = copy_of_small_vase("inf-range");
+    let path = dir.join("range.npy");
+    let mut range = crate::session::npy::Array::read(&path).expect("range");
+    range.data[4 * w as usize + 11] = f32::INFINITY;
+    std::fs::write(&path, range.to_bytes()).expect("write range");
+    let e = load_session(&dir, &|| {}).expect_err("infinite range");
+    assert!(
+        matches!(&e, FitError::FramePixel { u: 11, v: 4, .. }),
+        "{e}"
+    );
+    assert!(e.to_string().contains("range.npy"), "{e}");
+}
+
+#[test]
+fn rank_deficient_pixels_stay_finite_and_are_counted() {
+    // Four lights on one ring (two behind the sphere): pixels see one or two lights, three or six
+    // residuals for four weights.
+    let s = sphere(&SphereSpec {
+        per_ring: 4,
+        lamp_heights: vec![0.0],
+        ..SphereSpec::small(7)
+    });
+    let shading = ShadingTable::new(&s.observations);
+    let problem = Problem {
+        obs: &s.observations,
+        shading: &shading,
+    };
+    for solver in [SolverKind::VarPro, SolverKind::Alternation] {
+        let options = Options {
+            solver,
+            max_iterations: 20,
+            ..Options::default()
+        };
+        let (sol, sum) = solve(
+            &problem,
+            &BasisSet::generic(1),
+            &options,
+            &mut Silent,
+            &AtomicBool::new(false),
+        )
+        .expect("solve");
+        assert!(sol.weights.iter().all(|w| w.is_finite()), "{solver:?}");
+        assert!(sum.rms.is_finite() && sum.history.iter().all(|r| r.rms.is_finite()));
+        assert!(sum.regularised_pixels + sum.held_pixels > 0, "{sum:?}");
+        assert!(sol.set.theta().iter().all(|x| x.is_finite()));
+    }
+}
+
+#[test]
+fn fit_options_from_json_deny_unknown_fields() {
+    let o: FitOptions =
+        serde_json::from_str(r#"{"solver": "alternation", "max_iterations": 5}"#).expect("valid");
+    assert_eq!(o.solver, SolverKind::Alternation);
+    assert_eq!(o.max_iterations, 5);
+    assert_eq!(o.estimate, Estimate::Reflectance);
+    let e = serde_json::from_str::<FitOptions>(r#"{"solvr": "varpro"}"#).expect_err("unknown");
+    assert!(e.to_string().contains("solvr"), "{e}");
+    let bad = FitOptions {
+        specular_bases: 0,
+        ..FitOptions::default()
+    };
+    assert!(bad
+        .validate()
+        .expect_err("invalid")
+        .to_string()
+        .contains("specular_bases"));
+}
