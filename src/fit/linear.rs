@@ -22,6 +22,9 @@
 //! both solvers minimise is therefore eq 3 with this tiny ridge on the weights, which matters
 //! only where the weights are not determined by the data.
 
+// Index loops mirror the formulas of small dense kernels.
+#![allow(clippy::needless_range_loop)]
+
 use nalgebra::{DMatrix, SymmetricEigen};
 
 /// Largest number of bases per pixel (sizes the stack buffers).
@@ -109,7 +112,7 @@ impl Pseudo {
         };
         let finite = (0..n).all(|i| (i..n).all(|j| at(i, j).is_finite()));
         let max_d = (0..n).map(|i| at(i, i)).fold(0.0f64, f64::max);
-        if !finite || !(max_d > 0.0) {
+        if !finite || max_d.is_nan() || max_d <= 0.0 {
             p.status.held = n as u8;
             return p;
         }
@@ -229,7 +232,7 @@ fn cholesky(m: usize, s: &[f64]) -> Option<[f64; MAX_BASES * MAX_BASES]> {
                 sum -= l[r * m + k] * l[c * m + k];
             }
             if r == c {
-                if !(sum > PIVOT_MIN) {
+                if sum.is_nan() || sum <= PIVOT_MIN {
                     return None;
                 }
                 l[r * m + r] = sum.sqrt();

@@ -22,6 +22,9 @@ use crate::session::format::{FrameRecord, Manifest};
 use crate::session::npy::Array;
 use crate::session::store::verify_frame;
 
+/// One frame's samples of its selected pixels (`None`: saturated).
+type FrameSamples = Vec<Option<[f32; 3]>>;
+
 /// A loaded session, ready for [`super::problem::ShadingTable::new`].
 #[derive(Debug, Clone)]
 pub struct Loaded {
@@ -117,7 +120,7 @@ pub fn load_session(dir: &Path, frame_done: &(dyn Fn() + Sync)) -> Result<Loaded
     let selection = Selection::new(&maps, frames);
 
     // Decode and check every frame; all must share one bit depth (the manifest's if given).
-    let decoded: Vec<(usize, u8, Vec<Option<[f32; 3]>>)> = records
+    let decoded: Vec<(usize, u8, FrameSamples)> = records
         .par_iter()
         .enumerate()
         .map(|(f, record)| {

@@ -17,6 +17,9 @@
 //! Alternation uses `J = G` (weights fixed); variable projection uses Kaufman's
 //! `J = (I − P) G`, `JᵀJ = GᵀG − (MᵀG)ᵀ A⁺ (MᵀG)`, and `Jᵀr = Gᵀr` (since `r ⊥ range M`).
 
+// Index loops mirror the formulas of the per-pixel kernel.
+#![allow(clippy::needless_range_loop)]
+
 use nalgebra::Vector3;
 use rayon::prelude::*;
 use serde::Serialize;

@@ -455,7 +455,7 @@ pub fn gauge_scale(weights: &[f64], energy: &[f64]) -> Option<f64> {
     }
     e.sort_by(f64::total_cmp);
     let q95 = e[((e.len() - 1) as f64 * 0.95).round() as usize];
-    if !(q95 > 0.0) {
+    if q95.is_nan() || q95 <= 0.0 {
         return None;
     }
     let mut active: Vec<f64> = weights
