@@ -135,7 +135,8 @@ pub fn albedo_map(obs: &Observations, n: usize, weights: &[f64]) -> RgbImage {
 }
 
 /// Per pixel RMS residual over its observations as a heat map (black, red, yellow, white at the
-/// returned scale: the 99th percentile, at least 1).
+/// returned scale: four times the median, at least 1, so that noise is dark red and structure
+/// such as misplaced highlights stands out).
 pub fn residual_map(
     obs: &Observations,
     set: &BasisSet,
@@ -162,7 +163,7 @@ pub fn residual_map(
             (e / (3.0 * count)).sqrt()
         })
         .collect();
-    let top = quantile(rms.clone(), 0.99).max(1.0);
+    let top = (4.0 * quantile(rms.clone(), 0.5)).max(1.0);
     let mut img = RgbImage::new(obs.width, obs.height);
     for (px, r) in obs.pixels.iter().zip(&rms) {
         let t = (r / top).clamp(0.0, 1.0) * 3.0;
