@@ -7,12 +7,14 @@ use anyhow::Context as _;
 use clap::{Args, Parser, Subcommand};
 use tracing_subscriber::EnvFilter;
 
-use btfrig::config::{CalibrationError, Config, RangeNoiseKind, SceneKind};
+mod cmd;
+
 use btfrig::rig::driver::{Rig, RigOptions};
 use btfrig::rig::plan::Plan;
 use btfrig::rig::sim::faults::{Fault, FAULT_HELP};
 use btfrig::rig::sim::{SimOptions, Simulator};
 use btfrig::rig::transport::Connector;
+use btfrig::config::{CalibrationError, Config, RangeNoiseKind, SceneKind};
 use btfrig::synth::{Scene, Size};
 
 /// Lighting-rig control and BTF acquisition-and-fit.
@@ -34,10 +36,16 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Capture the plan on the rig with the configured camera into a session directory.
+    #[command(long_about = CAPTURE_HELP)]
+    Capture(CaptureArgs),
+    /// The main job on the embedded default: capture a synthetic scene through the simulated
+    /// rig on a pseudo-terminal, then fit it.
+    Demo(DemoArgs),
     /// Write a synthetic session with full ground truth (frames for every plan position).
     Synth(SynthArgs),
     /// Fit the reflectance of a recorded session: report.json, weights.npy and images in --out.
-    Fit(FitArgs),
+    Fit(cmd::fit::FitArgs),
     /// Benchmark both reflectance solvers on a synthetic scene (or a given session).
     #[command(hide = true)]
     FitBench(FitBenchArgs),
@@ -74,6 +82,53 @@ then type `1 HELLO 1 *1E` and Enter, `2 HOME *17`, `3 STAT *..`, ... Or point th
     btfrig rig status --port PATH
 
 Fault specs (--fault SPEC, repeatable) are listed after the options.";
+
+const CAPTURE_HELP: &str = "\
+Capture the plan on the rig with the configured camera into a session directory.
+
+For each plan position: move, lamp on, settle, trigger the camera, take the frame, lamp off.
+Each frame is written atomically and journalled (log.jsonl, fsynced) before the next position,
+so an interrupted capture (Ctrl-C, SIGTERM, a crash, a power cut) continues with --resume DIR,
+which verifies every frame's checksum and retakes what is missing or damaged.
+
+Examples:
+    btfrig capture --config config/default.toml --out sessions/pot1
+    btfrig capture --resume sessions/pot1
+    btfrig capture --config lab.toml --port /dev/ttyUSB0 --out sessions/pot2";
+
+#[derive(Debug, Args)]
+struct CaptureArgs {
+    /// Config file (TOML); the embedded default when omitted (with --resume: the config saved
+    /// in the session).
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// New session directory (must not exist or be empty).
+    #[arg(long, value_name = "DIR", required_unless_present = "resume", conflicts_with = "resume")]
+    out: Option<PathBuf>,
+    /// Continue the interrupted session in DIR.
+    #[arg(long, value_name = "DIR")]
+    resume: Option<PathBuf>,
+    /// Serial device or `sim` (overrides rig.port).
+    #[arg(long, value_name = "PATH|sim")]
+    port: Option<String>,
+    /// Simulated rig's time compression (overrides rig.sim.speedup).
+    #[arg(long, value_name = "K")]
+    speedup: Option<f64>,
+}
+
+#[derive(Debug, Args)]
+struct DemoArgs {
+    /// Output directory: DIR/session (the recorded session) and DIR/fit (report and images).
+    /// Default: ./btfrig-demo (or btfrig-demo-N if that is taken).
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
+    /// Scene size: paper (640x480, ~35,000 object pixels) or small (256x192).
+    #[arg(long, value_enum, default_value = "paper")]
+    size: SizeArg,
+    /// Simulated rig's time compression.
+    #[arg(long, value_name = "K", default_value_t = 50.0)]
+    speedup: f64,
+}
 
 #[derive(Debug, Args)]
 struct RigCli {
@@ -165,31 +220,6 @@ struct SynthArgs {
     config: Option<PathBuf>,
 }
 
-/// Arguments of `btfrig fit`.
-#[derive(Debug, clap::Args)]
-struct FitArgs {
-    /// The session directory (docs/session-format.md).
-    session: PathBuf,
-    /// Output directory (created if needed).
-    #[arg(long, value_name = "DIR")]
-    out: PathBuf,
-    /// Parameter groups: `full` and `auto` fall back to `reflectance` until the joint fit exists.
-    #[arg(long, value_enum, default_value = "reflectance")]
-    estimate: EstimateArg,
-    /// The minimiser.
-    #[arg(long, value_enum, default_value = "varpro")]
-    solver: SolverArg,
-    /// Outer iterations at most.
-    #[arg(long, value_name = "N")]
-    max_iterations: Option<usize>,
-    /// Specular bases besides the three diffuse ones.
-    #[arg(long, default_value_t = 1)]
-    specular_bases: usize,
-    /// Skip the images.
-    #[arg(long)]
-    no_images: bool,
-}
-
 /// Arguments of `btfrig fit-bench`.
 #[derive(Debug, clap::Args)]
 struct FitBenchArgs {
@@ -208,19 +238,6 @@ struct FitBenchArgs {
     /// Outer iterations at most, per solver.
     #[arg(long, default_value_t = 200)]
     max_iterations: usize,
-}
-
-#[derive(Debug, Clone, Copy, clap::ValueEnum)]
-enum EstimateArg {
-    Reflectance,
-    Full,
-    Auto,
-}
-
-#[derive(Debug, Clone, Copy, clap::ValueEnum)]
-enum SolverArg {
-    Varpro,
-    Alternation,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -260,7 +277,9 @@ fn main() -> anyhow::Result<()> {
             seed,
         } => rig_sim(config, speedup, faults, seed),
         Command::Synth(args) => synth(args),
-        Command::Fit(args) => fit(args),
+        Command::Capture(args) => capture(args),
+        Command::Demo(args) => demo(args),
+        Command::Fit(args) => cmd::fit::fit(args),
         Command::FitBench(args) => fit_bench(args),
     }
 }
@@ -289,9 +308,7 @@ fn rig_sim(
     let sim = Simulator::start(options).context("starting the simulated rig")?;
     write_stdout(&format!("{}\n", sim.path().display()))?;
     tracing::info!(path = %sim.path().display(), caps = ?sim.handle().capabilities(), "simulated rig running; Ctrl-C to stop");
-    runtime()?
-        .block_on(tokio::signal::ctrl_c())
-        .context("waiting for Ctrl-C")?;
+    runtime()?.block_on(tokio::signal::ctrl_c()).context("waiting for Ctrl-C")?;
     drop(sim);
     Ok(())
 }
@@ -436,72 +453,6 @@ fn write_stdout(text: &str) -> anyhow::Result<()> {
     }
 }
 
-fn fit(args: FitArgs) -> anyhow::Result<()> {
-    use btfrig::fit::run::{fit_session, Estimate, FitOptions, FitProgress};
-    use btfrig::fit::SolverKind;
-    let mut options = FitOptions {
-        estimate: match args.estimate {
-            EstimateArg::Reflectance => Estimate::Reflectance,
-            EstimateArg::Full => Estimate::Full,
-            EstimateArg::Auto => Estimate::Auto,
-        },
-        solver: match args.solver {
-            SolverArg::Varpro => SolverKind::VarPro,
-            SolverArg::Alternation => SolverKind::Alternation,
-        },
-        specular_bases: args.specular_bases,
-        images: !args.no_images,
-        ..FitOptions::default()
-    };
-    if let Some(n) = args.max_iterations {
-        options.max_iterations = n;
-    }
-    // Hidden automatically when stderr is not a terminal.
-    let bar = indicatif::ProgressBar::new_spinner();
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{spinner} {elapsed} fitting: {msg}")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_spinner()),
-    );
-    bar.enable_steady_tick(Duration::from_millis(200));
-    bar.set_message("loading the session");
-    let progress = |p: &FitProgress| {
-        bar.set_message(format!(
-            "iteration {}, rms {:.4}, {:.1} s",
-            p.iteration, p.rms, p.seconds
-        ))
-    };
-    let result = fit_session(&args.session, &args.out, &options, &progress);
-    bar.finish_and_clear();
-    let report = result.with_context(|| format!("fitting {}", args.session.display()))?;
-    let mut text = format!(
-        "{} ({}): {} frames, {} pixels, {} parameters, rms {:.3} -> {:.3} in {} iterations, {:.1} s\n",
-        report.session,
-        report.solver,
-        report.frames,
-        report.counts.pixels,
-        report.parameters,
-        report.rms_initial,
-        report.rms,
-        report.iterations,
-        report.wall_seconds
-    );
-    if let Some(t) = &report.truth {
-        text.push_str(&format!(
-            "vs truth: rms at truth {:.3} (ratio {:.4}), rho error {:?}, s error {:?}, median albedo error {:.4}\n",
-            t.rms_at_truth, t.rms_ratio, t.rho_relative_error, t.s_relative_error,
-            t.albedo_relative_error_median
-        ));
-    }
-    for w in &report.warnings {
-        text.push_str(&format!("warning: {w}\n"));
-    }
-    text.push_str(&format!(
-        "wrote {}\n",
-        args.out.join("report.json").display()
-    ));
-    write_stdout(&text)
-}
-
 fn fit_bench(args: FitBenchArgs) -> anyhow::Result<()> {
     let (dir, temporary) = match args.session {
         Some(dir) => (dir, false),
@@ -566,4 +517,66 @@ fn synth(args: SynthArgs) -> anyhow::Result<()> {
     let summary = btfrig::synth::write_session(&scene, &config, &args.out)
         .with_context(|| format!("writing the synthetic session {}", args.out.display()))?;
     write_stdout(&format!("{summary}\n"))
+}
+
+fn capture(args: CaptureArgs) -> anyhow::Result<()> {
+    let (dir, resume) = match (&args.resume, &args.out) {
+        (Some(dir), _) => (dir.clone(), true),
+        (None, Some(dir)) => (dir.clone(), false),
+        (None, None) => anyhow::bail!("give --out DIR or --resume DIR"),
+    };
+    let mut config = match (&args.config, resume) {
+        (Some(path), _) => Config::load(path)?,
+        (None, true) => match btfrig::capture::run::saved_config(&dir)? {
+            Some(config) => config,
+            None => Config::embedded_default()?,
+        },
+        (None, false) => Config::embedded_default()?,
+    };
+    if let Some(port) = args.port {
+        config.rig.port = port;
+    }
+    if let Some(k) = args.speedup {
+        config.rig.sim.speedup = k;
+    }
+    let summary = runtime()?.block_on(cmd::capture::run(&config, &dir, resume))?;
+    write_stdout(&format!("{summary}\n"))
+}
+
+/// The first free one of `btfrig-demo`, `btfrig-demo-2`, ...
+fn default_demo_dir() -> PathBuf {
+    let free = |p: &PathBuf| std::fs::read_dir(p).map_or(true, |mut d| d.next().is_none());
+    let first = PathBuf::from("btfrig-demo");
+    if free(&first) {
+        return first;
+    }
+    (2..)
+        .map(|n| PathBuf::from(format!("btfrig-demo-{n}")))
+        .find(free)
+        .unwrap_or(first)
+}
+
+fn demo(args: DemoArgs) -> anyhow::Result<()> {
+    let started = Instant::now();
+    let out = args.out.unwrap_or_else(default_demo_dir);
+    let mut config = Config::embedded_default()?;
+    config.rig.port = "sim".into();
+    config.rig.sim.speedup = args.speedup;
+    if let SizeArg::Small = args.size {
+        Size::Small.apply(&mut config.camera);
+    }
+    let session = out.join("session");
+    let summary = runtime()?.block_on(cmd::capture::run(&config, &session, false))?;
+    let capture_s = started.elapsed().as_secs_f64();
+    let fit_dir = out.join("fit");
+    let fit = cmd::fit::demo_fit(&session, &fit_dir)?;
+    write_stdout(&format!(
+        "captured {} frames through the simulated rig in {capture_s:.1} s ({})\n{fit}\n\
+         total {:.1} s; session in {}, report and images in {}\n",
+        summary.frames,
+        session.display(),
+        started.elapsed().as_secs_f64(),
+        session.display(),
+        fit_dir.display()
+    ))
 }

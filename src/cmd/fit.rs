@@ -1,0 +1,117 @@
+//! `btfrig fit` and the fit half of `btfrig demo`.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context as _;
+
+use super::progress::Progress;
+
+/// Fits the demo's session; returns the summary lines.
+pub fn demo_fit(session: &Path, out: &Path) -> anyhow::Result<String> {
+    let manifest = btfrig::session::Manifest::load(session)?;
+    let _ = out;
+    Ok(format!(
+        "fit: not available in this build yet; the session ({} frames) validates",
+        manifest.frames.len()
+    ))
+}
+
+/// Arguments of `btfrig fit`.
+#[derive(Debug, clap::Args)]
+pub struct FitArgs {
+    /// The session directory (docs/session-format.md).
+    pub session: PathBuf,
+    /// Output directory (created if needed).
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// Parameter groups: `full` and `auto` fall back to `reflectance` until the joint fit exists.
+    #[arg(long, value_enum, default_value = "reflectance")]
+    pub estimate: EstimateArg,
+    /// The minimiser.
+    #[arg(long, value_enum, default_value = "varpro")]
+    pub solver: SolverArg,
+    /// Outer iterations at most.
+    #[arg(long, value_name = "N")]
+    pub max_iterations: Option<usize>,
+    /// Specular bases besides the three diffuse ones.
+    #[arg(long, default_value_t = 1)]
+    pub specular_bases: usize,
+    /// Skip the images.
+    #[arg(long)]
+    pub no_images: bool,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum EstimateArg {
+    Reflectance,
+    Full,
+    Auto,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum SolverArg {
+    Varpro,
+    Alternation,
+}
+
+/// `btfrig fit`: fit, print a summary, progress on stderr.
+pub fn fit(args: FitArgs) -> anyhow::Result<()> {
+    use btfrig::fit::run::{fit_session, Estimate, FitOptions, FitProgress};
+    use btfrig::fit::SolverKind;
+    let mut options = FitOptions {
+        estimate: match args.estimate {
+            EstimateArg::Reflectance => Estimate::Reflectance,
+            EstimateArg::Full => Estimate::Full,
+            EstimateArg::Auto => Estimate::Auto,
+        },
+        solver: match args.solver {
+            SolverArg::Varpro => SolverKind::VarPro,
+            SolverArg::Alternation => SolverKind::Alternation,
+        },
+        specular_bases: args.specular_bases,
+        images: !args.no_images,
+        ..FitOptions::default()
+    };
+    if let Some(n) = args.max_iterations {
+        options.max_iterations = n;
+    }
+    let bar = Progress::new("fit", options.max_iterations as u64);
+    let max = options.max_iterations as u64;
+    let progress = |p: &FitProgress| {
+        let message = format!(
+            "iteration {}, rms {:.4}, {:.1} s",
+            p.iteration, p.rms, p.seconds
+        );
+        bar.update((p.iteration as u64).min(max), max, &message, None)
+    };
+    let result = fit_session(&args.session, &args.out, &options, &progress);
+    bar.finish();
+    let report = result.with_context(|| format!("fitting {}", args.session.display()))?;
+    let mut text = format!(
+        "{} ({}): {} frames, {} pixels, {} parameters, rms {:.3} -> {:.3} in {} iterations, {:.1} s\n",
+        report.session,
+        report.solver,
+        report.frames,
+        report.counts.pixels,
+        report.parameters,
+        report.rms_initial,
+        report.rms,
+        report.iterations,
+        report.wall_seconds
+    );
+    if let Some(t) = &report.truth {
+        text.push_str(&format!(
+            "vs truth: rms at truth {:.3} (ratio {:.4}), rho error {:?}, s error {:?}, median albedo error {:.4}\n",
+            t.rms_at_truth, t.rms_ratio, t.rho_relative_error, t.s_relative_error,
+            t.albedo_relative_error_median
+        ));
+    }
+    for w in &report.warnings {
+        text.push_str(&format!("warning: {w}\n"));
+    }
+    text.push_str(&format!(
+        "wrote {}\n",
+        args.out.join("report.json").display()
+    ));
+    crate::write_stdout(&text)
+}
