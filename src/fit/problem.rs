@@ -275,6 +275,7 @@ impl Problem<'_> {
         let n = set.len();
         let params = set.params();
         let t = params.len();
+        let pairs = pair_plan(set, &params, mode);
         let np = self.obs.pixel_count();
         assert!(w_in.len() == np * n && w_out.len() == np * n && status.len() == np);
         let partials: Vec<PassResult> = w_out
@@ -293,7 +294,8 @@ impl Problem<'_> {
                 for (k, (w_px, st)) in w_chunk.chunks_mut(n).zip(st_chunk.iter_mut()).enumerate() {
                     let p = chunk * CHUNK + k;
                     let w0 = &w_in[p * n..(p + 1) * n];
-                    self.pixel(set, &params, mode, p, w0, w_px, st, &mut gram, &mut acc);
+                    let scratch = (&mut gram, &mut acc);
+                    self.pixel(set, &params, &pairs, mode, p, w0, w_px, st, scratch);
                 }
                 acc
             })
@@ -326,13 +328,13 @@ impl Problem<'_> {
         &self,
         set: &BasisSet,
         params: &[Param],
+        pairs: &[Pair],
         mode: Mode,
         p: usize,
         w0: &[f64],
         w_out: &mut [f64],
         status: &mut SolveStatus,
-        gram: &mut [f64; MAX_COLUMNS * MAX_COLUMNS],
-        acc: &mut PassResult,
+        (gram, acc): (&mut [f64; MAX_COLUMNS * MAX_COLUMNS], &mut PassResult),
     ) {
         let n = set.len();
         let t = if mode.jacobian() { params.len() } else { 0 };
@@ -371,15 +373,12 @@ impl Problem<'_> {
             }
             let i = self.obs.rgb[k];
             cols[ic] = [f64::from(i[0]), f64::from(i[1]), f64::from(i[2])];
-            for r in 0..c {
-                let x = cols[r];
-                if x == [0.0; 3] {
-                    continue;
-                }
-                for s in r..c {
-                    let y = cols[s];
-                    gram[r * c + s] += x[0] * y[0] + x[1] * y[1] + x[2] * y[2];
-                }
+            for &Pair { r, s, channel } in pairs {
+                let (x, y) = (&cols[r as usize], &cols[s as usize]);
+                gram[r as usize * c + s as usize] += match channel {
+                    0..=2 => x[channel as usize] * y[channel as usize],
+                    _ => x[0] * y[0] + x[1] * y[1] + x[2] * y[2],
+                };
             }
         }
         let g = |r: usize, s: usize| {
@@ -481,6 +480,57 @@ impl Problem<'_> {
     }
 }
 
+/// One Gram entry `Γ[r][s]` (`r <= s`) to accumulate: from one channel (`0..=2`, when either
+/// column has a single non-zero channel, a diffuse basis or an RGB-component derivative) or all
+/// three (`3`). Pairs of single-channel columns on different channels are always 0 and absent.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Pair {
+    r: u8,
+    s: u8,
+    channel: u8,
+}
+
+/// The Gram entries a pass needs, fixed by the structure of the bases (the same for every
+/// observation): a third of the multiplications of the dense `Xᵀ X` for the generic bases.
+fn pair_plan(set: &BasisSet, params: &[Param], mode: Mode) -> Vec<Pair> {
+    let n = set.len();
+    let t = if mode.jacobian() { params.len() } else { 0 };
+    // Some(k): the column is zero except in channel k; None: dense.
+    let mut channel: Vec<Option<u8>> = Vec::with_capacity(n + t + 1);
+    for (m, b) in set.bases.iter().enumerate() {
+        let spec = b.specular != Vector3::zeros() || set.free[m].specular;
+        let nonzero: Vec<usize> = (0..3).filter(|&k| b.diffuse[k] != 0.0).collect();
+        channel.push(match (spec, nonzero.as_slice()) {
+            (false, [k]) => Some(*k as u8),
+            _ => None,
+        });
+    }
+    for prm in params.iter().take(t) {
+        channel.push(match *prm {
+            Param::Diffuse(_, k) | Param::Specular(_, k) => Some(k as u8),
+            Param::Rho(_) => None,
+        });
+    }
+    channel.push(None); // the observed RGB
+    let c = channel.len();
+    let mut pairs = Vec::new();
+    for r in 0..c {
+        for s in r..c {
+            let ch = match (channel[r], channel[s]) {
+                (Some(a), Some(b)) if a != b => continue,
+                (Some(a), _) | (None, Some(a)) => a,
+                (None, None) => 3,
+            };
+            pairs.push(Pair {
+                r: r as u8,
+                s: s as u8,
+                channel: ch,
+            });
+        }
+    }
+    pairs
+}
+
 #[inline]
 fn unit(ch: usize, v: f64) -> [f64; 3] {
     let mut out = [0.0; 3];
@@ -501,4 +551,145 @@ pub fn predict_fast(bases: &[Basis], weights: &[f64], abq: &[f64; 3]) -> Vector3
         rgb += m * *w;
     }
     rgb
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fit::fixture::{sphere, SphereSpec, Synthetic};
+
+    fn scene() -> (Synthetic, ShadingTable, BasisSet) {
+        let s = sphere(&SphereSpec {
+            per_ring: 6,
+            ..SphereSpec::small(5)
+        });
+        let shading = ShadingTable::new(&s.observations);
+        // Away from the truth, so that residuals and gradients are not noise only.
+        let mut set = s.truth.clone();
+        set.bases[3].rho = -38.0;
+        set.bases[3]
+            .specular
+            .component_mul_assign(&Vector3::new(1.1, 0.9, 1.0));
+        (s, shading, set)
+    }
+
+    fn run(problem: &Problem<'_>, set: &BasisSet, mode: Mode, w: &[f64]) -> (PassResult, Vec<f64>) {
+        let np = problem.obs.pixel_count();
+        let mut out = vec![0.0; w.len()];
+        let mut st = vec![SolveStatus::default(); np];
+        let r = problem.pass(set, mode, w, &mut out, &mut st);
+        (r, out)
+    }
+
+    /// Residuals with fixed weights, straight from the model (the slow reference).
+    fn residuals(problem: &Problem<'_>, set: &BasisSet, w: &[f64]) -> Vec<f64> {
+        let n = set.len();
+        let obs = problem.obs;
+        let mut out = Vec::with_capacity(obs.residuals());
+        for p in 0..obs.pixel_count() {
+            for k in obs.range(p) {
+                let pred =
+                    predict_fast(&set.bases, &w[p * n..(p + 1) * n], &problem.shading.abq[k]);
+                for c in 0..3 {
+                    out.push(pred[c] - f64::from(obs.rgb[k][c]));
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn fixed_weight_pass_matches_the_dense_reference() {
+        let (s, shading, set) = scene();
+        let problem = Problem {
+            obs: &s.observations,
+            shading: &shading,
+        };
+        let theta = set.theta();
+        let t = theta.len();
+        let (pass, _) = run(&problem, &set, Mode::JacobianFixed, &s.truth_weights);
+        let r0 = residuals(&problem, &set, &s.truth_weights);
+        let cost: f64 = r0.iter().map(|x| x * x).sum();
+        assert!(
+            (pass.cost - cost).abs() < 1e-9 * cost,
+            "{} vs {cost}",
+            pass.cost
+        );
+        // Central-difference Jacobian of the residual vector, then JᵀJ and Jᵀr.
+        let cols: Vec<Vec<f64>> = (0..t)
+            .map(|j| {
+                let h = 1e-6 * theta[j].abs().max(1.0);
+                let mut plus = theta.clone();
+                plus[j] += h;
+                let mut minus = theta.clone();
+                minus[j] -= h;
+                let rp = residuals(&problem, &set.with_theta(&plus), &s.truth_weights);
+                let rm = residuals(&problem, &set.with_theta(&minus), &s.truth_weights);
+                rp.iter()
+                    .zip(&rm)
+                    .map(|(a, b)| (a - b) / (2.0 * h))
+                    .collect()
+            })
+            .collect();
+        let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
+        for j in 0..t {
+            let g = dot(&cols[j], &r0);
+            assert!(
+                (pass.jtr[j] - g).abs() < 1e-5 * (g.abs() + 1.0),
+                "Jᵀr[{j}] {} vs {g}",
+                pass.jtr[j]
+            );
+            for k in 0..t {
+                let h = dot(&cols[j], &cols[k]);
+                let got = pass.jtj[j * t + k];
+                assert!(
+                    (got - h).abs() < 1e-5 * (h.abs() + 1.0),
+                    "JᵀJ[{j},{k}] {got} vs {h}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn projected_gradient_matches_the_eliminated_cost() {
+        let (s, shading, set) = scene();
+        let problem = Problem {
+            obs: &s.observations,
+            shading: &shading,
+        };
+        let theta = set.theta();
+        let (pass, _) = run(&problem, &set, Mode::Projected, &s.truth_weights);
+        let (solve, _) = run(&problem, &set, Mode::CostSolve, &s.truth_weights);
+        assert!((pass.cost - solve.cost).abs() < 1e-9 * solve.cost);
+        for j in 0..theta.len() {
+            let h = 1e-5 * theta[j].abs().max(1.0);
+            let mut plus = theta.clone();
+            plus[j] += h;
+            let mut minus = theta.clone();
+            minus[j] -= h;
+            let ep = run(
+                &problem,
+                &set.with_theta(&plus),
+                Mode::CostSolve,
+                &s.truth_weights,
+            )
+            .0
+            .cost;
+            let em = run(
+                &problem,
+                &set.with_theta(&minus),
+                Mode::CostSolve,
+                &s.truth_weights,
+            )
+            .0
+            .cost;
+            // dE/dθ = 2 Jᵀr for the eliminated cost (up to the tiny ridge of eq 7).
+            let g = (ep - em) / (4.0 * h);
+            assert!(
+                (pass.jtr[j] - g).abs() < 1e-3 * (g.abs() + 1.0),
+                "Jᵀr[{j}] {} vs {g}",
+                pass.jtr[j]
+            );
+        }
+    }
 }
