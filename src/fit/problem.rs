@@ -651,45 +651,37 @@ mod tests {
     }
 
     #[test]
-    fn projected_gradient_matches_the_eliminated_cost() {
+    fn projected_pass_is_the_fixed_pass_at_the_eliminated_weights() {
+        // Kaufman's Jᵀr is Gᵀr at eq 7's weights, and its JᵀJ is GᵀG minus a PSD correction.
+        // (Eq 7's ridge scales with the largest diagonal, which moves with θ, so Jᵀr is the
+        // gradient of E at fixed weights, not exactly of the eliminated cost; see linear.rs.)
         let (s, shading, set) = scene();
         let problem = Problem {
             obs: &s.observations,
             shading: &shading,
         };
-        let theta = set.theta();
-        let (pass, _) = run(&problem, &set, Mode::Projected, &s.truth_weights);
-        let (solve, _) = run(&problem, &set, Mode::CostSolve, &s.truth_weights);
-        assert!((pass.cost - solve.cost).abs() < 1e-9 * solve.cost);
-        for j in 0..theta.len() {
-            let h = 1e-5 * theta[j].abs().max(1.0);
-            let mut plus = theta.clone();
-            plus[j] += h;
-            let mut minus = theta.clone();
-            minus[j] -= h;
-            let ep = run(
-                &problem,
-                &set.with_theta(&plus),
-                Mode::CostSolve,
-                &s.truth_weights,
-            )
-            .0
-            .cost;
-            let em = run(
-                &problem,
-                &set.with_theta(&minus),
-                Mode::CostSolve,
-                &s.truth_weights,
-            )
-            .0
-            .cost;
-            // dE/dθ = 2 Jᵀr for the eliminated cost (up to the tiny ridge of eq 7).
-            let g = (ep - em) / (4.0 * h);
+        let t = set.parameter_count();
+        let (proj, w_star) = run(&problem, &set, Mode::Projected, &s.truth_weights);
+        let (solve, w_solve) = run(&problem, &set, Mode::CostSolve, &s.truth_weights);
+        assert_eq!(w_star, w_solve);
+        assert!((proj.cost - solve.cost).abs() < 1e-9 * solve.cost);
+        let (fixed, _) = run(&problem, &set, Mode::JacobianFixed, &w_star);
+        assert!((fixed.cost - proj.cost).abs() < 1e-9 * proj.cost);
+        for j in 0..t {
+            let (a, b) = (proj.jtr[j], fixed.jtr[j]);
             assert!(
-                (pass.jtr[j] - g).abs() < 1e-3 * (g.abs() + 1.0),
-                "Jᵀr[{j}] {} vs {g}",
-                pass.jtr[j]
+                (a - b).abs() < 1e-8 * (b.abs() + 1.0),
+                "Jᵀr[{j}] {a} vs {b}"
             );
         }
+        let diff =
+            nalgebra::DMatrix::from_fn(t, t, |r, c| fixed.jtj[r * t + c] - proj.jtj[r * t + c]);
+        let eig = nalgebra::SymmetricEigen::new(diff);
+        let top = fixed.jtj.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+        assert!(
+            eig.eigenvalues.iter().all(|&l| l > -1e-9 * top),
+            "{:?}",
+            eig.eigenvalues
+        );
     }
 }
