@@ -238,6 +238,9 @@ struct FitBenchArgs {
     /// Outer iterations at most, per solver.
     #[arg(long, default_value_t = 200)]
     max_iterations: usize,
+    /// Runs of each solver (medians are reported).
+    #[arg(long, default_value_t = 3)]
+    repeat: usize,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -473,7 +476,7 @@ fn fit_bench(args: FitBenchArgs) -> anyhow::Result<()> {
             (dir, true)
         }
     };
-    let result = btfrig::fit::bench::bench_session(&dir, args.max_iterations);
+    let result = btfrig::fit::bench::bench_session(&dir, args.max_iterations, args.repeat);
     if temporary {
         std::fs::remove_dir_all(&dir)
             .with_context(|| format!("removing the temporary session {}", dir.display()))?;

@@ -1,7 +1,8 @@
 //! The reflectance-fit benchmark (`btfrig fit-bench`): on one loaded session, the time of one
 //! model-evaluation pass over all observations, then both solvers from the same start in one
-//! run, each's time to reach 1% above its own final RMS, and the time of each to a common
-//! target (1% above the worse of the two finals) with the ratio alternation / varpro.
+//! run (`repeat` times, alternating, medians reported: the machine is shared), each's time to
+//! reach 1% above its own final RMS, and the time of each to common targets (1% and 0.1% above
+//! the worse of the two finals) with the ratios alternation / varpro.
 
 use std::path::Path;
 use std::sync::atomic::AtomicBool;
@@ -32,6 +33,10 @@ pub struct SolverBench {
     pub seconds_to_1pct: f64,
     /// Seconds until the RMS reaches the common target (NaN if never).
     pub seconds_to_target: f64,
+    /// Seconds until the RMS reaches the tight common target (NaN if never).
+    pub seconds_to_tight_target: f64,
+    /// Each run's seconds to the common target (the medians above are over these).
+    pub runs_to_target: Vec<f64>,
 }
 
 /// The benchmark's result.
@@ -61,6 +66,10 @@ pub struct BenchReport {
     pub target_rms: f64,
     /// Alternation's time to the target divided by variable projection's.
     pub speedup_varpro_vs_alternation: f64,
+    /// The tight target: 1.001 times the larger final RMS.
+    pub tight_target_rms: f64,
+    /// The same ratio at the tight target.
+    pub speedup_at_tight_target: f64,
 }
 
 fn first_at(summary: &Summary, rms: f64) -> f64 {
@@ -69,6 +78,11 @@ fn first_at(summary: &Summary, rms: f64) -> f64 {
         .iter()
         .find(|r| r.rms <= rms)
         .map_or(f64::NAN, |r| r.seconds)
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
 }
 
 fn median_time(mut f: impl FnMut()) -> f64 {
@@ -84,7 +98,11 @@ fn median_time(mut f: impl FnMut()) -> f64 {
 }
 
 /// Run the benchmark on `session` (both solvers with `max_iterations` each).
-pub fn bench_session(session: &Path, max_iterations: usize) -> Result<BenchReport, FitError> {
+pub fn bench_session(
+    session: &Path,
+    max_iterations: usize,
+    repeat: usize,
+) -> Result<BenchReport, FitError> {
     let start = Instant::now();
     let loaded = load_session(session, &|| {})?;
     let load_seconds = start.elapsed().as_secs_f64();
@@ -109,27 +127,38 @@ pub fn bench_session(session: &Path, max_iterations: usize) -> Result<BenchRepor
         problem.pass(&set, Mode::Projected, &w_in, &mut w_out, &mut status);
     });
     let cancel = AtomicBool::new(false);
-    let mut summaries = Vec::new();
-    for solver in [SolverKind::VarPro, SolverKind::Alternation] {
-        let options = Options {
-            solver,
-            max_iterations,
-            ..Options::default()
-        };
-        let (_, summary) = solve(&problem, &set, &options, &mut Silent, &cancel)?;
-        summaries.push(summary);
+    let kinds = [SolverKind::VarPro, SolverKind::Alternation];
+    let mut runs: [Vec<Summary>; 2] = [Vec::new(), Vec::new()];
+    for _ in 0..repeat.max(1) {
+        for (k, &solver) in kinds.iter().enumerate() {
+            let options = Options {
+                solver,
+                max_iterations,
+                ..Options::default()
+            };
+            let (_, summary) = solve(&problem, &set, &options, &mut Silent, &cancel)?;
+            runs[k].push(summary);
+        }
     }
-    let target_rms = 1.01 * summaries.iter().map(|s| s.rms).fold(0.0, f64::max);
-    let solvers: Vec<SolverBench> = summaries
+    // The solvers are deterministic: every run has the same history up to timing.
+    let worst = runs.iter().map(|r| r[0].rms).fold(0.0, f64::max);
+    let (target_rms, tight_target_rms) = (1.01 * worst, 1.001 * worst);
+    let solvers: Vec<SolverBench> = runs
         .iter()
-        .map(|s| SolverBench {
-            solver: s.solver.name(),
-            rms: s.rms,
-            seconds: s.wall_seconds,
-            iterations: s.iterations,
-            passes: s.passes,
-            seconds_to_1pct: first_at(s, 1.01 * s.rms),
-            seconds_to_target: first_at(s, target_rms),
+        .map(|r| {
+            let s = &r[0];
+            let at = |rms: f64| median(r.iter().map(|s| first_at(s, rms)).collect());
+            SolverBench {
+                solver: s.solver.name(),
+                rms: s.rms,
+                seconds: median(r.iter().map(|s| s.wall_seconds).collect()),
+                iterations: s.iterations,
+                passes: s.passes,
+                seconds_to_1pct: at(1.01 * s.rms),
+                seconds_to_target: at(target_rms),
+                seconds_to_tight_target: at(tight_target_rms),
+                runs_to_target: r.iter().map(|s| first_at(s, target_rms)).collect(),
+            }
         })
         .collect();
     Ok(BenchReport {
@@ -143,6 +172,9 @@ pub fn bench_session(session: &Path, max_iterations: usize) -> Result<BenchRepor
         eval_pass_seconds,
         varpro_pass_seconds,
         speedup_varpro_vs_alternation: solvers[1].seconds_to_target / solvers[0].seconds_to_target,
+        speedup_at_tight_target: solvers[1].seconds_to_tight_target
+            / solvers[0].seconds_to_tight_target,
+        tight_target_rms,
         solvers,
         target_rms,
     })
