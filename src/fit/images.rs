@@ -85,6 +85,24 @@ pub fn input_image(
     })
 }
 
+/// The fit's pixels' bounding box grown by `margin` within the image: `(x, y, width, height)`
+/// (the whole image when there is no pixel).
+pub fn bounding_box(obs: &Observations, margin: u32) -> (u32, u32, u32, u32) {
+    if obs.pixels.is_empty() {
+        return (0, 0, obs.width, obs.height);
+    }
+    let (mut u0, mut v0, mut u1, mut v1) = (u32::MAX, u32::MAX, 0, 0);
+    for px in &obs.pixels {
+        (u0, v0, u1, v1) = (u0.min(px.u), v0.min(px.v), u1.max(px.u), v1.max(px.v));
+    }
+    let (x, y) = (u0.saturating_sub(margin), v0.saturating_sub(margin));
+    let (x1, y1) = (
+        (u1 + margin).min(obs.width - 1),
+        (v1 + margin).min(obs.height - 1),
+    );
+    (x, y, x1 - x + 1, y1 - y + 1)
+}
+
 /// Images side by side, in order.
 pub fn strip(panels: &[&RgbImage]) -> RgbImage {
     let h = panels.iter().map(|p| p.height()).max().unwrap_or(0);

@@ -258,6 +258,10 @@ fn write_images(
         Ok(())
     };
     let cam = &loaded.manifest.camera;
+    let bbox = images::bounding_box(obs, 8);
+    let crop = |img: &image::RgbImage, (x, y, w, h): (u32, u32, u32, u32)| {
+        image::imageops::crop_imm(img, x, y, w, h).to_image()
+    };
     for f in chosen_frames(loaded, &options.frames) {
         let info = &obs.frames[f];
         let record = loaded
@@ -273,7 +277,8 @@ fn write_images(
         put(format!("reconstruction_{tag}.png"), &r.reconstruction)?;
         put(format!("diffuse_{tag}.png"), &r.diffuse)?;
         put(format!("specular_{tag}.png"), &r.specular)?;
-        let s = images::strip(&[&input, &r.reconstruction, &r.diffuse, &r.specular]);
+        let panels = [&input, &r.reconstruction, &r.diffuse, &r.specular].map(|p| crop(p, bbox));
+        let s = images::strip(&panels.iter().collect::<Vec<_>>());
         put(format!("strip_{tag}.png"), &s)?;
     }
     let n = solution.set.len();
