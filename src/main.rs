@@ -47,6 +47,11 @@ enum Command {
     Replay(ReplayArgs),
     /// Write a synthetic session with full ground truth (frames for every plan position).
     Synth(SynthArgs),
+    /// Fit the reflectance of a recorded session: report.json, weights.npy and images in --out.
+    Fit(cmd::fit::FitArgs),
+    /// Benchmark both reflectance solvers on a synthetic scene (or a given session).
+    #[command(hide = true)]
+    FitBench(FitBenchArgs),
     /// Talk to the rig's firmware (or the simulated one with --port sim).
     Rig(RigCli),
     /// Run the HTTP scan service (queue, capture, fit, results, dashboard at /).
@@ -317,6 +322,29 @@ struct SynthArgs {
     config: Option<PathBuf>,
 }
 
+/// Arguments of `btfrig fit-bench`.
+#[derive(Debug, clap::Args)]
+struct FitBenchArgs {
+    /// The scene synthesised (lights and shape exact) when no --session is given.
+    #[arg(long, value_enum, default_value = "vase")]
+    scene: SceneArg,
+    /// Image size of the synthesised scene.
+    #[arg(long, value_enum, default_value = "paper")]
+    size: SizeArg,
+    /// Seed of the synthesised scene.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Benchmark this session instead of synthesising one.
+    #[arg(long, value_name = "DIR")]
+    session: Option<PathBuf>,
+    /// Outer iterations at most, per solver.
+    #[arg(long, default_value_t = 200)]
+    max_iterations: usize,
+    /// Runs of each solver (medians are reported).
+    #[arg(long, default_value_t = 3)]
+    repeat: usize,
+}
+
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
 enum SceneArg {
     Sphere,
@@ -363,6 +391,8 @@ fn main() -> anyhow::Result<()> {
         Command::Capture(args) => capture(args),
         Command::Demo(args) => demo(args),
         Command::Replay(args) => replay(args),
+        Command::Fit(args) => cmd::fit::fit(args),
+        Command::FitBench(args) => fit_bench(args),
     }
 }
 
@@ -535,6 +565,35 @@ fn write_stdout(text: &str) -> anyhow::Result<()> {
         Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
         other => other.context("writing to stdout"),
     }
+}
+
+fn fit_bench(args: FitBenchArgs) -> anyhow::Result<()> {
+    let (dir, temporary) = match args.session {
+        Some(dir) => (dir, false),
+        None => {
+            let dir = std::env::temp_dir().join(format!("btfrig-fit-bench-{}", std::process::id()));
+            synth(SynthArgs {
+                scene: args.scene,
+                out: dir.clone(),
+                size: args.size,
+                calibration_error: Some(LevelArg::None),
+                range_noise: Some(LevelArg::None),
+                seed: Some(args.seed),
+                range_holes: false,
+                range_spikes: false,
+                cast_shadows: false,
+                config: None,
+            })?;
+            (dir, true)
+        }
+    };
+    let result = btfrig::fit::bench::bench_session(&dir, args.max_iterations, args.repeat);
+    if temporary {
+        std::fs::remove_dir_all(&dir)
+            .with_context(|| format!("removing the temporary session {}", dir.display()))?;
+    }
+    let report = result.context("benchmarking the fit")?;
+    write_stdout(&format!("{}\n", serde_json::to_string_pretty(&report)?))
 }
 
 fn synth(args: SynthArgs) -> anyhow::Result<()> {
