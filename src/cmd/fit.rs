@@ -6,14 +6,60 @@ use anyhow::Context as _;
 
 use super::progress::Progress;
 
-/// Fits the demo's session; returns the summary lines.
+/// Fits a session with the default options (the demo, `replay --out`); returns the summary.
 pub fn demo_fit(session: &Path, out: &Path) -> anyhow::Result<String> {
-    let manifest = btfrig::session::Manifest::load(session)?;
-    let _ = out;
-    Ok(format!(
-        "fit: not available in this build yet; the session ({} frames) validates",
-        manifest.frames.len()
-    ))
+    use btfrig::fit::run::{fit_session, FitOptions, FitProgress};
+    let options = FitOptions::default();
+    let max = options.max_iterations as u64;
+    let bar = Progress::new("fit", max);
+    let progress = |p: &FitProgress| {
+        let message = format!(
+            "iteration {}, rms {:.4}, {:.1} s",
+            p.iteration, p.rms, p.seconds
+        );
+        bar.update((p.iteration as u64).min(max), max, &message, None)
+    };
+    let result = fit_session(session, out, &options, &progress);
+    bar.finish();
+    let report = result.with_context(|| format!("fitting {}", session.display()))?;
+    Ok(summary(&report, out))
+}
+
+/// The lines `btfrig fit` and `btfrig demo` print about a report.
+fn summary(report: &btfrig::fit::report::Report, out: &Path) -> String {
+    let mut text = format!(
+        "fit ({}): {} frames, {} pixels, {} parameters, {} residuals; rms {:.3} -> {:.3} in {} \
+         iterations, {:.1} s\n",
+        report.solver,
+        report.frames,
+        report.counts.pixels,
+        report.parameters,
+        report.residuals,
+        report.rms_initial,
+        report.rms,
+        report.iterations,
+        report.wall_seconds
+    );
+    if let Some(t) = &report.truth {
+        text.push_str(&format!(
+            "vs truth: rms at truth {:.3} (final/truth {:.4}), rho error {:?}, s error {:?}, \
+             median albedo error {:.4}\n",
+            t.rms_at_truth,
+            t.rms_ratio,
+            t.rho_relative_error,
+            t.s_relative_error,
+            t.albedo_relative_error_median
+        ));
+    }
+    for w in &report.warnings {
+        text.push_str(&format!("warning: {w}\n"));
+    }
+    text.push_str(&format!(
+        "wrote {} and {}",
+        out.join("report.json").display(),
+        out.join("images").display()
+    ));
+    text
 }
 
 /// Arguments of `btfrig fit`.
@@ -87,31 +133,5 @@ pub fn fit(args: FitArgs) -> anyhow::Result<()> {
     let result = fit_session(&args.session, &args.out, &options, &progress);
     bar.finish();
     let report = result.with_context(|| format!("fitting {}", args.session.display()))?;
-    let mut text = format!(
-        "{} ({}): {} frames, {} pixels, {} parameters, rms {:.3} -> {:.3} in {} iterations, {:.1} s\n",
-        report.session,
-        report.solver,
-        report.frames,
-        report.counts.pixels,
-        report.parameters,
-        report.rms_initial,
-        report.rms,
-        report.iterations,
-        report.wall_seconds
-    );
-    if let Some(t) = &report.truth {
-        text.push_str(&format!(
-            "vs truth: rms at truth {:.3} (ratio {:.4}), rho error {:?}, s error {:?}, median albedo error {:.4}\n",
-            t.rms_at_truth, t.rms_ratio, t.rho_relative_error, t.s_relative_error,
-            t.albedo_relative_error_median
-        ));
-    }
-    for w in &report.warnings {
-        text.push_str(&format!("warning: {w}\n"));
-    }
-    text.push_str(&format!(
-        "wrote {}\n",
-        args.out.join("report.json").display()
-    ));
-    crate::write_stdout(&text)
+    crate::write_stdout(&format!("{}\n", summary(&report, &args.out)))
 }
