@@ -8,8 +8,12 @@ use super::progress::Progress;
 
 /// Fits a session with the default options (the demo, `replay --out`); returns the summary.
 pub fn demo_fit(session: &Path, out: &Path) -> anyhow::Result<String> {
-    use btfrig::fit::run::{fit_session, FitOptions, FitProgress};
-    let options = FitOptions::default();
+    use btfrig::fit::run::{fit_session, Estimate, FitOptions, FitProgress};
+    // `auto`: everything the session supports (the joint fit where range data is present).
+    let options = FitOptions {
+        estimate: Estimate::Auto,
+        ..FitOptions::default()
+    };
     let max = options.max_iterations as u64;
     let bar = Progress::new("fit", max);
     let progress = |p: &FitProgress| {
