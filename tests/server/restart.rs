@@ -175,7 +175,11 @@ async fn a_scan_interrupted_three_times_fails_with_the_reason() {
         if run == 1 {
             id = submit(&d.server, r#"{"name": "unlucky"}"#).await;
         }
-        let v = wait_for(&d.server, &id, LONG, |v| frames_done(v) >= 1).await;
+        // The progress saved before a kill survives the restart: wait for this run's attempt.
+        let v = wait_for(&d.server, &id, LONG, |v| {
+            state(v) == "capturing" && v["attempts"] == run && frames_done(v) >= 1
+        })
+        .await;
         assert_eq!(v["attempts"], run, "{v}");
         d.child.kill().expect("SIGKILL");
         wait_exit(&mut d.child, Duration::from_secs(10)).await;
