@@ -16,7 +16,7 @@ use crate::rig::driver::{Rig, RigError, RigEvent, RigOptions};
 use crate::rig::plan::Plan;
 use crate::rig::sim::SimOptions;
 use crate::rig::transport::Connector;
-use crate::session::format::{CameraRecord, PlannedPosition, Response, RigRecord};
+use crate::session::format::{planned, CameraRecord, PlannedPosition, Response, RigRecord};
 use crate::session::journal::Kind;
 use crate::session::store::{now, ResumeReport, SessionStore, StoreError};
 use crate::session::{FrameRecord, Manifest, FORMAT_VERSION};
@@ -342,7 +342,6 @@ fn create_session(
 fn lab_manifest(config: &Config, plan: &Plan) -> Result<Manifest, CaptureError> {
     let c = &config.camera;
     let p = c.projection_matrix();
-    let g = &config.rig.geometry;
     Ok(Manifest {
         format_version: FORMAT_VERSION,
         name: dir_name(config),
@@ -360,13 +359,7 @@ fn lab_manifest(config: &Config, plan: &Plan) -> Result<Manifest, CaptureError> 
             saturation: Some(c.saturation_level),
             exposure_s: Some(c.exposure_s),
         },
-        rig: Some(RigRecord {
-            lamp_heights_mm: std::array::from_fn(|i| g.lamp_heights_mm[i]),
-            radius_mm: g.radius_mm,
-            axis_mm: g.axis_mm,
-            bulb_radius_mm: g.bulb_radius_mm,
-            firmware: None,
-        }),
+        rig: Some(RigRecord::from_geometry(&config.rig.geometry)),
         calibration: config.calibration(),
         plan: planned(plan),
         mask: "mask.png".into(),
@@ -382,19 +375,6 @@ fn dir_name(config: &Config) -> String {
         "capture-{}",
         config.rig.port.rsplit('/').next().unwrap_or("rig")
     )
-}
-
-fn planned(plan: &Plan) -> Vec<PlannedPosition> {
-    plan.positions
-        .iter()
-        .map(|p| PlannedPosition {
-            index: p.index,
-            height: p.height,
-            angle_deg: p.angle_deg,
-            light_rig: p.light_rig,
-            light_object: p.light_object,
-        })
-        .collect()
 }
 
 /// Copies `[object] mask` and `range` into the session (a whole-image mask when none is given).

@@ -85,6 +85,35 @@ pub struct RigRecord {
     pub firmware: Option<String>,
 }
 
+impl RigRecord {
+    /// The record of a (validated) config's rig geometry.
+    pub fn from_geometry(g: &crate::config::GeometryConfig) -> RigRecord {
+        RigRecord {
+            lamp_heights_mm: std::array::from_fn(|i| {
+                g.lamp_heights_mm.get(i).copied().unwrap_or(0.0)
+            }),
+            radius_mm: g.radius_mm,
+            axis_mm: g.axis_mm,
+            bulb_radius_mm: g.bulb_radius_mm,
+            firmware: None,
+        }
+    }
+}
+
+/// The manifest's plan: every position of `plan`.
+pub fn planned(plan: &crate::rig::plan::Plan) -> Vec<PlannedPosition> {
+    plan.positions
+        .iter()
+        .map(|p| PlannedPosition {
+            index: p.index,
+            height: p.height,
+            angle_deg: p.angle_deg,
+            light_rig: p.light_rig,
+            light_object: p.light_object,
+        })
+        .collect()
+}
+
 /// One planned position (captured or not).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

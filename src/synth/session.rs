@@ -22,7 +22,7 @@ use crate::config::{CalibrationError, Config, SceneKind};
 use crate::geometry::calibration::HEIGHTS;
 use crate::geometry::Calibration;
 use crate::rig::plan::Plan;
-use crate::session::format::{CameraRecord, PlannedPosition, Response, RigRecord};
+use crate::session::format::{planned, CameraRecord, Response, RigRecord};
 use crate::session::npy::Array;
 use crate::session::{atomic::write_atomic, FrameRecord, Manifest, FORMAT_VERSION};
 
@@ -412,25 +412,9 @@ pub fn session_manifest(
             saturation: Some(u32::from(SATURATION)),
             exposure_s: Some(config.camera.exposure_s),
         },
-        rig: Some(RigRecord {
-            lamp_heights_mm: std::array::from_fn(|i| g.lamp_heights_mm[i]),
-            radius_mm: g.radius_mm,
-            axis_mm: g.axis_mm,
-            bulb_radius_mm: g.bulb_radius_mm,
-            firmware: None,
-        }),
+        rig: Some(RigRecord::from_geometry(g)),
         calibration: config.calibration(),
-        plan: plan
-            .positions
-            .iter()
-            .map(|p| PlannedPosition {
-                index: p.index,
-                height: p.height,
-                angle_deg: p.angle_deg,
-                light_rig: p.light_rig,
-                light_object: p.light_object,
-            })
-            .collect(),
+        plan: planned(plan),
         mask: "mask.png".into(),
         range: Some("range.npy".into()),
         truth: Some("truth/truth.json".into()),
