@@ -299,7 +299,7 @@ async fn list_images(
     Path(id): Path<String>,
 ) -> Result<Json<Value>, ApiError> {
     scan_of(&ctx, &id)?;
-    let names = files::images_in(&ctx.fit_dir(&id));
+    let names = files::images_in(&ctx.images_dir(&id));
     let images: Vec<Value> = names
         .iter()
         .map(|n| json!({"name": n, "url": format!("/api/scans/{id}/images/{n}")}))
@@ -318,7 +318,7 @@ async fn image(
             message: "image name must be a plain file name".into(),
         });
     }
-    let dir = ctx.fit_dir(&id);
+    let dir = ctx.images_dir(&id);
     if !files::images_in(&dir).contains(&name) {
         return Err(ApiError::NotFound(format!("scan {id} has no image {name}")));
     }

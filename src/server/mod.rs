@@ -158,6 +158,11 @@ impl Ctx {
         self.scan_dir(id).join("fit")
     }
 
+    /// The fit's images (`fit::images` writes them into `images/` of the fit directory).
+    pub fn images_dir(&self, id: &str) -> PathBuf {
+        self.fit_dir(id).join("images")
+    }
+
     /// Send an event to SSE clients (none listening is fine).
     pub fn publish(&self, event: Event) {
         let _ = self.events.send(event);

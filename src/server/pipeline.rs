@@ -194,5 +194,16 @@ fn run_fit(job: &FitJob) -> Result<Value, PipelineError> {
     };
     let report = fit_session(&job.session_dir, &job.out_dir, &options, &progress)
         .map_err(|e| PipelineError::Failed(format!("fit: {e}")))?;
+    (job.progress)(Progress {
+        stage: "fit".into(),
+        done: report.iterations as u64,
+        total: report.iterations as u64,
+        rms: Some(report.rms),
+        message: Some(format!(
+            "done: rms {:.3} -> {:.3}",
+            report.rms_initial, report.rms
+        )),
+        ..Progress::default()
+    });
     serde_json::to_value(&report).map_err(|e| PipelineError::Failed(format!("fit report: {e}")))
 }

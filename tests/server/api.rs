@@ -150,7 +150,10 @@ async fn submit_capture_fit_and_download() {
         .await
         .json()
         .expect("json");
-    for im in images["images"].as_array().expect("images") {
+    let images = images["images"].as_array().expect("images");
+    // The fit writes reconstructions, diffuse/specular, strips, weight maps, residuals.
+    assert!(images.len() >= 5, "{images:?}");
+    for im in images {
         let r = get(s, im["url"].as_str().expect("url")).await;
         assert_eq!(r.status, 200);
         assert!(r
@@ -417,7 +420,7 @@ async fn path_traversal_is_refused() {
     std::fs::write(ts.dir.path().join("secret.png"), secret).expect("write");
     std::os::unix::fs::symlink(
         ts.state_dir().join("secret.png"),
-        scan_dir.join("fit/link.png"),
+        scan_dir.join("fit/images/link.png"),
     )
     .expect("symlink");
     let manifest_path = scan_dir.join("session/session.json");
