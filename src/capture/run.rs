@@ -190,7 +190,11 @@ pub async fn capture_on(
     config
         .validate()
         .map_err(|e| CaptureError::Setup(e.to_string()))?;
-    let mut source = Source::from_config(config, &std::env::temp_dir())?;
+    // The command camera's files land outside the session, in a directory of this process.
+    let scratch = std::env::temp_dir().join(format!("btfrig-camera-{}", std::process::id()));
+    std::fs::create_dir_all(&scratch)
+        .map_err(|e| CaptureError::Setup(format!("{}: {e}", scratch.display())))?;
+    let mut source = Source::from_config(config, &scratch)?;
     let (mut store, report) = if resume {
         // `resume` journals what it found (kept, rejected, removed).
         SessionStore::resume(dir)?
