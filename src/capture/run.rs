@@ -111,10 +111,11 @@ pub enum CaptureError {
     Store(#[from] StoreError),
     #[error(transparent)]
     Synth(#[from] SynthError),
+    /// Not `#[from]`: that would make the error its own source and print it twice.
     #[error("rig: {0}")]
-    Rig(#[from] RigError),
-    #[error("camera, plan position {index}: {source}")]
-    Camera { index: usize, source: CameraError },
+    Rig(RigError),
+    #[error("camera, plan position {index}: {error}")]
+    Camera { index: usize, error: CameraError },
     #[error(
         "capture interrupted with {done} of {total} frames on disk; the rig is safe; \
          continue with `btfrig capture --resume {}`", dir.display()
@@ -608,9 +609,9 @@ impl Run<'_> {
                 self.rig.lamp(h, false),
             )
             .await;
-        let frame = frame.map_err(|source| CaptureError::Camera {
+        let frame = frame.map_err(|error| CaptureError::Camera {
             index: p.index,
-            source,
+            error,
         })?;
         off?;
         self.drain_events()?;
@@ -678,6 +679,12 @@ impl Run<'_> {
                 Err(_) => return Ok(()),
             }
         }
+    }
+}
+
+impl From<RigError> for CaptureError {
+    fn from(e: RigError) -> Self {
+        CaptureError::Rig(e)
     }
 }
 
