@@ -134,6 +134,12 @@ impl CaptureError {
     }
 }
 
+fn validate(config: &Config) -> Result<(), CaptureError> {
+    config
+        .validate()
+        .map_err(|e| CaptureError::Setup(e.to_string()))
+}
+
 /// The config saved in a session directory by [`capture`], if any.
 pub fn saved_config(dir: &Path) -> Result<Option<Config>, CaptureError> {
     let path = dir.join(CONFIG_FILE);
@@ -155,9 +161,7 @@ pub async fn capture(
     progress: &(dyn Fn(&CaptureProgress) + Sync),
     mut cancel: watch::Receiver<bool>,
 ) -> Result<CaptureSummary, CaptureError> {
-    config
-        .validate()
-        .map_err(|e| CaptureError::Setup(e.to_string()))?;
+    validate(config)?;
     progress(&CaptureProgress {
         done: 0,
         total: 0,
@@ -188,9 +192,7 @@ pub async fn capture_on(
     mut cancel: watch::Receiver<bool>,
 ) -> Result<CaptureSummary, CaptureError> {
     let started = Instant::now();
-    config
-        .validate()
-        .map_err(|e| CaptureError::Setup(e.to_string()))?;
+    validate(config)?;
     // The command camera's files land outside the session, in a directory of this process.
     let scratch = std::env::temp_dir().join(format!("btfrig-camera-{}", std::process::id()));
     std::fs::create_dir_all(&scratch)
