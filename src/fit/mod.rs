@@ -14,6 +14,7 @@
 pub mod bench;
 pub mod fixture;
 pub mod images;
+pub mod joint;
 pub mod linear;
 pub mod load;
 pub mod observations;

@@ -53,7 +53,7 @@ pub struct BasisSet {
 
 /// One free θ entry.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Param {
+pub(crate) enum Param {
     Diffuse(usize, usize),
     Specular(usize, usize),
     Rho(usize),
@@ -95,7 +95,8 @@ impl BasisSet {
         self.bases.is_empty()
     }
 
-    fn params(&self) -> Vec<Param> {
+    /// The free θ entries in layout order.
+    pub(crate) fn params(&self) -> Vec<Param> {
         let mut out = Vec::new();
         for (m, f) in self.free.iter().enumerate() {
             if f.diffuse {
