@@ -47,6 +47,10 @@ pub struct Report {
     pub rms_initial: f64,
     /// Final RMS, `sqrt(E / residuals)`.
     pub rms: f64,
+    /// `estimate full`: the RMS of the reflectance fit with the lights as commanded (the
+    /// paper's 18.2 beside its 7.7); absent for a reflectance fit.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub rms_reflectance_only: Option<f64>,
     /// Wall time of the whole fit (load, solve, outputs).
     pub wall_seconds: f64,
     /// Of which loading the session.
@@ -61,8 +65,14 @@ pub struct Report {
     pub history: Vec<IterationRecord>,
     /// The fitted bases (in the solver's gauge).
     pub bases: Vec<BasisReport>,
-    /// The calibration used (in force; unchanged by a reflectance fit).
+    /// The calibration the fit ends with: the fitted `{q, t, eta}` for `estimate full` (the
+    /// value the calibration loop and the server store), else the one in force.
     pub calibration: Calibration,
+    /// The calibration in force at capture (the start of the fit).
+    pub calibration_in_force: Calibration,
+    /// `estimate full`: the height whose `eta` is held (intensity gauge, see `fit::joint`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub eta_reference_height: Option<usize>,
     /// Frames used.
     pub frames: usize,
     /// Pixels and observations kept and excluded.

@@ -9,10 +9,12 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 
 use super::images;
+use super::joint::{solve_joint, JointProblem};
 use super::load::{load_session, read_frame, Loaded};
+use super::observations::Observations;
 use super::problem::{BasisSet, Problem, ShadingTable};
 use super::report::{bases_of, Report};
-use super::solver::{solve, IterationRecord, Options, Solution, SolverKind};
+use super::solver::{solve, IterationRecord, Options, Solution, SolverKind, Summary};
 use super::truth::{compare, read_truth};
 use super::FitError;
 use crate::session::npy::Array;
@@ -24,9 +26,10 @@ pub enum Estimate {
     /// Reflection parameters and weights (shape, lights, eta as recorded).
     #[default]
     Reflectance,
-    /// Also shape, light positions and intensities (the joint fit; falls back for now).
+    /// Also the rig calibration: light positions (eq 17) and intensities per height (eq 18).
+    /// Shape (distances along rays) is not estimated yet: it stays as recorded, with a warning.
     Full,
-    /// Choose by the data (falls back to `reflectance` for now).
+    /// Choose by the data: `full` (every session has lights with a calibration to refine).
     Auto,
 }
 
@@ -112,25 +115,27 @@ pub fn fit_session(
     let loaded = load_session(session, &|| {})?;
     let load_seconds = start.elapsed().as_secs_f64();
     let mut warnings = Vec::new();
-    if options.estimate != Estimate::Reflectance {
-        let w = format!(
-            "estimate {:?}: the joint fit of shape, light positions and intensities is not \
-             implemented yet; fitted the reflectance only (shape and lights as recorded)",
-            options.estimate
-        )
-        .to_lowercase();
+    let joint = options.estimate != Estimate::Reflectance;
+    if joint {
+        let w = "estimate full: shape (distances along rays) is not estimated yet; it stays as \
+                 recorded, the rig calibration (q, t, eta) is fitted"
+            .to_string();
         tracing::warn!("{w}");
         warnings.push(w);
     }
     for f in &loaded.skipped_frames {
         warnings.push(format!("{f}: skipped (flagged occluded)"));
     }
+    let in_force = loaded.manifest.calibration;
     let obs = &loaded.observations;
     let shading = ShadingTable::new(obs);
     let problem = Problem {
         obs,
         shading: &shading,
     };
+    let cancel = AtomicBool::new(false);
+    // The reflectance fit with the lights as commanded: the whole fit for `reflectance`, the
+    // start (and the "before" RMS of the paper's 18.2 -> 7.7) for `full`.
     let mut observer = |r: &IterationRecord| {
         progress(&FitProgress {
             iteration: r.iteration,
@@ -138,14 +143,65 @@ pub fn fit_session(
             rms: r.rms,
         })
     };
-    let cancel = AtomicBool::new(false);
-    let (solution, summary) = solve(
+    let (mut solution, mut summary) = solve(
         &problem,
         &BasisSet::generic(options.specular_bases),
         &options.solver_options(),
         &mut observer,
         &cancel,
     )?;
+    let mut calibration = in_force;
+    let mut rms_reflectance_only = None;
+    let mut eta_reference_height = None;
+    let relit;
+    let (obs, shading) = if joint {
+        let jp = JointProblem::new(obs, &in_force)?;
+        eta_reference_height = Some(jp.reference());
+        // The joint records continue the reflectance fit's numbering and clock.
+        let offset = summary.iterations + 1;
+        let solve_seconds = summary.wall_seconds;
+        let mut observer = |r: &IterationRecord| {
+            progress(&FitProgress {
+                iteration: r.iteration + offset,
+                seconds: r.seconds + solve_seconds,
+                rms: r.rms,
+            })
+        };
+        let (js, jsum) = solve_joint(
+            &jp,
+            &solution.set,
+            &in_force,
+            &options.solver_options(),
+            &mut observer,
+            &cancel,
+        )?;
+        rms_reflectance_only = Some(summary.rms);
+        calibration = js.calibration;
+        let mut history = summary.history.clone();
+        history.extend(jsum.history.iter().map(|r| IterationRecord {
+            iteration: r.iteration + offset,
+            seconds: r.seconds + solve_seconds,
+            rms: r.rms,
+        }));
+        summary = Summary {
+            iterations: summary.iterations + jsum.iterations,
+            passes: summary.passes + jsum.passes,
+            rms_initial: summary.rms_initial,
+            wall_seconds: solve_seconds + jsum.wall_seconds,
+            history,
+            ..jsum
+        };
+        solution = Solution {
+            set: js.set,
+            weights: js.weights,
+            status: js.status,
+        };
+        relit = jp.relit(&calibration);
+        let shading = ShadingTable::new(&relit);
+        (&relit, shading)
+    } else {
+        (obs, shading)
+    };
 
     let truth = match &loaded.manifest.truth {
         Some(rel) => match read_truth(session, rel, obs.width, obs.height) {
@@ -171,14 +227,18 @@ pub fn fit_session(
     })?;
     write_weights(&loaded, &solution, out)?;
     let image_files = if options.images {
-        write_images(&loaded, &solution, &shading, options, out)?
+        write_images(&loaded, obs, &solution, &shading, options, out)?
     } else {
         Vec::new()
     };
     let report = Report {
         session: session.display().to_string(),
         solver: summary.solver.name(),
-        estimate: vec!["reflection", "weights"],
+        estimate: if joint {
+            vec!["reflection", "weights", "light_position", "light_intensity"]
+        } else {
+            vec!["reflection", "weights"]
+        },
         estimate_requested: options.estimate,
         warnings,
         termination: summary.termination,
@@ -186,6 +246,7 @@ pub fn fit_session(
         residuals: summary.residuals,
         rms_initial: summary.rms_initial,
         rms: summary.rms,
+        rms_reflectance_only,
         wall_seconds: start.elapsed().as_secs_f64(),
         load_seconds,
         solve_seconds: summary.wall_seconds,
@@ -193,7 +254,9 @@ pub fn fit_session(
         passes: summary.passes,
         history: summary.history.clone(),
         bases: bases_of(&solution.set),
-        calibration: loaded.manifest.calibration,
+        calibration,
+        calibration_in_force: in_force,
+        eta_reference_height,
         frames: obs.frames.len(),
         counts: obs.counts,
         held_pixels: summary.held_pixels,
@@ -240,12 +303,12 @@ fn chosen_frames(loaded: &Loaded, requested: &[usize]) -> Vec<usize> {
 
 fn write_images(
     loaded: &Loaded,
+    obs: &Observations,
     solution: &Solution,
     shading: &ShadingTable,
     options: &FitOptions,
     out: &Path,
 ) -> Result<Vec<String>, FitError> {
-    let obs = &loaded.observations;
     let dir = out.join("images");
     std::fs::create_dir_all(&dir).map_err(|source| FitError::Io {
         path: dir.clone(),

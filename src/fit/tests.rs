@@ -43,6 +43,78 @@ fn small_vase() -> &'static Path {
     })
 }
 
+/// The small vase (seed 1) with the paper-like calibration error (1% scale, 1.5 degrees,
+/// 20 mm, eta within 10%) and exact range, written once per process.
+fn small_vase_miscalibrated() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = scratch("vase-small-calibration-error");
+        let mut config = Config::embedded_default().expect("embedded config");
+        let spec = &mut config.camera.synthetic;
+        spec.scene = SceneKind::Vase;
+        spec.calibration_error = CalibrationError::Paper;
+        spec.range_noise = RangeNoiseKind::None;
+        spec.seed = 1;
+        Size::Small.apply(&mut config.camera);
+        let scene = Scene::from_config(&config);
+        write_session(&scene, &config, &dir).expect("synthetic session");
+        dir
+    })
+}
+
+/// `--estimate full` with exact shape: the rig calibration is recovered. Tolerances: RMS within
+/// 2% of the RMS at the truth; every light within 2 mm (the lights are ~600 mm away, the
+/// paper-like error moves them by 20-40 mm); eta within 0.005 in the truth's intensity scale
+/// (the gauge holds the reference height); the reflectance-only RMS at least 2.5x higher
+/// (measured 5.73 vs 2.00; the paper has 18.2 vs 7.7).
+#[test]
+fn small_vase_full_fit_recovers_the_rig_calibration() {
+    let out = scratch("fit-small-full");
+    let options = FitOptions {
+        estimate: Estimate::Full,
+        images: false,
+        ..FitOptions::default()
+    };
+    let seen = Mutex::new(Vec::<FitProgress>::new());
+    let progress = |p: &FitProgress| seen.lock().expect("lock").push(*p);
+    let report = fit_session(small_vase_miscalibrated(), &out, &options, &progress).expect("fit");
+    let truth = report.truth.as_ref().expect("truth block");
+    let before = report.rms_reflectance_only.expect("reflectance-only rms");
+    println!(
+        "rms {:.4} (truth {:.4}, reflectance only {before:.4}), light error {:.3} mm, \
+         eta error {:.5}, {} iterations, {:.1} s, calibration {:?}",
+        report.rms,
+        truth.rms_at_truth,
+        truth.light_position_error_mm_max,
+        truth.eta_error_max,
+        report.iterations,
+        report.solve_seconds,
+        report.calibration
+    );
+    assert!(truth.rms_ratio <= 1.02, "{truth:?}");
+    assert!(truth.light_position_error_mm_max <= 2.0, "{truth:?}");
+    assert!(truth.eta_error_max <= 0.005, "{truth:?}");
+    assert!(before >= 2.5 * report.rms, "{before} vs {}", report.rms);
+    assert!(truth.rho_relative_error[0] < 0.02, "{truth:?}");
+    assert!(truth.albedo_relative_error_median < 0.02, "{truth:?}");
+    assert_eq!(
+        report.estimate,
+        ["reflection", "weights", "light_position", "light_intensity"]
+    );
+    assert_ne!(report.calibration, report.calibration_in_force);
+    assert!(report.warnings.iter().any(|w| w.contains("shape")));
+    let h = report.eta_reference_height.expect("reference height");
+    assert_eq!(
+        report.calibration.eta[h],
+        report.calibration_in_force.eta[h]
+    );
+    let seen = seen.into_inner().expect("lock");
+    assert_eq!(seen.len(), report.history.len());
+    assert!(seen
+        .windows(2)
+        .all(|w| w[1].iteration == w[0].iteration + 1 && w[1].seconds >= w[0].seconds));
+}
+
 /// A copy of the small vase session to damage.
 fn copy_of_small_vase(name: &str) -> PathBuf {
     let src = small_vase();
@@ -68,9 +140,8 @@ fn edit_manifest(dir: &Path, edit: impl FnOnce(&mut Manifest)) {
 #[test]
 fn small_vase_fit_meets_the_accuracy_targets() {
     let out = scratch("fit-small");
-    // `full` falls back to the reflectance fit with a warning (the joint fit is a later issue).
     let options = FitOptions {
-        estimate: Estimate::Full,
+        estimate: Estimate::Reflectance,
         ..FitOptions::default()
     };
     let seen = Mutex::new(Vec::<FitProgress>::new());
@@ -95,14 +166,8 @@ fn small_vase_fit_meets_the_accuracy_targets() {
     assert!(truth.normal_error_deg_median < 1e-3 && truth.light_position_error_mm_max < 1e-6);
     assert!(report.rms_initial > 2.0 * report.rms, "{report:?}");
     assert_eq!(report.estimate, ["reflection", "weights"]);
-    assert!(
-        report
-            .warnings
-            .iter()
-            .any(|w| w.contains("not implemented")),
-        "{:?}",
-        report.warnings
-    );
+    assert!(report.rms_reflectance_only.is_none());
+    assert_eq!(report.calibration, report.calibration_in_force);
     // Progress: once at the start and per iteration, as in the history.
     let seen = seen.into_inner().expect("lock");
     assert_eq!(seen.len(), report.history.len());

@@ -10,6 +10,7 @@ use std::path::Path;
 use nalgebra::Vector3;
 use serde::Serialize;
 
+use super::joint::reference_height;
 use super::linear::SolveStatus;
 use super::observations::Observations;
 use super::problem::{BasisSet, Free, Mode, Problem, ShadingTable};
@@ -46,13 +47,15 @@ pub struct TruthReport {
     pub normal_error_deg_median: f64,
     /// Largest distance between a frame's light used by the fit and its true light (mm).
     pub light_position_error_mm_max: f64,
-    /// Largest `|eta_used - eta_true|` over the frames.
+    /// Largest `|k eta_used - eta_true|` over the frames, `k` putting the estimate in the
+    /// truth's intensity scale at the reference height (the gauge of `fit::joint`).
     pub eta_error_max: f64,
     /// Per specular basis (in order): `|rho - rho_true| / |rho_true|`.
     pub rho_relative_error: Vec<f64>,
     /// Per specular basis: the largest channel's `|s - s_true| / s_true` (in the gauge).
     pub s_relative_error: Vec<f64>,
-    /// Median over pixels and RGB of `|w - w_true| / w_true` of the diffuse (albedo) weights.
+    /// Median over pixels and RGB of `|w / k - w_true| / w_true` of the diffuse (albedo)
+    /// weights (`k` as for `eta_error_max`).
     pub albedo_relative_error_median: f64,
     /// Pixels compared.
     pub pixels: usize,
@@ -211,11 +214,20 @@ pub fn compare(
             cos.is_finite().then(|| cos.acos().to_degrees())
         })
         .collect();
+    // The intensity gauge (see `fit::joint`): only eta ratios are measured, so the estimate is
+    // put in the truth's scale at the reference height (eta times k, weights divided by k).
+    let k = reference_height(obs)
+        .and_then(|h| {
+            let f = obs.frames.iter().position(|f| f.height == h)?;
+            Some(true_obs.frames[f].light.eta / obs.frames[f].light.eta)
+        })
+        .filter(|k| k.is_finite() && *k > 0.0)
+        .unwrap_or(1.0);
     let mut light_err = 0.0f64;
     let mut eta_err = 0.0f64;
     for (f, t) in obs.frames.iter().zip(&true_obs.frames) {
         light_err = light_err.max((f.light.position - t.light.position).norm());
-        eta_err = eta_err.max((f.light.eta - t.light.eta).abs());
+        eta_err = eta_err.max((k * f.light.eta - t.light.eta).abs());
     }
     let spec = |s: &BasisSet| -> Vec<usize> {
         (0..s.len())
@@ -240,7 +252,7 @@ pub fn compare(
         for c in 0..3.min(n).min(nt) {
             let want = tw[p * nt + c];
             if want > 1.0 {
-                albedo.push((weights[p * n + c] - want).abs() / want);
+                albedo.push((weights[p * n + c] / k - want).abs() / want);
             }
         }
     }
