@@ -12,6 +12,7 @@
 
 pub mod api;
 pub mod auth;
+pub mod calibration;
 pub mod client;
 pub mod error;
 pub mod events;
@@ -175,14 +176,13 @@ impl Ctx {
         status
     }
 
-    /// The calibration in force: the latest a fit produced, else the config's.
-    pub fn calibration_in_force(&self) -> Result<(CalibrationConfig, Option<String>), StoreError> {
-        let latest = self.store.calibrations()?.into_iter().rev().find_map(|c| {
-            serde_json::from_value::<CalibrationConfig>(c.calibration)
-                .ok()
-                .map(|cal| (cal, Some(c.scan_id)))
-        });
-        Ok(latest.unwrap_or_else(|| (self.config.calibration.clone(), None)))
+    /// The calibration in force: the latest of the history ([`calibration`]), else the
+    /// config's; with the session that produced it.
+    pub fn calibration_in_force(
+        &self,
+    ) -> Result<(CalibrationConfig, Option<String>), calibration::CalibrationLoopError> {
+        let (cal, row) = calibration::in_force(&self.store, &self.config.calibration)?;
+        Ok((cal, row.map(|r| r.session)))
     }
 }
 

@@ -48,6 +48,10 @@ pub struct CalibrationEntry {
     pub created: String,
     /// `{q, t, eta}` as in report.json.
     pub calibration: serde_json::Value,
+    /// The fit's final RMS (8-bit), when a fit produced it.
+    pub rms: Option<f64>,
+    /// Why it was stored when not by a fit (e.g. `revert of #3`).
+    pub note: Option<String>,
 }
 
 /// The queue.
@@ -72,6 +76,18 @@ impl Store {
                 created TEXT NOT NULL, calibration TEXT NOT NULL);
              CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);",
         )?;
+        // Columns added with the calibration loop; older files gain them empty.
+        let has_rms: bool = conn.query_row(
+            "SELECT COUNT(*) FROM pragma_table_info('calibrations') WHERE name = 'rms'",
+            [],
+            |r| r.get::<_, i64>(0).map(|n| n > 0),
+        )?;
+        if !has_rms {
+            conn.execute_batch(
+                "ALTER TABLE calibrations ADD COLUMN rms REAL;
+                 ALTER TABLE calibrations ADD COLUMN note TEXT;",
+            )?;
+        }
         conn.pragma_update(None, "user_version", SCHEMA_VERSION)?;
         let scans = {
             let mut stmt = conn.prepare("SELECT id, record FROM scans ORDER BY seq")?;
@@ -211,29 +227,48 @@ impl Store {
         created: &str,
         calibration: &serde_json::Value,
     ) -> Result<(), StoreError> {
-        self.db().execute(
-            "INSERT INTO calibrations (scan_id, created, calibration) VALUES (?1, ?2, ?3)",
-            params![scan_id, created, calibration.to_string()],
+        self.add_calibration_entry(scan_id, created, calibration, None, None)
+            .map(|_| ())
+    }
+
+    /// Store a calibration with the fit's RMS and a note; returns its `seq`.
+    pub fn add_calibration_entry(
+        &self,
+        scan_id: &str,
+        created: &str,
+        calibration: &serde_json::Value,
+        rms: Option<f64>,
+        note: Option<&str>,
+    ) -> Result<i64, StoreError> {
+        let db = self.db();
+        db.execute(
+            "INSERT INTO calibrations (scan_id, created, calibration, rms, note)
+             VALUES (?1, ?2, ?3, ?4, ?5)",
+            params![scan_id, created, calibration.to_string(), rms, note],
         )?;
-        Ok(())
+        Ok(db.last_insert_rowid())
     }
 
     /// Every stored calibration, oldest first.
     pub fn calibrations(&self) -> Result<Vec<CalibrationEntry>, StoreError> {
         let db = self.db();
-        let mut stmt =
-            db.prepare("SELECT seq, scan_id, created, calibration FROM calibrations ORDER BY seq")?;
+        let mut stmt = db.prepare(
+            "SELECT seq, scan_id, created, calibration, rms, note FROM calibrations ORDER BY seq",
+        )?;
         let rows = stmt.query_map([], |r| {
             Ok((
-                r.get::<_, i64>(0)?,
-                r.get::<_, String>(1)?,
-                r.get::<_, String>(2)?,
-                r.get::<_, String>(3)?,
+                (
+                    r.get::<_, i64>(0)?,
+                    r.get::<_, String>(1)?,
+                    r.get::<_, String>(2)?,
+                    r.get::<_, String>(3)?,
+                ),
+                (r.get::<_, Option<f64>>(4)?, r.get::<_, Option<String>>(5)?),
             ))
         })?;
         let mut out = Vec::new();
         for row in rows {
-            let (seq, scan_id, created, text) = row?;
+            let ((seq, scan_id, created, text), (rms, note)) = row?;
             let calibration = serde_json::from_str(&text).map_err(|e| StoreError::Corrupt {
                 id: scan_id.clone(),
                 problem: format!("calibration {seq}: {e}"),
@@ -243,6 +278,8 @@ impl Store {
                 scan_id,
                 created,
                 calibration,
+                rms,
+                note,
             });
         }
         Ok(out)

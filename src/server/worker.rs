@@ -405,14 +405,9 @@ fn store_report(ctx: &Ctx, id: &str, report: &serde_json::Value) -> Result<(), S
         crate::session::atomic::write_atomic(&path, &text)
             .map_err(|e| format!("{}: {e}", path.display()))?;
     }
-    if let Some(cal) = report.get("calibration") {
-        if serde_json::from_value::<crate::config::CalibrationConfig>(cal.clone()).is_ok() {
-            ctx.store
-                .add_calibration(id, &now_rfc3339(), cal)
-                .map_err(|e| e.to_string())?;
-        } else {
-            tracing::warn!(scan = %id, "report.json calibration is not {{q, t, eta}}; not kept");
-        }
+    // Only a fit that estimated the rig calibration changes the one in force.
+    if let Err(e) = super::calibration::record_fit(&ctx.store, id, report) {
+        tracing::warn!(scan = %id, "report.json calibration not kept: {e}");
     }
     Ok(())
 }
