@@ -49,6 +49,9 @@ enum Command {
     Synth(SynthArgs),
     /// Fit the reflectance of a recorded session: report.json, weights.npy and images in --out.
     Fit(cmd::fit::FitArgs),
+    /// The rig calibration in force and its history in a state directory (show, history,
+    /// revert); `fit --estimate full --state-dir` appends to it, `capture --state-dir` uses it.
+    Calibration(cmd::calibration::CalibrationArgs),
     /// Benchmark both reflectance solvers on a synthetic scene (or a given session).
     #[command(hide = true)]
     FitBench(FitBenchArgs),
@@ -149,6 +152,10 @@ struct CaptureArgs {
     /// Simulated rig's time compression (overrides rig.sim.speedup).
     #[arg(long, value_name = "K")]
     speedup: Option<f64>,
+    /// Use the calibration in force of this state directory's history (`btfrig calibration`)
+    /// instead of the config's `[calibration]` (new sessions only).
+    #[arg(long, value_name = "DIR", conflicts_with = "resume")]
+    state_dir: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]
@@ -392,6 +399,7 @@ fn main() -> anyhow::Result<()> {
         Command::Demo(args) => demo(args),
         Command::Replay(args) => replay(args),
         Command::Fit(args) => cmd::fit::fit(args),
+        Command::Calibration(args) => write_stdout(&cmd::calibration::run(args)?),
         Command::FitBench(args) => fit_bench(args),
     }
 }
@@ -876,6 +884,13 @@ fn capture(args: CaptureArgs) -> anyhow::Result<()> {
     }
     if let Some(k) = args.speedup {
         config.rig.sim.speedup = k;
+    }
+    if let Some(state) = &args.state_dir {
+        let seq = cmd::calibration::apply_in_force(&mut config, state)?;
+        match seq {
+            Some(seq) => eprintln!("calibration in force: history entry #{seq}"),
+            None => eprintln!("calibration in force: the config's (no history)"),
+        }
     }
     let summary = runtime()?.block_on(cmd::capture::run(&config, &dir, resume))?;
     write_stdout(&format!("{summary}\n"))

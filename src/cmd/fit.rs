@@ -40,7 +40,19 @@ fn summary(report: &btfrig::fit::report::Report, out: &Path) -> String {
         report.iterations,
         report.wall_seconds
     );
+    if let Some(before) = report.rms_reflectance_only {
+        let c = &report.calibration;
+        text.push_str(&format!(
+            "rig calibration fitted: rms {before:.3} with the lights as commanded -> {:.3}; \
+             q {:?} t {:?} eta {:?}\n",
+            report.rms, c.q, c.t, c.eta
+        ));
+    }
     if let Some(t) = &report.truth {
+        text.push_str(&format!(
+            "vs truth: worst light {:.3} mm, worst eta {:.5}, median normal {:.3} deg\n",
+            t.light_position_error_mm_max, t.eta_error_max, t.normal_error_deg_median
+        ));
         text.push_str(&format!(
             "vs truth: rms at truth {:.3} (final/truth {:.4}), rho error {:?}, s error {:?}, \
              median albedo error {:.4}\n",
@@ -70,7 +82,8 @@ pub struct FitArgs {
     /// Output directory (created if needed).
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
-    /// Parameter groups: `full` and `auto` fall back to `reflectance` until the joint fit exists.
+    /// Parameter groups: `full` (and `auto`) also fit the rig calibration (q, t, eta); the
+    /// shape stays as recorded for now.
     #[arg(long, value_enum, default_value = "reflectance")]
     pub estimate: EstimateArg,
     /// The minimiser.
@@ -85,6 +98,10 @@ pub struct FitArgs {
     /// Skip the images.
     #[arg(long)]
     pub no_images: bool,
+    /// Append a `full` fit's calibration to this state directory's history (the calibration
+    /// the next `capture --state-dir` / `serve` uses; see `btfrig calibration`).
+    #[arg(long, value_name = "DIR")]
+    pub state_dir: Option<PathBuf>,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -133,5 +150,12 @@ pub fn fit(args: FitArgs) -> anyhow::Result<()> {
     let result = fit_session(&args.session, &args.out, &options, &progress);
     bar.finish();
     let report = result.with_context(|| format!("fitting {}", args.session.display()))?;
-    crate::write_stdout(&format!("{}\n", summary(&report, &args.out)))
+    let mut text = summary(&report, &args.out);
+    if let Some(state) = &args.state_dir {
+        match super::calibration::record(state, &args.session, &args.out)? {
+            Some(seq) => text.push_str(&format!("\ncalibration history entry #{seq} in force")),
+            None => text.push_str("\ncalibration unchanged (not a full fit)"),
+        }
+    }
+    crate::write_stdout(&format!("{text}\n"))
 }

@@ -1,0 +1,128 @@
+//! `btfrig calibration show|history|revert`: the calibration loop's history in a state
+//! directory (the same one `btfrig serve` uses), see `btfrig::server::calibration`.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context as _;
+use btfrig::config::{CalibrationConfig, Config};
+use btfrig::server::calibration::{history, in_force, open_store, record_fit, revert, HistoryRow};
+
+/// Arguments of `btfrig calibration`.
+#[derive(Debug, clap::Args)]
+pub struct CalibrationArgs {
+    /// What to do.
+    #[command(subcommand)]
+    pub action: CalibrationAction,
+    /// State directory holding the history (queue.sqlite3, as `btfrig serve` uses).
+    #[arg(long, value_name = "DIR", global = true, required = true)]
+    pub state_dir: Option<PathBuf>,
+    /// Config file whose `[calibration]` applies before any history (embedded default if absent).
+    #[arg(long, value_name = "FILE", global = true)]
+    pub config: Option<PathBuf>,
+    /// JSON instead of text.
+    #[arg(long, global = true)]
+    pub json: bool,
+}
+
+/// `btfrig calibration` subcommands.
+#[derive(Debug, clap::Subcommand)]
+pub enum CalibrationAction {
+    /// The calibration in force and where it comes from.
+    Show,
+    /// Every stored calibration with session, date, RMS and the value it replaced.
+    History,
+    /// Put back the value in force before the latest entry (recorded as a new entry).
+    Revert,
+}
+
+fn config_calibration(path: Option<&Path>) -> anyhow::Result<CalibrationConfig> {
+    Ok(match path {
+        Some(p) => Config::load(p)?.calibration,
+        None => Config::embedded_default()?.calibration,
+    })
+}
+
+fn row_text(r: &HistoryRow) -> String {
+    let rms = r.rms.map_or("-".to_string(), |v| format!("{v:.4}"));
+    let note = r
+        .note
+        .as_deref()
+        .map(|n| format!(" ({n})"))
+        .unwrap_or_default();
+    format!(
+        "#{} {} session {} rms {rms}{note}\n  now      q {:?} t {:?} eta {:?}\n  previous q {:?} t {:?} eta {:?}\n",
+        r.seq,
+        r.created,
+        r.session,
+        r.calibration.q,
+        r.calibration.t,
+        r.calibration.eta,
+        r.previous.q,
+        r.previous.t,
+        r.previous.eta
+    )
+}
+
+/// Run `btfrig calibration`.
+pub fn run(args: CalibrationArgs) -> anyhow::Result<String> {
+    let dir = args.state_dir.context("give --state-dir DIR")?;
+    let config = config_calibration(args.config.as_deref())?;
+    let store = open_store(&dir)?;
+    Ok(match args.action {
+        CalibrationAction::Show => {
+            let (cal, row) = in_force(&store, &config)?;
+            if args.json {
+                to_json(&serde_json::json!({"calibration": cal, "entry": row}))?
+            } else {
+                match row {
+                    Some(r) => format!("in force: history entry\n{}", row_text(&r)),
+                    None => format!(
+                        "in force: the config's [calibration] (no history)\n  q {:?} t {:?} eta {:?}\n",
+                        cal.q, cal.t, cal.eta
+                    ),
+                }
+            }
+        }
+        CalibrationAction::History => {
+            let rows = history(&store, &config)?;
+            if args.json {
+                to_json(&rows)?
+            } else if rows.is_empty() {
+                "no calibration history\n".into()
+            } else {
+                rows.iter().map(row_text).collect()
+            }
+        }
+        CalibrationAction::Revert => {
+            let r = revert(&store, &config)?;
+            if args.json {
+                to_json(&r)?
+            } else {
+                format!("reverted; in force now:\n{}", row_text(&r))
+            }
+        }
+    })
+}
+
+/// `btfrig fit --state-dir`: append a `full` fit's calibration to the history.
+pub fn record(state_dir: &Path, session: &Path, out: &Path) -> anyhow::Result<Option<i64>> {
+    let path = out.join("report.json");
+    let text = std::fs::read_to_string(&path).with_context(|| path.display().to_string())?;
+    let report: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| path.display().to_string())?;
+    let store = open_store(state_dir)?;
+    Ok(record_fit(&store, &session.display().to_string(), &report)?)
+}
+
+/// `btfrig capture --state-dir`: the calibration in force from the history.
+pub fn apply_in_force(config: &mut Config, state_dir: &Path) -> anyhow::Result<Option<i64>> {
+    let store = open_store(state_dir)?;
+    let (cal, row) = in_force(&store, &config.calibration)?;
+    config.calibration = cal;
+    Ok(row.map(|r| r.seq))
+}
+
+/// Pretty JSON text with a newline.
+fn to_json<T: serde::Serialize>(v: &T) -> anyhow::Result<String> {
+    Ok(serde_json::to_string_pretty(v)? + "\n")
+}
