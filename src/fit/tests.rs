@@ -49,17 +49,83 @@ fn small_vase_miscalibrated() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
         let dir = scratch("vase-small-calibration-error");
-        let mut config = Config::embedded_default().expect("embedded config");
-        let spec = &mut config.camera.synthetic;
-        spec.scene = SceneKind::Vase;
-        spec.calibration_error = CalibrationError::Paper;
-        spec.range_noise = RangeNoiseKind::None;
-        spec.seed = 1;
-        Size::Small.apply(&mut config.camera);
+        let config = small_vase_config(CalibrationError::Paper);
         let scene = Scene::from_config(&config);
         write_session(&scene, &config, &dir).expect("synthetic session");
         dir
     })
+}
+
+/// The small vase's config (seed 1, exact range) with `error`.
+fn small_vase_config(error: CalibrationError) -> Config {
+    let mut config = Config::embedded_default().expect("embedded config");
+    let spec = &mut config.camera.synthetic;
+    spec.scene = SceneKind::Vase;
+    spec.calibration_error = error;
+    spec.range_noise = RangeNoiseKind::None;
+    spec.seed = 1;
+    Size::Small.apply(&mut config.camera);
+    config
+}
+
+/// The calibration loop across two captures of the same (simulated) rig: the first session's
+/// `full` fit is recorded in a state directory's history; the second capture takes its
+/// commanded lights from the calibration in force there, so its reflectance-only fit (lights as
+/// commanded) is already at the noise floor and its lights are within the first fit's error.
+#[test]
+fn calibration_loop_second_capture_uses_the_refined_calibration() {
+    use crate::server::calibration::{history, in_force, open_store, record_fit};
+    let first = small_vase_miscalibrated();
+    let full = FitOptions {
+        estimate: Estimate::Full,
+        images: false,
+        ..FitOptions::default()
+    };
+    let report1 = fit_session(first, &scratch("loop-fit-1"), &full, &|_| {}).expect("fit 1");
+    let store = open_store(&scratch("loop-state")).expect("store");
+    let json1 = serde_json::to_value(&report1).expect("json");
+    let seq = record_fit(&store, "first", &json1).expect("record");
+    assert!(seq.is_some());
+
+    // The second capture: same rig (true calibration), the history's calibration in force.
+    let first_config = small_vase_config(CalibrationError::Paper);
+    let mut config = small_vase_config(CalibrationError::None);
+    let (cal, row) = in_force(&store, &config.calibration).expect("in force");
+    assert_eq!(row.map(|r| r.session), Some("first".to_string()));
+    assert_eq!(cal.calibration(), report1.calibration);
+    config.calibration = cal;
+    let mut scene = Scene::from_config(&config);
+    scene.calibration = Scene::from_config(&first_config).calibration;
+    let second = scratch("loop-session-2");
+    write_session(&scene, &config, &second).expect("second session");
+    let manifest = Manifest::load(&second).expect("manifest");
+    assert_eq!(manifest.calibration, report1.calibration);
+
+    let reflectance = FitOptions {
+        images: false,
+        ..FitOptions::default()
+    };
+    let report2 =
+        fit_session(&second, &scratch("loop-fit-2"), &reflectance, &|_| {}).expect("fit 2");
+    let truth2 = report2.truth.as_ref().expect("truth");
+    let before = report1
+        .rms_reflectance_only
+        .expect("first rms as commanded");
+    println!(
+        "first session as commanded {before:.4}; second session reflectance-only {:.4} \
+         (truth {:.4}), its commanded lights within {:.3} mm",
+        report2.rms, truth2.rms_at_truth, truth2.light_position_error_mm_max
+    );
+    assert!(truth2.rms_ratio <= 1.02, "{truth2:?}");
+    assert!(report2.rms < 0.5 * before, "{} vs {before}", report2.rms);
+    assert!(truth2.light_position_error_mm_max <= 2.0, "{truth2:?}");
+    // A reflectance fit leaves the history alone.
+    let json2 = serde_json::to_value(&report2).expect("json");
+    assert_eq!(record_fit(&store, "second", &json2).expect("record"), None);
+    assert_eq!(
+        history(&store, &config.calibration).expect("history").len(),
+        1
+    );
 }
 
 /// `--estimate full` with exact shape: the rig calibration is recovered. Tolerances: RMS within
