@@ -1,15 +1,17 @@
-//! The estimator, part 1: observations from a session, eq 7 per pixel, the reflectance fit
-//! (reflection parameters θ and weights with shape, lights and eta fixed) by two minimisers, and
-//! the report and images of a fit.
+//! The estimator: observations from a session, eq 7 per pixel, the reflectance fit (reflection
+//! parameters θ and weights with shape, lights and eta fixed) by two minimisers, the joint fit
+//! of reflectance and rig calibration ([`joint`], `estimate full`; shape fixed), and the report
+//! and images of a fit.
 //!
 //! Layout (Ceres-like): [`observations`] (the data, built by pure steps), [`problem`] (parameter
 //! blocks, precomputed shading, the cost kernel and its Jacobian products), [`linear`] (eq 7,
-//! robust), [`solver`] (options, LM-based minimisers, summary, observer, cancellation);
+//! robust), [`solver`] (options, LM-based minimisers, summary, observer, cancellation),
+//! [`joint`] (variable projection over θ and the calibration globals q, t, eta);
 //! [`load`], [`truth`], [`report`], [`images`] and [`run`] are the thin I/O modules around them;
 //! [`fixture`] builds in-memory scenes with known truth for tests and benchmarks.
 //!
-//! Architecture Invariant: `observations`, `problem`, `linear` and `solver` do no I/O and know no
-//! tokio or paths; only `load`, `truth`, `report`, `images` and `run` touch files.
+//! Architecture Invariant: `observations`, `problem`, `linear`, `solver` and `joint` do no I/O
+//! and know no tokio or paths; only `load`, `truth`, `report`, `images` and `run` touch files.
 
 pub mod bench;
 pub mod fixture;

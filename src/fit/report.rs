@@ -33,7 +33,7 @@ pub struct Report {
     pub solver: &'static str,
     /// The parameter groups that were free.
     pub estimate: Vec<&'static str>,
-    /// What was asked for (`full` and `auto` fall back to `reflectance` until the joint fit).
+    /// What was asked for (`auto` runs as `full`; `full` does not fit the shape yet).
     pub estimate_requested: Estimate,
     /// Anything the user should know (fallbacks, skipped frames).
     pub warnings: Vec<String>,
