@@ -403,6 +403,12 @@ pub struct SyntheticCameraConfig {
     pub range_spikes: bool,
     /// Render cast shadows (the model has none, so the fit is no longer exact at the truth).
     pub cast_shadows: bool,
+    /// The calibration the simulated rig's TRUE calibration derives from (with
+    /// `calibration_error`); absent: `[calibration]`. The calibration loop sets it to the
+    /// config's `[calibration]` when it replaces the calibration in force with a refined one,
+    /// so the simulated rig stays the same physical rig across captures.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub rig_calibration: Option<CalibrationConfig>,
 }
 
 impl Default for SyntheticCameraConfig {
@@ -415,6 +421,7 @@ impl Default for SyntheticCameraConfig {
             range_holes: false,
             range_spikes: false,
             cast_shadows: false,
+            rig_calibration: None,
         }
     }
 }
@@ -671,6 +678,11 @@ impl Config {
         self.calibration()
             .validate()
             .map_err(|msg| split_calibration_message(&msg))?;
+        if let Some(c) = &self.camera.synthetic.rig_calibration {
+            c.calibration()
+                .validate()
+                .map_err(|msg| ValidationError::new("camera.synthetic.rig_calibration", msg))?;
+        }
         self.validate_server()
     }
 

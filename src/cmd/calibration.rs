@@ -117,9 +117,7 @@ pub fn record(state_dir: &Path, session: &Path, out: &Path) -> anyhow::Result<Op
 /// `btfrig capture --state-dir`: the calibration in force from the history.
 pub fn apply_in_force(config: &mut Config, state_dir: &Path) -> anyhow::Result<Option<i64>> {
     let store = open_store(state_dir)?;
-    let (cal, row) = in_force(&store, &config.calibration)?;
-    config.calibration = cal;
-    Ok(row.map(|r| r.seq))
+    Ok(btfrig::server::calibration::apply_in_force(config, &store)?.map(|r| r.seq))
 }
 
 /// Pretty JSON text with a newline.

@@ -74,7 +74,7 @@ fn small_vase_config(error: CalibrationError) -> Config {
 /// commanded) is already at the noise floor and its lights are within the first fit's error.
 #[test]
 fn calibration_loop_second_capture_uses_the_refined_calibration() {
-    use crate::server::calibration::{history, in_force, open_store, record_fit};
+    use crate::server::calibration::{apply_in_force, history, open_store, record_fit};
     let first = small_vase_miscalibrated();
     let full = FitOptions {
         estimate: Estimate::Full,
@@ -87,15 +87,18 @@ fn calibration_loop_second_capture_uses_the_refined_calibration() {
     let seq = record_fit(&store, "first", &json1).expect("record");
     assert!(seq.is_some());
 
-    // The second capture: same rig (true calibration), the history's calibration in force.
-    let first_config = small_vase_config(CalibrationError::Paper);
-    let mut config = small_vase_config(CalibrationError::None);
-    let (cal, row) = in_force(&store, &config.calibration).expect("in force");
+    // The second capture: the history's calibration in force, the same simulated rig.
+    let first_scene = Scene::from_config(&small_vase_config(CalibrationError::Paper));
+    let mut config = small_vase_config(CalibrationError::Paper);
+    let row = apply_in_force(&mut config, &store).expect("in force");
     assert_eq!(row.map(|r| r.session), Some("first".to_string()));
-    assert_eq!(cal.calibration(), report1.calibration);
-    config.calibration = cal;
-    let mut scene = Scene::from_config(&config);
-    scene.calibration = Scene::from_config(&first_config).calibration;
+    assert_eq!(config.calibration.calibration(), report1.calibration);
+    let scene = Scene::from_config(&config);
+    assert_eq!(
+        scene.calibration, first_scene.calibration,
+        "the rig did not move"
+    );
+    assert_eq!(scene.calibration_in_force, report1.calibration);
     let second = scratch("loop-session-2");
     write_session(&scene, &config, &second).expect("second session");
     let manifest = Manifest::load(&second).expect("manifest");

@@ -14,7 +14,7 @@ use serde::Serialize;
 
 use super::model::now_rfc3339;
 use super::store::{CalibrationEntry, Store, StoreError};
-use crate::config::CalibrationConfig;
+use crate::config::{CalibrationConfig, Config};
 
 /// Why the calibration history could not be read or changed.
 #[derive(Debug, thiserror::Error)]
@@ -119,6 +119,23 @@ pub fn in_force(
         Some(row) => (row.calibration.clone(), Some(row)),
         None => (config.clone(), None),
     })
+}
+
+/// Make the calibration in force (from the history) `config`'s `[calibration]`, the one the
+/// next capture commands its lights with. A synthetic camera's rig keeps its own calibration
+/// (`camera.synthetic.rig_calibration`, set to the config's original when absent), so the
+/// simulated rig does not move with the estimate. Returns the history row used.
+pub fn apply_in_force(
+    config: &mut Config,
+    store: &Store,
+) -> Result<Option<HistoryRow>, CalibrationLoopError> {
+    let (cal, row) = in_force(store, &config.calibration)?;
+    let spec = &mut config.camera.synthetic;
+    if spec.rig_calibration.is_none() {
+        spec.rig_calibration = Some(config.calibration.clone());
+    }
+    config.calibration = cal;
+    Ok(row)
 }
 
 /// Append the calibration of a fit's `report` (report.json's content) if the fit estimated the

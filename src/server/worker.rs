@@ -70,8 +70,7 @@ pub fn scan_config(ctx: &Ctx, scan: &Scan) -> Result<Config, String> {
         config.plan = super::model::merged_plan(&ctx.config.plan, overrides)
             .map_err(|(field, message)| format!("{field}: {message}"))?;
     }
-    let (calibration, _) = ctx.calibration_in_force().map_err(|e| e.to_string())?;
-    config.calibration = calibration;
+    super::calibration::apply_in_force(&mut config, &ctx.store).map_err(|e| e.to_string())?;
     config.validate().map_err(|e| e.to_string())?;
     Ok(config)
 }

@@ -69,10 +69,20 @@ pub struct Scene {
 impl Scene {
     /// The scene described by `spec`, its true calibration derived from `in_force`.
     pub fn new(spec: &SyntheticCameraConfig, in_force: &Calibration) -> Scene {
+        Scene::with_rig(spec, in_force, in_force)
+    }
+
+    /// The scene described by `spec` whose true calibration derives from `rig` (the simulated
+    /// rig's own) while the lights are commanded under `in_force`.
+    pub fn with_rig(
+        spec: &SyntheticCameraConfig,
+        rig: &Calibration,
+        in_force: &Calibration,
+    ) -> Scene {
         let two_glaze = spec.scene == SceneKind::TwoGlaze;
         let calibration = match spec.calibration_error {
-            CalibrationError::None => *in_force,
-            CalibrationError::Paper => paper_calibration(spec.seed, in_force),
+            CalibrationError::None => *rig,
+            CalibrationError::Paper => paper_calibration(spec.seed, rig),
         };
         Scene {
             kind: spec.scene,
@@ -95,7 +105,13 @@ impl Scene {
 
     /// The scene of `config.camera.synthetic` with the config's calibration in force.
     pub fn from_config(config: &Config) -> Scene {
-        Scene::new(&config.camera.synthetic, &config.calibration())
+        let spec = &config.camera.synthetic;
+        let in_force = config.calibration();
+        let rig = spec
+            .rig_calibration
+            .as_ref()
+            .map_or(in_force, |c| c.calibration());
+        Scene::with_rig(spec, &rig, &in_force)
     }
 
     /// The true object-frame light position of a bulb whose nominal rig-frame position is
