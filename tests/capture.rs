@@ -420,3 +420,127 @@ fn kill_9_at_random_points_then_resume_gives_the_uninterrupted_frame_set() {
     // No frame was captured twice into the manifest, none is missing.
     assert_eq!(m.frames.len(), m.plan.len());
 }
+
+/// Runs `btfrig ARGS` to completion; its stdout, or a panic with its stderr.
+fn btfrig(args: &[&std::ffi::OsStr]) -> String {
+    let out = Command::new(env!("CARGO_BIN_EXE_btfrig"))
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("run btfrig");
+    assert!(
+        out.status.success(),
+        "btfrig {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// The calibration loop through the CLI, across two captures of the simulated rig (paper-like
+/// calibration error, exact range): `fit --estimate full --state-dir` records the fitted
+/// calibration, `capture --state-dir` commands the next session's lights with it (the
+/// simulated rig itself unchanged), so that session's reflectance-only RMS drops to the noise
+/// floor; `calibration history|show|revert` read and change the history.
+#[test]
+fn calibration_loop_through_the_cli_across_two_captures() {
+    let root = temp_dir("calibration-loop");
+    let mut config = test_config();
+    config.camera.synthetic.calibration_error = btfrig::config::CalibrationError::Paper;
+    config.camera.synthetic.range_noise = btfrig::config::RangeNoiseKind::None;
+    let config_path = root.join("config.toml");
+    std::fs::write(&config_path, toml::to_string(&config).expect("toml")).expect("config");
+    let p = |name: &str| root.join(name).into_os_string();
+    let os = |s: &str| std::ffi::OsString::from(s);
+    let c = config_path.clone().into_os_string();
+    let run = |args: &[std::ffi::OsString]| {
+        let refs: Vec<&std::ffi::OsStr> = args.iter().map(|a| a.as_os_str()).collect();
+        btfrig(&refs)
+    };
+    let state = p("state");
+    run(&[
+        os("capture"),
+        os("--config"),
+        c.clone(),
+        os("--out"),
+        p("s1"),
+    ]);
+    let fit1 = run(&[
+        os("fit"),
+        p("s1"),
+        os("--out"),
+        p("f1"),
+        os("--estimate"),
+        os("full"),
+        os("--no-images"),
+        os("--state-dir"),
+        state.clone(),
+    ]);
+    assert!(fit1.contains("calibration history entry #1"), "{fit1}");
+    let read = |path: PathBuf| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(path).expect("read")).expect("json")
+    };
+    let report1 = read(root.join("f1/report.json"));
+    let history: serde_json::Value = serde_json::from_str(&run(&[
+        os("calibration"),
+        os("history"),
+        os("--state-dir"),
+        state.clone(),
+        os("--config"),
+        c.clone(),
+        os("--json"),
+    ]))
+    .expect("history json");
+    assert_eq!(history.as_array().map(Vec::len), Some(1), "{history}");
+    assert_eq!(history[0]["calibration"], report1["calibration"]);
+    assert_eq!(history[0]["rms"], report1["rms"]);
+    assert_eq!(
+        history[0]["previous"]["t"],
+        serde_json::json!([0.0, 0.0, 0.0])
+    );
+
+    run(&[
+        os("capture"),
+        os("--config"),
+        c.clone(),
+        os("--out"),
+        p("s2"),
+        os("--state-dir"),
+        state.clone(),
+    ]);
+    let manifest = read(root.join("s2/session.json"));
+    assert_eq!(manifest["calibration"], report1["calibration"]);
+    run(&[os("fit"), p("s2"), os("--out"), p("f2"), os("--no-images")]);
+    let report2 = read(root.join("f2/report.json"));
+    let (before, after) = (
+        report1["rms_reflectance_only"].as_f64().expect("rms"),
+        report2["rms"].as_f64().expect("rms"),
+    );
+    let at_truth = report2["truth"]["rms_at_truth"].as_f64().expect("truth");
+    assert!(after <= 1.02 * at_truth, "{after} vs {at_truth}");
+    assert!(after < 0.5 * before, "{after} vs {before}");
+
+    let reverted = run(&[
+        os("calibration"),
+        os("revert"),
+        os("--state-dir"),
+        state.clone(),
+        os("--config"),
+        c.clone(),
+    ]);
+    assert!(reverted.contains("revert of #1"), "{reverted}");
+    let shown: serde_json::Value = serde_json::from_str(&run(&[
+        os("calibration"),
+        os("show"),
+        os("--state-dir"),
+        state,
+        os("--config"),
+        c,
+        os("--json"),
+    ]))
+    .expect("show json");
+    assert_eq!(
+        shown["calibration"]["t"],
+        serde_json::json!([0.0, 0.0, 0.0])
+    );
+    let _ = std::fs::remove_dir_all(&root);
+}

@@ -14,7 +14,7 @@ pub struct CalibrationArgs {
     #[command(subcommand)]
     pub action: CalibrationAction,
     /// State directory holding the history (queue.sqlite3, as `btfrig serve` uses).
-    #[arg(long, value_name = "DIR", global = true, required = true)]
+    #[arg(long, value_name = "DIR", global = true)]
     pub state_dir: Option<PathBuf>,
     /// Config file whose `[calibration]` applies before any history (embedded default if absent).
     #[arg(long, value_name = "FILE", global = true)]
