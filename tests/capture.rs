@@ -436,6 +436,25 @@ fn btfrig(args: &[&std::ffi::OsStr]) -> String {
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
+/// Two `{q, t, eta}` JSON values equal up to the float round trip through text.
+fn assert_json_close(a: &serde_json::Value, b: &serde_json::Value) {
+    let flat = |v: &serde_json::Value| -> Vec<f64> {
+        ["q", "t", "eta"]
+            .iter()
+            .flat_map(|k| v[k].as_array().cloned().unwrap_or_default())
+            .filter_map(|e| e.as_f64())
+            .collect()
+    };
+    let (x, y) = (flat(a), flat(b));
+    assert_eq!(x.len(), 13, "{a}");
+    assert!(
+        x.iter()
+            .zip(&y)
+            .all(|(p, q)| (p - q).abs() <= 1e-12 * q.abs().max(1.0)),
+        "{a} vs {b}"
+    );
+}
+
 /// The calibration loop through the CLI, across two captures of the simulated rig (paper-like
 /// calibration error, exact range): `fit --estimate full --state-dir` records the fitted
 /// calibration, `capture --state-dir` commands the next session's lights with it (the
@@ -491,7 +510,7 @@ fn calibration_loop_through_the_cli_across_two_captures() {
     ]))
     .expect("history json");
     assert_eq!(history.as_array().map(Vec::len), Some(1), "{history}");
-    assert_eq!(history[0]["calibration"], report1["calibration"]);
+    assert_json_close(&history[0]["calibration"], &report1["calibration"]);
     assert_eq!(history[0]["rms"], report1["rms"]);
     assert_eq!(
         history[0]["previous"]["t"],
@@ -508,7 +527,7 @@ fn calibration_loop_through_the_cli_across_two_captures() {
         state.clone(),
     ]);
     let manifest = read(root.join("s2/session.json"));
-    assert_eq!(manifest["calibration"], report1["calibration"]);
+    assert_json_close(&manifest["calibration"], &report1["calibration"]);
     run(&[os("fit"), p("s2"), os("--out"), p("f2"), os("--no-images")]);
     let report2 = read(root.join("f2/report.json"));
     let (before, after) = (

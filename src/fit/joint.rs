@@ -157,6 +157,36 @@ impl<'a> JointProblem<'a> {
         out
     }
 
+    /// The observations still usable ([`crate::model::usable`]) under `calib`'s lights, and
+    /// how many were dropped. The selection was made with the commanded lights; where the
+    /// fitted ones put an observation past the terminator or at a grazing view, its sample
+    /// was clamped by the renderer (or the camera) and would bias the smooth model.
+    /// Observations are only dropped, never added (their samples were not kept).
+    pub fn reselect(&self, calib: &Calibration) -> (Observations, usize) {
+        let lights = self.lights(calib);
+        let obs = self.obs;
+        let mut out = obs.clone();
+        out.offsets.clear();
+        out.frame_of.clear();
+        out.rgb.clear();
+        out.offsets.push(0);
+        for (p, px) in obs.pixels.iter().enumerate() {
+            let pt = &px.point;
+            for k in obs.range(p) {
+                let light = &lights[obs.frame_of[k] as usize];
+                if shading(&pt.n, &pt.x, &pt.camera, &light.position).usable() {
+                    out.frame_of.push(obs.frame_of[k]);
+                    out.rgb.push(obs.rgb[k]);
+                }
+            }
+            out.offsets.push(out.frame_of.len() as u32);
+        }
+        let dropped = obs.len() - out.len();
+        out.counts.observations = out.len();
+        out.counts.unusable_observations += dropped;
+        (out, dropped)
+    }
+
     fn pack(&self, set: &BasisSet, calib: &Calibration) -> Vec<f64> {
         let mut x = set.theta();
         x.extend_from_slice(&calib.q);

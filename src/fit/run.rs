@@ -2,6 +2,7 @@
 //! one, write `report.json`, the weights and the images. Blocking (the server runs it on a
 //! blocking thread); progress goes to a callback after every solver iteration.
 
+use std::borrow::Cow;
 use std::path::Path;
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
@@ -153,55 +154,73 @@ pub fn fit_session(
     let mut calibration = in_force;
     let mut rms_reflectance_only = None;
     let mut eta_reference_height = None;
-    let relit;
     let (obs, shading) = if joint {
-        let jp = JointProblem::new(obs, &in_force)?;
-        eta_reference_height = Some(jp.reference());
-        // The joint records continue the reflectance fit's numbering and clock.
-        let offset = summary.iterations + 1;
-        let solve_seconds = summary.wall_seconds;
-        let mut observer = |r: &IterationRecord| {
-            progress(&FitProgress {
+        rms_reflectance_only = Some(summary.rms);
+        // Round 1 on the observations selected with the commanded lights; round 2 (if the
+        // fitted lights make some of them unusable: unlit or grazing, where the renderer or
+        // the camera clamps and the smooth model would be biased) on the re-selected ones.
+        let mut current: Option<Observations> = None;
+        let mut round = 0;
+        let relit = loop {
+            round += 1;
+            let cur = current.as_ref().unwrap_or(obs);
+            let jp = JointProblem::new(cur, &in_force)?;
+            eta_reference_height = Some(jp.reference());
+            // The joint records continue the previous numbering and clock.
+            let offset = summary.iterations + 1;
+            let solve_seconds = summary.wall_seconds;
+            let mut observer = |r: &IterationRecord| {
+                progress(&FitProgress {
+                    iteration: r.iteration + offset,
+                    seconds: r.seconds + solve_seconds,
+                    rms: r.rms,
+                })
+            };
+            let (js, jsum) = solve_joint(
+                &jp,
+                &solution.set,
+                &calibration,
+                &options.solver_options(),
+                &mut observer,
+                &cancel,
+            )?;
+            calibration = js.calibration;
+            let mut history = summary.history.clone();
+            history.extend(jsum.history.iter().map(|r| IterationRecord {
                 iteration: r.iteration + offset,
                 seconds: r.seconds + solve_seconds,
                 rms: r.rms,
-            })
+            }));
+            summary = Summary {
+                iterations: summary.iterations + jsum.iterations + 1,
+                passes: summary.passes + jsum.passes,
+                rms_initial: summary.rms_initial,
+                wall_seconds: solve_seconds + jsum.wall_seconds,
+                history,
+                ..jsum
+            };
+            solution = Solution {
+                set: js.set,
+                weights: js.weights,
+                status: js.status,
+            };
+            let (next, dropped) = jp.reselect(&calibration);
+            tracing::info!(
+                round,
+                dropped,
+                "observations re-selected under the fitted lights"
+            );
+            if dropped == 0 || round == 2 {
+                break jp.relit(&calibration);
+            }
+            current = Some(next);
         };
-        let (js, jsum) = solve_joint(
-            &jp,
-            &solution.set,
-            &in_force,
-            &options.solver_options(),
-            &mut observer,
-            &cancel,
-        )?;
-        rms_reflectance_only = Some(summary.rms);
-        calibration = js.calibration;
-        let mut history = summary.history.clone();
-        history.extend(jsum.history.iter().map(|r| IterationRecord {
-            iteration: r.iteration + offset,
-            seconds: r.seconds + solve_seconds,
-            rms: r.rms,
-        }));
-        summary = Summary {
-            iterations: summary.iterations + jsum.iterations,
-            passes: summary.passes + jsum.passes,
-            rms_initial: summary.rms_initial,
-            wall_seconds: solve_seconds + jsum.wall_seconds,
-            history,
-            ..jsum
-        };
-        solution = Solution {
-            set: js.set,
-            weights: js.weights,
-            status: js.status,
-        };
-        relit = jp.relit(&calibration);
         let shading = ShadingTable::new(&relit);
-        (&relit, shading)
+        (Cow::Owned(relit), shading)
     } else {
-        (obs, shading)
+        (Cow::Borrowed(obs), shading)
     };
+    let obs: &Observations = &obs;
 
     let truth = match &loaded.manifest.truth {
         Some(rel) => match read_truth(session, rel, obs.width, obs.height) {

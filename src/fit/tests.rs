@@ -56,6 +56,26 @@ fn small_vase_miscalibrated() -> &'static Path {
     })
 }
 
+/// Equal up to JSON's float round trip (the history stores JSON text).
+fn assert_close(a: &crate::geometry::Calibration, b: &crate::geometry::Calibration) {
+    let (x, y) = (serde_json::to_value(a), serde_json::to_value(b));
+    let flat = |v: serde_json::Value| -> Vec<f64> {
+        ["q", "t", "eta"]
+            .iter()
+            .flat_map(|k| v[k].as_array().cloned().unwrap_or_default())
+            .filter_map(|e| e.as_f64())
+            .collect()
+    };
+    let (x, y) = (flat(x.expect("json")), flat(y.expect("json")));
+    assert_eq!(x.len(), 13);
+    assert!(
+        x.iter()
+            .zip(&y)
+            .all(|(a, b)| (a - b).abs() <= 1e-12 * b.abs().max(1.0)),
+        "{a:?} vs {b:?}"
+    );
+}
+
 /// The small vase's config (seed 1, exact range) with `error`.
 fn small_vase_config(error: CalibrationError) -> Config {
     let mut config = Config::embedded_default().expect("embedded config");
@@ -92,17 +112,17 @@ fn calibration_loop_second_capture_uses_the_refined_calibration() {
     let mut config = small_vase_config(CalibrationError::Paper);
     let row = apply_in_force(&mut config, &store).expect("in force");
     assert_eq!(row.map(|r| r.session), Some("first".to_string()));
-    assert_eq!(config.calibration.calibration(), report1.calibration);
+    assert_close(&config.calibration.calibration(), &report1.calibration);
     let scene = Scene::from_config(&config);
     assert_eq!(
         scene.calibration, first_scene.calibration,
         "the rig did not move"
     );
-    assert_eq!(scene.calibration_in_force, report1.calibration);
+    assert_close(&scene.calibration_in_force, &report1.calibration);
     let second = scratch("loop-session-2");
     write_session(&scene, &config, &second).expect("second session");
     let manifest = Manifest::load(&second).expect("manifest");
-    assert_eq!(manifest.calibration, report1.calibration);
+    assert_close(&manifest.calibration, &report1.calibration);
 
     let reflectance = FitOptions {
         images: false,

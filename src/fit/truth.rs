@@ -52,7 +52,8 @@ pub struct TruthReport {
     pub eta_error_max: f64,
     /// Per specular basis (in order): `|rho - rho_true| / |rho_true|`.
     pub rho_relative_error: Vec<f64>,
-    /// Per specular basis: the largest channel's `|s - s_true| / s_true` (in the gauge).
+    /// Per specular basis: the largest channel's `|s / k - s_true| / s_true` (in the colour
+    /// gauge, `k` as for `eta_error_max`).
     pub s_relative_error: Vec<f64>,
     /// Median over pixels and RGB of `|w / k - w_true| / w_true` of the diffuse (albedo)
     /// weights (`k` as for `eta_error_max`).
@@ -242,7 +243,7 @@ pub fn compare(
         rho_err.push((b.rho - t.rho).abs() / t.rho.abs());
         s_err.push(
             (0..3)
-                .map(|c| (b.specular[c] - t.specular[c]).abs() / t.specular[c].abs())
+                .map(|c| (b.specular[c] / k - t.specular[c]).abs() / t.specular[c].abs())
                 .fold(0.0, f64::max),
         );
     }
