@@ -82,8 +82,8 @@ pub struct FitArgs {
     /// Output directory (created if needed).
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
-    /// Parameter groups: `full` (and `auto`) also fit the rig calibration (q, t, eta); the
-    /// shape stays as recorded for now.
+    /// Parameter groups: `full` also fits the rig calibration (q, t, eta) with the shape as
+    /// recorded (the shape fit is not built yet); `auto` is `reflectance` for now.
     #[arg(long, value_enum, default_value = "reflectance")]
     pub estimate: EstimateArg,
     /// The minimiser.

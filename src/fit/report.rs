@@ -33,7 +33,8 @@ pub struct Report {
     pub solver: &'static str,
     /// The parameter groups that were free.
     pub estimate: Vec<&'static str>,
-    /// What was asked for (`auto` runs as `full`; `full` does not fit the shape yet).
+    /// What was asked for (`auto` runs as `reflectance` and `full` does not fit the shape, for
+    /// now).
     pub estimate_requested: Estimate,
     /// Anything the user should know (fallbacks, skipped frames).
     pub warnings: Vec<String>,

@@ -30,7 +30,8 @@ pub enum Estimate {
     /// Also the rig calibration: light positions (eq 17) and intensities per height (eq 18).
     /// Shape (distances along rays) is not estimated yet: it stays as recorded, with a warning.
     Full,
-    /// Choose by the data: `full` (every session has lights with a calibration to refine).
+    /// Choose by the data: `reflectance` until the shape fit exists (the calibration fitted
+    /// against an inaccurate range map absorbs the shape's errors, see ARCHITECTURE.md).
     Auto,
 }
 
@@ -116,13 +117,22 @@ pub fn fit_session(
     let loaded = load_session(session, &|| {})?;
     let load_seconds = start.elapsed().as_secs_f64();
     let mut warnings = Vec::new();
-    let joint = options.estimate != Estimate::Reflectance;
-    if joint {
-        let w = "estimate full: shape (distances along rays) is not estimated yet; it stays as \
-                 recorded, the rig calibration (q, t, eta) is fitted"
-            .to_string();
+    let joint = options.estimate == Estimate::Full;
+    let w = match options.estimate {
+        Estimate::Full => Some(
+            "estimate full: shape (distances along rays) is not estimated yet; it stays as \
+             recorded and the rig calibration (q, t, eta) is fitted against it, so range-map \
+             errors go into the lights",
+        ),
+        Estimate::Auto => Some(
+            "estimate auto: fitted the reflectance only (the joint fit needs the shape fit, \
+             which is not built yet)",
+        ),
+        Estimate::Reflectance => None,
+    };
+    if let Some(w) = w {
         tracing::warn!("{w}");
-        warnings.push(w);
+        warnings.push(w.to_string());
     }
     for f in &loaded.skipped_frames {
         warnings.push(format!("{f}: skipped (flagged occluded)"));
