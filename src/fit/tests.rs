@@ -43,6 +43,167 @@ fn small_vase() -> &'static Path {
     })
 }
 
+/// The small vase (seed 1) with the paper-like calibration error (1% scale, 1.5 degrees,
+/// 20 mm, eta within 10%) and exact range, written once per process.
+fn small_vase_miscalibrated() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = scratch("vase-small-calibration-error");
+        let config = small_vase_config(CalibrationError::Paper);
+        let scene = Scene::from_config(&config);
+        write_session(&scene, &config, &dir).expect("synthetic session");
+        dir
+    })
+}
+
+/// Equal up to JSON's float round trip (the history stores JSON text).
+fn assert_close(a: &crate::geometry::Calibration, b: &crate::geometry::Calibration) {
+    let (x, y) = (serde_json::to_value(a), serde_json::to_value(b));
+    let flat = |v: serde_json::Value| -> Vec<f64> {
+        ["q", "t", "eta"]
+            .iter()
+            .flat_map(|k| v[k].as_array().cloned().unwrap_or_default())
+            .filter_map(|e| e.as_f64())
+            .collect()
+    };
+    let (x, y) = (flat(x.expect("json")), flat(y.expect("json")));
+    assert_eq!(x.len(), 13);
+    assert!(
+        x.iter()
+            .zip(&y)
+            .all(|(a, b)| (a - b).abs() <= 1e-12 * b.abs().max(1.0)),
+        "{a:?} vs {b:?}"
+    );
+}
+
+/// The small vase's config (seed 1, exact range) with `error`.
+fn small_vase_config(error: CalibrationError) -> Config {
+    let mut config = Config::embedded_default().expect("embedded config");
+    let spec = &mut config.camera.synthetic;
+    spec.scene = SceneKind::Vase;
+    spec.calibration_error = error;
+    spec.range_noise = RangeNoiseKind::None;
+    spec.seed = 1;
+    Size::Small.apply(&mut config.camera);
+    config
+}
+
+/// The calibration loop across two captures of the same (simulated) rig: the first session's
+/// `full` fit is recorded in a state directory's history; the second capture takes its
+/// commanded lights from the calibration in force there, so its reflectance-only fit (lights as
+/// commanded) is already at the noise floor and its lights are within the first fit's error.
+#[test]
+fn calibration_loop_second_capture_uses_the_refined_calibration() {
+    use crate::server::calibration::{apply_in_force, history, open_store, record_fit};
+    let first = small_vase_miscalibrated();
+    let full = FitOptions {
+        estimate: Estimate::Full,
+        images: false,
+        ..FitOptions::default()
+    };
+    let report1 = fit_session(first, &scratch("loop-fit-1"), &full, &|_| {}).expect("fit 1");
+    let store = open_store(&scratch("loop-state")).expect("store");
+    let json1 = serde_json::to_value(&report1).expect("json");
+    let seq = record_fit(&store, "first", &json1).expect("record");
+    assert!(seq.is_some());
+
+    // The second capture: the history's calibration in force, the same simulated rig.
+    let first_scene = Scene::from_config(&small_vase_config(CalibrationError::Paper));
+    let mut config = small_vase_config(CalibrationError::Paper);
+    let row = apply_in_force(&mut config, &store).expect("in force");
+    assert_eq!(row.map(|r| r.session), Some("first".to_string()));
+    assert_close(&config.calibration.calibration(), &report1.calibration);
+    let scene = Scene::from_config(&config);
+    assert_eq!(
+        scene.calibration, first_scene.calibration,
+        "the rig did not move"
+    );
+    assert_close(&scene.calibration_in_force, &report1.calibration);
+    let second = scratch("loop-session-2");
+    write_session(&scene, &config, &second).expect("second session");
+    let manifest = Manifest::load(&second).expect("manifest");
+    assert_close(&manifest.calibration, &report1.calibration);
+
+    let reflectance = FitOptions {
+        images: false,
+        ..FitOptions::default()
+    };
+    let report2 =
+        fit_session(&second, &scratch("loop-fit-2"), &reflectance, &|_| {}).expect("fit 2");
+    let truth2 = report2.truth.as_ref().expect("truth");
+    let before = report1
+        .rms_reflectance_only
+        .expect("first rms as commanded");
+    println!(
+        "first session as commanded {before:.4}; second session reflectance-only {:.4} \
+         (truth {:.4}), its commanded lights within {:.3} mm",
+        report2.rms, truth2.rms_at_truth, truth2.light_position_error_mm_max
+    );
+    assert!(truth2.rms_ratio <= 1.02, "{truth2:?}");
+    assert!(report2.rms < 0.5 * before, "{} vs {before}", report2.rms);
+    assert!(truth2.light_position_error_mm_max <= 2.0, "{truth2:?}");
+    // A reflectance fit leaves the history alone.
+    let json2 = serde_json::to_value(&report2).expect("json");
+    assert_eq!(record_fit(&store, "second", &json2).expect("record"), None);
+    assert_eq!(
+        history(&store, &config.calibration).expect("history").len(),
+        1
+    );
+}
+
+/// `--estimate full` with exact shape: the rig calibration is recovered. Tolerances: RMS within
+/// 2% of the RMS at the truth; every light within 2 mm (the lights are ~600 mm away, the
+/// paper-like error moves them by 20-40 mm); eta within 0.005 in the truth's intensity scale
+/// (the gauge holds the reference height); the reflectance-only RMS at least 2.5x higher
+/// (measured 5.73 vs 2.00; the paper has 18.2 vs 7.7).
+#[test]
+fn small_vase_full_fit_recovers_the_rig_calibration() {
+    let out = scratch("fit-small-full");
+    let options = FitOptions {
+        estimate: Estimate::Full,
+        images: false,
+        ..FitOptions::default()
+    };
+    let seen = Mutex::new(Vec::<FitProgress>::new());
+    let progress = |p: &FitProgress| seen.lock().expect("lock").push(*p);
+    let report = fit_session(small_vase_miscalibrated(), &out, &options, &progress).expect("fit");
+    let truth = report.truth.as_ref().expect("truth block");
+    let before = report.rms_reflectance_only.expect("reflectance-only rms");
+    println!(
+        "rms {:.4} (truth {:.4}, reflectance only {before:.4}), light error {:.3} mm, \
+         eta error {:.5}, {} iterations, {:.1} s, calibration {:?}",
+        report.rms,
+        truth.rms_at_truth,
+        truth.light_position_error_mm_max,
+        truth.eta_error_max,
+        report.iterations,
+        report.solve_seconds,
+        report.calibration
+    );
+    assert!(truth.rms_ratio <= 1.02, "{truth:?}");
+    assert!(truth.light_position_error_mm_max <= 2.0, "{truth:?}");
+    assert!(truth.eta_error_max <= 0.005, "{truth:?}");
+    assert!(before >= 2.5 * report.rms, "{before} vs {}", report.rms);
+    assert!(truth.rho_relative_error[0] < 0.02, "{truth:?}");
+    assert!(truth.albedo_relative_error_median < 0.02, "{truth:?}");
+    assert_eq!(
+        report.estimate,
+        ["reflection", "weights", "light_position", "light_intensity"]
+    );
+    assert_ne!(report.calibration, report.calibration_in_force);
+    assert!(report.warnings.iter().any(|w| w.contains("shape")));
+    let h = report.eta_reference_height.expect("reference height");
+    assert_eq!(
+        report.calibration.eta[h],
+        report.calibration_in_force.eta[h]
+    );
+    let seen = seen.into_inner().expect("lock");
+    assert_eq!(seen.len(), report.history.len());
+    assert!(seen
+        .windows(2)
+        .all(|w| w[1].iteration == w[0].iteration + 1 && w[1].seconds >= w[0].seconds));
+}
+
 /// A copy of the small vase session to damage.
 fn copy_of_small_vase(name: &str) -> PathBuf {
     let src = small_vase();
@@ -68,9 +229,8 @@ fn edit_manifest(dir: &Path, edit: impl FnOnce(&mut Manifest)) {
 #[test]
 fn small_vase_fit_meets_the_accuracy_targets() {
     let out = scratch("fit-small");
-    // `full` falls back to the reflectance fit with a warning (the joint fit is a later issue).
     let options = FitOptions {
-        estimate: Estimate::Full,
+        estimate: Estimate::Reflectance,
         ..FitOptions::default()
     };
     let seen = Mutex::new(Vec::<FitProgress>::new());
@@ -95,14 +255,8 @@ fn small_vase_fit_meets_the_accuracy_targets() {
     assert!(truth.normal_error_deg_median < 1e-3 && truth.light_position_error_mm_max < 1e-6);
     assert!(report.rms_initial > 2.0 * report.rms, "{report:?}");
     assert_eq!(report.estimate, ["reflection", "weights"]);
-    assert!(
-        report
-            .warnings
-            .iter()
-            .any(|w| w.contains("not implemented")),
-        "{:?}",
-        report.warnings
-    );
+    assert!(report.rms_reflectance_only.is_none());
+    assert_eq!(report.calibration, report.calibration_in_force);
     // Progress: once at the start and per iteration, as in the history.
     let seen = seen.into_inner().expect("lock");
     assert_eq!(seen.len(), report.history.len());

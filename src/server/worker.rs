@@ -70,8 +70,7 @@ pub fn scan_config(ctx: &Ctx, scan: &Scan) -> Result<Config, String> {
         config.plan = super::model::merged_plan(&ctx.config.plan, overrides)
             .map_err(|(field, message)| format!("{field}: {message}"))?;
     }
-    let (calibration, _) = ctx.calibration_in_force().map_err(|e| e.to_string())?;
-    config.calibration = calibration;
+    super::calibration::apply_in_force(&mut config, &ctx.store).map_err(|e| e.to_string())?;
     config.validate().map_err(|e| e.to_string())?;
     Ok(config)
 }
@@ -405,14 +404,9 @@ fn store_report(ctx: &Ctx, id: &str, report: &serde_json::Value) -> Result<(), S
         crate::session::atomic::write_atomic(&path, &text)
             .map_err(|e| format!("{}: {e}", path.display()))?;
     }
-    if let Some(cal) = report.get("calibration") {
-        if serde_json::from_value::<crate::config::CalibrationConfig>(cal.clone()).is_ok() {
-            ctx.store
-                .add_calibration(id, &now_rfc3339(), cal)
-                .map_err(|e| e.to_string())?;
-        } else {
-            tracing::warn!(scan = %id, "report.json calibration is not {{q, t, eta}}; not kept");
-        }
+    // Only a fit that estimated the rig calibration changes the one in force.
+    if let Err(e) = super::calibration::record_fit(&ctx.store, id, report) {
+        tracing::warn!(scan = %id, "report.json calibration not kept: {e}");
     }
     Ok(())
 }
