@@ -70,11 +70,14 @@ fn summary(report: &btfrig::fit::report::Report, out: &Path) -> String {
     for w in &report.warnings {
         text.push_str(&format!("warning: {w}\n"));
     }
-    text.push_str(&format!(
-        "wrote {} and {}",
-        out.join("report.json").display(),
-        out.join("images").display()
-    ));
+    text.push_str(&format!("wrote {}", out.join("report.json").display()));
+    if !report.images.is_empty() {
+        text.push_str(&format!(
+            " and {} images in {}",
+            report.images.len(),
+            out.join("images").display()
+        ));
+    }
     text
 }
 

@@ -5,3 +5,5 @@ pub mod calibration;
 pub mod capture;
 pub mod fit;
 pub mod progress;
+pub mod rig;
+pub mod server;
