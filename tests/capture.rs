@@ -563,3 +563,66 @@ fn calibration_loop_through_the_cli_across_two_captures() {
     );
     let _ = std::fs::remove_dir_all(&root);
 }
+
+#[test]
+fn sigterm_makes_the_rig_safe_and_leaves_a_resumable_session() {
+    let root = temp_dir("sigterm");
+    let mut config = test_config();
+    config.rig.sim.speedup = 8.0;
+    let config_path = root.join("config.toml");
+    std::fs::write(&config_path, toml::to_string(&config).expect("toml")).expect("config");
+    let session = root.join("session");
+    let (s, c) = (
+        session.to_str().expect("utf8"),
+        config_path.to_str().expect("utf8"),
+    );
+    let child = Command::new(env!("CARGO_BIN_EXE_btfrig"))
+        .args(["capture", "--config", c, "--out", s])
+        .env("RUST_LOG", "warn")
+        .env("RUST_BACKTRACE", "0")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn btfrig");
+    // Wait for a few frames, then SIGTERM.
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while Manifest::load(&session).map_or(0, |m| m.frames.len()) < 3 {
+        assert!(Instant::now() < deadline, "no frames");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let pid = child.id().to_string();
+    assert!(Command::new("kill")
+        .args(["-TERM", &pid])
+        .status()
+        .expect("kill")
+        .success());
+    let out = child.wait_with_output().expect("wait");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        stderr.contains("the rig is safe") && stderr.contains("--resume"),
+        "{stderr}"
+    );
+    let (entries, _) = journal::read(&session).expect("journal");
+    let last_session = entries
+        .iter()
+        .rev()
+        .find(|e| e.kind == Kind::Session)
+        .expect("lifecycle");
+    assert_eq!(last_session.data["what"], "interrupted");
+    assert!(entries.iter().any(|e| e.kind == Kind::Note
+        && e.data["what"] == "safe state"
+        && e.data.contains_key("stop")));
+    let m = Manifest::load(&session).expect("manifest");
+    assert!(!m.complete && m.frames.len() < m.plan.len());
+
+    let status = Command::new(env!("CARGO_BIN_EXE_btfrig"))
+        .args(["capture", "--resume", s])
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .expect("resume");
+    assert!(status.success());
+    assert_eq!(checksums(&session), synth_reference(&config, "sigterm-ref"));
+}
