@@ -258,16 +258,8 @@ impl<'a> JointProblem<'a> {
             })
             .collect();
         let mut total = empty();
-        for part in partials {
-            total.cost += part.cost;
-            total.held_pixels += part.held_pixels;
-            total.regularised_pixels += part.regularised_pixels;
-            for (a, b) in total.jtj.iter_mut().zip(&part.jtj) {
-                *a += b;
-            }
-            for (a, b) in total.jtr.iter_mut().zip(&part.jtr) {
-                *a += b;
-            }
+        for part in &partials {
+            total.add(part);
         }
         total
     }

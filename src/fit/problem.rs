@@ -250,6 +250,21 @@ pub struct PassResult {
     pub regularised_pixels: usize,
 }
 
+impl PassResult {
+    /// Adds another chunk's sums (same mode, so the same lengths).
+    pub fn add(&mut self, part: &PassResult) {
+        self.cost += part.cost;
+        self.held_pixels += part.held_pixels;
+        self.regularised_pixels += part.regularised_pixels;
+        for (a, b) in self.jtj.iter_mut().zip(&part.jtj) {
+            *a += b;
+        }
+        for (a, b) in self.jtr.iter_mut().zip(&part.jtr) {
+            *a += b;
+        }
+    }
+}
+
 /// The problem: observations, their shading, and the evaluation pass.
 pub struct Problem<'a> {
     /// The observations (geometry and samples).
@@ -308,16 +323,8 @@ impl Problem<'_> {
             held_pixels: 0,
             regularised_pixels: 0,
         };
-        for part in partials {
-            total.cost += part.cost;
-            total.held_pixels += part.held_pixels;
-            total.regularised_pixels += part.regularised_pixels;
-            for (a, b) in total.jtj.iter_mut().zip(&part.jtj) {
-                *a += b;
-            }
-            for (a, b) in total.jtr.iter_mut().zip(&part.jtr) {
-                *a += b;
-            }
+        for part in &partials {
+            total.add(part);
         }
         total
     }
