@@ -45,13 +45,13 @@ use crate::geometry::Calibration;
 use crate::model::{basis_value, observation_jacobian, shading, BasisBlock, Light, PixelGeometry};
 
 /// Largest number of reduced parameters (θ and globals).
-const MAX_K: usize = 48;
+pub(crate) const MAX_K: usize = 48;
 
 /// Pixels per parallel task.
 const CHUNK: usize = 64;
 
 /// Failed LM tries (damping times 8 each) before a step is given up as converged.
-const MAX_REJECTIONS: usize = 12;
+pub(crate) const MAX_REJECTIONS: usize = 12;
 
 /// The height with most frames (lowest index on ties): its `eta` is held (the intensity gauge).
 pub fn reference_height(obs: &Observations) -> Option<usize> {
@@ -187,7 +187,8 @@ impl<'a> JointProblem<'a> {
         (out, dropped)
     }
 
-    fn pack(&self, set: &BasisSet, calib: &Calibration) -> Vec<f64> {
+    /// `(θ, q, t, free eta)` as one vector.
+    pub(crate) fn pack(&self, set: &BasisSet, calib: &Calibration) -> Vec<f64> {
         let mut x = set.theta();
         x.extend_from_slice(&calib.q);
         x.extend_from_slice(&calib.t);
@@ -195,7 +196,13 @@ impl<'a> JointProblem<'a> {
         x
     }
 
-    fn unpack(&self, set: &BasisSet, calib: &Calibration, x: &[f64]) -> (BasisSet, Calibration) {
+    /// The inverse of [`JointProblem::pack`] (`x` may be longer: only its first entries are read).
+    pub(crate) fn unpack(
+        &self,
+        set: &BasisSet,
+        calib: &Calibration,
+        x: &[f64],
+    ) -> (BasisSet, Calibration) {
         let t = set.parameter_count();
         let mut c = *calib;
         c.q.copy_from_slice(&x[t..t + 4]);
@@ -438,13 +445,13 @@ struct Ctx<'c> {
 }
 
 #[inline]
-fn observed(obs: &Observations, k: usize) -> Vector3<f64> {
+pub(crate) fn observed(obs: &Observations, k: usize) -> Vector3<f64> {
     let i = obs.rgb[k];
     Vector3::new(f64::from(i[0]), f64::from(i[1]), f64::from(i[2]))
 }
 
 #[inline]
-fn unit(ch: usize, v: f64) -> Vector3<f64> {
+pub(crate) fn unit(ch: usize, v: f64) -> Vector3<f64> {
     let mut out = Vector3::zeros();
     out[ch] = v;
     out

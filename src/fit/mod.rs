@@ -23,6 +23,8 @@ pub mod observations;
 pub mod problem;
 pub mod report;
 pub mod run;
+pub mod shape;
+pub mod shape_lm;
 pub mod solver;
 pub mod truth;
 

@@ -1,0 +1,444 @@
+//! The fast solver of the shape-free joint problem ([`super::shape`]): variable projection
+//! (weights by eq 7 inside every evaluation, i.e. the per-pixel weight blocks eliminated by
+//! their exact Schur complement, Kaufman's form) and Levenberg-Marquardt on `(lambda, θ, q, t,
+//! eta)`, whose damped step `(H + mu D) delta = -g` is solved by preconditioned conjugate
+//! gradients on the sparse node system. Nothing dense beyond `K x K`: `H_λλ` has at most 13
+//! entries per row, `H_λg` is `nodes x K`.
+//!
+//! Preconditioner: block Jacobi — each node's diagonal, and the dense global block factorised
+//! once per damping. The step is inexact (truncated Newton): CG stops at a relative residual of
+//! [`PCG_TOLERANCE`] or after [`PCG_MAX_ITERATIONS`]; LM's accept/reject test keeps that safe.
+
+// Index loops mirror the formulas.
+#![allow(clippy::needless_range_loop)]
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use nalgebra::{DMatrix, DVector};
+use rayon::prelude::*;
+
+use super::joint::MAX_REJECTIONS;
+use super::linear::SolveStatus;
+use super::problem::BasisSet;
+use super::shape::{NodeSystem, ShapePass, ShapeProblem, Weights};
+use super::solver::{gauge, IterationRecord, Observer, Options, Summary, Termination};
+use super::FitError;
+use crate::geometry::Calibration;
+
+/// CG stops when `|r| <= PCG_TOLERANCE |b|`.
+pub const PCG_TOLERANCE: f64 = 1e-3;
+/// CG iterations per LM step at most.
+pub const PCG_MAX_ITERATIONS: usize = 400;
+
+/// Rows per parallel task of the matrix-vector product.
+const ROWS: usize = 1024;
+
+/// The shape-free joint estimate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ShapeSolution {
+    /// Final bases (colour gauge of [`super::solver::gauge`]).
+    pub set: BasisSet,
+    /// Weights, `P x N`.
+    pub weights: Vec<f64>,
+    /// Final eq 7 status per pixel.
+    pub status: Vec<SolveStatus>,
+    /// The fitted calibration.
+    pub calibration: Calibration,
+    /// The fitted distance of every node (see [`ShapeProblem::node_pixels`]).
+    pub lambda: Vec<f64>,
+    /// CG iterations over all LM steps.
+    pub cg_iterations: usize,
+}
+
+/// `y = (H + diag(damp)) x` over `[λ, globals]`.
+fn apply(sys: &NodeSystem, pattern: (&[u32], &[u32]), damp: &[f64], x: &[f64], y: &mut [f64]) {
+    let (nn, k) = (sys.nodes, sys.k);
+    let (offsets, cols) = pattern;
+    let (xl, xg) = x.split_at(nn);
+    let (yl, yg) = y.split_at_mut(nn);
+    yl.par_chunks_mut(ROWS).enumerate().for_each(|(c, out)| {
+        for (i, yv) in out.iter_mut().enumerate() {
+            let a = c * ROWS + i;
+            let mut s = damp[a] * xl[a];
+            for pos in offsets[a] as usize..offsets[a + 1] as usize {
+                s += sys.vals[pos] * xl[cols[pos] as usize];
+            }
+            let hl = &sys.hlg[a * k..(a + 1) * k];
+            for j in 0..k {
+                s += hl[j] * xg[j];
+            }
+            *yv = s;
+        }
+    });
+    let part = (0..nn.div_ceil(ROWS))
+        .into_par_iter()
+        .map(|c| {
+            let mut acc = vec![0.0; k];
+            for a in c * ROWS..((c + 1) * ROWS).min(nn) {
+                let hl = &sys.hlg[a * k..(a + 1) * k];
+                for j in 0..k {
+                    acc[j] += hl[j] * xl[a];
+                }
+            }
+            acc
+        })
+        .reduce(
+            || vec![0.0; k],
+            |mut a, b| {
+                for (x, y) in a.iter_mut().zip(&b) {
+                    *x += y;
+                }
+                a
+            },
+        );
+    for i in 0..k {
+        let mut s = part[i] + damp[nn + i] * xg[i];
+        for j in 0..k {
+            s += sys.hgg[i * k + j] * xg[j];
+        }
+        yg[i] = s;
+    }
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+/// The block-Jacobi preconditioner of `H + diag(damp)`.
+struct Preconditioner {
+    inv_diag: Vec<f64>,
+    global: Option<nalgebra::Cholesky<f64, nalgebra::Dyn>>,
+    global_inv_diag: Vec<f64>,
+}
+
+impl Preconditioner {
+    fn new(sys: &NodeSystem, damp: &[f64]) -> Preconditioner {
+        let (nn, k) = (sys.nodes, sys.k);
+        let inv_diag = (0..nn)
+            .map(|a| {
+                let d = sys.vals[sys.diag_pos[a] as usize] + damp[a];
+                if d > 0.0 {
+                    1.0 / d
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        let m = DMatrix::from_fn(k, k, |r, c| {
+            sys.hgg[r * k + c] + if r == c { damp[nn + r] } else { 0.0 }
+        });
+        let global_inv_diag = (0..k)
+            .map(|j| {
+                let d = m[(j, j)];
+                if d > 0.0 {
+                    1.0 / d
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        Preconditioner {
+            inv_diag,
+            global: m.cholesky(),
+            global_inv_diag,
+        }
+    }
+
+    fn apply(&self, r: &[f64], z: &mut [f64]) {
+        let nn = self.inv_diag.len();
+        for a in 0..nn {
+            z[a] = r[a] * self.inv_diag[a];
+        }
+        match &self.global {
+            Some(c) => {
+                let s = c.solve(&DVector::from_column_slice(&r[nn..]));
+                z[nn..].copy_from_slice(s.as_slice());
+            }
+            None => {
+                for (j, d) in self.global_inv_diag.iter().enumerate() {
+                    z[nn + j] = r[nn + j] * d;
+                }
+            }
+        }
+    }
+}
+
+/// Solve `(H + diag(damp)) x = b` by preconditioned CG from 0; returns `(x, iterations)`.
+pub fn pcg(
+    sys: &NodeSystem,
+    pattern: (&[u32], &[u32]),
+    damp: &[f64],
+    b: &[f64],
+) -> (Vec<f64>, usize) {
+    let dim = b.len();
+    let pre = Preconditioner::new(sys, damp);
+    let mut x = vec![0.0; dim];
+    let mut r = b.to_vec();
+    let mut z = vec![0.0; dim];
+    pre.apply(&r, &mut z);
+    let mut d = z.clone();
+    let mut q = vec![0.0; dim];
+    let mut rz = dot(&r, &z);
+    let stop = PCG_TOLERANCE * dot(b, b).sqrt();
+    let mut it = 0;
+    while it < PCG_MAX_ITERATIONS && dot(&r, &r).sqrt() > stop {
+        apply(sys, pattern, damp, &d, &mut q);
+        let dq = dot(&d, &q);
+        if !(dq > 0.0) {
+            break;
+        }
+        let alpha = rz / dq;
+        for i in 0..dim {
+            x[i] += alpha * d[i];
+            r[i] -= alpha * q[i];
+        }
+        pre.apply(&r, &mut z);
+        let rz_new = dot(&r, &z);
+        let beta = rz_new / rz;
+        rz = rz_new;
+        for i in 0..dim {
+            d[i] = z[i] + beta * d[i];
+        }
+        it += 1;
+    }
+    (x, it)
+}
+
+/// The state of the iteration: what a step changes.
+#[derive(Clone)]
+struct State {
+    set: BasisSet,
+    calib: Calibration,
+    lambda: Vec<f64>,
+}
+
+/// Solve the shape-free joint problem from `initial` bases, calibration `calib0` and node
+/// distances `lambda0` (their mean fixes the scale gauge); `weights0` is the prior of held
+/// weights (zeros if `None`).
+#[allow(clippy::too_many_arguments)]
+pub fn solve_shape(
+    problem: &ShapeProblem<'_>,
+    initial: &BasisSet,
+    calib0: &Calibration,
+    lambda0: &[f64],
+    weights0: Option<&[f64]>,
+    options: &Options,
+    observer: &mut dyn Observer,
+    cancel: &AtomicBool,
+) -> Result<(ShapeSolution, Summary), FitError> {
+    options.validate()?;
+    initial.validate().map_err(|why| FitError::Options {
+        field: "bases".into(),
+        why,
+    })?;
+    calib0.validate().map_err(|why| FitError::Options {
+        field: "calibration".into(),
+        why,
+    })?;
+    let obs = problem.obs();
+    if obs.is_empty() {
+        return Err(FitError::Data("no usable observation".into()));
+    }
+    if lambda0.len() != problem.nodes() || lambda0.iter().any(|l| !(l.is_finite() && *l > 0.0)) {
+        return Err(FitError::Data(
+            "initial distances: one finite positive value per node".into(),
+        ));
+    }
+    let start = Instant::now();
+    let np = obs.pixel_count();
+    let n = initial.len();
+    let t = initial.parameter_count();
+    let k = problem.globals(initial);
+    if k > super::joint::MAX_K {
+        return Err(FitError::Options {
+            field: "bases".into(),
+            why: "too many global parameters".into(),
+        });
+    }
+    let nn = problem.nodes();
+    let rhos = initial.rho_indices();
+    let eta_range = t + 7..k;
+    let residuals = obs.residuals() as f64;
+    let rms = |cost: f64| (cost / residuals).sqrt();
+    let mean0 = lambda0.iter().sum::<f64>() / nn as f64;
+    let jac = Weights::Projected { jacobian: true };
+    let stride = ShapeProblem::stride(jac, n, k);
+    let mut blocks = vec![0.0; np * stride];
+
+    let mut state = State {
+        set: initial.clone(),
+        calib: *calib0,
+        lambda: lambda0.to_vec(),
+    };
+    let prior = weights0.map_or_else(|| vec![0.0; np * n], <[f64]>::to_vec);
+    let mut weights = vec![0.0; np * n];
+    let mut scratch = vec![0.0; np * n];
+    let mut status = vec![SolveStatus::default(); np];
+    let mut scratch_status = status.clone();
+    let mut history = Vec::new();
+    let mut passes = 1;
+    let mut iterations = 0;
+    let mut cg_total = 0;
+    let mut mu = options.initial_damping;
+    let eval = |st: &State,
+                mode: Weights,
+                w_in: &[f64],
+                w_out: &mut [f64],
+                status: &mut [SolveStatus],
+                blocks: &mut [f64]|
+     -> ShapePass {
+        problem.pass(
+            &st.set, &st.calib, &st.lambda, mode, w_in, w_out, status, blocks,
+        )
+    };
+    let mut last = eval(
+        &state,
+        jac,
+        &prior,
+        &mut weights,
+        &mut status,
+        &mut blocks,
+    );
+    let mut record = |iteration: usize, cost: f64, history: &mut Vec<IterationRecord>| {
+        let r = IterationRecord {
+            iteration,
+            seconds: start.elapsed().as_secs_f64(),
+            rms: rms(cost),
+        };
+        history.push(r);
+        observer.iteration(&r);
+    };
+    record(0, last.cost, &mut history);
+    let termination = 'outer: {
+        if !last.cost.is_finite() || last.invalid > 0 {
+            break 'outer Termination::NumericalFailure;
+        }
+        while iterations < options.max_iterations {
+            if cancel.load(Ordering::Relaxed) {
+                break 'outer Termination::Cancelled;
+            }
+            let sys = problem.assemble(k, &last, &blocks);
+            let diag: Vec<f64> = (0..nn)
+                .map(|a| sys.vals[sys.diag_pos[a] as usize])
+                .chain((0..k).map(|j| sys.hgg[j * k + j]))
+                .collect();
+            let max_l = diag[..nn].iter().copied().fold(0.0f64, f64::max);
+            let max_g = diag[nn..].iter().copied().fold(0.0f64, f64::max);
+            let floor: Vec<f64> = diag
+                .iter()
+                .enumerate()
+                .map(|(j, &d)| d.max(1e-9 * if j < nn { max_l } else { max_g }).max(1e-300))
+                .collect();
+            let b: Vec<f64> = sys.g.iter().map(|v| -v).collect();
+            let xg = problem.joint.pack(&state.set, &state.calib);
+            let mut step = None;
+            for _ in 0..MAX_REJECTIONS {
+                let damp: Vec<f64> = floor.iter().map(|d| mu * d).collect();
+                let (delta, cg) = pcg(&sys, problem.pattern(), &damp, &b);
+                cg_total += cg;
+                let lambda: Vec<f64> = state
+                    .lambda
+                    .iter()
+                    .zip(&delta[..nn])
+                    .map(|(l, d)| l + d)
+                    .collect();
+                let cand: Vec<f64> = xg.iter().zip(&delta[nn..]).map(|(a, d)| a + d).collect();
+                let q2: f64 = cand[t..t + 4].iter().map(|v| v * v).sum();
+                let valid = cand.iter().chain(&lambda).all(|v| v.is_finite())
+                    && lambda.iter().all(|&l| l > 0.0)
+                    && rhos.iter().all(|&j| cand[j] < 0.0)
+                    && eta_range.clone().all(|j| cand[j] > 0.0)
+                    && q2 > 1e-6;
+                if valid {
+                    let (set, calib) = problem.joint.unpack(&state.set, &state.calib, &cand);
+                    let trial = State { set, calib, lambda };
+                    passes += 1;
+                    let r = eval(
+                        &trial,
+                        Weights::Projected { jacobian: false },
+                        &weights,
+                        &mut scratch,
+                        &mut scratch_status,
+                        &mut [],
+                    );
+                    tracing::debug!(mu, cg, cost = r.cost, invalid = r.invalid, "shape LM trial");
+                    if r.invalid == 0 && r.cost.is_finite() && r.cost < last.cost {
+                        let rel = (last.cost - r.cost) / last.cost.max(f64::MIN_POSITIVE);
+                        state = trial;
+                        problem.fix_scale(mean0, &mut state.lambda, &mut state.calib);
+                        std::mem::swap(&mut weights, &mut scratch);
+                        last.cost = r.cost;
+                        mu = (mu / 3.0).max(1e-12);
+                        step = Some(rel);
+                        break;
+                    }
+                }
+                mu *= 8.0;
+            }
+            iterations += 1;
+            record(iterations, last.cost, &mut history);
+            match step {
+                Some(rel) if rel >= options.function_tolerance => {
+                    passes += 1;
+                    last = eval(
+                        &state,
+                        jac,
+                        &weights,
+                        &mut scratch,
+                        &mut scratch_status,
+                        &mut blocks,
+                    );
+                    std::mem::swap(&mut weights, &mut scratch);
+                    std::mem::swap(&mut status, &mut scratch_status);
+                    if !last.cost.is_finite() {
+                        break 'outer Termination::NumericalFailure;
+                    }
+                }
+                _ => break 'outer Termination::Converged,
+            }
+        }
+        Termination::NoConvergence
+    };
+    // The final weights and statuses at the final state.
+    let fin = eval(
+        &state,
+        Weights::Projected { jacobian: false },
+        &weights,
+        &mut scratch,
+        &mut scratch_status,
+        &mut [],
+    );
+    passes += 1;
+    std::mem::swap(&mut weights, &mut scratch);
+    std::mem::swap(&mut status, &mut scratch_status);
+    let energy = problem.basis_energy(&state.set, &state.calib, &state.lambda);
+    let mut set = state.set;
+    gauge(&mut set, &mut weights, &energy);
+    let summary = Summary {
+        solver: options.solver,
+        termination,
+        iterations,
+        passes,
+        rms_initial: history.first().map_or(f64::NAN, |r| r.rms),
+        rms: rms(fin.cost),
+        cost: fin.cost,
+        history,
+        wall_seconds: start.elapsed().as_secs_f64(),
+        parameters: k + n * np + nn,
+        residuals: obs.residuals(),
+        held_pixels: fin.held_pixels,
+        regularised_pixels: fin.regularised_pixels,
+    };
+    Ok((
+        ShapeSolution {
+            set,
+            weights,
+            status,
+            calibration: state.calib,
+            lambda: state.lambda,
+            cg_iterations: cg_total,
+        },
+        summary,
+    ))
+}
