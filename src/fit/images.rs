@@ -184,15 +184,62 @@ pub fn residual_map(
     let top = (4.0 * quantile(rms.clone(), 0.5)).max(1.0);
     let mut img = RgbImage::new(obs.width, obs.height);
     for (px, r) in obs.pixels.iter().zip(&rms) {
-        let t = (r / top).clamp(0.0, 1.0) * 3.0;
-        let c = [
-            t.min(1.0),
-            (t - 1.0).clamp(0.0, 1.0),
-            (t - 2.0).clamp(0.0, 1.0),
-        ];
-        img.put_pixel(px.u, px.v, Rgb(c.map(|x| (255.0 * x).round() as u8)));
+        img.put_pixel(px.u, px.v, heat(r / top));
     }
     (img, top)
+}
+
+/// The heat colour of `t` in 0..1 (black, red, yellow, white).
+fn heat(t: f64) -> Rgb<u8> {
+    let t = t.clamp(0.0, 1.0) * 3.0;
+    let c = [
+        t.min(1.0),
+        (t - 1.0).clamp(0.0, 1.0),
+        (t - 2.0).clamp(0.0, 1.0),
+    ];
+    Rgb(c.map(|x| (255.0 * x).round() as u8))
+}
+
+/// A normal map like the paper's figure 9: `(n + 1) / 2` as RGB per pixel (`n` in the object
+/// frame), black outside the fit.
+pub fn normal_map(obs: &Observations) -> RgbImage {
+    let mut img = RgbImage::new(obs.width, obs.height);
+    for px in &obs.pixels {
+        let n = px.point.n;
+        img.put_pixel(px.u, px.v, to_rgb((n + Vector3::repeat(1.0)) * 127.5));
+    }
+    img
+}
+
+/// A normal map from an `[H, W, 3]` array (the truth's), black where it is not finite or the
+/// pixel is not in `obs`.
+pub fn normal_map_of(obs: &Observations, normals: &[f32]) -> RgbImage {
+    let mut img = RgbImage::new(obs.width, obs.height);
+    let w = obs.width as usize;
+    for px in &obs.pixels {
+        let k = 3 * (px.v as usize * w + px.u as usize);
+        let n = Vector3::from_fn(|c, _| f64::from(normals[k + c]));
+        if n.iter().all(|x| x.is_finite()) {
+            img.put_pixel(px.u, px.v, to_rgb((n + Vector3::repeat(1.0)) * 127.5));
+        }
+    }
+    img
+}
+
+/// The angle between each pixel's normal and the `[H, W, 3]` reference, as a heat map from 0
+/// to `top` degrees.
+pub fn normal_error_map(obs: &Observations, normals: &[f32], top: f64) -> RgbImage {
+    let mut img = RgbImage::new(obs.width, obs.height);
+    let w = obs.width as usize;
+    for px in &obs.pixels {
+        let k = 3 * (px.v as usize * w + px.u as usize);
+        let n = Vector3::from_fn(|c, _| f64::from(normals[k + c]));
+        let angle = px.point.n.dot(&n).clamp(-1.0, 1.0).acos().to_degrees();
+        if angle.is_finite() {
+            img.put_pixel(px.u, px.v, heat(angle / top));
+        }
+    }
+    img
 }
 
 /// Write `image` as PNG at `path`.

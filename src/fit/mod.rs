@@ -15,6 +15,7 @@
 
 pub mod bench;
 pub mod fixture;
+pub mod full;
 pub mod images;
 pub mod joint;
 pub mod linear;

@@ -307,6 +307,40 @@ impl Selection {
     }
 }
 
+/// The observations still usable ([`crate::model::usable`]) under their own points, normals
+/// and lights, and how many were dropped; pixels left without one are dropped too (counted as
+/// `excluded_no_observations`). Observations are only dropped, never added (their samples were
+/// not kept).
+pub fn retain_usable(obs: &Observations) -> (Observations, usize) {
+    let mut out = obs.clone();
+    out.pixels.clear();
+    out.offsets = vec![0];
+    out.frame_of.clear();
+    out.rgb.clear();
+    for (p, px) in obs.pixels.iter().enumerate() {
+        let pt = &px.point;
+        let before = out.frame_of.len();
+        for k in obs.range(p) {
+            let light = &obs.frames[obs.frame_of[k] as usize].light;
+            if shading(&pt.n, &pt.x, &pt.camera, &light.position).usable() {
+                out.frame_of.push(obs.frame_of[k]);
+                out.rgb.push(obs.rgb[k]);
+            }
+        }
+        if out.frame_of.len() > before {
+            out.pixels.push(*px);
+            out.offsets.push(out.frame_of.len() as u32);
+        } else {
+            out.counts.excluded_no_observations += 1;
+        }
+    }
+    let dropped = obs.len() - out.len();
+    out.counts.observations = out.len();
+    out.counts.pixels = out.pixels.len();
+    out.counts.unusable_observations += dropped;
+    (out, dropped)
+}
+
 /// How stored pixel values map to linear 8-bit units.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Encoding {

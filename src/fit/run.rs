@@ -10,13 +10,14 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 
 use super::images;
-use super::joint::{solve_joint, JointProblem};
+use super::full::estimate_full;
 use super::load::{load_session, read_frame, Loaded};
-use super::observations::Observations;
+use super::observations::{Observations, ShapeMaps};
 use super::problem::{BasisSet, Problem, ShadingTable};
 use super::report::{bases_of, Report};
-use super::solver::{solve, IterationRecord, Options, Solution, SolverKind, Summary};
-use super::truth::{compare, read_truth};
+use super::solver::{solve, IterationRecord, Options, Solution, SolverKind};
+use super::shape::interior;
+use super::truth::{compare, read_truth, shape_errors, Truth};
 use super::FitError;
 use crate::session::npy::Array;
 
@@ -117,28 +118,21 @@ pub fn fit_session(
     let loaded = load_session(session, &|| {})?;
     let load_seconds = start.elapsed().as_secs_f64();
     let mut warnings = Vec::new();
-    let joint = options.estimate == Estimate::Full;
-    let w = match options.estimate {
-        Estimate::Full => Some(
-            "estimate full: shape (distances along rays) is not estimated yet; it stays as \
-             recorded and the rig calibration (q, t, eta) is fitted against it, so range-map \
-             errors go into the lights",
-        ),
-        Estimate::Auto => Some(
-            "estimate auto: fitted the reflectance only (the joint fit needs the shape fit, \
-             which is not built yet)",
-        ),
-        Estimate::Reflectance => None,
-    };
-    if let Some(w) = w {
-        tracing::warn!("{w}");
-        warnings.push(w.to_string());
-    }
+    // `auto` is `full`: every session that loads has a range map to start the shape from.
+    let joint = options.estimate != Estimate::Reflectance;
     for f in &loaded.skipped_frames {
         warnings.push(format!("{f}: skipped (flagged occluded)"));
     }
     let in_force = loaded.manifest.calibration;
-    let obs = &loaded.observations;
+    // The shape fit fits interior pixels only (see `fit::shape`: a one-sided rim pixel is a
+    // node whose distance its neighbours set); every figure of a full fit is over that set.
+    let interior_obs;
+    let obs = if joint {
+        interior_obs = interior(&loaded.observations);
+        &interior_obs
+    } else {
+        &loaded.observations
+    };
     let shading = ShadingTable::new(obs);
     let problem = Problem {
         obs,
@@ -164,84 +158,61 @@ pub fn fit_session(
     let mut calibration = in_force;
     let mut rms_reflectance_only = None;
     let mut eta_reference_height = None;
+    let mut shape_fit = None;
     let (obs, shading) = if joint {
         rms_reflectance_only = Some(summary.rms);
-        // Round 1 on the observations selected with the commanded lights; round 2 (if the
-        // fitted lights make some of them unusable: unlit or grazing, where the renderer or
-        // the camera clamps and the smooth model would be biased) on the re-selected ones.
-        let mut current: Option<Observations> = None;
-        let mut round = 0;
-        let relit = loop {
-            round += 1;
-            let cur = current.as_ref().unwrap_or(obs);
-            let jp = JointProblem::new(cur, &in_force)?;
-            eta_reference_height = Some(jp.reference());
-            // The joint records continue the previous numbering and clock.
-            let offset = summary.iterations + 1;
-            let solve_seconds = summary.wall_seconds;
-            let mut observer = |r: &IterationRecord| {
-                progress(&FitProgress {
-                    iteration: r.iteration + offset,
-                    seconds: r.seconds + solve_seconds,
-                    rms: r.rms,
-                })
-            };
-            let (js, jsum) = solve_joint(
-                &jp,
-                &solution.set,
-                &calibration,
-                &options.solver_options(),
-                &mut observer,
-                &cancel,
-            )?;
-            calibration = js.calibration;
-            let mut history = summary.history.clone();
-            history.extend(jsum.history.iter().map(|r| IterationRecord {
-                iteration: r.iteration + offset,
-                seconds: r.seconds + solve_seconds,
-                rms: r.rms,
-            }));
-            summary = Summary {
-                iterations: summary.iterations + jsum.iterations + 1,
-                passes: summary.passes + jsum.passes,
-                rms_initial: summary.rms_initial,
-                wall_seconds: solve_seconds + jsum.wall_seconds,
-                history,
-                ..jsum
-            };
-            solution = Solution {
-                set: js.set,
-                weights: js.weights,
-                status: js.status,
-            };
-            let (next, dropped) = jp.reselect(&calibration);
-            tracing::info!(
-                round,
-                dropped,
-                "observations re-selected under the fitted lights"
-            );
-            if dropped == 0 || round == 2 {
-                break jp.relit(&calibration);
-            }
-            current = Some(next);
-        };
-        let shading = ShadingTable::new(&relit);
-        (Cow::Owned(relit), shading)
+        let full = estimate_full(
+            obs,
+            &loaded.maps,
+            &in_force,
+            solution,
+            summary,
+            &options.solver_options(),
+            progress,
+            &cancel,
+        )?;
+        solution = full.solution;
+        summary = full.summary;
+        calibration = full.calibration;
+        eta_reference_height = Some(full.reference_height);
+        let shading = ShadingTable::new(&full.observations);
+        shape_fit = Some(ShapeOut {
+            before: obs.clone(),
+            nodes: full.nodes,
+            initial: full.initial,
+            fitted: full.distance,
+        });
+        (Cow::Owned(full.observations), shading)
     } else {
         (Cow::Borrowed(obs), shading)
     };
     let obs: &Observations = &obs;
 
+    let mut truth_arrays = None;
     let truth = match &loaded.manifest.truth {
         Some(rel) => match read_truth(session, rel, obs.width, obs.height) {
-            Ok(t) => Some(compare(
-                &t,
-                obs,
-                &loaded.maps.camera,
-                &solution.set,
-                &solution.weights,
-                summary.rms,
-            )),
+            Ok(t) => {
+                let mut report = compare(
+                    &t,
+                    obs,
+                    &loaded.maps.camera,
+                    &solution.set,
+                    &solution.weights,
+                    summary.rms,
+                );
+                if let Some(s) = &shape_fit {
+                    report.shape = Some(shape_errors(
+                        &t,
+                        &s.before,
+                        obs,
+                        &s.nodes,
+                        &s.initial.range,
+                        &s.fitted.range,
+                    ));
+                }
+                truth_arrays = Some(t);
+                Some(report)
+            }
             Err(e) => {
                 warnings.push(format!("ground truth not compared: {e}"));
                 None
@@ -254,9 +225,21 @@ pub fn fit_session(
         path: out.to_path_buf(),
         source,
     })?;
-    write_weights(&loaded, &solution, out)?;
+    write_weights(obs, &solution, out)?;
+    if let Some(s) = &shape_fit {
+        write_distance(&s.fitted, out)?;
+    }
     let image_files = if options.images {
-        write_images(&loaded, obs, &solution, &shading, options, out)?
+        let mut files = write_images(&loaded, obs, &solution, &shading, options, out)?;
+        if let Some(s) = &shape_fit {
+            files.extend(write_normal_maps(
+                &s.before,
+                obs,
+                truth_arrays.as_ref(),
+                out,
+            )?);
+        }
+        files
     } else {
         Vec::new()
     };
@@ -264,7 +247,13 @@ pub fn fit_session(
         session: session.display().to_string(),
         solver: summary.solver.name(),
         estimate: if joint {
-            vec!["reflection", "weights", "light_position", "light_intensity"]
+            vec![
+                "reflection",
+                "weights",
+                "shape",
+                "light_position",
+                "light_intensity",
+            ]
         } else {
             vec!["reflection", "weights"]
         },
@@ -297,9 +286,79 @@ pub fn fit_session(
     Ok(report)
 }
 
+/// What a shape fit adds to the outputs.
+struct ShapeOut {
+    /// The fitted pixels with the range map's normals (the "before" of figure 9).
+    before: Observations,
+    /// Pixels whose distance was fitted.
+    nodes: Vec<(u32, u32)>,
+    /// Mask and range as recorded.
+    initial: ShapeMaps,
+    /// The same with the fitted distances.
+    fitted: ShapeMaps,
+}
+
+/// `distance.npy`: the fitted shape, float32 `[H, W]` mm along each ray (the range map where
+/// the fit had no node, NaN outside the mask) — a range map the next fit can start from.
+fn write_distance(fitted: &ShapeMaps, out: &Path) -> Result<(), FitError> {
+    let (w, h) = (
+        fitted.camera.width() as usize,
+        fitted.camera.height() as usize,
+    );
+    let mut a = Array::filled(&[h, w], f32::NAN);
+    for (k, (&m, &l)) in fitted.mask.iter().zip(&fitted.range).enumerate() {
+        if m {
+            a.data[k] = l;
+        }
+    }
+    let path = out.join("distance.npy");
+    crate::session::atomic::write_atomic(&path, &a.to_bytes())
+        .map_err(|source| FitError::Io { path, source })
+}
+
+/// Figure 9: the normal maps before (range map) and after the shape fit, with the truth and
+/// error maps (0 to 10 degrees) on synthetic sessions, and a strip of them.
+fn write_normal_maps(
+    before: &Observations,
+    after: &Observations,
+    truth: Option<&Truth>,
+    out: &Path,
+) -> Result<Vec<String>, FitError> {
+    let dir = out.join("images");
+    let mut files = Vec::new();
+    let mut put = |name: &str, img: &image::RgbImage| -> Result<(), FitError> {
+        images::write_png(img, &dir.join(name))?;
+        files.push(format!("images/{name}"));
+        Ok(())
+    };
+    let bbox = images::bounding_box(after, 8);
+    let crop = |img: &image::RgbImage| {
+        let (x, y, w, h) = bbox;
+        image::imageops::crop_imm(img, x, y, w, h).to_image()
+    };
+    let (b, a) = (images::normal_map(before), images::normal_map(after));
+    put("normals_before.png", &b)?;
+    put("normals_after.png", &a)?;
+    let mut panels = vec![crop(&b), crop(&a)];
+    if let Some(t) = truth {
+        let n = &t.normals.data;
+        let truth_map = images::normal_map_of(after, n);
+        put("normals_truth.png", &truth_map)?;
+        let eb = images::normal_error_map(before, n, 10.0);
+        let ea = images::normal_error_map(after, n, 10.0);
+        put("normal_error_before.png", &eb)?;
+        put("normal_error_after.png", &ea)?;
+        panels.extend([crop(&truth_map), crop(&eb), crop(&ea)]);
+    }
+    put(
+        "normals_before_after.png",
+        &images::strip(&panels.iter().collect::<Vec<_>>()),
+    )?;
+    Ok(files)
+}
+
 /// `weights.npy`: float32 `[H, W, N]`, NaN where the fit has no pixel.
-fn write_weights(loaded: &Loaded, solution: &Solution, out: &Path) -> Result<(), FitError> {
-    let obs = &loaded.observations;
+fn write_weights(obs: &Observations, solution: &Solution, out: &Path) -> Result<(), FitError> {
     let n = solution.set.len();
     let (w, h) = (obs.width as usize, obs.height as usize);
     let mut a = Array::filled(&[h, w, n], f32::NAN);

@@ -105,17 +105,25 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
-/// The block-Jacobi preconditioner of `H + diag(damp)`.
+/// The preconditioner of `H + diag(damp)`: the "arrow" matrix `[[D, B], [Bᵀ, C]]` with `D` the
+/// damped diagonal of `H_λλ`, `B = H_λg`, `C` the damped `H_gg`, inverted exactly through its
+/// Schur complement `S = C − Bᵀ D⁻¹ B` (`K x K`). Plain block Jacobi (`B` dropped) misses the
+/// coupling of every distance to the lights, and CG then crawls along the weak mode of the
+/// problem (the lights' distance from the object against a compensating shape). Falls back to
+/// block Jacobi if `S` is not positive definite.
 struct Preconditioner {
     inv_diag: Vec<f64>,
+    /// Cholesky of `S` (arrow) or of `C` (block Jacobi fallback).
     global: Option<nalgebra::Cholesky<f64, nalgebra::Dyn>>,
-    global_inv_diag: Vec<f64>,
+    arrow: bool,
+    k: usize,
+    hlg: Vec<f64>,
 }
 
 impl Preconditioner {
     fn new(sys: &NodeSystem, damp: &[f64]) -> Preconditioner {
         let (nn, k) = (sys.nodes, sys.k);
-        let inv_diag = (0..nn)
+        let inv_diag: Vec<f64> = (0..nn)
             .map(|a| {
                 let d = sys.vals[sys.diag_pos[a] as usize] + damp[a];
                 if d > 0.0 {
@@ -125,42 +133,58 @@ impl Preconditioner {
                 }
             })
             .collect();
-        let m = DMatrix::from_fn(k, k, |r, c| {
+        let c = DMatrix::from_fn(k, k, |r, c| {
             sys.hgg[r * k + c] + if r == c { damp[nn + r] } else { 0.0 }
         });
-        let global_inv_diag = (0..k)
-            .map(|j| {
-                let d = m[(j, j)];
-                if d > 0.0 {
-                    1.0 / d
-                } else {
-                    0.0
+        let mut btdb = DMatrix::zeros(k, k);
+        for a in 0..nn {
+            let b = &sys.hlg[a * k..(a + 1) * k];
+            for i in 0..k {
+                let bi = b[i] * inv_diag[a];
+                for j in 0..k {
+                    btdb[(i, j)] += bi * b[j];
                 }
-            })
-            .collect();
+            }
+        }
+        let (global, arrow) = match (&c - btdb).cholesky() {
+            Some(s) => (Some(s), true),
+            None => (c.cholesky(), false),
+        };
         Preconditioner {
             inv_diag,
-            global: m.cholesky(),
-            global_inv_diag,
+            global,
+            arrow,
+            k,
+            hlg: sys.hlg.clone(),
         }
     }
 
     fn apply(&self, r: &[f64], z: &mut [f64]) {
-        let nn = self.inv_diag.len();
-        for a in 0..nn {
-            z[a] = r[a] * self.inv_diag[a];
-        }
-        match &self.global {
-            Some(c) => {
-                let s = c.solve(&DVector::from_column_slice(&r[nn..]));
-                z[nn..].copy_from_slice(s.as_slice());
-            }
-            None => {
-                for (j, d) in self.global_inv_diag.iter().enumerate() {
-                    z[nn + j] = r[nn + j] * d;
+        let (nn, k) = (self.inv_diag.len(), self.k);
+        let mut s = DVector::from_column_slice(&r[nn..]);
+        if self.arrow {
+            // y = S⁻¹ (s − Bᵀ D⁻¹ r), x = D⁻¹ (r − B y).
+            for a in 0..nn {
+                let f = r[a] * self.inv_diag[a];
+                for j in 0..k {
+                    s[j] -= self.hlg[a * k + j] * f;
                 }
             }
         }
+        let y = match &self.global {
+            Some(c) => c.solve(&s),
+            None => s,
+        };
+        for a in 0..nn {
+            let mut v = r[a];
+            if self.arrow {
+                for j in 0..k {
+                    v -= self.hlg[a * k + j] * y[j];
+                }
+            }
+            z[a] = v * self.inv_diag[a];
+        }
+        z[nn..].copy_from_slice(y.as_slice());
     }
 }
 
@@ -205,6 +229,28 @@ pub fn pcg(
     (x, it)
 }
 
+/// The range map as a measurement: `weight * (lambda - anchor)^2` per node is added to E
+/// (`weight = (sigma_image / sigma_range)^2`, so it is in the images' units). It ties the
+/// shape's weakest directions (see [`super::shape`]'s gauge notes) to the range finder.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RangePrior {
+    /// The range map's distance at every node.
+    pub anchor: Vec<f64>,
+    /// Weight per node.
+    pub weight: f64,
+}
+
+impl RangePrior {
+    fn cost(&self, lambda: &[f64]) -> f64 {
+        self.weight
+            * lambda
+                .iter()
+                .zip(&self.anchor)
+                .map(|(l, a)| (l - a) * (l - a))
+                .sum::<f64>()
+    }
+}
+
 /// The state of the iteration: what a step changes.
 #[derive(Clone)]
 struct State {
@@ -223,6 +269,7 @@ pub fn solve_shape(
     calib0: &Calibration,
     lambda0: &[f64],
     weights0: Option<&[f64]>,
+    range_prior: Option<&RangePrior>,
     options: &Options,
     observer: &mut dyn Observer,
     cancel: &AtomicBool,
@@ -309,7 +356,11 @@ pub fn solve_shape(
         history.push(r);
         observer.iteration(&r);
     };
-    record(0, last.cost, &mut history);
+    let prior_cost = |lambda: &[f64]| range_prior.map_or(0.0, |p| p.cost(lambda));
+    // LM minimises data + prior; the records and the summary report the data's RMS.
+    let mut data_cost = last.cost;
+    last.cost += prior_cost(&state.lambda);
+    record(0, data_cost, &mut history);
     let termination = 'outer: {
         if !last.cost.is_finite() || last.invalid > 0 {
             break 'outer Termination::NumericalFailure;
@@ -318,7 +369,13 @@ pub fn solve_shape(
             if cancel.load(Ordering::Relaxed) {
                 break 'outer Termination::Cancelled;
             }
-            let sys = problem.assemble(k, &last, &blocks);
+            let mut sys = problem.assemble(k, &last, &blocks);
+            if let Some(p) = range_prior {
+                for a in 0..nn {
+                    sys.vals[sys.diag_pos[a] as usize] += p.weight;
+                    sys.g[a] += p.weight * (state.lambda[a] - p.anchor[a]);
+                }
+            }
             let diag: Vec<f64> = (0..nn)
                 .map(|a| sys.vals[sys.diag_pos[a] as usize])
                 .chain((0..k).map(|j| sys.hgg[j * k + j]))
@@ -363,12 +420,14 @@ pub fn solve_shape(
                         &mut [],
                     );
                     tracing::debug!(mu, cg, cost = r.cost, invalid = r.invalid, "shape LM trial");
-                    if r.invalid == 0 && r.cost.is_finite() && r.cost < last.cost {
-                        let rel = (last.cost - r.cost) / last.cost.max(f64::MIN_POSITIVE);
+                    let total = r.cost + prior_cost(&trial.lambda);
+                    if r.invalid == 0 && total.is_finite() && total < last.cost {
+                        let rel = (last.cost - total) / last.cost.max(f64::MIN_POSITIVE);
                         state = trial;
                         problem.fix_scale(mean0, &mut state.lambda, &mut state.calib);
                         std::mem::swap(&mut weights, &mut scratch);
-                        last.cost = r.cost;
+                        last.cost = total;
+                        data_cost = r.cost;
                         mu = (mu / 3.0).max(1e-12);
                         step = Some(rel);
                         break;
@@ -377,7 +436,7 @@ pub fn solve_shape(
                 mu *= 8.0;
             }
             iterations += 1;
-            record(iterations, last.cost, &mut history);
+            record(iterations, data_cost, &mut history);
             match step {
                 Some(rel) if rel >= options.function_tolerance => {
                     passes += 1;
@@ -394,6 +453,7 @@ pub fn solve_shape(
                     if !last.cost.is_finite() {
                         break 'outer Termination::NumericalFailure;
                     }
+                    last.cost += prior_cost(&state.lambda);
                 }
                 _ => break 'outer Termination::Converged,
             }

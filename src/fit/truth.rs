@@ -60,6 +60,91 @@ pub struct TruthReport {
     pub albedo_relative_error_median: f64,
     /// Pixels compared.
     pub pixels: usize,
+    /// `estimate full`: the shape's errors before and after the fit.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub shape: Option<ShapeTruth>,
+}
+
+/// The shape fit against the true distances and normals.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ShapeTruth {
+    /// Median normal error (degrees) of the range map's eq 11 normals over the fitted pixels.
+    pub normal_error_deg_median_initial: f64,
+    /// The same after the fit (= `normal_error_deg_median`).
+    pub normal_error_deg_median: f64,
+    /// 90th percentile of the normal error after the fit.
+    pub normal_error_deg_p90: f64,
+    /// Median `|lambda - lambda_true|` (mm) over the fitted pixels: range map, then fit.
+    pub distance_error_mm_median_initial: f64,
+    pub distance_error_mm_median: f64,
+    /// The same over the rim nodes (one-sided pixels at the silhouette and mask edges, set by
+    /// their interior neighbours), and how many there are.
+    pub rim_distance_error_mm_median_initial: f64,
+    pub rim_distance_error_mm_median: f64,
+    pub rim_nodes: usize,
+}
+
+/// Median and 90th percentile normal error (degrees) of `obs`'s pixels against the truth.
+pub fn normal_errors(truth: &Truth, obs: &Observations) -> (f64, f64) {
+    let w = obs.width as usize;
+    let mut angles: Vec<f64> = obs
+        .pixels
+        .iter()
+        .filter_map(|px| {
+            let k = px.v as usize * w + px.u as usize;
+            let n = Vector3::from_fn(|c, _| f64::from(truth.normals.data[3 * k + c]));
+            let cos = px.point.n.dot(&n).clamp(-1.0, 1.0);
+            cos.is_finite().then(|| cos.acos().to_degrees())
+        })
+        .collect();
+    angles.sort_by(f64::total_cmp);
+    let q = |f: f64| {
+        angles
+            .get(((angles.len().max(1) - 1) as f64 * f).round() as usize)
+            .copied()
+            .unwrap_or(f64::NAN)
+    };
+    (q(0.5), q(0.9))
+}
+
+/// The shape errors of a full fit: `before` are the pixels with the range map's normals,
+/// `after` the fitted ones; `nodes` every fitted distance's pixel; `initial`/`fitted` the range
+/// maps (row-major, mm).
+pub fn shape_errors(
+    truth: &Truth,
+    before: &Observations,
+    after: &Observations,
+    nodes: &[(u32, u32)],
+    initial: &[f32],
+    fitted: &[f32],
+) -> ShapeTruth {
+    let w = after.width as usize;
+    let fitted_pixel: std::collections::HashSet<(u32, u32)> =
+        after.pixels.iter().map(|px| (px.u, px.v)).collect();
+    let err = |map: &[f32], rim: bool| -> f64 {
+        median(
+            nodes
+                .iter()
+                .filter(|uv| fitted_pixel.contains(uv) != rim)
+                .filter_map(|&(u, v)| {
+                    let k = v as usize * w + u as usize;
+                    let e = (f64::from(map[k]) - f64::from(truth.distance.data[k])).abs();
+                    e.is_finite().then_some(e)
+                })
+                .collect(),
+        )
+    };
+    let (median_after, p90) = normal_errors(truth, after);
+    ShapeTruth {
+        normal_error_deg_median_initial: normal_errors(truth, before).0,
+        normal_error_deg_median: median_after,
+        normal_error_deg_p90: p90,
+        distance_error_mm_median_initial: err(initial, false),
+        distance_error_mm_median: err(fitted, false),
+        rim_distance_error_mm_median_initial: err(initial, true),
+        rim_distance_error_mm_median: err(fitted, true),
+        rim_nodes: nodes.iter().filter(|uv| !fitted_pixel.contains(uv)).count(),
+    }
 }
 
 fn file_err(path: &Path, why: impl std::fmt::Display) -> FitError {
@@ -204,17 +289,6 @@ pub fn compare(
     let energy = problem.basis_energy(&tset);
     gauge(&mut tset, &mut tw, &energy);
 
-    let w = obs.width as usize;
-    let angles: Vec<f64> = obs
-        .pixels
-        .iter()
-        .filter_map(|px| {
-            let k = px.v as usize * w + px.u as usize;
-            let n = Vector3::from_fn(|c, _| f64::from(truth.normals.data[3 * k + c]));
-            let cos = px.point.n.dot(&n).clamp(-1.0, 1.0);
-            cos.is_finite().then(|| cos.acos().to_degrees())
-        })
-        .collect();
     // The intensity gauge (see `fit::joint`): only eta ratios are measured, so the estimate is
     // put in the truth's scale at the reference height (eta times k, weights divided by k).
     let k = reference_height(obs)
@@ -261,12 +335,13 @@ pub fn compare(
         rms_at_truth,
         expected_rms_at_truth: truth.manifest.expected_rms_at_truth,
         rms_ratio: rms / rms_at_truth,
-        normal_error_deg_median: median(angles),
+        normal_error_deg_median: normal_errors(truth, obs).0,
         light_position_error_mm_max: light_err,
         eta_error_max: eta_err,
         rho_relative_error: rho_err,
         s_relative_error: s_err,
         albedo_relative_error_median: median(albedo),
         pixels: np,
+        shape: None,
     }
 }
