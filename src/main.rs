@@ -218,6 +218,10 @@ struct FitBenchArgs {
     /// Runs of each solver (medians are reported).
     #[arg(long, default_value_t = 3)]
     repeat: usize,
+    /// Benchmark the joint fit instead (shape free: LM + PCG against the paper's BDCG, from the
+    /// same start): the scene gets the paper's calibration error and range noise.
+    #[arg(long)]
+    joint: bool,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -322,8 +326,16 @@ fn fit_bench(args: FitBenchArgs) -> anyhow::Result<()> {
                 scene: args.scene,
                 out: dir.clone(),
                 size: args.size,
-                calibration_error: Some(LevelArg::None),
-                range_noise: Some(LevelArg::None),
+                calibration_error: Some(if args.joint {
+                    LevelArg::Paper
+                } else {
+                    LevelArg::None
+                }),
+                range_noise: Some(if args.joint {
+                    LevelArg::Paper
+                } else {
+                    LevelArg::None
+                }),
                 seed: Some(args.seed),
                 range_holes: false,
                 range_spikes: false,
@@ -333,13 +345,19 @@ fn fit_bench(args: FitBenchArgs) -> anyhow::Result<()> {
             (dir, true)
         }
     };
-    let result = btfrig::fit::bench::bench_session(&dir, args.max_iterations, args.repeat);
+    let result = if args.joint {
+        btfrig::fit::bench_joint::bench_joint(&dir, args.max_iterations)
+            .and_then(|r| Ok(serde_json::to_string_pretty(&r).map_err(|e| btfrig::fit::FitError::Data(e.to_string()))?))
+    } else {
+        btfrig::fit::bench::bench_session(&dir, args.max_iterations, args.repeat)
+            .and_then(|r| Ok(serde_json::to_string_pretty(&r).map_err(|e| btfrig::fit::FitError::Data(e.to_string()))?))
+    };
     if temporary {
         std::fs::remove_dir_all(&dir)
             .with_context(|| format!("removing the temporary session {}", dir.display()))?;
     }
     let report = result.context("benchmarking the fit")?;
-    write_stdout(&format!("{}\n", serde_json::to_string_pretty(&report)?))
+    write_stdout(&format!("{report}\n"))
 }
 
 fn synth(args: SynthArgs) -> anyhow::Result<()> {

@@ -13,7 +13,9 @@
 //! Architecture Invariant: `observations`, `problem`, `linear`, `solver` and `joint` do no I/O
 //! and know no tokio or paths; only `load`, `truth`, `report`, `images` and `run` touch files.
 
+pub mod bdcg;
 pub mod bench;
+pub mod bench_joint;
 pub mod fixture;
 pub mod full;
 pub mod images;

@@ -241,7 +241,8 @@ pub struct RangePrior {
 }
 
 impl RangePrior {
-    fn cost(&self, lambda: &[f64]) -> f64 {
+    /// The prior's term of E.
+    pub fn cost(&self, lambda: &[f64]) -> f64 {
         self.weight
             * lambda
                 .iter()

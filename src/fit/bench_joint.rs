@@ -1,0 +1,184 @@
+//! The joint-fit benchmark (`btfrig fit-bench --joint`): on one session, the reflectance fit and
+//! the calibration stage as set-up (untimed here), then from that same start, in one run, the
+//! shape-free joint problem by LM + PCG ([`super::shape_lm`]) and by the paper's BDCG
+//! ([`super::bdcg`]) on the same observations and objective. Reported: each's time to 1% above
+//! the LM's final RMS, the ratio, and, where BDCG does not get there within
+//! [`BDCG_TIME_FACTOR`] times the LM's time, the RMS it reached; peak memory of the process.
+
+use std::path::Path;
+use std::sync::atomic::AtomicBool;
+use std::time::Instant;
+
+use serde::Serialize;
+
+use super::bdcg::solve_bdcg;
+use super::full::{IMAGE_SIGMA, RANGE_SIGMA_MM};
+use super::joint::{solve_joint, JointProblem};
+use super::load::load_session;
+use super::problem::{BasisSet, Problem, ShadingTable};
+use super::shape::{interior, ShapeProblem};
+use super::shape_lm::{solve_shape, RangePrior};
+use super::solver::{solve, IterationRecord, Options, Silent, SolverKind};
+use super::FitError;
+
+/// BDCG runs at most this many times the LM's time to its target.
+pub const BDCG_TIME_FACTOR: f64 = 20.0;
+
+/// One solver's run.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct JointSolverBench {
+    /// `lm-pcg` or `bdcg`.
+    pub solver: &'static str,
+    /// RMS at the start and at the end.
+    pub rms_initial: f64,
+    pub rms: f64,
+    /// Wall time of the run.
+    pub seconds: f64,
+    /// Iterations.
+    pub iterations: usize,
+    /// Seconds until the RMS is within 1% above the LM's final RMS (NaN: never).
+    pub seconds_to_target: f64,
+    /// (iteration, seconds, RMS).
+    pub history: Vec<IterationRecord>,
+}
+
+/// The benchmark's result.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct JointBenchReport {
+    /// The session.
+    pub session: String,
+    /// Rayon threads.
+    pub threads: usize,
+    /// Fitted pixels, distance nodes, observations, residuals, parameters.
+    pub pixels: usize,
+    pub nodes: usize,
+    pub observations: usize,
+    pub residuals: usize,
+    pub parameters: usize,
+    /// Reflectance fit and calibration stage (the common start).
+    pub setup_seconds: f64,
+    /// The target: 1% above the LM's final RMS.
+    pub target_rms: f64,
+    /// The two runs.
+    pub lm: JointSolverBench,
+    pub bdcg: JointSolverBench,
+    /// `bdcg.seconds_to_target / lm.seconds_to_target` (NaN if BDCG did not reach it).
+    pub speedup: f64,
+    /// CG iterations over all LM steps.
+    pub lm_cg_iterations: usize,
+    /// Peak resident memory of the process (MB; /proc/self/status VmHWM).
+    pub peak_memory_mb: f64,
+}
+
+fn seconds_to(history: &[IterationRecord], target: f64) -> f64 {
+    history
+        .iter()
+        .find(|r| r.rms <= target)
+        .map_or(f64::NAN, |r| r.seconds)
+}
+
+/// Peak resident set size of this process in MB (NaN where /proc is unavailable).
+pub fn peak_memory_mb() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+        })
+        .map_or(f64::NAN, |kb| kb / 1024.0)
+}
+
+/// Run the benchmark on `session` (which needs a range map; synthetic sessions with range
+/// noise and calibration error are the point).
+pub fn bench_joint(session: &Path, max_iterations: usize) -> Result<JointBenchReport, FitError> {
+    let setup = Instant::now();
+    let loaded = load_session(session, &|| {})?;
+    let obs = interior(&loaded.observations);
+    let in_force = loaded.manifest.calibration;
+    let options = Options {
+        max_iterations,
+        ..Options::default()
+    };
+    let cancel = AtomicBool::new(false);
+    let shading = ShadingTable::new(&obs);
+    let problem = Problem {
+        obs: &obs,
+        shading: &shading,
+    };
+    let (refl, _) = solve(
+        &problem,
+        &BasisSet::generic(1),
+        &Options {
+            solver: SolverKind::VarPro,
+            ..options
+        },
+        &mut Silent,
+        &cancel,
+    )?;
+    let jp = JointProblem::new(&obs, &in_force)?;
+    let (js, _) = solve_joint(&jp, &refl.set, &in_force, &options, &mut Silent, &cancel)?;
+    let relit = jp.relit(&js.calibration);
+    let sp = ShapeProblem::new(&relit, &loaded.maps, &js.calibration)?;
+    let lambda0 = sp.lambda_from(&loaded.maps)?;
+    let prior = RangePrior {
+        anchor: lambda0.clone(),
+        weight: (IMAGE_SIGMA / RANGE_SIGMA_MM).powi(2),
+    };
+    let setup_seconds = setup.elapsed().as_secs_f64();
+
+    let (lm_sol, lm) = solve_shape(
+        &sp,
+        &js.set,
+        &js.calibration,
+        &lambda0,
+        None,
+        Some(&prior),
+        &options,
+        &mut Silent,
+        &cancel,
+    )?;
+    let target = 1.01 * lm.rms;
+    let lm_to_target = seconds_to(&lm.history, target);
+    let (_, bd) = solve_bdcg(
+        &sp,
+        &js.set,
+        &js.calibration,
+        &lambda0,
+        Some(&prior),
+        &Options {
+            max_iterations: usize::MAX,
+            function_tolerance: 0.0,
+            ..options
+        },
+        BDCG_TIME_FACTOR * lm_to_target.max(lm.wall_seconds.min(1.0)),
+        &mut Silent,
+        &cancel,
+    )?;
+    let bd_to_target = seconds_to(&bd.history, target);
+    let run = |name, s: &super::solver::Summary| JointSolverBench {
+        solver: name,
+        rms_initial: s.rms_initial,
+        rms: s.rms,
+        seconds: s.wall_seconds,
+        iterations: s.iterations,
+        seconds_to_target: seconds_to(&s.history, target),
+        history: s.history.clone(),
+    };
+    Ok(JointBenchReport {
+        session: session.display().to_string(),
+        threads: rayon::current_num_threads(),
+        pixels: relit.pixel_count(),
+        nodes: sp.nodes(),
+        observations: relit.len(),
+        residuals: relit.residuals(),
+        parameters: lm.parameters,
+        setup_seconds,
+        target_rms: target,
+        speedup: bd_to_target / lm_to_target,
+        lm: run("lm-pcg", &lm),
+        bdcg: run("bdcg", &bd),
+        lm_cg_iterations: lm_sol.cg_iterations,
+        peak_memory_mb: peak_memory_mb(),
+    })
+}
