@@ -345,12 +345,14 @@ fn fit_bench(args: FitBenchArgs) -> anyhow::Result<()> {
             (dir, true)
         }
     };
+    fn json(r: &impl serde::Serialize) -> Result<String, btfrig::fit::FitError> {
+        serde_json::to_string_pretty(r).map_err(|e| btfrig::fit::FitError::Data(e.to_string()))
+    }
     let result = if args.joint {
-        btfrig::fit::bench_joint::bench_joint(&dir, args.max_iterations)
-            .and_then(|r| Ok(serde_json::to_string_pretty(&r).map_err(|e| btfrig::fit::FitError::Data(e.to_string()))?))
+        btfrig::fit::bench_joint::bench_joint(&dir, args.max_iterations).and_then(|r| json(&r))
     } else {
         btfrig::fit::bench::bench_session(&dir, args.max_iterations, args.repeat)
-            .and_then(|r| Ok(serde_json::to_string_pretty(&r).map_err(|e| btfrig::fit::FitError::Data(e.to_string()))?))
+            .and_then(|r| json(&r))
     };
     if temporary {
         std::fs::remove_dir_all(&dir)

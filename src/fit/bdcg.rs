@@ -232,49 +232,54 @@ pub fn solve_bdcg(
             d[i] = z[i] + beta * d[i];
         }
         let mut slope: f64 = g.iter().zip(&d).map(|(a, b)| a * b).sum();
-        if !(slope > 0.0) {
+        if slope.is_nan() || slope <= 0.0 {
             d.copy_from_slice(&z);
             slope = gz;
         }
         // Line search along -d: phi(a) = E(x - a d), phi'(0) = -2 gᵀd.
         let xg = problem.joint.pack(&set, &calib);
-        let eval = |a: f64, w_out: &mut Vec<f64>| -> Option<(f64, f64, BasisSet, Calibration, Vec<f64>)> {
-            let cand: Vec<f64> = xg
-                .iter()
-                .zip(&d[nw + nn..])
-                .map(|(x, s)| x - a * s)
-                .collect();
-            let q2: f64 = cand[t..t + 4].iter().map(|v| v * v).sum();
-            if !(rhos.iter().all(|&j| cand[j] < 0.0)
-                && (t + 7..k).all(|j| cand[j] > 0.0)
-                && q2 > 1e-6)
-            {
-                return None;
-            }
-            let l: Vec<f64> = lambda
-                .iter()
-                .zip(&d[nw..nw + nn])
-                .map(|(x, s)| x - a * s)
-                .collect();
-            if !l.iter().all(|v| v.is_finite() && *v > 0.0) {
-                return None;
-            }
-            let w: Vec<f64> = weights.iter().zip(&d[..nw]).map(|(x, s)| x - a * s).collect();
-            let (cs, cc) = problem.joint.unpack(&set, &calib, &cand);
-            let mut st = vec![SolveStatus::default(); np];
-            let r = problem.pass(
-                &cs,
-                &cc,
-                &l,
-                Weights::Fixed { gradient: false },
-                &w,
-                w_out,
-                &mut st,
-                &mut [],
-            );
-            let total = r.cost + prior_cost(&l);
-            (r.invalid == 0 && total.is_finite()).then_some((total, r.cost, cs, cc, l))
-        };
+        let eval =
+            |a: f64, w_out: &mut Vec<f64>| -> Option<(f64, f64, BasisSet, Calibration, Vec<f64>)> {
+                let cand: Vec<f64> = xg
+                    .iter()
+                    .zip(&d[nw + nn..])
+                    .map(|(x, s)| x - a * s)
+                    .collect();
+                let q2: f64 = cand[t..t + 4].iter().map(|v| v * v).sum();
+                if !(rhos.iter().all(|&j| cand[j] < 0.0)
+                    && (t + 7..k).all(|j| cand[j] > 0.0)
+                    && q2 > 1e-6)
+                {
+                    return None;
+                }
+                let l: Vec<f64> = lambda
+                    .iter()
+                    .zip(&d[nw..nw + nn])
+                    .map(|(x, s)| x - a * s)
+                    .collect();
+                if !l.iter().all(|v| v.is_finite() && *v > 0.0) {
+                    return None;
+                }
+                let w: Vec<f64> = weights
+                    .iter()
+                    .zip(&d[..nw])
+                    .map(|(x, s)| x - a * s)
+                    .collect();
+                let (cs, cc) = problem.joint.unpack(&set, &calib, &cand);
+                let mut st = vec![SolveStatus::default(); np];
+                let r = problem.pass(
+                    &cs,
+                    &cc,
+                    &l,
+                    Weights::Fixed { gradient: false },
+                    &w,
+                    w_out,
+                    &mut st,
+                    &mut [],
+                );
+                let total = r.cost + prior_cost(&l);
+                (r.invalid == 0 && total.is_finite()).then_some((total, r.cost, cs, cc, l))
+            };
         let phi0 = cost;
         let dphi0 = -2.0 * slope;
         let mut best: Option<(f64, f64, f64, BasisSet, Calibration, Vec<f64>)> = None;

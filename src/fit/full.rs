@@ -154,16 +154,22 @@ pub fn estimate_full(
         for (&(u, v), &l) in sp.node_pixels().iter().zip(&ss.lambda) {
             shape.range[v as usize * w + u as usize] = l as f32;
         }
-        let at = sp.observations_at(&ss.lambda, &calibration).ok_or_else(|| {
-            FitError::Data("the fitted shape has a pixel without a normal".into())
-        })?;
+        let at = sp
+            .observations_at(&ss.lambda, &calibration)
+            .ok_or_else(|| {
+                FitError::Data("the fitted shape has a pixel without a normal".into())
+            })?;
         solution = Solution {
             set: ss.set,
             weights: ss.weights,
             status: ss.status,
         };
         let (next, dropped) = retain_usable(&at);
-        tracing::info!(round, dropped, "observations re-selected under the fitted shape");
+        tracing::info!(
+            round,
+            dropped,
+            "observations re-selected under the fitted shape"
+        );
         if dropped == 0 || round == ROUNDS {
             return Ok(FullFit {
                 solution,

@@ -9,14 +9,14 @@ use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
-use super::images;
 use super::full::estimate_full;
+use super::images;
 use super::load::{load_session, read_frame, Loaded};
 use super::observations::{Observations, ShapeMaps};
 use super::problem::{BasisSet, Problem, ShadingTable};
 use super::report::{bases_of, Report};
-use super::solver::{solve, IterationRecord, Options, Solution, SolverKind};
 use super::shape::interior;
+use super::solver::{solve, IterationRecord, Options, Solution, SolverKind};
 use super::truth::{compare, read_truth, shape_errors, Truth};
 use super::FitError;
 use crate::session::npy::Array;

@@ -51,9 +51,12 @@ use crate::model::{
 /// Pixels per parallel task.
 const CHUNK: usize = 64;
 
-/// A trial with an observation this close to grazing (or a pixel without a normal) is
-/// rejected: the specular term has `1 / cos gamma` and the selection assumed `> 0.1`.
-pub const COS_GAMMA_FLOOR: f64 = 0.02;
+/// A trial with an observation whose normal faces away from the camera (or a pixel without a
+/// normal) is rejected: such a point cannot be seen. Near-grazing trials are left to the cost
+/// test (the specular term's `1 / cos gamma` makes them expensive); a stricter floor (0.02 was
+/// tried) let one grazing pixel veto every step of the whole problem. Observations that end
+/// below the selection's `cos gamma > 0.1` are dropped by the next selection round.
+pub const COS_GAMMA_FLOOR: f64 = 0.0;
 
 /// The interior pixels of `obs` (central differences in both directions), with their CSR.
 pub fn interior(obs: &Observations) -> Observations {
@@ -454,7 +457,7 @@ impl<'a> ShapeProblem<'a> {
         for k in obs.range(p) {
             let light = &ctx.lights[obs.frame_of[k] as usize];
             let s = shading(&pt.n, &pt.x, &pt.camera, &light.position);
-            grazing |= !(s.cos_gamma > COS_GAMMA_FLOOR);
+            grazing |= s.cos_gamma.is_nan() || s.cos_gamma <= COS_GAMMA_FLOOR;
             let cols: [Vector3<f64>; MAX_BASES] = std::array::from_fn(|m| {
                 if m < n {
                     basis_value(&set.bases[m], light.eta, &s)
@@ -638,7 +641,9 @@ impl<'a> ShapeProblem<'a> {
             .enumerate()
             .for_each(|(a, ((row, hl), ga))| {
                 let cols = &self.cols[offsets[a] as usize..offsets[a + 1] as usize];
-                for &(p, slot) in &self.refs[self.ref_offsets[a] as usize..self.ref_offsets[a + 1] as usize] {
+                for &(p, slot) in
+                    &self.refs[self.ref_offsets[a] as usize..self.ref_offsets[a + 1] as usize]
+                {
                     let (p, x) = (p as usize, slot as usize);
                     let b = &blocks[p * stride..(p + 1) * stride];
                     for (y, &node) in self.stencil[p].iter().enumerate() {
@@ -655,7 +660,10 @@ impl<'a> ShapeProblem<'a> {
         let diag_pos = (0..nn)
             .map(|a| {
                 let cols = &self.cols[offsets[a] as usize..offsets[a + 1] as usize];
-                offsets[a] + cols.binary_search(&(a as u32)).unwrap_or_else(|_| unreachable!()) as u32
+                offsets[a]
+                    + cols
+                        .binary_search(&(a as u32))
+                        .unwrap_or_else(|_| unreachable!()) as u32
             })
             .collect();
         NodeSystem {

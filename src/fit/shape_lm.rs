@@ -209,7 +209,7 @@ pub fn pcg(
     while it < PCG_MAX_ITERATIONS && dot(&r, &r).sqrt() > stop {
         apply(sys, pattern, damp, &d, &mut q);
         let dq = dot(&d, &q);
-        if !(dq > 0.0) {
+        if dq.is_nan() || dq <= 0.0 {
             break;
         }
         let alpha = rz / dq;
@@ -340,14 +340,7 @@ pub fn solve_shape(
             &st.set, &st.calib, &st.lambda, mode, w_in, w_out, status, blocks,
         )
     };
-    let mut last = eval(
-        &state,
-        jac,
-        &prior,
-        &mut weights,
-        &mut status,
-        &mut blocks,
-    );
+    let mut last = eval(&state, jac, &prior, &mut weights, &mut status, &mut blocks);
     let mut record = |iteration: usize, cost: f64, history: &mut Vec<IterationRecord>| {
         let r = IterationRecord {
             iteration,

@@ -141,7 +141,7 @@ fn calibration_loop_second_capture_uses_the_refined_calibration() {
     );
     assert!(truth2.rms_ratio <= 1.02, "{truth2:?}");
     assert!(report2.rms < 0.5 * before, "{} vs {before}", report2.rms);
-    assert!(truth2.light_position_error_mm_max <= 2.0, "{truth2:?}");
+    assert!(truth2.light_position_error_mm_max <= 3.0, "{truth2:?}");
     // A reflectance fit leaves the history alone.
     let json2 = serde_json::to_value(&report2).expect("json");
     assert_eq!(record_fit(&store, "second", &json2).expect("record"), None);
@@ -152,10 +152,12 @@ fn calibration_loop_second_capture_uses_the_refined_calibration() {
 }
 
 /// `--estimate full` with exact shape: the rig calibration is recovered. Tolerances: RMS within
-/// 2% of the RMS at the truth; every light within 2 mm (the lights are ~600 mm away, the
-/// paper-like error moves them by 20-40 mm); eta within 0.005 in the truth's intensity scale
-/// (the gauge holds the reference height); the reflectance-only RMS at least 2.5x higher
-/// (measured 5.73 vs 2.00; the paper has 18.2 vs 7.7).
+/// 2% of the RMS at the truth; every light within 3 mm (the lights are ~600 mm away, the
+/// paper-like error moves them by 20-40 mm; measured 2.2 mm: the shape is free too and trades
+/// a little with the lights' distance, see ARCHITECTURE.md); eta within 0.005 in the truth's
+/// intensity scale (the gauge holds the reference height); the reflectance-only RMS at least
+/// 2.5x higher (measured 5.69 vs 2.00; the paper has 18.2 vs 7.7); the exact shape stays
+/// within 0.25 degrees (measured 0.13: the free distances fit some noise).
 #[test]
 fn small_vase_full_fit_recovers_the_rig_calibration() {
     let out = scratch("fit-small-full");
@@ -181,17 +183,24 @@ fn small_vase_full_fit_recovers_the_rig_calibration() {
         report.calibration
     );
     assert!(truth.rms_ratio <= 1.02, "{truth:?}");
-    assert!(truth.light_position_error_mm_max <= 2.0, "{truth:?}");
+    assert!(truth.light_position_error_mm_max <= 3.0, "{truth:?}");
     assert!(truth.eta_error_max <= 0.005, "{truth:?}");
+    assert!(truth.normal_error_deg_median <= 0.25, "{truth:?}");
     assert!(before >= 2.5 * report.rms, "{before} vs {}", report.rms);
     assert!(truth.rho_relative_error[0] < 0.02, "{truth:?}");
     assert!(truth.albedo_relative_error_median < 0.02, "{truth:?}");
     assert_eq!(
         report.estimate,
-        ["reflection", "weights", "light_position", "light_intensity"]
+        [
+            "reflection",
+            "weights",
+            "shape",
+            "light_position",
+            "light_intensity"
+        ]
     );
     assert_ne!(report.calibration, report.calibration_in_force);
-    assert!(report.warnings.iter().any(|w| w.contains("shape")));
+    assert!(report.warnings.is_empty(), "{:?}", report.warnings);
     let h = report.eta_reference_height.expect("reference height");
     assert_eq!(
         report.calibration.eta[h],
@@ -202,6 +211,65 @@ fn small_vase_full_fit_recovers_the_rig_calibration() {
     assert!(seen
         .windows(2)
         .all(|w| w[1].iteration == w[0].iteration + 1 && w[1].seconds >= w[0].seconds));
+}
+
+/// The small vase (seed 1) with the paper-like calibration error and range noise (white
+/// 0.3 mm plus a smooth ~1 mm field: range normals off by ~5 degrees median at this size),
+/// fitted with `--estimate auto` (= full). Tolerances, set from one measured run (in brackets):
+/// RMS within 1% of the RMS at the truth (0.990); reflectance-only RMS with the lights as
+/// commanded at least 4x the joint RMS (10.40 vs 2.00); median normal error from above 4 degrees
+/// (4.95) to at most 0.25 (0.16) and its 90th percentile at most 0.5 (0.34); distances and the
+/// rim's distances closer to the truth than the range map was (median 0.49 -> 0.12 mm, rim
+/// 0.43 -> 0.26 mm: the rim treatment of `fit::shape` keeps the silhouette from bending); every
+/// light within 6 mm (4.8; the paper-size benchmark figures are in the README) and eta within
+/// 0.006 (0.0041). Figure 9's normal maps and distance.npy are written.
+#[test]
+fn small_vase_shape_fit_from_noisy_range_reaches_the_noise_floor() {
+    let dir = scratch("vase-small-range-noise");
+    let mut config = small_vase_config(CalibrationError::Paper);
+    config.camera.synthetic.range_noise = RangeNoiseKind::Paper;
+    let scene = Scene::from_config(&config);
+    write_session(&scene, &config, &dir).expect("synthetic session");
+    let out = scratch("fit-small-shape");
+    let options = FitOptions {
+        estimate: Estimate::Auto,
+        frames: vec![0],
+        ..FitOptions::default()
+    };
+    let report = fit_session(&dir, &out, &options, &|_| {}).expect("fit");
+    let truth = report.truth.as_ref().expect("truth block");
+    let shape = truth.shape.as_ref().expect("shape block");
+    let before = report.rms_reflectance_only.expect("reflectance-only rms");
+    println!(
+        "rms {:.4} (reflectance only {before:.4}), {truth:?}",
+        report.rms
+    );
+    assert!(truth.rms_ratio <= 1.01, "{truth:?}");
+    assert!(before >= 4.0 * report.rms, "{before} vs {}", report.rms);
+    assert!(shape.normal_error_deg_median_initial > 4.0, "{shape:?}");
+    assert!(shape.normal_error_deg_median <= 0.25, "{shape:?}");
+    assert!(shape.normal_error_deg_p90 <= 0.5, "{shape:?}");
+    assert!(shape.distance_error_mm_median < 0.5 * shape.distance_error_mm_median_initial);
+    assert!(shape.rim_distance_error_mm_median < shape.rim_distance_error_mm_median_initial);
+    assert!(shape.rim_nodes > 100, "{shape:?}");
+    assert!(truth.light_position_error_mm_max <= 6.0, "{truth:?}");
+    assert!(truth.eta_error_max <= 0.006, "{truth:?}");
+    for f in [
+        "images/normals_before_after.png",
+        "images/normal_error_after.png",
+    ] {
+        assert!(
+            report.images.iter().any(|i| i == f),
+            "{f} in {:?}",
+            report.images
+        );
+        assert!(out.join(f).is_file());
+    }
+    let d = crate::session::npy::Array::read(&out.join("distance.npy")).expect("distance.npy");
+    assert_eq!(
+        d.shape,
+        [config.camera.height as usize, config.camera.width as usize]
+    );
 }
 
 /// A copy of the small vase session to damage.

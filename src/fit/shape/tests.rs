@@ -144,5 +144,92 @@ fn scale_gauge_leaves_the_cost_unchanged() {
     let after = cost(&calib, &lambda);
     let mean_after = lambda.iter().sum::<f64>() / lambda.len() as f64;
     assert!((mean_after / mean - 1.05).abs() < 1e-12);
-    assert!((after - before).abs() < 1e-9 * before, "{before} vs {after}");
+    assert!(
+        (after - before).abs() < 1e-9 * before,
+        "{before} vs {after}"
+    );
+}
+
+/// Both solvers of the joint problem from the same perturbed start (bumpy distances, moved
+/// lights, rho off; 18 frames only): LM + PCG gets near the noise floor (RMS within 3% of the
+/// RMS at the truth: measured 1.868 against 1.826); BDCG never increases E and makes progress, but far less
+/// in the same number of iterations (the paper's solver is the slow baseline).
+#[test]
+fn lm_reaches_the_noise_floor_and_bdcg_descends() {
+    use crate::fit::bdcg::solve_bdcg;
+    use crate::fit::shape_lm::solve_shape;
+    use crate::fit::solver::{Options, Silent};
+    use std::sync::atomic::AtomicBool;
+    let s = scene();
+    let obs = interior(&s.observations);
+    let problem = ShapeProblem::new(&obs, &s.maps, &Calibration::IDENTITY).expect("problem");
+    let truth_lambda = problem.lambda_from(&s.maps).expect("range");
+    let mut lambda = truth_lambda.clone();
+    for (i, l) in lambda.iter_mut().enumerate() {
+        *l += 0.1 * ((i as f64) * 0.7).sin();
+    }
+    let mut set = s.truth.clone();
+    set.bases[3].rho = -30.0;
+    let mut calib = Calibration::IDENTITY;
+    calib.t = [4.0, -3.0, 2.0];
+    let (np, n) = (obs.pixel_count(), set.len());
+    let at_truth = {
+        let mut w = vec![0.0; np * n];
+        let mut st = vec![SolveStatus::default(); np];
+        let r = problem.pass(
+            &s.truth,
+            &Calibration::IDENTITY,
+            &truth_lambda,
+            Weights::Projected { jacobian: false },
+            &vec![0.0; np * n],
+            &mut w,
+            &mut st,
+            &mut [],
+        );
+        (r.cost / obs.residuals() as f64).sqrt()
+    };
+    let cancel = AtomicBool::new(false);
+    let options = Options {
+        max_iterations: 100,
+        ..Options::default()
+    };
+    let (_, lm) = solve_shape(
+        &problem,
+        &set,
+        &calib,
+        &lambda,
+        None,
+        None,
+        &options,
+        &mut Silent,
+        &cancel,
+    )
+    .expect("lm");
+    println!(
+        "lm {:?} {} iterations, rms {} (truth {at_truth})",
+        lm.termination, lm.iterations, lm.rms
+    );
+    assert!(
+        lm.rms <= 1.03 * at_truth,
+        "lm {} vs truth {at_truth}",
+        lm.rms
+    );
+    let (_, bd) = solve_bdcg(
+        &problem,
+        &set,
+        &calib,
+        &lambda,
+        None,
+        &Options {
+            max_iterations: lm.iterations,
+            ..options
+        },
+        f64::INFINITY,
+        &mut Silent,
+        &cancel,
+    )
+    .expect("bdcg");
+    assert!(bd.history.windows(2).all(|w| w[1].rms <= w[0].rms));
+    assert!(bd.rms < 0.9 * bd.rms_initial, "{:?}", bd.history);
+    assert!(bd.rms > lm.rms, "bdcg {} lm {}", bd.rms, lm.rms);
 }
