@@ -57,6 +57,20 @@ fn summary(report: &btfrig::fit::report::Report, out: &Path) -> String {
             "vs truth: worst light {:.3} mm, worst eta {:.5}, median normal {:.3} deg\n",
             t.light_position_error_mm_max, t.eta_error_max, t.normal_error_deg_median
         ));
+        if let Some(s) = &t.shape {
+            text.push_str(&format!(
+                "vs truth: shape: median normal error {:.3} -> {:.3} deg (p90 {:.3}), median \
+                 distance error {:.3} -> {:.3} mm, rim {:.3} -> {:.3} mm ({} rim nodes)\n",
+                s.normal_error_deg_median_initial,
+                s.normal_error_deg_median,
+                s.normal_error_deg_p90,
+                s.distance_error_mm_median_initial,
+                s.distance_error_mm_median,
+                s.rim_distance_error_mm_median_initial,
+                s.rim_distance_error_mm_median,
+                s.rim_nodes
+            ));
+        }
         text.push_str(&format!(
             "vs truth: rms at truth {:.3} (final/truth {:.4}), rho error {:?}, s error {:?}, \
              median albedo error {:.4}\n",
@@ -89,9 +103,11 @@ pub struct FitArgs {
     /// Output directory (created if needed).
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
-    /// Parameter groups: `full` also fits the rig calibration (q, t, eta) with the shape as
-    /// recorded (the shape fit is not built yet); `auto` is `reflectance` for now.
-    #[arg(long, value_enum, default_value = "reflectance")]
+    /// Parameter groups: `full` fits reflectance, shape (a distance along every pixel's ray,
+    /// starting from the range map) and the rig calibration (q, t, eta) together; `reflectance`
+    /// holds shape and lights as recorded; `auto` (the default) is `full`, since every session
+    /// has the range map the shape starts from.
+    #[arg(long, value_enum, default_value = "auto")]
     pub estimate: EstimateArg,
     /// The minimiser.
     #[arg(long, value_enum, default_value = "varpro")]

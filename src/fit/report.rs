@@ -33,8 +33,7 @@ pub struct Report {
     pub solver: &'static str,
     /// The parameter groups that were free.
     pub estimate: Vec<&'static str>,
-    /// What was asked for (`auto` runs as `reflectance` and `full` does not fit the shape, for
-    /// now).
+    /// What was asked for (`auto` runs as `full`).
     pub estimate_requested: Estimate,
     /// Anything the user should know (fallbacks, skipped frames).
     pub warnings: Vec<String>,

@@ -28,11 +28,11 @@ pub enum Estimate {
     /// Reflection parameters and weights (shape, lights, eta as recorded).
     #[default]
     Reflectance,
-    /// Also the rig calibration: light positions (eq 17) and intensities per height (eq 18).
-    /// Shape (distances along rays) is not estimated yet: it stays as recorded, with a warning.
+    /// Also the shape (distances along rays, from the range map) and the rig calibration:
+    /// light positions (eq 17) and intensities per height (eq 18); see `fit::full`.
     Full,
-    /// Choose by the data: `reflectance` until the shape fit exists (the calibration fitted
-    /// against an inaccurate range map absorbs the shape's errors, see ARCHITECTURE.md).
+    /// Choose by the data: `full` where a range map is present, which every session that loads
+    /// has.
     Auto,
 }
 
