@@ -42,7 +42,9 @@ use super::solver::{gauge, IterationRecord, Observer, Options, Summary, Terminat
 use super::FitError;
 use crate::geometry::calibration::HEIGHTS;
 use crate::geometry::Calibration;
-use crate::model::{basis_value, observation_jacobian, shading, BasisBlock, Light, PixelGeometry};
+use crate::model::{
+    basis_value, observation_jacobian, shading, BasisBlock, Light, PixelGeometry, SurfacePoint,
+};
 
 /// Largest number of reduced parameters (θ and globals).
 pub(crate) const MAX_K: usize = 48;
@@ -415,22 +417,34 @@ impl<'a> JointProblem<'a> {
 
     /// Per pixel and basis the column energy under `calib` (for the colour gauge).
     fn basis_energy(&self, set: &BasisSet, calib: &Calibration) -> Vec<f64> {
-        let n = set.len();
-        let lights = self.lights(calib);
         let obs = self.obs;
-        let mut out = vec![0.0; obs.pixel_count() * n];
-        out.par_chunks_mut(n).enumerate().for_each(|(p, e)| {
-            let pt = &obs.pixels[p].point;
-            for k in obs.range(p) {
-                let light = &lights[obs.frame_of[k] as usize];
-                let s = shading(&pt.n, &pt.x, &pt.camera, &light.position);
-                for (m, bm) in set.bases.iter().enumerate() {
-                    e[m] += basis_value(bm, light.eta, &s).norm_squared();
-                }
-            }
-        });
-        out
+        basis_energy(obs, set, &self.lights(calib), |p| Some(obs.pixels[p].point))
     }
+}
+
+/// Per pixel and basis `sum |M_m|²` over the pixel's observations under `lights`, with pixel
+/// `p`'s point from `point` (zero where it has none): the colour gauge's input.
+pub(crate) fn basis_energy(
+    obs: &Observations,
+    set: &BasisSet,
+    lights: &[Light],
+    point: impl Fn(usize) -> Option<SurfacePoint> + Sync,
+) -> Vec<f64> {
+    let n = set.len();
+    let mut out = vec![0.0; obs.pixel_count() * n];
+    out.par_chunks_mut(n).enumerate().for_each(|(p, e)| {
+        let Some(pt) = point(p) else {
+            return;
+        };
+        for k in obs.range(p) {
+            let light = &lights[obs.frame_of[k] as usize];
+            let s = shading(&pt.n, &pt.x, &pt.camera, &light.position);
+            for (m, bm) in set.bases.iter().enumerate() {
+                e[m] += basis_value(bm, light.eta, &s).norm_squared();
+            }
+        }
+    });
+    out
 }
 
 /// What every pixel of a pass shares.

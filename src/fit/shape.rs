@@ -36,7 +36,7 @@
 use nalgebra::Vector3;
 use rayon::prelude::*;
 
-use super::joint::{observed, unit, JointProblem, MAX_K};
+use super::joint::{basis_energy, observed, unit, JointProblem, MAX_K};
 use super::linear::{solve_weights, SolveStatus, MAX_BASES};
 use super::observations::{Observations, ShapeMaps};
 use super::problem::{BasisSet, Param};
@@ -694,24 +694,9 @@ impl<'a> ShapeProblem<'a> {
 
     /// Per pixel and basis the column energy under `(calib, lambda)` (for the colour gauge).
     pub fn basis_energy(&self, set: &BasisSet, calib: &Calibration, lambda: &[f64]) -> Vec<f64> {
-        let n = set.len();
-        let lights = self.joint.lights(calib);
-        let obs = self.obs();
-        let mut out = vec![0.0; obs.pixel_count() * n];
-        out.par_chunks_mut(n).enumerate().for_each(|(p, e)| {
-            let Some(geom) = self.geometry(p, lambda) else {
-                return;
-            };
-            let pt = &geom.point;
-            for k in obs.range(p) {
-                let light = &lights[obs.frame_of[k] as usize];
-                let s = shading(&pt.n, &pt.x, &pt.camera, &light.position);
-                for (m, bm) in set.bases.iter().enumerate() {
-                    e[m] += basis_value(bm, light.eta, &s).norm_squared();
-                }
-            }
-        });
-        out
+        basis_energy(self.obs(), set, &self.joint.lights(calib), |p| {
+            self.geometry(p, lambda).map(|g| g.point)
+        })
     }
 }
 
