@@ -105,8 +105,9 @@ pub struct FitArgs {
     pub out: PathBuf,
     /// Parameter groups: `full` fits reflectance, shape (a distance along every pixel's ray,
     /// starting from the range map) and the rig calibration (q, t, eta) together; `reflectance`
-    /// holds shape and lights as recorded; `auto` (the default) is `full`, since every session
-    /// has the range map the shape starts from.
+    /// holds shape and lights as recorded; `calibration` fits the rig calibration with the
+    /// shape held (for an object of exactly known shape); `auto` (the default) is `full`, since
+    /// every session has the range map the shape starts from.
     #[arg(long, value_enum, default_value = "auto")]
     pub estimate: EstimateArg,
     /// The minimiser.
@@ -132,6 +133,7 @@ pub enum EstimateArg {
     Reflectance,
     Full,
     Auto,
+    Calibration,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -149,6 +151,7 @@ pub fn fit(args: FitArgs) -> anyhow::Result<()> {
             EstimateArg::Reflectance => Estimate::Reflectance,
             EstimateArg::Full => Estimate::Full,
             EstimateArg::Auto => Estimate::Auto,
+            EstimateArg::Calibration => Estimate::Calibration,
         },
         solver: match args.solver {
             SolverArg::Varpro => SolverKind::VarPro,

@@ -1,5 +1,5 @@
-//! The joint-fit benchmark (`btfrig fit-bench --joint`): on one session, the reflectance fit and
-//! the calibration stage as set-up (untimed here), then from that same start, in one run, the
+//! The joint-fit benchmark (`btfrig fit-bench --joint`): on one session, the reflectance fit as
+//! set-up (untimed here, the start `fit` uses), then from that same start, in one run, the
 //! shape-free joint problem by LM + PCG ([`super::shape_lm`]) and by the paper's BDCG
 //! ([`super::bdcg`]) on the same observations and objective. Reported: each's time to 1% above
 //! the LM's final RMS, the ratio, and, where BDCG does not get there within
@@ -13,9 +13,10 @@ use serde::Serialize;
 
 use super::bdcg::solve_bdcg;
 use super::full::{IMAGE_SIGMA, RANGE_SIGMA_MM};
-use super::joint::{solve_joint, JointProblem};
 use super::load::load_session;
+use super::observations::{smoothed, with_geometry};
 use super::problem::{BasisSet, Problem, ShadingTable};
+use super::run::SMOOTHING_PASSES;
 use super::shape::{interior, ShapeProblem};
 use super::shape_lm::{solve_shape, RangePrior};
 use super::solver::{solve, IterationRecord, Options, Silent, SolverKind};
@@ -55,7 +56,7 @@ pub struct JointBenchReport {
     pub observations: usize,
     pub residuals: usize,
     pub parameters: usize,
-    /// Reflectance fit and calibration stage (the common start).
+    /// Load and reflectance fit (the common start).
     pub setup_seconds: f64,
     /// The target: 1% above the LM's final RMS.
     pub target_rms: f64,
@@ -94,7 +95,9 @@ pub fn peak_memory_mb() -> f64 {
 pub fn bench_joint(session: &Path, max_iterations: usize) -> Result<JointBenchReport, FitError> {
     let setup = Instant::now();
     let loaded = load_session(session, &|| {})?;
-    let obs = interior(&loaded.observations);
+    // The start `fit` uses: interior pixels with the smoothed range map's geometry.
+    let start = smoothed(&loaded.maps, SMOOTHING_PASSES);
+    let obs = with_geometry(&interior(&loaded.observations), &start);
     let in_force = loaded.manifest.calibration;
     let options = Options {
         max_iterations,
@@ -116,21 +119,19 @@ pub fn bench_joint(session: &Path, max_iterations: usize) -> Result<JointBenchRe
         &mut Silent,
         &cancel,
     )?;
-    let jp = JointProblem::new(&obs, &in_force)?;
-    let (js, _) = solve_joint(&jp, &refl.set, &in_force, &options, &mut Silent, &cancel)?;
-    let relit = jp.relit(&js.calibration);
-    let sp = ShapeProblem::new(&relit, &loaded.maps, &js.calibration)?;
-    let lambda0 = sp.lambda_from(&loaded.maps)?;
+    let relit = obs;
+    let sp = ShapeProblem::new(&relit, &start, &in_force)?;
+    let lambda0 = sp.lambda_from(&start)?;
     let prior = RangePrior {
-        anchor: lambda0.clone(),
+        anchor: sp.lambda_from(&loaded.maps)?,
         weight: (IMAGE_SIGMA / RANGE_SIGMA_MM).powi(2),
     };
     let setup_seconds = setup.elapsed().as_secs_f64();
 
     let (lm_sol, lm) = solve_shape(
         &sp,
-        &js.set,
-        &js.calibration,
+        &refl.set,
+        &in_force,
         &lambda0,
         None,
         Some(&prior),
@@ -142,8 +143,8 @@ pub fn bench_joint(session: &Path, max_iterations: usize) -> Result<JointBenchRe
     let lm_to_target = seconds_to(&lm.history, target);
     let (_, bd) = solve_bdcg(
         &sp,
-        &js.set,
-        &js.calibration,
+        &refl.set,
+        &in_force,
         &lambda0,
         Some(&prior),
         &Options {

@@ -1,13 +1,16 @@
-//! `estimate full` as stages, after the reflectance fit with the lights as commanded:
-//! (1) the rig calibration with the shape held ([`super::joint`]), which moves the lights most
-//! of the way at a fraction of the cost of a shape step; (2) shape, calibration and
-//! reflectance together ([`super::shape`], [`super::shape_lm`]), then once more on the
+//! `estimate full` after the reflectance fit with the lights as commanded: shape, calibration
+//! and reflectance together ([`super::shape`], [`super::shape_lm`]), then once more on the
 //! observations still usable under the fitted shape and lights if some are not (an observation
 //! selected under the noisy range normals may be past the terminator or grazing under the true
 //! ones, where the renderer or camera clamped it and the smooth model would be biased), up to
 //! [`ROUNDS`] times. The range map enters the shape fit as a weak measurement
 //! ([`RangePrior`], `sigma` [`RANGE_SIGMA_MM`]).
-//! Pure: no I/O.
+//! A calibration-only stage with the shape held before it ([`super::joint`]) was tried and
+//! dropped: on a noisy range map it moves the lights towards what the noisy normals want, and
+//! without it the paper vase reached 1% above its final RMS ~30% sooner and the tile's worst
+//! light went from 6.7 to 4.4 mm. That fit remains `estimate calibration`
+//! ([`estimate_calibration`]), for an object whose shape is known exactly (a calibration
+//! target). Pure: no I/O.
 
 use std::sync::atomic::AtomicBool;
 
@@ -86,12 +89,69 @@ fn continuing<'p>(
     }
 }
 
+/// The calibration-only estimate (shape held as recorded) from the reflectance fit over `obs`
+/// (lights under `in_force`): the joint fit of [`super::joint`], then once more on the
+/// observations still usable under the fitted lights if some are not. Returns the solution,
+/// the summary, the calibration, the reference height and the relit observations.
+pub fn estimate_calibration(
+    obs: &Observations,
+    in_force: &Calibration,
+    solution: Solution,
+    mut summary: Summary,
+    options: &Options,
+    progress: &(dyn Fn(&FitProgress) + Sync),
+    cancel: &AtomicBool,
+) -> Result<(Solution, Summary, Calibration, usize, Observations), FitError> {
+    let mut set = solution.set;
+    let mut calibration = *in_force;
+    let mut current: Option<Observations> = None;
+    for round in 1..=2 {
+        let cur = current.as_ref().unwrap_or(obs);
+        let jp = JointProblem::new(cur, in_force)?;
+        let (js, jsum) = solve_joint(
+            &jp,
+            &set,
+            &calibration,
+            options,
+            &mut continuing(&summary, progress),
+            cancel,
+        )?;
+        summary = append(summary, &jsum);
+        calibration = js.calibration;
+        set = js.set.clone();
+        let (next, dropped) = jp.reselect(&calibration);
+        tracing::info!(
+            round,
+            dropped,
+            "observations re-selected under the fitted lights"
+        );
+        if dropped == 0 || round == 2 {
+            let solution = Solution {
+                set: js.set,
+                weights: js.weights,
+                status: js.status,
+            };
+            return Ok((
+                solution,
+                summary,
+                calibration,
+                jp.reference(),
+                jp.relit(&calibration),
+            ));
+        }
+        current = Some(next);
+    }
+    Err(FitError::Data("no selection round ran".into()))
+}
+
 /// Run the full estimate from the reflectance fit `(solution, summary)` over `obs` (interior
-/// pixels, lights under `in_force`).
+/// pixels with the geometry of `start`, lights under `in_force`); `recorded` is the range map
+/// as measured (the prior's anchor and the report's "initial").
 #[allow(clippy::too_many_arguments)]
 pub fn estimate_full(
     obs: &Observations,
-    maps: &ShapeMaps,
+    start: &ShapeMaps,
+    recorded: &ShapeMaps,
     in_force: &Calibration,
     mut solution: Solution,
     mut summary: Summary,
@@ -99,35 +159,20 @@ pub fn estimate_full(
     progress: &(dyn Fn(&FitProgress) + Sync),
     cancel: &AtomicBool,
 ) -> Result<FullFit, FitError> {
-    // Stage 1: the calibration with the shape held.
     let jp = JointProblem::new(obs, in_force)?;
     let reference_height = jp.reference();
-    let (js, jsum) = solve_joint(
-        &jp,
-        &solution.set,
-        in_force,
-        options,
-        &mut continuing(&summary, progress),
-        cancel,
-    )?;
-    summary = append(summary, &jsum);
-    let mut calibration = js.calibration;
-    solution = Solution {
-        set: js.set,
-        weights: js.weights,
-        status: js.status,
-    };
-    // Stage 2: shape too, in up to two selection rounds.
+    let mut calibration = *in_force;
+    // Shape, calibration and reflectance together, in up to ROUNDS selection rounds.
     let mut current = jp.relit(&calibration);
     let mut lights_of_current = calibration;
-    let mut shape = maps.clone();
+    let mut shape = start.clone();
     let mut round = 0;
     loop {
         round += 1;
         let sp = ShapeProblem::new(&current, &shape, &lights_of_current)?;
         let lambda0 = sp.lambda_from(&shape)?;
         let prior = RangePrior {
-            anchor: sp.lambda_from(maps)?,
+            anchor: sp.lambda_from(recorded)?,
             weight: (IMAGE_SIGMA / RANGE_SIGMA_MM).powi(2),
         };
         let (ss, ssum) = solve_shape(
@@ -177,7 +222,7 @@ pub fn estimate_full(
                 calibration,
                 reference_height,
                 observations: at,
-                initial: maps.clone(),
+                initial: recorded.clone(),
                 distance: shape,
                 nodes: sp.node_pixels().to_vec(),
             });

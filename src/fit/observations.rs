@@ -307,6 +307,77 @@ impl Selection {
     }
 }
 
+/// The range map smoothed inside the mask, the start of a shape fit: `passes` times, every
+/// valid distance (in the mask, finite, positive) becomes the mean of itself and its valid
+/// 4-neighbours; holes stay holes. A range finder's pixel-scale noise (0.3 mm on ~1 mm pixels
+/// tilts eq 11's normals by 10-20 degrees) scatters the highlights so far that the reflectance
+/// fit can settle on a broad lobe and the lights follow it (seen on the flat tile); three passes
+/// cut that noise ~3x. The fit itself is anchored to the raw map, not to this one.
+pub fn smoothed(maps: &ShapeMaps, passes: usize) -> ShapeMaps {
+    let (w, h) = (maps.camera.width() as usize, maps.camera.height() as usize);
+    let valid = |r: &[f32], k: usize| maps.mask[k] && r[k].is_finite() && r[k] > 0.0;
+    let mut range = maps.range.clone();
+    for _ in 0..passes {
+        let prev = range.clone();
+        for v in 0..h {
+            for u in 0..w {
+                let k = v * w + u;
+                if !valid(&prev, k) {
+                    continue;
+                }
+                let (mut sum, mut count) = (f64::from(prev[k]), 1.0);
+                let mut add = |kk: usize| {
+                    if valid(&prev, kk) {
+                        sum += f64::from(prev[kk]);
+                        count += 1.0;
+                    }
+                };
+                if u > 0 {
+                    add(k - 1);
+                }
+                if u + 1 < w {
+                    add(k + 1);
+                }
+                if v > 0 {
+                    add(k - w);
+                }
+                if v + 1 < h {
+                    add(k + w);
+                }
+                range[k] = (sum / count) as f32;
+            }
+        }
+    }
+    ShapeMaps {
+        camera: maps.camera.clone(),
+        mask: maps.mask.clone(),
+        range,
+    }
+}
+
+/// `obs` with every pixel's point and normal recomputed from `maps` by the pixel's own stencil
+/// (a pixel whose stencil points lack a range there keeps its geometry).
+pub fn with_geometry(obs: &Observations, maps: &ShapeMaps) -> Observations {
+    let mut out = obs.clone();
+    let w = maps.camera.width() as usize;
+    let centre = maps.camera.centre();
+    for px in &mut out.pixels {
+        let rays = stencil_rays(&maps.camera, f64::from(px.u), f64::from(px.v));
+        let mut lambdas = [f64::NAN; 5];
+        for (k, (du, dv)) in crate::model::NEIGHBOUR_OFFSETS.iter().enumerate() {
+            if k == 0 || px.stencil.uses(k) {
+                let u = (i64::from(px.u) + i64::from(*du)) as usize;
+                let v = (i64::from(px.v) + i64::from(*dv)) as usize;
+                lambdas[k] = f64::from(maps.range[v * w + u]);
+            }
+        }
+        if let Some(point) = surface_point(&centre, &px.stencil, &rays, &lambdas) {
+            px.point = point;
+        }
+    }
+    out
+}
+
 /// The observations still usable ([`crate::model::usable`]) under their own points, normals
 /// and lights, and how many were dropped; pixels left without one are dropped too (counted as
 /// `excluded_no_observations`). Observations are only dropped, never added (their samples were

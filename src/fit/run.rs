@@ -9,10 +9,10 @@ use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
-use super::full::estimate_full;
+use super::full::{estimate_calibration, estimate_full};
 use super::images;
 use super::load::{load_session, read_frame, Loaded};
-use super::observations::{Observations, ShapeMaps};
+use super::observations::{smoothed, with_geometry, Observations, ShapeMaps};
 use super::problem::{BasisSet, Problem, ShadingTable};
 use super::report::{bases_of, Report};
 use super::shape::interior;
@@ -34,6 +34,9 @@ pub enum Estimate {
     /// Choose by the data: `full` where a range map is present, which every session that loads
     /// has.
     Auto,
+    /// The rig calibration with the shape held as recorded (an object of exactly known shape,
+    /// e.g. a calibration target); on a noisy range map the lights absorb the shape's errors.
+    Calibration,
 }
 
 /// Options of a fit, as the CLI and the HTTP server (JSON) give them.
@@ -106,6 +109,9 @@ pub struct FitProgress {
     pub rms: f64,
 }
 
+/// Passes of [`smoothed`] over the range map before a shape fit starts from it.
+pub const SMOOTHING_PASSES: usize = 3;
+
 /// Fit `session`, write `out/report.json`, `out/weights.npy` and the images; return the report.
 pub fn fit_session(
     session: &Path,
@@ -119,7 +125,8 @@ pub fn fit_session(
     let load_seconds = start.elapsed().as_secs_f64();
     let mut warnings = Vec::new();
     // `auto` is `full`: every session that loads has a range map to start the shape from.
-    let joint = options.estimate != Estimate::Reflectance;
+    let joint = matches!(options.estimate, Estimate::Full | Estimate::Auto);
+    let calibrate = options.estimate == Estimate::Calibration;
     for f in &loaded.skipped_frames {
         warnings.push(format!("{f}: skipped (flagged occluded)"));
     }
@@ -127,8 +134,9 @@ pub fn fit_session(
     // The shape fit fits interior pixels only (see `fit::shape`: a one-sided rim pixel is a
     // node whose distance its neighbours set); every figure of a full fit is over that set.
     let interior_obs;
+    let start_maps = smoothed(&loaded.maps, SMOOTHING_PASSES);
     let obs = if joint {
-        interior_obs = interior(&loaded.observations);
+        interior_obs = with_geometry(&interior(&loaded.observations), &start_maps);
         &interior_obs
     } else {
         &loaded.observations
@@ -159,10 +167,28 @@ pub fn fit_session(
     let mut rms_reflectance_only = None;
     let mut eta_reference_height = None;
     let mut shape_fit = None;
-    let (obs, shading) = if joint {
+    let (obs, shading) = if calibrate {
+        rms_reflectance_only = Some(summary.rms);
+        let (sol, sum, calib, reference, relit) = estimate_calibration(
+            obs,
+            &in_force,
+            solution,
+            summary,
+            &options.solver_options(),
+            progress,
+            &cancel,
+        )?;
+        solution = sol;
+        summary = sum;
+        calibration = calib;
+        eta_reference_height = Some(reference);
+        let shading = ShadingTable::new(&relit);
+        (Cow::Owned(relit), shading)
+    } else if joint {
         rms_reflectance_only = Some(summary.rms);
         let full = estimate_full(
             obs,
+            &start_maps,
             &loaded.maps,
             &in_force,
             solution,
@@ -177,7 +203,7 @@ pub fn fit_session(
         eta_reference_height = Some(full.reference_height);
         let shading = ShadingTable::new(&full.observations);
         shape_fit = Some(ShapeOut {
-            before: obs.clone(),
+            before: interior(&loaded.observations),
             nodes: full.nodes,
             initial: full.initial,
             fitted: full.distance,
@@ -254,6 +280,8 @@ pub fn fit_session(
                 "light_position",
                 "light_intensity",
             ]
+        } else if calibrate {
+            vec!["reflection", "weights", "light_position", "light_intensity"]
         } else {
             vec!["reflection", "weights"]
         },

@@ -97,7 +97,7 @@ fn calibration_loop_second_capture_uses_the_refined_calibration() {
     use crate::server::calibration::{apply_in_force, history, open_store, record_fit};
     let first = small_vase_miscalibrated();
     let full = FitOptions {
-        estimate: Estimate::Full,
+        estimate: Estimate::Calibration,
         images: false,
         ..FitOptions::default()
     };
@@ -141,7 +141,7 @@ fn calibration_loop_second_capture_uses_the_refined_calibration() {
     );
     assert!(truth2.rms_ratio <= 1.02, "{truth2:?}");
     assert!(report2.rms < 0.5 * before, "{} vs {before}", report2.rms);
-    assert!(truth2.light_position_error_mm_max <= 3.0, "{truth2:?}");
+    assert!(truth2.light_position_error_mm_max <= 2.0, "{truth2:?}");
     // A reflectance fit leaves the history alone.
     let json2 = serde_json::to_value(&report2).expect("json");
     assert_eq!(record_fit(&store, "second", &json2).expect("record"), None);
@@ -152,17 +152,16 @@ fn calibration_loop_second_capture_uses_the_refined_calibration() {
 }
 
 /// `--estimate full` with exact shape: the rig calibration is recovered. Tolerances: RMS within
-/// 2% of the RMS at the truth; every light within 3 mm (the lights are ~600 mm away, the
-/// paper-like error moves them by 20-40 mm; measured 2.2 mm: the shape is free too and trades
-/// a little with the lights' distance, see ARCHITECTURE.md); eta within 0.005 in the truth's
-/// intensity scale (the gauge holds the reference height); the reflectance-only RMS at least
-/// 2.5x higher (measured 5.69 vs 2.00; the paper has 18.2 vs 7.7); the exact shape stays
-/// within 0.25 degrees (measured 0.13: the free distances fit some noise).
+/// 2% of the RMS at the truth; every light within 2 mm (the lights are ~600 mm away, the
+/// paper-like error moves them by 20-40 mm); eta within 0.005 in the truth's intensity scale
+/// (the gauge holds the reference height); the reflectance-only RMS at least 2.5x higher
+/// (measured 5.73 vs 2.00; the paper has 18.2 vs 7.7). `estimate calibration`: the shape is
+/// exact here and held.
 #[test]
-fn small_vase_full_fit_recovers_the_rig_calibration() {
+fn small_vase_calibration_fit_recovers_the_rig_calibration() {
     let out = scratch("fit-small-full");
     let options = FitOptions {
-        estimate: Estimate::Full,
+        estimate: Estimate::Calibration,
         images: false,
         ..FitOptions::default()
     };
@@ -183,21 +182,14 @@ fn small_vase_full_fit_recovers_the_rig_calibration() {
         report.calibration
     );
     assert!(truth.rms_ratio <= 1.02, "{truth:?}");
-    assert!(truth.light_position_error_mm_max <= 3.0, "{truth:?}");
+    assert!(truth.light_position_error_mm_max <= 2.0, "{truth:?}");
     assert!(truth.eta_error_max <= 0.005, "{truth:?}");
-    assert!(truth.normal_error_deg_median <= 0.25, "{truth:?}");
     assert!(before >= 2.5 * report.rms, "{before} vs {}", report.rms);
     assert!(truth.rho_relative_error[0] < 0.02, "{truth:?}");
     assert!(truth.albedo_relative_error_median < 0.02, "{truth:?}");
     assert_eq!(
         report.estimate,
-        [
-            "reflection",
-            "weights",
-            "shape",
-            "light_position",
-            "light_intensity"
-        ]
+        ["reflection", "weights", "light_position", "light_intensity"]
     );
     assert_ne!(report.calibration, report.calibration_in_force);
     assert!(report.warnings.is_empty(), "{:?}", report.warnings);
@@ -217,12 +209,13 @@ fn small_vase_full_fit_recovers_the_rig_calibration() {
 /// 0.3 mm plus a smooth ~1 mm field: range normals off by ~5 degrees median at this size),
 /// fitted with `--estimate auto` (= full). Tolerances, set from one measured run (in brackets):
 /// RMS within 1% of the RMS at the truth (0.990); reflectance-only RMS with the lights as
-/// commanded at least 4x the joint RMS (10.40 vs 2.00); median normal error from above 4 degrees
-/// (4.95) to at most 0.25 (0.16) and its 90th percentile at most 0.5 (0.34); distances and the
-/// rim's distances closer to the truth than the range map was (median 0.49 -> 0.12 mm, rim
-/// 0.43 -> 0.26 mm: the rim treatment of `fit::shape` keeps the silhouette from bending); every
-/// light within 6 mm (4.8; the paper-size benchmark figures are in the README) and eta within
-/// 0.006 (0.0041). Figure 9's normal maps and distance.npy are written.
+/// commanded (on the smoothed range map the fit starts from) at least 3x the joint RMS (8.06 vs
+/// 2.00); median normal error from above 4 degrees (4.95, the raw range map) to at most 0.25
+/// (0.17) and its 90th percentile at most 0.5 (0.36); distances and the rim's distances closer to
+/// the truth than the range map was (median 0.49 -> 0.15 mm, rim 0.43 -> 0.33 mm: the rim
+/// treatment of `fit::shape` keeps the silhouette from bending); every light within 6 mm (4.8;
+/// the paper-size figures are in the README) and eta within 0.006 (0.0040). Figure 9's normal
+/// maps and distance.npy are written.
 #[test]
 fn small_vase_shape_fit_from_noisy_range_reaches_the_noise_floor() {
     let dir = scratch("vase-small-range-noise");
@@ -245,7 +238,7 @@ fn small_vase_shape_fit_from_noisy_range_reaches_the_noise_floor() {
         report.rms
     );
     assert!(truth.rms_ratio <= 1.01, "{truth:?}");
-    assert!(before >= 4.0 * report.rms, "{before} vs {}", report.rms);
+    assert!(before >= 3.0 * report.rms, "{before} vs {}", report.rms);
     assert!(shape.normal_error_deg_median_initial > 4.0, "{shape:?}");
     assert!(shape.normal_error_deg_median <= 0.25, "{shape:?}");
     assert!(shape.normal_error_deg_p90 <= 0.5, "{shape:?}");
@@ -270,6 +263,43 @@ fn small_vase_shape_fit_from_noisy_range_reaches_the_noise_floor() {
         d.shape,
         [config.camera.height as usize, config.camera.width as usize]
     );
+}
+
+/// The flat tile (seed 1, small, paper-like calibration error and range noise): a plane is the
+/// hard case (light distance and the plane's tilt trade), and its mask edges are straight rims.
+/// Measured in one run (brackets): RMS ratio 0.994 (<= 1.01); reflectance-only 9.80 vs 2.01
+/// (>= 3x); median normal error 8.5 -> 0.33 degrees (<= 0.5), p90 0.44 (<= 0.6); rim distances
+/// 0.50 -> 0.32 mm (must improve: the edges do not bend); lights 9.8 mm (<= 15: the plane pins
+/// their distance even less than the vase), eta 0.0093 (<= 0.015).
+#[test]
+fn small_tile_shape_fit_keeps_its_edges_straight() {
+    let dir = scratch("tile-small-range-noise");
+    let mut config = small_vase_config(CalibrationError::Paper);
+    config.camera.synthetic.scene = SceneKind::Tile;
+    config.camera.synthetic.range_noise = RangeNoiseKind::Paper;
+    let scene = Scene::from_config(&config);
+    write_session(&scene, &config, &dir).expect("synthetic session");
+    let options = FitOptions {
+        images: false,
+        estimate: Estimate::Full,
+        ..FitOptions::default()
+    };
+    let report = fit_session(&dir, &scratch("fit-small-tile"), &options, &|_| {}).expect("fit");
+    let truth = report.truth.as_ref().expect("truth block");
+    let shape = truth.shape.as_ref().expect("shape block");
+    let before = report.rms_reflectance_only.expect("reflectance-only rms");
+    println!(
+        "rms {:.4} (reflectance only {before:.4}), {truth:?}",
+        report.rms
+    );
+    assert!(truth.rms_ratio <= 1.01, "{truth:?}");
+    assert!(before >= 3.0 * report.rms, "{before} vs {}", report.rms);
+    assert!(shape.normal_error_deg_median_initial > 6.0, "{shape:?}");
+    assert!(shape.normal_error_deg_median <= 0.5, "{shape:?}");
+    assert!(shape.normal_error_deg_p90 <= 0.6, "{shape:?}");
+    assert!(shape.rim_distance_error_mm_median < shape.rim_distance_error_mm_median_initial);
+    assert!(truth.light_position_error_mm_max <= 15.0, "{truth:?}");
+    assert!(truth.eta_error_max <= 0.015, "{truth:?}");
 }
 
 /// A copy of the small vase session to damage.
