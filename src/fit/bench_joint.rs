@@ -14,7 +14,7 @@ use serde::Serialize;
 use super::bdcg::solve_bdcg;
 use super::full::{IMAGE_SIGMA, RANGE_SIGMA_MM};
 use super::load::load_session;
-use super::observations::{smoothed, with_geometry};
+use super::observations::{retain_usable, smoothed, with_geometry};
 use super::problem::{BasisSet, Problem, ShadingTable};
 use super::run::SMOOTHING_PASSES;
 use super::shape::{interior, ShapeProblem};
@@ -97,7 +97,7 @@ pub fn bench_joint(session: &Path, max_iterations: usize) -> Result<JointBenchRe
     let loaded = load_session(session, &|| {})?;
     // The start `fit` uses: interior pixels with the smoothed range map's geometry.
     let start = smoothed(&loaded.maps, SMOOTHING_PASSES);
-    let obs = with_geometry(&interior(&loaded.observations), &start);
+    let obs = retain_usable(&with_geometry(&interior(&loaded.observations), &start)).0;
     let in_force = loaded.manifest.calibration;
     let options = Options {
         max_iterations,

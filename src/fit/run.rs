@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 use super::full::{estimate_calibration, estimate_full};
 use super::images;
 use super::load::{load_session, read_frame, Loaded};
-use super::observations::{smoothed, with_geometry, Observations, ShapeMaps};
+use super::observations::{retain_usable, smoothed, with_geometry, Observations, ShapeMaps};
 use super::problem::{BasisSet, Problem, ShadingTable};
 use super::report::{bases_of, Report};
 use super::shape::interior;
@@ -136,7 +136,11 @@ pub fn fit_session(
     let interior_obs;
     let start_maps = smoothed(&loaded.maps, SMOOTHING_PASSES);
     let obs = if joint {
-        interior_obs = with_geometry(&interior(&loaded.observations), &start_maps);
+        // The selection was made under the raw range normals (10-20 degrees off); the
+        // observations unusable under the smoothed ones (mostly clamped past the terminator)
+        // would pull the first round away (measured: lights 11.6 -> 4.4 mm on the paper vase).
+        interior_obs =
+            retain_usable(&with_geometry(&interior(&loaded.observations), &start_maps)).0;
         &interior_obs
     } else {
         &loaded.observations

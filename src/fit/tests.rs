@@ -209,12 +209,12 @@ fn small_vase_calibration_fit_recovers_the_rig_calibration() {
 /// 0.3 mm plus a smooth ~1 mm field: range normals off by ~5 degrees median at this size),
 /// fitted with `--estimate auto` (= full). Tolerances, set from one measured run (in brackets):
 /// RMS within 1% of the RMS at the truth (0.990); reflectance-only RMS with the lights as
-/// commanded (on the smoothed range map the fit starts from) at least 3x the joint RMS (8.06 vs
+/// commanded (on the smoothed range map the fit starts from) at least 3x the joint RMS (8.11 vs
 /// 2.00); median normal error from above 4 degrees (4.95, the raw range map) to at most 0.25
-/// (0.17) and its 90th percentile at most 0.5 (0.36); distances and the rim's distances closer to
-/// the truth than the range map was (median 0.49 -> 0.15 mm, rim 0.43 -> 0.33 mm: the rim
-/// treatment of `fit::shape` keeps the silhouette from bending); every light within 6 mm (4.8;
-/// the paper-size figures are in the README) and eta within 0.006 (0.0040). Figure 9's normal
+/// (0.15) and its 90th percentile at most 0.5; distances and the rim's distances closer to
+/// the truth than the range map was (the rim treatment of `fit::shape` keeps the silhouette from
+/// bending); every light within 6 mm (3.0; the paper-size figures are in the README) and eta
+/// within 0.006. Figure 9's normal
 /// maps and distance.npy are written.
 #[test]
 fn small_vase_shape_fit_from_noisy_range_reaches_the_noise_floor() {
@@ -267,10 +267,10 @@ fn small_vase_shape_fit_from_noisy_range_reaches_the_noise_floor() {
 
 /// The flat tile (seed 1, small, paper-like calibration error and range noise): a plane is the
 /// hard case (light distance and the plane's tilt trade), and its mask edges are straight rims.
-/// Measured in one run (brackets): RMS ratio 0.994 (<= 1.01); reflectance-only 9.80 vs 2.01
-/// (>= 3x); median normal error 8.5 -> 0.33 degrees (<= 0.5), p90 0.44 (<= 0.6); rim distances
-/// 0.50 -> 0.32 mm (must improve: the edges do not bend); lights 9.8 mm (<= 15: the plane pins
-/// their distance even less than the vase), eta 0.0093 (<= 0.015).
+/// Measured in one run (brackets): RMS ratio 0.993 (<= 1.01); reflectance-only 9.83 vs 2.01
+/// (>= 3x); median normal error 8.5 -> 0.30 degrees (<= 0.5), p90 <= 0.6; rim distances must
+/// improve (the edges do not bend); lights 9.2 mm (<= 15: at this size the plane pins their
+/// distance even less than the vase), eta <= 0.015.
 #[test]
 fn small_tile_shape_fit_keeps_its_edges_straight() {
     let dir = scratch("tile-small-range-noise");
