@@ -47,7 +47,8 @@ enum Command {
     Replay(ReplayArgs),
     /// Write a synthetic session with full ground truth (frames for every plan position).
     Synth(SynthArgs),
-    /// Fit the reflectance of a recorded session: report.json, weights.npy and images in --out.
+    /// Fit a recorded session (reflectance, shape and rig calibration by default): report.json,
+    /// weights.npy, distance.npy and images in --out.
     Fit(cmd::fit::FitArgs),
     /// The rig calibration in force and its history in a state directory (show, history,
     /// revert); `fit --estimate full --state-dir` appends to it, `capture --state-dir` uses it.
