@@ -287,42 +287,13 @@ impl<'a> JointProblem<'a> {
         let obs = self.obs;
         let px = &obs.pixels[p];
         let pt = &px.point;
-        let mut a = [0.0; MAX_BASES * MAX_BASES];
-        let mut bv = [0.0; MAX_BASES];
-        let mut ii = 0.0;
-        for k in obs.range(p) {
-            let light = &ctx.lights[obs.frame_of[k] as usize];
-            let s = shading(&pt.n, &pt.x, &pt.camera, &light.position);
-            let cols: [Vector3<f64>; MAX_BASES] = std::array::from_fn(|m| {
-                if m < n {
-                    basis_value(&set.bases[m], light.eta, &s)
-                } else {
-                    Vector3::zeros()
-                }
-            });
-            let i = observed(obs, k);
-            for r in 0..n {
-                bv[r] += cols[r].dot(&i);
-                for c in r..n {
-                    a[r * n + c] += cols[r].dot(&cols[c]);
-                }
-            }
-            ii += i.norm_squared();
-        }
-        let ps = solve_weights(n, &a, &bv, w0, w_out);
+        let ne = NormalEquations::of_pixel(obs, p, pt, &set.bases, ctx.lights);
+        let ps = solve_weights(n, &ne.a, &ne.b, w0, w_out);
         *st = ps.status();
         acc.held_pixels += usize::from(st.is_held());
         acc.regularised_pixels += usize::from(st.is_regularised());
         let w = &*w_out;
-        let at = |r: usize, c: usize| if r <= c { a[r * n + c] } else { a[c * n + r] };
-        let mut cost = ii;
-        for r in 0..n {
-            cost -= 2.0 * w[r] * bv[r];
-            for c in 0..n {
-                cost += w[r] * at(r, c) * w[c];
-            }
-        }
-        acc.cost += cost.max(0.0);
+        acc.cost += ne.cost(w);
         let kt = ctx.k;
         if kt == 0 {
             return;
@@ -445,6 +416,85 @@ pub(crate) fn basis_energy(
         }
     });
     out
+}
+
+/// Eq 7's normal equations of one pixel over its observations: `A = MᵀM` (upper triangle,
+/// row-major `n x n`), `b = Mᵀi`, `iᵀi`, and the smallest `cos gamma` met (the shape fit's
+/// grazing test). Shared by every variable-projection pass.
+pub(crate) struct NormalEquations {
+    pub a: [f64; MAX_BASES * MAX_BASES],
+    pub b: [f64; MAX_BASES],
+    pub ii: f64,
+    pub min_cos_gamma: f64,
+    n: usize,
+}
+
+impl NormalEquations {
+    /// Accumulate pixel `p` of `obs` at surface point `pt` under `lights` (one per frame).
+    pub(crate) fn of_pixel(
+        obs: &Observations,
+        p: usize,
+        pt: &SurfacePoint,
+        bases: &[crate::model::Basis],
+        lights: &[Light],
+    ) -> NormalEquations {
+        let n = bases.len();
+        let mut ne = NormalEquations {
+            a: [0.0; MAX_BASES * MAX_BASES],
+            b: [0.0; MAX_BASES],
+            ii: 0.0,
+            min_cos_gamma: f64::INFINITY,
+            n,
+        };
+        for k in obs.range(p) {
+            let light = &lights[obs.frame_of[k] as usize];
+            let s = shading(&pt.n, &pt.x, &pt.camera, &light.position);
+            // A NaN cos gamma counts as grazing.
+            ne.min_cos_gamma = if s.cos_gamma.is_nan() {
+                f64::NEG_INFINITY
+            } else {
+                ne.min_cos_gamma.min(s.cos_gamma)
+            };
+            let cols: [Vector3<f64>; MAX_BASES] = std::array::from_fn(|m| {
+                if m < n {
+                    basis_value(&bases[m], light.eta, &s)
+                } else {
+                    Vector3::zeros()
+                }
+            });
+            let i = observed(obs, k);
+            for r in 0..n {
+                ne.b[r] += cols[r].dot(&i);
+                for c in r..n {
+                    ne.a[r * n + c] += cols[r].dot(&cols[c]);
+                }
+            }
+            ne.ii += i.norm_squared();
+        }
+        ne
+    }
+
+    /// `A[r][c]` from the upper triangle.
+    pub(crate) fn at(&self, r: usize, c: usize) -> f64 {
+        let n = self.n;
+        if r <= c {
+            self.a[r * n + c]
+        } else {
+            self.a[c * n + r]
+        }
+    }
+
+    /// The pixel's `E` at weights `w`: `iᵀi − 2 wᵀb + wᵀAw` (clamped at 0 against rounding).
+    pub(crate) fn cost(&self, w: &[f64]) -> f64 {
+        let mut cost = self.ii;
+        for r in 0..self.n {
+            cost -= 2.0 * w[r] * self.b[r];
+            for c in 0..self.n {
+                cost += w[r] * self.at(r, c) * w[c];
+            }
+        }
+        cost.max(0.0)
+    }
 }
 
 /// What every pixel of a pass shares.

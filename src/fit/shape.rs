@@ -36,7 +36,7 @@
 use nalgebra::Vector3;
 use rayon::prelude::*;
 
-use super::joint::{basis_energy, observed, unit, JointProblem, MAX_K};
+use super::joint::{basis_energy, observed, unit, JointProblem, NormalEquations, MAX_K};
 use super::linear::{solve_weights, SolveStatus, MAX_BASES};
 use super::observations::{Observations, ShapeMaps};
 use super::problem::{BasisSet, Param};
@@ -44,8 +44,8 @@ use super::FitError;
 use crate::geometry::calibration::HEIGHTS;
 use crate::geometry::Calibration;
 use crate::model::{
-    basis_value, observation_jacobian, shading, BasisBlock, Light, PixelGeometry, Stencil,
-    SurfacePoint, NEIGHBOUR_OFFSETS,
+    observation_jacobian, BasisBlock, Light, PixelGeometry, Stencil, SurfacePoint,
+    NEIGHBOUR_OFFSETS,
 };
 
 /// Pixels per parallel task.
@@ -450,34 +450,11 @@ impl<'a> ShapeProblem<'a> {
         };
         let pt: &SurfacePoint = &geom.point;
         // Loop 1: eq 7's normal equations (and the cost).
-        let mut a = [0.0; MAX_BASES * MAX_BASES];
-        let mut bv = [0.0; MAX_BASES];
-        let mut ii = 0.0;
-        let mut grazing = false;
-        for k in obs.range(p) {
-            let light = &ctx.lights[obs.frame_of[k] as usize];
-            let s = shading(&pt.n, &pt.x, &pt.camera, &light.position);
-            grazing |= s.cos_gamma.is_nan() || s.cos_gamma <= COS_GAMMA_FLOOR;
-            let cols: [Vector3<f64>; MAX_BASES] = std::array::from_fn(|m| {
-                if m < n {
-                    basis_value(&set.bases[m], light.eta, &s)
-                } else {
-                    Vector3::zeros()
-                }
-            });
-            let i = observed(obs, k);
-            for r in 0..n {
-                bv[r] += cols[r].dot(&i);
-                for c in r..n {
-                    a[r * n + c] += cols[r].dot(&cols[c]);
-                }
-            }
-            ii += i.norm_squared();
-        }
-        acc.invalid += usize::from(grazing);
+        let ne = NormalEquations::of_pixel(obs, p, pt, &set.bases, ctx.lights);
+        acc.invalid += usize::from(ne.min_cos_gamma <= COS_GAMMA_FLOOR);
         let projected = matches!(ctx.mode, Weights::Projected { .. });
         let pseudo = if projected {
-            let ps = solve_weights(n, &a, &bv, w_in, w_out);
+            let ps = solve_weights(n, &ne.a, &ne.b, w_in, w_out);
             *st = ps.status();
             acc.held_pixels += usize::from(st.is_held());
             acc.regularised_pixels += usize::from(st.is_regularised());
@@ -487,15 +464,7 @@ impl<'a> ShapeProblem<'a> {
             None
         };
         let w = &*w_out;
-        let at = |r: usize, c: usize| if r <= c { a[r * n + c] } else { a[c * n + r] };
-        let mut cost = ii;
-        for r in 0..n {
-            cost -= 2.0 * w[r] * bv[r];
-            for c in 0..n {
-                cost += w[r] * at(r, c) * w[c];
-            }
-        }
-        acc.cost += cost.max(0.0);
+        acc.cost += ne.cost(w);
         let wanted = matches!(
             ctx.mode,
             Weights::Projected { jacobian: true } | Weights::Fixed { gradient: true }
@@ -601,7 +570,7 @@ impl<'a> ShapeProblem<'a> {
                     gw[m] = mtr[m];
                     cw[m] = mtg[m * l];
                     for c in 0..n {
-                        aa[m * n + c] = at(m, c);
+                        aa[m * n + c] = ne.at(m, c);
                     }
                 }
                 for x in 0..5 {
