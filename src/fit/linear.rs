@@ -8,7 +8,8 @@
 //!    which removes any dynamic range between bases (a dim specular lobe next to a bright albedo).
 //! 3. A small Tikhonov term relative to the largest diagonal, `A + TIKHONOV max_k A_kk I`
 //!    (in the scaled form `Â_jj += TIKHONOV max_k A_kk / A_jj`), then Cholesky. A basis with
-//!    strong signal moves by about `TIKHONOV` relative; a basis whose column is weak here (a
+//!    strong signal moves by about `TIKHONOV` times the ratio of the largest diagonal to its
+//!    own (see [`TIKHONOV`] for why that ratio matters); a basis whose column is weak here (a
 //!    lobe the pixel only grazes: amplitude `< sqrt(TIKHONOV)` of the brightest basis, far below
 //!    the noise) is shrunk smoothly towards 0 instead of taking a weight of `1e10` that fits
 //!    noise (which also makes the cost in θ extremely stiff for a fixed-weight step). Nearly
@@ -31,8 +32,13 @@ use nalgebra::{DMatrix, SymmetricEigen};
 pub const MAX_BASES: usize = 8;
 /// A column whose squared norm is below this fraction of the largest is "no signal".
 pub const NO_SIGNAL: f64 = 1e-24;
-/// The ridge, relative to the largest diagonal entry of the normal matrix.
-pub const TIKHONOV: f64 = 1e-6;
+/// The ridge, relative to the largest diagonal entry of the normal matrix. The largest entry
+/// may belong to another basis: after the colour gauge a specular column is up to ~10^4 times
+/// a diffuse one in a highlight pixel, so the albedo there shrinks by ~10^4 `TIKHONOV`. At
+/// 1e-6 that was ~1% and biased the rig calibration the joint fit recovers (exact shape, no
+/// image noise: worst light 0.74 mm and eta 0.25% off, RMS 1.047x the truth's; at 1e-8 and
+/// 1e-10: 0.01 mm, 1e-5, 0.991x).
+pub const TIKHONOV: f64 = 1e-8;
 /// A pixel whose smallest squared Cholesky pivot is below this is "regularised".
 pub const REGULARISED: f64 = 1e-4;
 /// Smallest acceptable Cholesky pivot² (else: eigen path).
@@ -381,7 +387,8 @@ mod tests {
         let i = DVector::from_fn(60, |_, _| rng.uniform(0.0, 5.0));
         let (w, st) = solve(&m, &i, &[0.0; 4]);
         assert_eq!(st.truncated, 1);
-        assert!((w[1] - w[3]).abs() < 1e-9 * (1.0 + w[1].abs()), "{w:?}");
+        // The split is exact up to ~eps / TIKHONOV (the ridge is all that picks it).
+        assert!((w[1] - w[3]).abs() < 1e-7 * (1.0 + w[1].abs()), "{w:?}");
         let sub = m.clone().remove_column(3);
         let reference = lstsq(&sub, &i);
         assert!((w[1] + w[3] - reference[1]).abs() < 1e-5 * (1.0 + reference[1].abs()));

@@ -34,6 +34,12 @@ pub const PCG_MAX_ITERATIONS: usize = 400;
 /// Rows per parallel task of the matrix-vector product.
 const ROWS: usize = 1024;
 
+/// The shape LM stops when an iteration lowers the cost by less than this fraction (or the
+/// options' tolerance, if larger): every iteration is a Jacobian pass (~1.2 s at paper size),
+/// and below it the tail only creeps (paper vase: RMS 1.99543 vs 1.99538 at 1e-7, worst light
+/// 0.684 vs 0.683 mm, solve 22.6 vs 29.8 s).
+pub const STALL_TOLERANCE: f64 = 1e-6;
+
 /// The shape-free joint estimate.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ShapeSolution {
@@ -432,7 +438,7 @@ pub fn solve_shape(
             iterations += 1;
             record(iterations, data_cost, &mut history);
             match step {
-                Some(rel) if rel >= options.function_tolerance => {
+                Some(rel) if rel >= options.function_tolerance.max(STALL_TOLERANCE) => {
                     passes += 1;
                     last = eval(
                         &state,

@@ -151,12 +151,11 @@ fn calibration_loop_second_capture_uses_the_refined_calibration() {
     );
 }
 
-/// `--estimate full` with exact shape: the rig calibration is recovered. Tolerances: RMS within
-/// 2% of the RMS at the truth; every light within 2 mm (the lights are ~600 mm away, the
-/// paper-like error moves them by 20-40 mm); eta within 0.005 in the truth's intensity scale
-/// (the gauge holds the reference height); the reflectance-only RMS at least 2.5x higher
-/// (measured 5.73 vs 2.00; the paper has 18.2 vs 7.7). `estimate calibration`: the shape is
-/// exact here and held.
+/// `--estimate calibration` (shape exact and held): the rig calibration is recovered.
+/// Tolerances (measured in brackets): RMS within 2% of the RMS at the truth; every light within
+/// 1 mm (0.31; the lights are ~600 mm away, the paper-like error moves them by 20-40 mm); eta
+/// within 0.001 (1.2e-4) in the truth's intensity scale (the gauge holds the reference height);
+/// the reflectance-only RMS at least 2.5x higher (5.73 vs 2.00; the paper has 18.2 vs 7.7).
 #[test]
 fn small_vase_calibration_fit_recovers_the_rig_calibration() {
     let out = scratch("fit-small-full");
@@ -182,8 +181,8 @@ fn small_vase_calibration_fit_recovers_the_rig_calibration() {
         report.calibration
     );
     assert!(truth.rms_ratio <= 1.02, "{truth:?}");
-    assert!(truth.light_position_error_mm_max <= 2.0, "{truth:?}");
-    assert!(truth.eta_error_max <= 0.005, "{truth:?}");
+    assert!(truth.light_position_error_mm_max <= 1.0, "{truth:?}");
+    assert!(truth.eta_error_max <= 0.001, "{truth:?}");
     assert!(before >= 2.5 * report.rms, "{before} vs {}", report.rms);
     assert!(truth.rho_relative_error[0] < 0.02, "{truth:?}");
     assert!(truth.albedo_relative_error_median < 0.02, "{truth:?}");
@@ -205,17 +204,45 @@ fn small_vase_calibration_fit_recovers_the_rig_calibration() {
         .all(|w| w[1].iteration == w[0].iteration + 1 && w[1].seconds >= w[0].seconds));
 }
 
+/// Without image noise (8-bit quantisation only) and with the shape exact, the rig calibration
+/// must come out at the truth: nothing but a bias of the objective can move it. This caught the
+/// weights' ridge (`fit::linear::TIKHONOV`) shrinking the albedo of highlight pixels, which put
+/// the lights and eta off (at paper size 0.74 mm and 0.25%, RMS 1.047x the truth's).
+/// Tolerances (measured in brackets): RMS at most the truth's (0.99x: eq 7 fits some
+/// quantisation), worst light 0.1 mm, eta 2e-4, rho 1e-3 relative.
+#[test]
+fn noise_free_calibration_fit_is_unbiased() {
+    let dir = scratch("vase-small-noise-free");
+    let config = small_vase_config(CalibrationError::Paper);
+    let mut scene = Scene::from_config(&config);
+    scene.sigma = 0.0;
+    write_session(&scene, &config, &dir).expect("synthetic session");
+    let out = scratch("fit-small-noise-free");
+    let options = FitOptions {
+        estimate: Estimate::Calibration,
+        images: false,
+        ..FitOptions::default()
+    };
+    let report = fit_session(&dir, &out, &options, &|_| {}).expect("fit");
+    let truth = report.truth.as_ref().expect("truth block");
+    println!("rms {:.4}, {truth:?}", report.rms);
+    assert!(truth.rms_ratio <= 1.0, "{truth:?}");
+    assert!(truth.light_position_error_mm_max <= 0.1, "{truth:?}");
+    assert!(truth.eta_error_max <= 2e-4, "{truth:?}");
+    assert!(truth.rho_relative_error[0] <= 1e-3, "{truth:?}");
+}
+
 /// The small vase (seed 1) with the paper-like calibration error and range noise (white
 /// 0.3 mm plus a smooth ~1 mm field: range normals off by ~5 degrees median at this size),
 /// fitted with `--estimate auto` (= full). Tolerances, set from one measured run (in brackets):
 /// RMS within 1% of the RMS at the truth (0.990); reflectance-only RMS with the lights as
 /// commanded (on the smoothed range map the fit starts from) at least 3x the joint RMS (8.11 vs
 /// 2.00); median normal error from above 4 degrees (4.95, the raw range map) to at most 0.25
-/// (0.15) and its 90th percentile at most 0.5; distances and the rim's distances closer to
-/// the truth than the range map was (the rim treatment of `fit::shape` keeps the silhouette from
-/// bending); every light within 6 mm (3.0; the paper-size figures are in the README) and eta
-/// within 0.006. Figure 9's normal
-/// maps and distance.npy are written.
+/// (0.13) and its 90th percentile at most 0.5 (0.31); distances and the rim's distances closer
+/// to the truth than the range map was (the rim treatment of `fit::shape` keeps the silhouette
+/// from bending); every light within 1.5 mm (0.55) and eta within 0.002 (1.9e-4): the issue's
+/// paper-size targets, met here too (the paper-size figures are in the README). Figure 9's
+/// normal maps and distance.npy are written.
 #[test]
 fn small_vase_shape_fit_from_noisy_range_reaches_the_noise_floor() {
     let dir = scratch("vase-small-range-noise");
@@ -245,8 +272,8 @@ fn small_vase_shape_fit_from_noisy_range_reaches_the_noise_floor() {
     assert!(shape.distance_error_mm_median < 0.5 * shape.distance_error_mm_median_initial);
     assert!(shape.rim_distance_error_mm_median < shape.rim_distance_error_mm_median_initial);
     assert!(shape.rim_nodes > 100, "{shape:?}");
-    assert!(truth.light_position_error_mm_max <= 6.0, "{truth:?}");
-    assert!(truth.eta_error_max <= 0.006, "{truth:?}");
+    assert!(truth.light_position_error_mm_max <= 1.5, "{truth:?}");
+    assert!(truth.eta_error_max <= 0.002, "{truth:?}");
     for f in [
         "images/normals_before_after.png",
         "images/normal_error_after.png",
@@ -267,10 +294,10 @@ fn small_vase_shape_fit_from_noisy_range_reaches_the_noise_floor() {
 
 /// The flat tile (seed 1, small, paper-like calibration error and range noise): a plane is the
 /// hard case (light distance and the plane's tilt trade), and its mask edges are straight rims.
-/// Measured in one run (brackets): RMS ratio 0.993 (<= 1.01); reflectance-only 9.83 vs 2.01
-/// (>= 3x); median normal error 8.5 -> 0.30 degrees (<= 0.5), p90 <= 0.6; rim distances must
-/// improve (the edges do not bend); lights 9.2 mm (<= 15: at this size the plane pins their
-/// distance even less than the vase), eta <= 0.015.
+/// Measured in one run (brackets): RMS ratio 0.991 (<= 1.01); reflectance-only 9.83 vs 2.00
+/// (>= 3x); median normal error 8.5 -> 0.08 degrees (<= 0.5), p90 0.17 (<= 0.6); rim distances
+/// must improve (0.50 -> 0.04 mm: the edges do not bend); lights 1.26 mm (<= 3: at this size
+/// the plane pins their distance less than the vase does), eta 3.3e-4 (<= 0.002).
 #[test]
 fn small_tile_shape_fit_keeps_its_edges_straight() {
     let dir = scratch("tile-small-range-noise");
@@ -298,8 +325,8 @@ fn small_tile_shape_fit_keeps_its_edges_straight() {
     assert!(shape.normal_error_deg_median <= 0.5, "{shape:?}");
     assert!(shape.normal_error_deg_p90 <= 0.6, "{shape:?}");
     assert!(shape.rim_distance_error_mm_median < shape.rim_distance_error_mm_median_initial);
-    assert!(truth.light_position_error_mm_max <= 15.0, "{truth:?}");
-    assert!(truth.eta_error_max <= 0.015, "{truth:?}");
+    assert!(truth.light_position_error_mm_max <= 3.0, "{truth:?}");
+    assert!(truth.eta_error_max <= 0.002, "{truth:?}");
 }
 
 /// A copy of the small vase session to damage.
