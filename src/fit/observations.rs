@@ -311,8 +311,10 @@ impl Selection {
 /// valid distance (in the mask, finite, positive) becomes the mean of itself and its valid
 /// 4-neighbours; holes stay holes. A range finder's pixel-scale noise (0.3 mm on ~1 mm pixels
 /// tilts eq 11's normals by 10-20 degrees) scatters the highlights so far that the reflectance
-/// fit can settle on a broad lobe and the lights follow it (seen on the flat tile); three passes
-/// cut that noise ~3x. The fit itself is anchored to the raw map, not to this one.
+/// fit can settle on a broad lobe and the lights follow it; three passes cut that noise ~3x.
+/// Measured from the raw map (paper size, seed 1): the vase ends in a local minimum (RMS 2.10
+/// vs 1.995, lights 34 mm off), the tile converges but takes 54 s instead of 36. The fit
+/// itself is anchored to the raw map, not to this one.
 pub fn smoothed(maps: &ShapeMaps, passes: usize) -> ShapeMaps {
     let (w, h) = (maps.camera.width() as usize, maps.camera.height() as usize);
     let valid = |r: &[f32], k: usize| maps.mask[k] && r[k].is_finite() && r[k] > 0.0;

@@ -138,7 +138,9 @@ pub fn fit_session(
     let obs = if joint {
         // The selection was made under the raw range normals (10-20 degrees off); the
         // observations unusable under the smoothed ones (mostly clamped past the terminator)
-        // would pull the first round away (measured: lights 11.6 -> 4.4 mm on the paper vase).
+        // would pull the first round away (paper vase, seed 1: without this selection the fit
+        // took 30.4 s instead of 24.3, worst eta 0.00032 instead of 0.00024, lights 0.67 vs
+        // 0.68 mm; under the old 1e-6 ridge it was lights 11.6 -> 4.4 mm).
         interior_obs =
             retain_usable(&with_geometry(&interior(&loaded.observations), &start_maps)).0;
         &interior_obs
