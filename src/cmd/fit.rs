@@ -178,10 +178,23 @@ pub fn fit(args: FitArgs) -> anyhow::Result<()> {
     let report = result.with_context(|| format!("fitting {}", args.session.display()))?;
     let mut text = summary(&report, &args.out);
     if let Some(state) = &args.state_dir {
-        match super::calibration::record(state, &args.session, &args.out)? {
-            Some(seq) => text.push_str(&format!("\ncalibration history entry #{seq} in force")),
-            None => text.push_str("\ncalibration unchanged (not a full fit)"),
+        match super::calibration::record(state, &args.session, &args.out) {
+            Ok(Some(seq)) => text.push_str(&format!("\ncalibration history entry #{seq} in force")),
+            Ok(None) => text.push_str("\ncalibration unchanged (not a full fit)"),
+            // The fit's outputs are written; only its calibration is refused.
+            Err(e) if not_improved(&e) => text.push_str(&format!("\ncalibration unchanged: {e}")),
+            Err(e) => return Err(e),
         }
     }
     crate::write_stdout(&format!("{text}\n"))
+}
+
+/// Whether `e` is the calibration loop refusing a fit that did not improve on the lights as
+/// commanded (a warning, not a failure of the fit).
+fn not_improved(e: &anyhow::Error) -> bool {
+    use btfrig::server::calibration::CalibrationLoopError;
+    matches!(
+        e.downcast_ref::<CalibrationLoopError>(),
+        Some(CalibrationLoopError::NotImproved { .. })
+    )
 }

@@ -26,13 +26,14 @@ use crate::session::npy::Array;
 #[serde(rename_all = "lowercase")]
 pub enum Estimate {
     /// Reflection parameters and weights (shape, lights, eta as recorded).
-    #[default]
     Reflectance,
     /// Also the shape (distances along rays, from the range map) and the rig calibration:
     /// light positions (eq 17) and intensities per height (eq 18); see `fit::full`.
     Full,
     /// Choose by the data: `full` where a range map is present, which every session that loads
-    /// has.
+    /// has. The default for the CLI and for a scan's fit over HTTP, so that every session's
+    /// refined calibration becomes the rig's for the next one.
+    #[default]
     Auto,
     /// The rig calibration with the shape held as recorded (an object of exactly known shape,
     /// e.g. a calibration target); on a noisy range map the lights absorb the shape's errors.
@@ -63,7 +64,7 @@ impl Default for FitOptions {
     fn default() -> Self {
         let solver = Options::default();
         FitOptions {
-            estimate: Estimate::Reflectance,
+            estimate: Estimate::default(),
             solver: solver.solver,
             max_iterations: solver.max_iterations,
             function_tolerance: solver.function_tolerance,

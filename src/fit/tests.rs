@@ -125,6 +125,7 @@ fn calibration_loop_second_capture_uses_the_refined_calibration() {
     assert_close(&manifest.calibration, &report1.calibration);
 
     let reflectance = FitOptions {
+        estimate: Estimate::Reflectance,
         images: false,
         ..FitOptions::default()
     };
@@ -549,7 +550,8 @@ fn fit_options_from_json_deny_unknown_fields() {
         serde_json::from_str(r#"{"solver": "alternation", "max_iterations": 5}"#).expect("valid");
     assert_eq!(o.solver, SolverKind::Alternation);
     assert_eq!(o.max_iterations, 5);
-    assert_eq!(o.estimate, Estimate::Reflectance);
+    // Unset fields take the defaults: `auto` (= full) is what a scan's fit does unless told.
+    assert_eq!(o.estimate, Estimate::Auto);
     let e = serde_json::from_str::<FitOptions>(r#"{"solvr": "varpro"}"#).expect_err("unknown");
     assert!(e.to_string().contains("solvr"), "{e}");
     let bad = FitOptions {

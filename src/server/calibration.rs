@@ -33,6 +33,18 @@ pub enum CalibrationLoopError {
     /// `revert` with an empty history.
     #[error("calibration history is empty: nothing to revert")]
     Empty,
+    /// A fit whose RMS ended above the RMS with the lights as commanded (a failed or diverged
+    /// fit): its calibration would make the next session worse.
+    #[error(
+        "the fit's RMS {rms} is above {as_commanded} (the lights as commanded): its \
+         calibration is not kept"
+    )]
+    NotImproved {
+        /// The joint fit's RMS.
+        rms: f64,
+        /// The reflectance-only RMS with the calibration in force.
+        as_commanded: f64,
+    },
     /// The state directory could not be created.
     #[error("{path}: {source}")]
     Io {
@@ -140,7 +152,10 @@ pub fn apply_in_force(
 
 /// Append the calibration of a fit's `report` (report.json's content) if the fit estimated the
 /// rig calibration (`estimate` lists `light_position`); a reflectance fit's calibration is the
-/// one in force and is not recorded. Returns the new entry's `seq`.
+/// one in force and is not recorded. Returns the new entry's `seq`. A fit whose RMS is above
+/// its own reflectance-only RMS (`rms_reflectance_only`, the lights as commanded) is
+/// refused with [`CalibrationLoopError::NotImproved`], since scans over HTTP record every
+/// `auto` fit.
 pub fn record_fit(
     store: &Store,
     session: &str,
@@ -162,6 +177,16 @@ pub fn record_fit(
         .validate()
         .map_err(|why| CalibrationLoopError::Entry { seq: 0, why })?;
     let rms = report["rms"].as_f64();
+    if let Some(as_commanded) = report["rms_reflectance_only"].as_f64() {
+        let r = rms.unwrap_or(f64::NAN);
+        // A fit without a finite RMS is refused too.
+        if r.is_nan() || r > as_commanded {
+            return Err(CalibrationLoopError::NotImproved {
+                rms: r,
+                as_commanded,
+            });
+        }
+    }
     Ok(Some(store.add_calibration_entry(
         session,
         &now_rfc3339(),
@@ -228,6 +253,12 @@ mod tests {
             )
             .expect_err("bad calibration");
             assert!(e.to_string().contains("report.json calibration"), "{e}");
+            // A fit that ended above the RMS with the lights as commanded is not kept.
+            let mut worse = report(&full, &cal(7.0), 3.0);
+            worse["rms_reflectance_only"] = json!(2.9);
+            let e = record_fit(&store, "s4", &worse).expect_err("not improved");
+            assert!(matches!(e, CalibrationLoopError::NotImproved { .. }), "{e}");
+            assert!(e.to_string().contains("not kept"), "{e}");
         }
         // Reopened: the history persists, with the previous values and RMS.
         let store = open_store(&dir).expect("reopen");

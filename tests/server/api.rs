@@ -200,9 +200,21 @@ async fn submit_capture_fit_and_download() {
         Some(4),
         "{cal}"
     );
+    // The scan asked for no estimate: `auto` fits the rig calibration too, and the refined
+    // calibration is the one in force for the next scan.
+    assert!(
+        report["estimate"]
+            .as_array()
+            .is_some_and(|e| e.iter().any(|g| g == "light_position")),
+        "{report}"
+    );
+    assert_eq!(cal["source"], "fit", "{cal}");
+    assert_eq!(cal["scan"], id.as_str(), "{cal}");
+    assert_eq!(cal["calibration"], report["calibration"], "{cal}");
     let hist = get(s, "/api/calibration/history").await;
     assert_eq!(hist.status, 200);
-    assert!(hist.json().expect("json")["history"].is_array());
+    let hist = hist.json().expect("json");
+    assert_eq!(hist["history"].as_array().map(Vec::len), Some(1), "{hist}");
     let doc = get(s, "/api/openapi.json")
         .await
         .json()
