@@ -222,10 +222,13 @@ impl Manifest {
                 })
             }
         }
+        // The JSON is well formed (the version parsed): a type error names its field's path.
+        let mut de = serde_json::Deserializer::from_str(&text);
         let manifest: Manifest =
-            serde_json::from_str(&text).map_err(|source| SessionError::Json {
+            serde_path_to_error::deserialize(&mut de).map_err(|e| SessionError::Invalid {
                 path: path.clone(),
-                source,
+                field: e.path().to_string(),
+                why: e.inner().to_string(),
             })?;
         manifest.validate(&path)?;
         Ok(manifest)
@@ -419,6 +422,22 @@ mod tests {
         m.frames.push(m.frames[0].clone());
         let e = m.validate(p).unwrap_err().to_string();
         assert!(e.contains("frames[1].index"), "{e}");
+    }
+
+    #[test]
+    fn a_malformed_entry_names_its_path() {
+        let d = dir("path");
+        let mut v = serde_json::to_value(minimal()).unwrap();
+        v["frames"][0].as_object_mut().unwrap().remove("file");
+        v["frames"][0]["height"] = serde_json::json!("two");
+        std::fs::write(d.join(MANIFEST), v.to_string()).unwrap();
+        let e = Manifest::load(&d).unwrap_err().to_string();
+        assert!(e.contains("frames[0].height"), "{e}");
+        v["frames"][0]["height"] = serde_json::json!(2);
+        std::fs::write(d.join(MANIFEST), v.to_string()).unwrap();
+        let e = Manifest::load(&d).unwrap_err().to_string();
+        assert!(e.contains("frames[0]") && e.contains("`file`"), "{e}");
+        std::fs::remove_dir_all(&d).unwrap();
     }
 
     #[test]
