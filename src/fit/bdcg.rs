@@ -16,7 +16,6 @@
 #![allow(clippy::needless_range_loop)]
 
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Instant;
 
 use nalgebra::{DMatrix, DVector};
 use rayon::prelude::*;
@@ -25,7 +24,7 @@ use super::linear::{SolveStatus, MAX_BASES};
 use super::problem::BasisSet;
 use super::shape::{ShapeProblem, Weights};
 use super::shape_lm::{RangePrior, ShapeSolution};
-use super::solver::{IterationRecord, Observer, Options, Summary, Termination};
+use super::solver::{check_start, Observer, Options, Recorder, Summary, Termination};
 use super::FitError;
 use crate::geometry::Calibration;
 
@@ -51,14 +50,12 @@ pub fn solve_bdcg(
     observer: &mut dyn Observer,
     cancel: &AtomicBool,
 ) -> Result<(ShapeSolution, Summary), FitError> {
-    options.validate()?;
     let obs = problem.obs();
-    if obs.is_empty() || lambda0.len() != problem.nodes() {
-        return Err(FitError::Data(
-            "no observation, or not one distance per node".into(),
-        ));
+    check_start(options, initial, calib0, obs.len())?;
+    if lambda0.len() != problem.nodes() {
+        return Err(FitError::Data("not one distance per node".into()));
     }
-    let start = Instant::now();
+    let mut rec = Recorder::new(obs.residuals(), observer);
     let np = obs.pixel_count();
     let n = initial.len();
     let t = initial.parameter_count();
@@ -67,8 +64,6 @@ pub fn solve_bdcg(
     let nw = np * n;
     let dim = nw + nn + k;
     let rhos = initial.rho_indices();
-    let residuals = obs.residuals() as f64;
-    let rms = |cost: f64| (cost / residuals).sqrt();
     let prior_cost = |l: &[f64]| range_prior.map_or(0.0, |p| p.cost(l));
     let mode = Weights::Fixed { gradient: true };
     let stride = ShapeProblem::stride(mode, n, k);
@@ -97,18 +92,8 @@ pub fn solve_bdcg(
         owner[a as usize] = p as u32;
     }
 
-    let mut history = Vec::new();
     let mut passes = 0;
     let mut iterations = 0;
-    let mut record = |iteration: usize, cost: f64, history: &mut Vec<IterationRecord>| {
-        let r = IterationRecord {
-            iteration,
-            seconds: start.elapsed().as_secs_f64(),
-            rms: rms(cost),
-        };
-        history.push(r);
-        observer.iteration(&r);
-    };
     let mut d = vec![0.0; dim];
     let mut gz_prev = 0.0;
     // Set when a line search along a conjugate direction found no decrease: the next iteration
@@ -131,7 +116,7 @@ pub fn solve_bdcg(
         data_cost = pass.cost;
         let cost = pass.cost + prior_cost(&lambda);
         if iterations == 0 {
-            record(0, data_cost, &mut history);
+            rec.record(0, data_cost);
         }
         if !cost.is_finite() || pass.invalid > 0 {
             break 'outer Termination::NumericalFailure;
@@ -139,7 +124,7 @@ pub fn solve_bdcg(
         if iterations >= options.max_iterations {
             break 'outer Termination::NoConvergence;
         }
-        if cancel.load(Ordering::Relaxed) || start.elapsed().as_secs_f64() > max_seconds {
+        if cancel.load(Ordering::Relaxed) || rec.seconds() > max_seconds {
             break 'outer Termination::Cancelled;
         }
         let mut g = vec![0.0; dim];
@@ -304,7 +289,7 @@ pub fn solve_bdcg(
         }
         iterations += 1;
         let Some((step, phi, data, cs, cc, l)) = best else {
-            record(iterations, data_cost, &mut history);
+            rec.record(iterations, data_cost);
             if restart || beta == 0.0 {
                 break 'outer Termination::Converged;
             }
@@ -319,22 +304,24 @@ pub fn solve_bdcg(
         calib = cc;
         lambda = l;
         data_cost = data;
-        record(iterations, data_cost, &mut history);
+        rec.record(iterations, data_cost);
         let rel = (phi0 - phi) / phi0.max(f64::MIN_POSITIVE);
         if rel < options.function_tolerance {
             break 'outer Termination::Converged;
         }
     };
+    let (rms_initial, rms) = (rec.rms_initial(), rec.rms(data_cost));
+    let (history, wall_seconds) = rec.finish();
     let summary = Summary {
         solver: options.solver,
         termination,
         iterations,
         passes,
-        rms_initial: history.first().map_or(f64::NAN, |r| r.rms),
-        rms: rms(data_cost),
+        rms_initial,
+        rms,
         cost: data_cost,
         history,
-        wall_seconds: start.elapsed().as_secs_f64(),
+        wall_seconds,
         parameters: dim,
         residuals: obs.residuals(),
         held_pixels: 0,

@@ -30,7 +30,6 @@
 #![allow(clippy::needless_range_loop)]
 
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Instant;
 
 use nalgebra::{DMatrix, DVector, Vector3};
 use rayon::prelude::*;
@@ -38,7 +37,7 @@ use rayon::prelude::*;
 use super::linear::{solve_weights, SolveStatus, MAX_BASES};
 use super::observations::Observations;
 use super::problem::{BasisSet, Param, PassResult};
-use super::solver::{gauge, IterationRecord, Observer, Options, Summary, Termination};
+use super::solver::{check_start, gauge, Observer, Options, Recorder, Summary, Termination};
 use super::FitError;
 use crate::geometry::calibration::HEIGHTS;
 use crate::geometry::Calibration;
@@ -543,34 +542,21 @@ pub fn solve_joint(
     observer: &mut dyn Observer,
     cancel: &AtomicBool,
 ) -> Result<(JointSolution, Summary), FitError> {
-    options.validate()?;
-    initial.validate().map_err(|why| FitError::Options {
-        field: "bases".into(),
-        why,
-    })?;
-    calib0.validate().map_err(|why| FitError::Options {
-        field: "calibration".into(),
-        why,
-    })?;
     let obs = problem.obs;
-    if obs.is_empty() {
-        return Err(FitError::Data("no usable observation".into()));
-    }
+    check_start(options, initial, calib0, obs.len())?;
     if initial.parameter_count() + problem.globals_count() > MAX_K {
         return Err(FitError::Options {
             field: "bases".into(),
             why: format!("more than {MAX_K} reduced parameters"),
         });
     }
-    let start = Instant::now();
+    let mut rec = Recorder::new(obs.residuals(), observer);
     let np = obs.pixel_count();
     let n = initial.len();
     let t = initial.parameter_count();
     let k = t + problem.globals_count();
     let rhos = initial.rho_indices();
     let eta_range = t + 7..k;
-    let residuals = obs.residuals() as f64;
-    let rms = |cost: f64| (cost / residuals).sqrt();
 
     let mut set = initial.clone();
     let mut calib = *calib0;
@@ -578,7 +564,6 @@ pub fn solve_joint(
     let mut scratch = vec![0.0; np * n];
     let mut status = vec![SolveStatus::default(); np];
     let mut scratch_status = status.clone();
-    let mut history = Vec::new();
     let mut passes = 1;
     let mut iterations = 0;
     let mut mu = options.initial_damping;
@@ -590,16 +575,7 @@ pub fn solve_joint(
         &mut weights,
         &mut status,
     );
-    let mut record = |iteration: usize, cost: f64, history: &mut Vec<IterationRecord>| {
-        let r = IterationRecord {
-            iteration,
-            seconds: start.elapsed().as_secs_f64(),
-            rms: rms(cost),
-        };
-        history.push(r);
-        observer.iteration(&r);
-    };
-    record(0, last.cost, &mut history);
+    rec.record(0, last.cost);
     let termination = 'outer: {
         if !last.cost.is_finite() {
             break 'outer Termination::NumericalFailure;
@@ -654,7 +630,7 @@ pub fn solve_joint(
                 mu *= 8.0;
             }
             iterations += 1;
-            record(iterations, last.cost, &mut history);
+            rec.record(iterations, last.cost);
             match step {
                 Some(rel) if rel >= options.function_tolerance => {
                     passes += 1;
@@ -679,16 +655,18 @@ pub fn solve_joint(
     };
     let energy = problem.basis_energy(&set, &calib);
     gauge(&mut set, &mut weights, &energy);
+    let (rms_initial, rms) = (rec.rms_initial(), rec.rms(last.cost));
+    let (history, wall_seconds) = rec.finish();
     let summary = Summary {
         solver: options.solver,
         termination,
         iterations,
         passes,
-        rms_initial: history.first().map_or(f64::NAN, |r| r.rms),
-        rms: rms(last.cost),
+        rms_initial,
+        rms,
         cost: last.cost,
         history,
-        wall_seconds: start.elapsed().as_secs_f64(),
+        wall_seconds,
         parameters: k + n * np,
         residuals: obs.residuals(),
         held_pixels: status.iter().filter(|s| s.is_held()).count(),

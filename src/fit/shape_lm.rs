@@ -13,7 +13,6 @@
 #![allow(clippy::needless_range_loop)]
 
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Instant;
 
 use nalgebra::{DMatrix, DVector};
 use rayon::prelude::*;
@@ -22,7 +21,7 @@ use super::joint::MAX_REJECTIONS;
 use super::linear::SolveStatus;
 use super::problem::BasisSet;
 use super::shape::{NodeSystem, ShapePass, ShapeProblem, Weights};
-use super::solver::{gauge, IterationRecord, Observer, Options, Summary, Termination};
+use super::solver::{check_start, gauge, Observer, Options, Recorder, Summary, Termination};
 use super::FitError;
 use crate::geometry::Calibration;
 
@@ -281,25 +280,14 @@ pub fn solve_shape(
     observer: &mut dyn Observer,
     cancel: &AtomicBool,
 ) -> Result<(ShapeSolution, Summary), FitError> {
-    options.validate()?;
-    initial.validate().map_err(|why| FitError::Options {
-        field: "bases".into(),
-        why,
-    })?;
-    calib0.validate().map_err(|why| FitError::Options {
-        field: "calibration".into(),
-        why,
-    })?;
     let obs = problem.obs();
-    if obs.is_empty() {
-        return Err(FitError::Data("no usable observation".into()));
-    }
+    check_start(options, initial, calib0, obs.len())?;
     if lambda0.len() != problem.nodes() || lambda0.iter().any(|l| !(l.is_finite() && *l > 0.0)) {
         return Err(FitError::Data(
             "initial distances: one finite positive value per node".into(),
         ));
     }
-    let start = Instant::now();
+    let mut rec = Recorder::new(obs.residuals(), observer);
     let np = obs.pixel_count();
     let n = initial.len();
     let t = initial.parameter_count();
@@ -313,8 +301,6 @@ pub fn solve_shape(
     let nn = problem.nodes();
     let rhos = initial.rho_indices();
     let eta_range = t + 7..k;
-    let residuals = obs.residuals() as f64;
-    let rms = |cost: f64| (cost / residuals).sqrt();
     let mean0 = lambda0.iter().sum::<f64>() / nn as f64;
     let jac = Weights::Projected { jacobian: true };
     let stride = ShapeProblem::stride(jac, n, k);
@@ -330,7 +316,6 @@ pub fn solve_shape(
     let mut scratch = vec![0.0; np * n];
     let mut status = vec![SolveStatus::default(); np];
     let mut scratch_status = status.clone();
-    let mut history = Vec::new();
     let mut passes = 1;
     let mut iterations = 0;
     let mut cg_total = 0;
@@ -347,20 +332,11 @@ pub fn solve_shape(
         )
     };
     let mut last = eval(&state, jac, &prior, &mut weights, &mut status, &mut blocks);
-    let mut record = |iteration: usize, cost: f64, history: &mut Vec<IterationRecord>| {
-        let r = IterationRecord {
-            iteration,
-            seconds: start.elapsed().as_secs_f64(),
-            rms: rms(cost),
-        };
-        history.push(r);
-        observer.iteration(&r);
-    };
     let prior_cost = |lambda: &[f64]| range_prior.map_or(0.0, |p| p.cost(lambda));
     // LM minimises data + prior; the records and the summary report the data's RMS.
     let mut data_cost = last.cost;
     last.cost += prior_cost(&state.lambda);
-    record(0, data_cost, &mut history);
+    rec.record(0, data_cost);
     let termination = 'outer: {
         if !last.cost.is_finite() || last.invalid > 0 {
             break 'outer Termination::NumericalFailure;
@@ -436,7 +412,7 @@ pub fn solve_shape(
                 mu *= 8.0;
             }
             iterations += 1;
-            record(iterations, data_cost, &mut history);
+            rec.record(iterations, data_cost);
             match step {
                 Some(rel) if rel >= options.function_tolerance.max(STALL_TOLERANCE) => {
                     passes += 1;
@@ -475,16 +451,18 @@ pub fn solve_shape(
     let energy = problem.basis_energy(&state.set, &state.calib, &state.lambda);
     let mut set = state.set;
     gauge(&mut set, &mut weights, &energy);
+    let (rms_initial, rms) = (rec.rms_initial(), rec.rms(fin.cost));
+    let (history, wall_seconds) = rec.finish();
     let summary = Summary {
         solver: options.solver,
         termination,
         iterations,
         passes,
-        rms_initial: history.first().map_or(f64::NAN, |r| r.rms),
-        rms: rms(fin.cost),
+        rms_initial,
+        rms,
         cost: fin.cost,
         history,
-        wall_seconds: start.elapsed().as_secs_f64(),
+        wall_seconds,
         parameters: k + n * np + nn,
         residuals: obs.residuals(),
         held_pixels: fin.held_pixels,

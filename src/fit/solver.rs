@@ -142,6 +142,82 @@ impl<F: FnMut(&IterationRecord)> Observer for F {
     }
 }
 
+/// The records of one solve: its clock (started at [`Recorder::new`]), its (iteration, seconds,
+/// RMS) history and the observer each record is sent to.
+pub(crate) struct Recorder<'o> {
+    start: Instant,
+    residuals: f64,
+    observer: &'o mut dyn Observer,
+    history: Vec<IterationRecord>,
+}
+
+impl<'o> Recorder<'o> {
+    /// Start the clock of a solve over `residuals` residuals.
+    pub(crate) fn new(residuals: usize, observer: &'o mut dyn Observer) -> Self {
+        Recorder {
+            start: Instant::now(),
+            residuals: residuals as f64,
+            observer,
+            history: Vec::new(),
+        }
+    }
+
+    /// The RMS of a cost `E`.
+    pub(crate) fn rms(&self, cost: f64) -> f64 {
+        (cost / self.residuals).sqrt()
+    }
+
+    /// Seconds since the start.
+    pub(crate) fn seconds(&self) -> f64 {
+        self.start.elapsed().as_secs_f64()
+    }
+
+    /// Record iteration `iteration` at cost `cost` and tell the observer.
+    pub(crate) fn record(&mut self, iteration: usize, cost: f64) {
+        let r = IterationRecord {
+            iteration,
+            seconds: self.seconds(),
+            rms: self.rms(cost),
+        };
+        self.history.push(r);
+        self.observer.iteration(&r);
+    }
+
+    /// The RMS of the first record (NaN before any).
+    pub(crate) fn rms_initial(&self) -> f64 {
+        self.history.first().map_or(f64::NAN, |r| r.rms)
+    }
+
+    /// The history, and the seconds since the start.
+    pub(crate) fn finish(self) -> (Vec<IterationRecord>, f64) {
+        let seconds = self.seconds();
+        (self.history, seconds)
+    }
+}
+
+/// The checks every solver with the rig calibration free makes of its start: options in range,
+/// the bases and the calibration valid (the bad field named), observations present.
+pub(crate) fn check_start(
+    options: &Options,
+    initial: &BasisSet,
+    calibration: &crate::geometry::Calibration,
+    observations: usize,
+) -> Result<(), FitError> {
+    options.validate()?;
+    initial.validate().map_err(|why| FitError::Options {
+        field: "bases".into(),
+        why,
+    })?;
+    calibration.validate().map_err(|why| FitError::Options {
+        field: "calibration".into(),
+        why,
+    })?;
+    if observations == 0 {
+        return Err(FitError::Data("no usable observation".into()));
+    }
+    Ok(())
+}
+
 /// What happened, as data.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Summary {
@@ -220,15 +296,13 @@ const MAX_REJECTIONS: usize = 12;
 struct State<'p, 'o> {
     problem: &'p Problem<'p>,
     options: &'p Options,
-    observer: &'o mut dyn Observer,
-    start: Instant,
+    rec: Recorder<'o>,
     set: BasisSet,
     weights: Vec<f64>,
     scratch: Vec<f64>,
     status: Vec<SolveStatus>,
     scratch_status: Vec<SolveStatus>,
     last: PassResult,
-    history: Vec<IterationRecord>,
     passes: usize,
     iterations: usize,
     mu: f64,
@@ -246,8 +320,7 @@ impl<'p, 'o> State<'p, 'o> {
         State {
             problem,
             options,
-            observer,
-            start: Instant::now(),
+            rec: Recorder::new(problem.obs.residuals(), observer),
             set: initial.clone(),
             weights: vec![0.0; np * n],
             scratch: vec![0.0; np * n],
@@ -260,25 +333,14 @@ impl<'p, 'o> State<'p, 'o> {
                 held_pixels: 0,
                 regularised_pixels: 0,
             },
-            history: Vec::new(),
             passes: 0,
             iterations: 0,
             mu: options.initial_damping,
         }
     }
 
-    fn rms(&self, cost: f64) -> f64 {
-        (cost / self.problem.obs.residuals() as f64).sqrt()
-    }
-
     fn record(&mut self) {
-        let r = IterationRecord {
-            iteration: self.iterations,
-            seconds: self.start.elapsed().as_secs_f64(),
-            rms: self.rms(self.last.cost),
-        };
-        self.history.push(r);
-        self.observer.iteration(&r);
+        self.rec.record(self.iterations, self.last.cost);
     }
 
     /// Evaluate at `set` into the scratch weights (accepted by `accept`).
@@ -421,16 +483,18 @@ impl<'p, 'o> State<'p, 'o> {
         let held = self.status.iter().filter(|s| s.is_held()).count();
         let regularised = self.status.iter().filter(|s| s.is_regularised()).count();
         let obs = self.problem.obs;
+        let (rms_initial, rms) = (self.rec.rms_initial(), self.rec.rms(self.last.cost));
+        let (history, wall_seconds) = self.rec.finish();
         let summary = Summary {
             solver: self.options.solver,
             termination,
             iterations: self.iterations,
             passes: self.passes,
-            rms_initial: self.history.first().map_or(f64::NAN, |r| r.rms),
-            rms: self.rms(self.last.cost),
+            rms_initial,
+            rms,
             cost: self.last.cost,
-            history: self.history,
-            wall_seconds: self.start.elapsed().as_secs_f64(),
+            history,
+            wall_seconds,
             parameters: self.set.parameter_count() + n * obs.pixel_count(),
             residuals: obs.residuals(),
             held_pixels: held,
