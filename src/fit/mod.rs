@@ -23,6 +23,7 @@ pub mod joint;
 pub mod linear;
 pub mod load;
 pub mod observations;
+pub mod pixel;
 pub mod problem;
 pub mod report;
 pub mod run;

@@ -36,9 +36,10 @@
 use nalgebra::Vector3;
 use rayon::prelude::*;
 
-use super::joint::{basis_energy, observed, unit, JointProblem, NormalEquations, MAX_K};
+use super::joint::{JointProblem, MAX_K};
 use super::linear::{solve_weights, SolveStatus, MAX_BASES};
 use super::observations::{Observations, ShapeMaps};
+use super::pixel::{basis_energy, observed, unit, NormalEquations};
 use super::problem::{BasisSet, Param};
 use super::FitError;
 use crate::geometry::calibration::HEIGHTS;
