@@ -10,7 +10,7 @@
 //! (3 rows per observation) and the sums `GᵀG`, `MᵀG`, `Gᵀr`, then Kaufman's
 //! `JᵀJ = GᵀG − (MᵀG)ᵀ A⁺ (MᵀG)`, `Jᵀr = Gᵀr`. Parallel over pixels with rayon; the observation
 //! selection (made with the commanded lights) is not revisited while the lights move, so the
-//! objective stays one fixed smooth sum (see [`crate::model::shading`]).
+//! objective stays one fixed smooth sum (see [`crate::model::shading()`]).
 //!
 //! # Gauge (what the data cannot tell apart, and how it is fixed)
 //! - `eta_h` of a height with no frame: no residual depends on it. Held at its value.

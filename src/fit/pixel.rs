@@ -1,5 +1,5 @@
 //! Per-pixel sums every variable-projection pass shares: eq 7's normal equations and cost of
-//! one pixel ([`NormalEquations`]), the column energies of the colour gauge ([`basis_energy`]),
+//! one pixel (`NormalEquations`), the column energies of the colour gauge (`basis_energy`),
 //! and the small vector helpers of the kernels. Pure numerics, no I/O.
 
 // Index loops mirror the formulas of the per-pixel kernel.

@@ -13,7 +13,7 @@
 //!   matches the true normal, a lip along the whole boundary. Its interior neighbour's central
 //!   difference `x_rim - x_inner` is second-order accurate, so the rim point lands on the surface.
 //! - Per pixel the residuals depend on its weights, the 5 `lambda`s of its stencil, θ and the
-//!   globals `(q, t, free eta)` — the `K` "global" columns, in [`JointProblem::pack`]'s order.
+//!   globals `(q, t, free eta)` — the `K` "global" columns, in `JointProblem::pack`'s order.
 //!
 //! # Passes
 //! [`ShapeProblem::pass`] evaluates every pixel in parallel. In [`Weights::Projected`] mode
