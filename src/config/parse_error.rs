@@ -1,5 +1,7 @@
 //! Turning a TOML parse error into a message naming the file, line, column and field path.
 
+use std::fmt::Write as _;
+
 use super::*;
 
 pub(super) fn render_parse(

@@ -1,5 +1,10 @@
 //! Validation of a parsed [`Config`]: every value in range, the first bad field named.
 
+use std::net::SocketAddr;
+
+use nalgebra::{Matrix3, Vector3};
+
+use super::camera::POSE_KEYS;
 use super::*;
 
 impl Config {
