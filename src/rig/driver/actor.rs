@@ -226,15 +226,6 @@ impl Actor {
         Ok((seq, buf[..n].to_vec()))
     }
 
-    fn reply_timeout(&self, command: &Command) -> Duration {
-        match command {
-            Command::Trigger { ms } => {
-                self.options.reply_timeout + Duration::from_millis(u64::from(*ms))
-            }
-            _ => self.options.reply_timeout,
-        }
-    }
-
     fn send_job(&mut self, job: Job) {
         if let Some(e) = &self.dead {
             let _ = job.done.send(Err(e.clone()));
@@ -247,7 +238,7 @@ impl Actor {
                 return;
             }
         };
-        let deadline = Instant::now() + self.reply_timeout(&job.command);
+        let deadline = Instant::now() + reply_timeout(self.options.reply_timeout, &job.command);
         self.write(&bytes, false);
         self.inflight = Some(InFlight {
             seq,
@@ -447,11 +438,7 @@ impl Actor {
                 continue;
             }
             f.attempts += 1;
-            f.deadline = Instant::now()
-                + match f.command {
-                    Command::Trigger { ms } => timeout + Duration::from_millis(u64::from(ms)),
-                    _ => timeout,
-                };
+            f.deadline = Instant::now() + reply_timeout(timeout, &f.command);
             lines.push(f.bytes.clone());
         }
         for l in lines {
@@ -488,11 +475,7 @@ impl Actor {
         for f in self.stops.iter_mut().chain(self.inflight.iter_mut()) {
             if f.deadline <= now {
                 f.attempts += 1;
-                f.deadline = now
-                    + match f.command {
-                        Command::Trigger { ms } => timeout + Duration::from_millis(u64::from(ms)),
-                        _ => timeout,
-                    };
+                f.deadline = now + reply_timeout(timeout, &f.command);
                 tracing::debug!(
                     seq = f.seq,
                     attempt = f.attempts,
@@ -644,5 +627,14 @@ async fn sleep_until_opt(at: Option<Instant>) {
     match at {
         Some(t) => tokio::time::sleep_until(t).await,
         None => std::future::pending().await,
+    }
+}
+
+/// How long to wait for the reply to `command`: `base`, plus a TRIG's pulse (the device replies
+/// when the pulse ends; PROTOCOL.md "Timing").
+fn reply_timeout(base: Duration, command: &Command) -> Duration {
+    match command {
+        Command::Trigger { ms } => base + Duration::from_millis(u64::from(*ms)),
+        _ => base,
     }
 }
