@@ -631,7 +631,7 @@ async fn sleep_until_opt(at: Option<Instant>) {
 }
 
 /// How long to wait for the reply to `command`: `base`, plus a TRIG's pulse (the device replies
-/// when the pulse ends; PROTOCOL.md "Timing").
+/// when the pulse ends; PROTOCOL.md §9 Timing).
 fn reply_timeout(base: Duration, command: &Command) -> Duration {
     match command {
         Command::Trigger { ms } => base + Duration::from_millis(u64::from(*ms)),
