@@ -662,7 +662,7 @@ mod tests {
             costs.push(sum.cost);
         }
         // Not the same minimum to the last digit: variable projection also reaches pixels whose
-        // weak lobe the alternation's fixed-weight steps cannot exploit (see ARCHITECTURE.md).
+        // weak lobe the alternation's fixed-weight steps cannot exploit (see docs/estimator.md).
         let rel = (costs[0] - costs[1]).abs() / costs[0];
         assert!(rel < 2e-3, "final costs differ: {costs:?}");
     }
