@@ -50,7 +50,8 @@ pub struct FitOptions {
     pub solver: SolverKind,
     /// Outer iterations at most.
     pub max_iterations: usize,
-    /// Stop when an iteration decreases E by less than this fraction.
+    /// Stop when an iteration decreases E by less than this fraction (a shape fit stops at
+    /// `shape_lm::STALL_TOLERANCE`, 1e-6, if this is smaller).
     pub function_tolerance: f64,
     /// Specular bases besides the three diffuse ones (the paper's 4.2 uses 1).
     pub specular_bases: usize,
