@@ -165,22 +165,15 @@ impl<'a> JointProblem<'a> {
     pub fn reselect(&self, calib: &Calibration) -> (Observations, usize) {
         let lights = self.lights(calib);
         let obs = self.obs;
-        let mut out = obs.clone();
-        out.offsets.clear();
-        out.frame_of.clear();
-        out.rgb.clear();
-        out.offsets.push(0);
-        for (p, px) in obs.pixels.iter().enumerate() {
-            let pt = &px.point;
-            for k in obs.range(p) {
+        let (mut out, _) = obs.filtered(
+            |_| true,
+            |p, k| {
+                let pt = &obs.pixels[p].point;
                 let light = &lights[obs.frame_of[k] as usize];
-                if shading(&pt.n, &pt.x, &pt.camera, &light.position).usable() {
-                    out.frame_of.push(obs.frame_of[k]);
-                    out.rgb.push(obs.rgb[k]);
-                }
-            }
-            out.offsets.push(out.frame_of.len() as u32);
-        }
+                shading(&pt.n, &pt.x, &pt.camera, &light.position).usable()
+            },
+            false,
+        );
         let dropped = obs.len() - out.len();
         out.counts.observations = out.len();
         out.counts.unusable_observations += dropped;

@@ -104,6 +104,40 @@ impl Observations {
         self.offsets[p] as usize..self.offsets[p + 1] as usize
     }
 
+    /// A copy with the pixels `p` where `keep_pixel(p)` and, of those, the samples `k` where
+    /// `keep_sample(p, k)`; with `drop_empty`, a pixel left without a sample is dropped too
+    /// (how many is returned), else kept with none. Counts are the caller's to update.
+    pub fn filtered(
+        &self,
+        keep_pixel: impl Fn(usize) -> bool,
+        keep_sample: impl Fn(usize, usize) -> bool,
+        drop_empty: bool,
+    ) -> (Observations, usize) {
+        let mut out = self.clone();
+        out.pixels.clear();
+        out.offsets = vec![0];
+        out.frame_of.clear();
+        out.rgb.clear();
+        let mut emptied = 0;
+        for (p, px) in self.pixels.iter().enumerate() {
+            if !keep_pixel(p) {
+                continue;
+            }
+            let before = out.frame_of.len();
+            for k in self.range(p).filter(|&k| keep_sample(p, k)) {
+                out.frame_of.push(self.frame_of[k]);
+                out.rgb.push(self.rgb[k]);
+            }
+            if drop_empty && out.frame_of.len() == before {
+                emptied += 1;
+                continue;
+            }
+            out.pixels.push(*px);
+            out.offsets.push(out.frame_of.len() as u32);
+        }
+        (out, emptied)
+    }
+
     /// Residual count: three channels per observation.
     pub fn residuals(&self) -> usize {
         3 * self.len()
@@ -385,28 +419,16 @@ pub fn with_geometry(obs: &Observations, maps: &ShapeMaps) -> Observations {
 /// `excluded_no_observations`). Observations are only dropped, never added (their samples were
 /// not kept).
 pub fn retain_usable(obs: &Observations) -> (Observations, usize) {
-    let mut out = obs.clone();
-    out.pixels.clear();
-    out.offsets = vec![0];
-    out.frame_of.clear();
-    out.rgb.clear();
-    for (p, px) in obs.pixels.iter().enumerate() {
-        let pt = &px.point;
-        let before = out.frame_of.len();
-        for k in obs.range(p) {
+    let (mut out, emptied) = obs.filtered(
+        |_| true,
+        |p, k| {
+            let pt = &obs.pixels[p].point;
             let light = &obs.frames[obs.frame_of[k] as usize].light;
-            if shading(&pt.n, &pt.x, &pt.camera, &light.position).usable() {
-                out.frame_of.push(obs.frame_of[k]);
-                out.rgb.push(obs.rgb[k]);
-            }
-        }
-        if out.frame_of.len() > before {
-            out.pixels.push(*px);
-            out.offsets.push(out.frame_of.len() as u32);
-        } else {
-            out.counts.excluded_no_observations += 1;
-        }
-    }
+            shading(&pt.n, &pt.x, &pt.camera, &light.position).usable()
+        },
+        true,
+    );
+    out.counts.excluded_no_observations += emptied;
     let dropped = obs.len() - out.len();
     out.counts.observations = out.len();
     out.counts.pixels = out.pixels.len();

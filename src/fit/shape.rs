@@ -61,21 +61,11 @@ pub const COS_GAMMA_FLOOR: f64 = 0.0;
 
 /// The interior pixels of `obs` (central differences in both directions), with their CSR.
 pub fn interior(obs: &Observations) -> Observations {
-    let mut out = obs.clone();
-    out.pixels.clear();
-    out.offsets = vec![0];
-    out.frame_of.clear();
-    out.rgb.clear();
-    for (p, px) in obs.pixels.iter().enumerate() {
-        if px.stencil == Stencil::CENTRAL {
-            out.pixels.push(*px);
-            for k in obs.range(p) {
-                out.frame_of.push(obs.frame_of[k]);
-                out.rgb.push(obs.rgb[k]);
-            }
-            out.offsets.push(out.frame_of.len() as u32);
-        }
-    }
+    let (mut out, _) = obs.filtered(
+        |p| obs.pixels[p].stencil == Stencil::CENTRAL,
+        |_, _| true,
+        false,
+    );
     out.counts.pixels = out.pixels.len();
     out.counts.observations = out.frame_of.len();
     out
