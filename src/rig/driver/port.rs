@@ -158,30 +158,25 @@ impl Port {
                         state: describe(&s),
                     });
                 }
-                Ok(Ok(RigEvent::Device(ev))) => match ev.kind {
-                    EventKind::Done { motion: m, angle } if m == motion => {
-                        self.lock().angle = Some(angle);
-                        return Ok(angle);
-                    }
-                    EventKind::Limit { side, angle } => {
-                        return Err(RigError::Limit {
-                            side: side_name(side),
-                            angle,
-                            what,
-                        })
-                    }
-                    EventKind::Fault { fault } => return Err(fault_error(fault, what)),
-                    _ => false,
+                Ok(received) => match wake(received, what)? {
+                    Wake::Device(kind) => match kind {
+                        EventKind::Done { motion: m, angle } if m == motion => {
+                            self.lock().angle = Some(angle);
+                            return Ok(angle);
+                        }
+                        EventKind::Limit { side, angle } => {
+                            return Err(RigError::Limit {
+                                side: side_name(side),
+                                angle,
+                                what,
+                            })
+                        }
+                        EventKind::Fault { fault } => return Err(fault_error(fault, what)),
+                        _ => false,
+                    },
+                    Wake::Lost => true,
+                    Wake::Nothing => false,
                 },
-                Ok(Ok(RigEvent::Stopped)) => return Err(RigError::Stopped { what }),
-                Ok(Ok(RigEvent::Disconnected(reason))) => {
-                    return Err(RigError::Disconnected { reason })
-                }
-                Ok(Ok(RigEvent::EventLost)) | Ok(Err(broadcast::error::RecvError::Lagged(_))) => {
-                    true
-                }
-                Ok(Ok(RigEvent::Reconnected { .. })) => false,
-                Ok(Err(broadcast::error::RecvError::Closed)) => return Err(RigError::Closed),
             };
             if check {
                 let s = self.status().await?;
@@ -251,22 +246,16 @@ impl Port {
                         state: describe(&s),
                     });
                 }
-                Ok(Ok(RigEvent::Device(ev))) => match ev.kind {
-                    EventKind::LampReady { height: h } if h == height => return Ok(()),
-                    EventKind::LampFail { height: h } if h == height => {
+                Ok(received) => match wake(received, "LAMP")? {
+                    Wake::Device(EventKind::LampReady { height: h }) if h == height => {
+                        return Ok(())
+                    }
+                    Wake::Device(EventKind::LampFail { height: h }) if h == height => {
                         return Err(RigError::LampFailed { height })
                     }
-                    _ => false,
+                    Wake::Lost => true,
+                    Wake::Device(_) | Wake::Nothing => false,
                 },
-                Ok(Ok(RigEvent::Stopped)) => return Err(RigError::Stopped { what: "LAMP" }),
-                Ok(Ok(RigEvent::Disconnected(reason))) => {
-                    return Err(RigError::Disconnected { reason })
-                }
-                Ok(Ok(RigEvent::EventLost)) | Ok(Err(broadcast::error::RecvError::Lagged(_))) => {
-                    true
-                }
-                Ok(Ok(RigEvent::Reconnected { .. })) => false,
-                Ok(Err(broadcast::error::RecvError::Closed)) => return Err(RigError::Closed),
             };
             if check {
                 let s = self.status().await?;
@@ -314,5 +303,31 @@ impl Port {
         }
         self.home().await?;
         Ok(true)
+    }
+}
+
+/// What a wait makes of one item from the event channel.
+enum Wake {
+    /// A device event, for the wait to judge.
+    Device(EventKind),
+    /// Events may have been missed (lost or lagged): ask STAT.
+    Lost,
+    /// Nothing for this wait (a reconnect's own event).
+    Nothing,
+}
+
+/// The rules every wait shares: a STOP, a disconnect or a closed channel ends it (`what` names
+/// the waiting command), a lost or lagged event means asking STAT.
+fn wake(
+    received: Result<RigEvent, broadcast::error::RecvError>,
+    what: &'static str,
+) -> Result<Wake, RigError> {
+    match received {
+        Ok(RigEvent::Device(ev)) => Ok(Wake::Device(ev.kind)),
+        Ok(RigEvent::Stopped) => Err(RigError::Stopped { what }),
+        Ok(RigEvent::Disconnected(reason)) => Err(RigError::Disconnected { reason }),
+        Ok(RigEvent::EventLost) | Err(broadcast::error::RecvError::Lagged(_)) => Ok(Wake::Lost),
+        Ok(RigEvent::Reconnected { .. }) => Ok(Wake::Nothing),
+        Err(broadcast::error::RecvError::Closed) => Err(RigError::Closed),
     }
 }
