@@ -9,6 +9,7 @@ pub mod fit;
 pub mod geometry;
 pub mod model;
 pub mod rig;
+pub mod rng;
 pub mod server;
 pub mod session;
 pub mod synth;

@@ -17,86 +17,21 @@ pub mod domain {
     pub const RANGE: u64 = 0x5241_4e47_4500_0005;
 }
 
-/// The SplitMix64 finaliser: a bijective avalanche mix of 64 bits.
-#[inline]
-pub fn mix(mut z: u64) -> u64 {
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
+pub use crate::rng::mix;
+
+/// A SplitMix64 stream started at a key: the crate's one generator ([`crate::rng`]).
+pub use crate::rng::SplitMix64 as Stream;
 
 /// A key from several parts (order matters).
 pub fn key(parts: &[u64]) -> u64 {
     parts.iter().fold(0x6A09_E667_F3BC_C909, |acc, &p| {
-        mix(acc ^ mix(p.wrapping_add(0x9E37_79B9_7F4A_7C15)))
+        mix(acc ^ mix(p.wrapping_add(crate::rng::GOLDEN)))
     })
 }
 
 /// The commanded angle in whole millidegrees: the frame-noise key, robust to float formatting.
 pub fn millidegrees(angle_deg: f64) -> i64 {
     (angle_deg * 1000.0).round() as i64
-}
-
-/// A SplitMix64 stream started at a key.
-#[derive(Debug, Clone)]
-pub struct Stream(u64);
-
-impl Stream {
-    /// The stream whose whole output is fixed by `key`.
-    pub fn new(key: u64) -> Stream {
-        Stream(key)
-    }
-
-    /// The next raw 64 bits.
-    #[inline]
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        mix(self.0)
-    }
-
-    /// Uniform in `[0, 1)`.
-    #[inline]
-    pub fn unit(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-    }
-
-    /// Uniform in `[lo, hi)`.
-    #[inline]
-    pub fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
-        lo + (hi - lo) * self.unit()
-    }
-
-    /// Two independent standard normal variates (Box-Muller).
-    #[inline]
-    pub fn gaussian_pair(&mut self) -> (f64, f64) {
-        // u1 in (0, 1], so ln(u1) is finite.
-        let u1 = ((self.next_u64() >> 11) + 1) as f64 / (1u64 << 53) as f64;
-        let u2 = self.unit();
-        let r = (-2.0 * u1.ln()).sqrt();
-        let (s, c) = (std::f64::consts::TAU * u2).sin_cos();
-        (r * c, r * s)
-    }
-
-    /// One standard normal variate.
-    #[inline]
-    pub fn gaussian(&mut self) -> f64 {
-        self.gaussian_pair().0
-    }
-
-    /// A uniformly distributed unit vector.
-    pub fn unit_vector(&mut self) -> nalgebra::Vector3<f64> {
-        loop {
-            let v = nalgebra::Vector3::new(
-                self.uniform(-1.0, 1.0),
-                self.uniform(-1.0, 1.0),
-                self.uniform(-1.0, 1.0),
-            );
-            let n = v.norm();
-            if n > 1e-3 && n <= 1.0 {
-                return v / n;
-            }
-        }
-    }
 }
 
 #[cfg(test)]

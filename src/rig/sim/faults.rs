@@ -3,7 +3,7 @@
 //! faults (stall, failed lamp, a misplaced end switch) armed in the mechanics.
 //!
 //! Faults come from CLI flags (`--fault SPEC`, parsed by [`Fault::from_str`]) or from the control
-//! handle at run time. Randomness is a seeded xorshift, so a run is reproducible.
+//! handle at run time. Randomness is the crate's seeded SplitMix64, so a run is reproducible.
 
 use std::str::FromStr;
 use std::time::Duration;
@@ -168,40 +168,8 @@ impl FromStr for Fault {
     }
 }
 
-/// xorshift64*: small, seeded, good enough for fault dice.
-#[derive(Debug, Clone)]
-pub struct Rng(u64);
-
-impl Rng {
-    /// A generator from `seed` (0 is replaced by a fixed odd constant).
-    pub fn new(seed: u64) -> Self {
-        Rng(if seed == 0 {
-            0x9E37_79B9_7F4A_7C15
-        } else {
-            seed
-        })
-    }
-
-    /// The next 64 random bits.
-    pub fn next_u64(&mut self) -> u64 {
-        let mut x = self.0;
-        x ^= x >> 12;
-        x ^= x << 25;
-        x ^= x >> 27;
-        self.0 = x;
-        x.wrapping_mul(0x2545_F491_4F6C_DD1D)
-    }
-
-    /// Uniform in [0, 1).
-    pub fn unit(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-    }
-
-    /// Uniform in 0..n (n > 0).
-    pub fn below(&mut self, n: usize) -> usize {
-        (self.next_u64() % n.max(1) as u64) as usize
-    }
-}
+/// The fault dice: the crate's one seeded generator ([`crate::rng`]).
+pub use crate::rng::SplitMix64 as Rng;
 
 /// What to do with one outgoing line.
 #[derive(Debug, Clone, PartialEq, Eq)]
