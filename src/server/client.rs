@@ -1,30 +1,29 @@
-//! A small HTTP/1.1 client for `btfrig scan ...` and the tests: plain `http://`, one request
-//! per connection, `Content-Length` or chunked bodies, and an incremental reader for SSE.
+//! The HTTP client behind `btfrig scan ...` and the tests, on `reqwest` (rustls for `https://`
+//! behind a reverse proxy, plain `http://` otherwise): whole responses, and an incremental
+//! reader for server-sent events.
+//!
+//! Connections are not pooled: each request opens its own, as a command-line client makes few,
+//! and a pooled connection would outlive the tokio runtime of the test that opened it.
 
-use tokio::io::{AsyncBufReadExt as _, AsyncReadExt as _, AsyncWriteExt as _, BufReader};
-use tokio::net::TcpStream;
+use std::sync::OnceLock;
 
 /// A client failure.
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
-    /// The URL is not `http://host:port[/prefix]`.
-    #[error("server url {0:?}: expected http://HOST:PORT")]
+    /// The URL is not `http[s]://host:port[/prefix]`.
+    #[error("server url {0:?}: expected http://HOST:PORT or https://HOST[:PORT]")]
     Url(String),
-    /// Network failure.
+    /// The request could not be built (a bad method or header).
+    #[error("request: {0}")]
+    Request(String),
+    /// Network or protocol failure.
     #[error("{addr}: {source}")]
-    Io {
+    Http {
         /// The server.
         addr: String,
-        /// What failed.
-        source: std::io::Error,
-    },
-    /// The server's answer is not HTTP as we know it.
-    #[error("{addr}: malformed response: {problem}")]
-    Protocol {
-        /// The server.
-        addr: String,
-        /// What is wrong.
-        problem: String,
+        /// What failed (with its causes, see [`std::error::Error::source`]).
+        #[source]
+        source: reqwest::Error,
     },
 }
 
@@ -35,28 +34,44 @@ pub struct Server {
     pub authority: String,
     /// Path prefix (no trailing `/`), usually empty.
     pub prefix: String,
+    /// `https://` (a TLS reverse proxy in front of `btfrig serve`).
+    pub https: bool,
 }
 
 impl Server {
-    /// Parse `http://host:port[/prefix]` (`http://` may be omitted).
+    /// Parse `http://host:port[/prefix]` or `https://host[:port][/prefix]` (`http://` may be
+    /// omitted).
     pub fn parse(url: &str) -> Result<Server, ClientError> {
-        let rest = url.strip_prefix("http://").unwrap_or(url);
+        let (https, rest) = match url.strip_prefix("https://") {
+            Some(rest) => (true, rest),
+            None => (false, url.strip_prefix("http://").unwrap_or(url)),
+        };
         if rest.contains("://") || rest.is_empty() {
             return Err(ClientError::Url(url.into()));
         }
         let (authority, prefix) = rest.split_once('/').map_or((rest, ""), |(a, p)| (a, p));
-        if authority.is_empty() || authority.contains(['@', ' ']) {
+        if authority.is_empty() || authority.contains(['@', ' ', '?', '#']) {
             return Err(ClientError::Url(url.into()));
         }
         let prefix = prefix.trim_end_matches('/');
-        Ok(Server {
+        let server = Server {
             authority: authority.to_string(),
             prefix: if prefix.is_empty() {
                 String::new()
             } else {
                 format!("/{prefix}")
             },
-        })
+            https,
+        };
+        // What reqwest will be given must parse as a URL with this host.
+        reqwest::Url::parse(&server.url("/")).map_err(|_| ClientError::Url(url.into()))?;
+        Ok(server)
+    }
+
+    /// The URL of `path` (path and query, after the prefix).
+    pub fn url(&self, path: &str) -> String {
+        let scheme = if self.https { "https" } else { "http" };
+        format!("{scheme}://{}{}{path}", self.authority, self.prefix)
     }
 }
 
@@ -109,9 +124,7 @@ pub struct Request<'a> {
 /// A response whose body is still arriving (SSE).
 pub struct Streaming {
     addr: String,
-    reader: BufReader<TcpStream>,
-    chunked: bool,
-    chunk_left: u64,
+    response: reqwest::Response,
     /// Status code.
     pub status: u16,
     /// Headers, names lowercased.
@@ -119,122 +132,92 @@ pub struct Streaming {
     line: Vec<u8>,
 }
 
-fn io_err(addr: &str) -> impl Fn(std::io::Error) -> ClientError + '_ {
-    move |source| ClientError::Io {
-        addr: addr.to_string(),
-        source,
-    }
+/// The one client: rustls with the ring provider for `https://`, no proxy (the old client
+/// used none, and `HTTP_PROXY` must not reroute a loopback service), no connection pool.
+fn client() -> Result<&'static reqwest::Client, ClientError> {
+    static CLIENT: OnceLock<Result<reqwest::Client, String>> = OnceLock::new();
+    CLIENT
+        .get_or_init(|| {
+            // ring, not reqwest's default aws-lc-rs (a long C build, see Cargo.toml). rustls
+            // deprecates ring's provider for lacking post-quantum key exchange; classical
+            // X25519 to a lab's reverse proxy is acceptable here. Another part of the process
+            // may have installed a provider first; either is fine.
+            #[allow(deprecated)]
+            let _ = rustls::crypto::ring::default_provider().install_default();
+            reqwest::Client::builder()
+                .no_proxy()
+                .pool_max_idle_per_host(0)
+                .connect_timeout(std::time::Duration::from_secs(10))
+                .user_agent(concat!("btfrig/", env!("CARGO_PKG_VERSION")))
+                .build()
+                .map_err(|e| format!("building the HTTP client: {e}"))
+        })
+        .as_ref()
+        .map_err(|e| ClientError::Request(e.clone()))
 }
 
-fn protocol(addr: &str, problem: impl Into<String>) -> ClientError {
-    ClientError::Protocol {
-        addr: addr.to_string(),
-        problem: problem.into(),
-    }
+fn headers_of(response: &reqwest::Response) -> Vec<(String, String)> {
+    response
+        .headers()
+        .iter()
+        .map(|(n, v)| {
+            (
+                n.as_str().to_string(),
+                String::from_utf8_lossy(v.as_bytes()).into_owned(),
+            )
+        })
+        .collect()
 }
 
 async fn open(server: &Server, req: &Request<'_>) -> Result<Streaming, ClientError> {
     let addr = server.authority.clone();
-    let stream = TcpStream::connect(&addr).await.map_err(io_err(&addr))?;
-    let _ = stream.set_nodelay(true);
-    let mut head = format!(
-        "{} {}{} HTTP/1.1\r\nHost: {}\r\nConnection: close\r\nAccept: */*\r\n",
-        req.method, server.prefix, req.path, server.authority
-    );
+    let http = |source| ClientError::Http {
+        addr: addr.clone(),
+        source,
+    };
+    let method = reqwest::Method::from_bytes(req.method.as_bytes())
+        .map_err(|_| ClientError::Request(format!("method {:?}", req.method)))?;
+    let mut builder = client()?.request(method, server.url(req.path));
     if let Some(t) = req.token {
-        head.push_str(&format!("Authorization: Bearer {t}\r\n"));
+        builder = builder.bearer_auth(t);
     }
     for h in req.headers {
-        head.push_str(h);
-        head.push_str("\r\n");
-    }
-    let body = req.json.unwrap_or(&[]);
-    if req.json.is_some() {
-        head.push_str("Content-Type: application/json\r\n");
-    }
-    if req.json.is_some() || !matches!(req.method, "GET" | "HEAD") {
-        head.push_str(&format!("Content-Length: {}\r\n", body.len()));
-    }
-    head.push_str("\r\n");
-    let mut reader = BufReader::new(stream);
-    let w = reader.get_mut();
-    w.write_all(head.as_bytes()).await.map_err(io_err(&addr))?;
-    // A server may answer (413) before reading all of a large body; keep what it said.
-    if let Err(e) = w.write_all(body).await {
-        if e.kind() != std::io::ErrorKind::BrokenPipe
-            && e.kind() != std::io::ErrorKind::ConnectionReset
-        {
-            return Err(io_err(&addr)(e));
-        }
-    }
-    let mut line = String::new();
-    reader.read_line(&mut line).await.map_err(io_err(&addr))?;
-    let status = line
-        .split_whitespace()
-        .nth(1)
-        .and_then(|s| s.parse().ok())
-        .ok_or_else(|| protocol(&addr, format!("status line {line:?}")))?;
-    let mut headers = Vec::new();
-    loop {
-        line.clear();
-        if reader.read_line(&mut line).await.map_err(io_err(&addr))? == 0 {
-            return Err(protocol(&addr, "headers cut short"));
-        }
-        let l = line.trim_end();
-        if l.is_empty() {
-            break;
-        }
-        let (n, v) = l
+        let (name, value) = h
             .split_once(':')
-            .ok_or_else(|| protocol(&addr, format!("header {l:?}")))?;
-        headers.push((n.trim().to_ascii_lowercase(), v.trim().to_string()));
+            .ok_or_else(|| ClientError::Request(format!("header {h:?}: expected Name: value")))?;
+        builder = builder.header(name.trim(), value.trim());
     }
-    let chunked = headers
-        .iter()
-        .any(|(n, v)| n == "transfer-encoding" && v.eq_ignore_ascii_case("chunked"));
+    if let Some(body) = req.json {
+        builder = builder
+            .header(reqwest::header::CONTENT_TYPE, "application/json")
+            .body(body.to_vec());
+    } else if !matches!(req.method, "GET" | "HEAD") {
+        // An empty POST still says how long it is (some servers insist).
+        builder = builder.header(reqwest::header::CONTENT_LENGTH, "0");
+    }
+    let response = builder.send().await.map_err(http)?;
     Ok(Streaming {
-        addr,
-        reader,
-        chunked,
-        chunk_left: 0,
-        status,
-        headers,
+        status: response.status().as_u16(),
+        headers: headers_of(&response),
+        addr: addr.clone(),
+        response,
         line: Vec::new(),
     })
 }
 
 /// Send a request and read the whole response.
 pub async fn send(server: &Server, req: &Request<'_>) -> Result<Response, ClientError> {
-    let mut s = open(server, req).await?;
-    let mut body = Vec::new();
-    if s.chunked {
-        while let Some(chunk) = s.next_chunk().await? {
-            body.extend_from_slice(&chunk);
-        }
-    } else if let Some(len) = s
-        .headers
-        .iter()
-        .find(|(n, _)| n == "content-length")
-        .and_then(|(_, v)| v.parse::<u64>().ok())
-    {
-        body.resize(
-            usize::try_from(len).map_err(|_| protocol(&s.addr, "huge body"))?,
-            0,
-        );
-        s.reader
-            .read_exact(&mut body)
-            .await
-            .map_err(io_err(&s.addr))?;
-    } else {
-        s.reader
-            .read_to_end(&mut body)
-            .await
-            .map_err(io_err(&s.addr))?;
-    }
+    let s = open(server, req).await?;
+    let addr = s.addr;
+    let body = s
+        .response
+        .bytes()
+        .await
+        .map_err(|source| ClientError::Http { addr, source })?;
     Ok(Response {
         status: s.status,
         headers: s.headers,
-        body,
+        body: body.to_vec(),
     })
 }
 
@@ -246,55 +229,13 @@ pub async fn stream(server: &Server, req: &Request<'_>) -> Result<Streaming, Cli
 impl Streaming {
     /// The next piece of the body; `None` at its end.
     pub async fn next_chunk(&mut self) -> Result<Option<Vec<u8>>, ClientError> {
-        if !self.chunked {
-            let mut buf = vec![0u8; 8192];
-            let n = self
-                .reader
-                .read(&mut buf)
-                .await
-                .map_err(io_err(&self.addr))?;
-            buf.truncate(n);
-            return Ok((n > 0).then_some(buf));
+        match self.response.chunk().await {
+            Ok(chunk) => Ok(chunk.map(|c| c.to_vec())),
+            Err(source) => Err(ClientError::Http {
+                addr: self.addr.clone(),
+                source,
+            }),
         }
-        if self.chunk_left == 0 {
-            let mut line = String::new();
-            if self
-                .reader
-                .read_line(&mut line)
-                .await
-                .map_err(io_err(&self.addr))?
-                == 0
-            {
-                return Ok(None);
-            }
-            let size = line.trim().split(';').next().unwrap_or("");
-            let size = u64::from_str_radix(size, 16)
-                .map_err(|_| protocol(&self.addr, format!("chunk size {line:?}")))?;
-            if size == 0 {
-                return Ok(None);
-            }
-            self.chunk_left = size;
-        }
-        let want = usize::try_from(self.chunk_left.min(65536)).unwrap_or(65536);
-        let mut buf = vec![0u8; want];
-        let n = self
-            .reader
-            .read(&mut buf)
-            .await
-            .map_err(io_err(&self.addr))?;
-        if n == 0 {
-            return Err(protocol(&self.addr, "chunk cut short"));
-        }
-        buf.truncate(n);
-        self.chunk_left -= n as u64;
-        if self.chunk_left == 0 {
-            let mut crlf = [0u8; 2];
-            self.reader
-                .read_exact(&mut crlf)
-                .await
-                .map_err(io_err(&self.addr))?;
-        }
-        Ok(Some(buf))
     }
 
     /// The next server-sent event as `(event, data)`; `None` when the stream ends.
@@ -335,12 +276,25 @@ mod tests {
     fn urls() {
         let s = Server::parse("http://127.0.0.1:8080").expect("plain");
         assert_eq!(
-            (s.authority.as_str(), s.prefix.as_str()),
-            ("127.0.0.1:8080", "")
+            (s.authority.as_str(), s.prefix.as_str(), s.https),
+            ("127.0.0.1:8080", "", false)
         );
         let s = Server::parse("localhost:1/btf/").expect("prefix");
         assert_eq!(s.prefix, "/btf");
-        assert!(Server::parse("https://x:1").is_err());
-        assert!(Server::parse("http://").is_err());
+        assert_eq!(
+            s.url("/api/scans?limit=2"),
+            "http://localhost:1/btf/api/scans?limit=2"
+        );
+        let s = Server::parse("https://lab.example:8443").expect("tls");
+        assert_eq!(s.url("/api"), "https://lab.example:8443/api");
+        for bad in [
+            "ftp://x:1",
+            "http://",
+            "http://a b:1",
+            "http://u@h:1",
+            "http://h:x",
+        ] {
+            assert!(Server::parse(bad).is_err(), "{bad}");
+        }
     }
 }

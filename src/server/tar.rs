@@ -1,20 +1,43 @@
-//! A minimal ustar writer for session downloads: regular files and directories only (symlinks
-//! and anything else are skipped, so an archive never reaches outside the tree it was given).
+//! Session downloads as tar archives, written by the `tar` crate. Only regular files and
+//! directories go in: symlinks and anything else are skipped, so an archive never reaches
+//! outside the tree it was given.
 
-use std::io::{self, Read as _, Write};
+use std::io::{self, Read, Write};
 use std::path::Path;
 
-const BLOCK: usize = 512;
-
-/// Write `root`'s tree as a tar archive whose entries start with `prefix/`.
+/// Write `root`'s tree as a tar archive whose entries start with `prefix/`, then the end
+/// marker. Entries are in name order, with the files' modification times.
 pub fn write_tree(root: &Path, prefix: &str, out: &mut impl Write) -> io::Result<()> {
-    header(out, &format!("{prefix}/"), 0, b'5', 0o755)?;
-    walk(root, prefix, out)?;
-    out.write_all(&[0u8; 2 * BLOCK])?;
-    out.flush()
+    let mut builder = tar::Builder::new(out);
+    append_dir(&mut builder, prefix, &std::fs::metadata(root)?)?;
+    walk(&mut builder, root, prefix)?;
+    builder.into_inner()?.flush()
 }
 
-fn walk(dir: &Path, name: &str, out: &mut impl Write) -> io::Result<()> {
+fn header(kind: tar::EntryType, size: u64, mode: u32, meta: &std::fs::Metadata) -> tar::Header {
+    let mut h = tar::Header::new_ustar();
+    h.set_entry_type(kind);
+    h.set_size(size);
+    h.set_mode(mode);
+    let mtime = meta
+        .modified()
+        .ok()
+        .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+        .map_or(0, |d| d.as_secs());
+    h.set_mtime(mtime);
+    h
+}
+
+fn append_dir(
+    builder: &mut tar::Builder<impl Write>,
+    name: &str,
+    meta: &std::fs::Metadata,
+) -> io::Result<()> {
+    let mut h = header(tar::EntryType::Directory, 0, 0o755, meta);
+    builder.append_data(&mut h, format!("{name}/"), io::empty())
+}
+
+fn walk(builder: &mut tar::Builder<impl Write>, dir: &Path, name: &str) -> io::Result<()> {
     let mut entries: Vec<_> = std::fs::read_dir(dir)?.collect::<Result<_, _>>()?;
     entries.sort_by_key(|e| e.file_name());
     for entry in entries {
@@ -26,75 +49,44 @@ fn walk(dir: &Path, name: &str, out: &mut impl Write) -> io::Result<()> {
         let path = entry.path();
         let entry_name = format!("{name}/{file_name}");
         if kind.is_dir() {
-            header(out, &format!("{entry_name}/"), 0, b'5', 0o755)?;
-            walk(&path, &entry_name, out)?;
+            append_dir(builder, &entry_name, &entry.metadata()?)?;
+            walk(builder, &path, &entry_name)?;
         } else if kind.is_file() {
-            let mut file = std::fs::File::open(&path)?;
-            let size = file.metadata()?.len();
-            header(out, &entry_name, size, b'0', 0o644)?;
-            let copied = io::copy(&mut (&mut file).take(size), out)?;
-            if copied != size {
-                return Err(io::Error::new(
-                    io::ErrorKind::UnexpectedEof,
-                    format!("{} shrank while archiving", path.display()),
-                ));
-            }
-            let pad = (BLOCK - (size as usize % BLOCK)) % BLOCK;
-            out.write_all(&vec![0u8; pad])?;
+            let file = std::fs::File::open(&path)?;
+            let meta = file.metadata()?;
+            let size = meta.len();
+            let mut h = header(tar::EntryType::Regular, size, 0o644, &meta);
+            let exact = Exact {
+                inner: file.take(size),
+                left: size,
+                path: &path,
+            };
+            builder.append_data(&mut h, &entry_name, exact)?;
         }
     }
     Ok(())
 }
 
-fn octal(field: &mut [u8], value: u64) {
-    let digits = field.len() - 1;
-    let text = format!("{value:0digits$o}");
-    field[..digits].copy_from_slice(&text.as_bytes()[text.len() - digits..]);
-    field[digits] = 0;
+/// Reads exactly the size the header announced: a file that shrank while being archived is an
+/// error, not a silently corrupt archive (the `tar` crate pads whatever it was given).
+struct Exact<'a, R> {
+    inner: R,
+    left: u64,
+    path: &'a Path,
 }
 
-fn header(out: &mut impl Write, name: &str, size: u64, kind: u8, mode: u64) -> io::Result<()> {
-    let mut h = [0u8; BLOCK];
-    let bytes = name.as_bytes();
-    // ustar: names over 100 bytes are split at a '/' into prefix (155) and name (100).
-    let (pre, base) = if bytes.len() <= 100 {
-        (&[][..], bytes)
-    } else {
-        let split = bytes
-            .iter()
-            .enumerate()
-            .rev()
-            .find(|&(i, &b)| b == b'/' && i <= 155 && bytes.len() - i - 1 <= 100)
-            .map(|(i, _)| i)
-            .ok_or_else(|| {
-                io::Error::new(
-                    io::ErrorKind::InvalidInput,
-                    format!("path too long for tar: {name}"),
-                )
-            })?;
-        (&bytes[..split], &bytes[split + 1..])
-    };
-    h[..base.len()].copy_from_slice(base);
-    octal(&mut h[100..108], mode);
-    octal(&mut h[108..116], 0);
-    octal(&mut h[116..124], 0);
-    if size >= 8u64.pow(11) {
-        return Err(io::Error::new(
-            io::ErrorKind::InvalidInput,
-            format!("{name} is too large for tar"),
-        ));
+impl<R: Read> Read for Exact<'_, R> {
+    fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
+        let n = self.inner.read(buf)?;
+        if n == 0 && self.left > 0 && !buf.is_empty() {
+            return Err(io::Error::new(
+                io::ErrorKind::UnexpectedEof,
+                format!("{} shrank while archiving", self.path.display()),
+            ));
+        }
+        self.left -= n as u64;
+        Ok(n)
     }
-    octal(&mut h[124..136], size);
-    octal(&mut h[136..148], 0);
-    h[156] = kind;
-    h[257..263].copy_from_slice(b"ustar\0");
-    h[263..265].copy_from_slice(b"00");
-    h[345..345 + pre.len()].copy_from_slice(pre);
-    h[148..156].copy_from_slice(b"        ");
-    let sum: u64 = h.iter().map(|&b| u64::from(b)).sum();
-    let text = format!("{sum:06o}\0 ");
-    h[148..156].copy_from_slice(text.as_bytes());
-    out.write_all(&h)
 }
 
 #[cfg(test)]
@@ -102,7 +94,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn system_tar_reads_what_we_write() {
+    fn system_tar_and_the_tar_crate_read_what_we_write() {
         let dir = tempfile::tempdir().expect("tempdir");
         let root = dir.path().join("s");
         let deep = root.join("frames").join("a".repeat(90));
@@ -111,15 +103,34 @@ mod tests {
         std::fs::write(deep.join("0000.png"), vec![7u8; 1000]).expect("write");
         #[cfg(unix)]
         std::os::unix::fs::symlink("/etc/passwd", root.join("link")).expect("symlink");
-        let archive = dir.path().join("out.tar");
-        let mut file = std::fs::File::create(&archive).expect("create");
-        write_tree(&root, "scan", &mut file).expect("tar");
+        let mut bytes = Vec::new();
+        write_tree(&root, "scan", &mut bytes).expect("tar");
+
+        let mut archive = tar::Archive::new(bytes.as_slice());
+        let mut found = Vec::new();
+        for entry in archive.entries().expect("entries") {
+            let mut entry = entry.expect("entry");
+            let path = entry.path().expect("path").display().to_string();
+            let mut content = Vec::new();
+            entry.read_to_end(&mut content).expect("read");
+            found.push((path, content.len()));
+        }
+        let long = format!("scan/frames/{}/0000.png", "a".repeat(90));
+        assert!(
+            found.contains(&("scan/session.json".into(), 3)),
+            "{found:?}"
+        );
+        assert!(found.contains(&(long, 1000)), "{found:?}");
+        assert!(!found.iter().any(|(p, _)| p.contains("link")), "{found:?}");
+
+        let archive_path = dir.path().join("out.tar");
+        std::fs::write(&archive_path, &bytes).expect("write");
         let Ok(listing) = std::process::Command::new("tar")
             .arg("-tvf")
-            .arg(&archive)
+            .arg(&archive_path)
             .output()
         else {
-            eprintln!("skipping: no system tar");
+            eprintln!("skipping the system tar half: no system tar");
             return;
         };
         assert!(
@@ -129,11 +140,18 @@ mod tests {
         );
         let text = String::from_utf8_lossy(&listing.stdout);
         assert!(text.contains("scan/session.json"), "{text}");
-        assert!(
-            text.contains(&format!("{}/0000.png", "a".repeat(90))),
-            "{text}"
-        );
         assert!(text.contains(" 1000 "), "{text}");
-        assert!(!text.contains("link"), "{text}");
+    }
+
+    #[test]
+    fn a_file_that_shrinks_is_an_error() {
+        let mut r = Exact {
+            inner: (&b"abc"[..]).take(10),
+            left: 10,
+            path: Path::new("f"),
+        };
+        let mut buf = Vec::new();
+        let e = r.read_to_end(&mut buf).expect_err("short");
+        assert!(e.to_string().contains("shrank"), "{e}");
     }
 }
