@@ -49,6 +49,65 @@ pub struct CaptureProgress {
     pub eta_s: Option<f64>,
     /// What is happening, for humans.
     pub message: String,
+    /// What the capture has the rig doing now (as commanded: the rig is not asked).
+    pub activity: RigActivity,
+}
+
+/// What the capture has the rig doing, for the dashboard's rig panel and the progress line:
+/// what is lit and what is moving, as commanded (the capture waits for each command's reply
+/// before the next, so this is what the rig acknowledged).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(tag = "doing", rename_all = "snake_case")]
+pub enum RigActivity {
+    /// Opening the link and handshaking; nothing commanded yet.
+    Opening,
+    /// Seeking the home switch; no lamp lit.
+    Homing,
+    /// Rotating to `angle_deg`; no lamp lit.
+    Moving {
+        /// The commanded angle.
+        angle_deg: f64,
+    },
+    /// Lamp `height` lit at `angle_deg` (warming up, settling, exposing); the arm still.
+    Lit {
+        /// The lamp's height index.
+        height: usize,
+        /// Where the arm stands.
+        angle_deg: f64,
+    },
+    /// The arm still and no lamp lit (between positions, after the capture).
+    Still,
+}
+
+impl RigActivity {
+    /// The lamp lit, if any.
+    pub fn lamp_lit(self) -> Option<usize> {
+        match self {
+            RigActivity::Lit { height, .. } => Some(height),
+            _ => None,
+        }
+    }
+
+    /// Whether the arm is moving.
+    pub fn moving(self) -> bool {
+        matches!(self, RigActivity::Homing | RigActivity::Moving { .. })
+    }
+}
+
+impl std::fmt::Display for RigActivity {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            RigActivity::Opening => write!(f, "opening the rig"),
+            RigActivity::Homing => write!(f, "homing the arm, no lamp lit"),
+            RigActivity::Moving { angle_deg } => {
+                write!(f, "arm moving to {angle_deg:+.1} deg, no lamp lit")
+            }
+            RigActivity::Lit { height, angle_deg } => {
+                write!(f, "lamp {height} lit at {angle_deg:+.1} deg, arm still")
+            }
+            RigActivity::Still => write!(f, "arm still, no lamp lit"),
+        }
+    }
 }
 
 /// What a capture run did.
@@ -171,6 +230,7 @@ pub async fn capture(
         elapsed_s: 0.0,
         eta_s: None,
         message: format!("opening the rig on {}", config.rig.port),
+        activity: RigActivity::Opening,
     });
     let rig = tokio::select! {
         rig = open_rig(config) => rig?,
@@ -220,6 +280,8 @@ pub async fn capture_on(
         settle: Duration::ZERO,
         reconnected: false,
         occlusion: None,
+        progress,
+        started,
     };
     let outcome = tokio::select! {
         r = run.session(config, started, total, progress) => Some(r),
@@ -455,9 +517,27 @@ struct Run<'a> {
     /// Set when the driver reconnected since the position started.
     reconnected: bool,
     occlusion: Option<super::occlusion_data::OcclusionData>,
+    progress: &'a (dyn Fn(&CaptureProgress) + Sync),
+    started: Instant,
 }
 
 impl Run<'_> {
+    /// Report what the rig is being made to do (frames on disk unchanged).
+    fn doing(&self, activity: RigActivity) {
+        let m = self.store.manifest();
+        (self.progress)(&CaptureProgress {
+            done: m.frames.len(),
+            total: m.plan.len(),
+            index: None,
+            height: None,
+            angle_deg: None,
+            elapsed_s: self.started.elapsed().as_secs_f64(),
+            eta_s: None,
+            message: activity.to_string(),
+            activity,
+        });
+    }
+
     async fn session(
         &mut self,
         config: &Config,
@@ -479,6 +559,7 @@ impl Run<'_> {
                 .await?;
         }
         if !status.homed || status.estop || status.fault.is_some() {
+            self.doing(RigActivity::Homing);
             self.exchange(json!({"cmd": "HOME"}), self.rig.home())
                 .await?;
         }
@@ -538,6 +619,7 @@ impl Run<'_> {
                     "frame {:04} (height {}, {:+.1} deg)",
                     position.index, position.height, position.angle_deg
                 ),
+                activity: RigActivity::Still,
             });
         }
         Ok(stats)
@@ -558,6 +640,7 @@ impl Run<'_> {
             }
             if !s.moving {
                 if !s.homed {
+                    self.doing(RigActivity::Homing);
                     self.exchange(json!({"cmd": "HOME"}), self.rig.home())
                         .await?;
                 }
@@ -579,12 +662,20 @@ impl Run<'_> {
         config: &Config,
     ) -> Result<(FrameRecord, crate::camera::Frame), CaptureError> {
         let started = now();
+        self.doing(RigActivity::Moving {
+            angle_deg: p.angle_deg,
+        });
         self.exchange(
             json!({"cmd": "MOVE", "angle_deg": p.angle_deg}),
             self.rig.move_to(p.angle_deg),
         )
         .await?;
         let h = p.height as u8;
+        // Lit from the moment the command goes out: the rig may light it before it replies.
+        self.doing(RigActivity::Lit {
+            height: p.height,
+            angle_deg: p.angle_deg,
+        });
         self.exchange(
             json!({"cmd": "LAMP", "height": h, "on": true}),
             self.rig.lamp(h, true),

@@ -5,8 +5,9 @@ use serde::{Deserialize, Serialize};
 use super::HEIGHTS;
 use crate::geometry::Calibration;
 
-/// `[calibration]`: the calibration in force, as in `geometry::Calibration` (eq 17, 18).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// `[calibration]`: the calibration in force, as in `geometry::Calibration` (eq 17, 18). Its
+/// schema (`ToSchema`) describes it in the scan service's OpenAPI document.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct CalibrationConfig {
     /// Non-unit quaternion, scalar first.

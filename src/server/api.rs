@@ -1,16 +1,22 @@
 //! The routes: `fn app(ctx) -> Router`. Reads are open (the service listens on loopback by
 //! default); every mutating request needs the bearer token.
+//!
+//! Every route is registered through `utoipa_axum`'s `routes!`, so the OpenAPI document
+//! (`GET /api/openapi.json`, [`openapi_document`]) is generated from the handlers' annotations
+//! and the DTOs' types and cannot leave a route out.
 
 use std::sync::Arc;
 
 use axum::body::Body;
-use axum::extract::{DefaultBodyLimit, Path, Request, State};
+use axum::extract::{DefaultBodyLimit, Path, Query, Request, State};
 use axum::http::{header, Method, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{Html, IntoResponse, Response};
-use axum::routing::{get, post};
 use axum::{Json, Router};
 use serde_json::{json, Value};
+use utoipa::OpenApi as _;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
 use super::auth::Auth;
 use super::error::ApiError;
@@ -18,55 +24,133 @@ use super::events::{self, Event, Filter};
 use super::files;
 use super::json::{StrictJson, BODY_LIMIT};
 use super::model::{
-    is_valid_id, merged_plan, new_id, now_rfc3339, parse_time, Scan, ScanRequest, ScanState,
-    MAX_NAME_CHARS,
+    is_valid_id, merged_plan, new_id, now_rfc3339, parse_time, CalibrationHistory,
+    CalibrationInForce, ErrorBody, Health, ImageList, ImageRef, Scan, ScanQuery, ScanRequest,
+    ScanState, StopAnswer, MAX_NAME_CHARS,
 };
 use super::worker;
 use super::{Ctx, StopReason};
 use crate::rig::plan::Plan;
 
-/// The OpenAPI 3.1 description of these routes.
-pub const OPENAPI: &str = include_str!("openapi.json");
-
 /// The dashboard page.
 pub const DASHBOARD: &str = include_str!("dashboard.html");
 
+/// The document's frame: title, tags, the bearer scheme; the paths come from the handlers.
+#[derive(utoipa::OpenApi)]
+#[openapi(
+    info(
+        title = "btfrig scan service",
+        description = "Queue scans on the lighting rig, follow them, download their results. \
+            Reads need no token; every POST needs `Authorization: Bearer TOKEN` (see \
+            docs/server.md). Errors answer `{error, field}` naming the field or parameter.",
+        version = env!("CARGO_PKG_VERSION"),
+    ),
+    modifiers(&BearerScheme),
+    tags(
+        (name = "scans", description = "The queue: submit, list, follow, cancel"),
+        (name = "results", description = "A scan's report, images, frames and session"),
+        (name = "rig", description = "The rig's state and the emergency stop"),
+        (name = "calibration", description = "The rig calibration in force and its history"),
+        (name = "service", description = "The service itself"),
+    )
+)]
+struct ApiDoc;
+
+/// Adds the `bearer` security scheme the mutating operations name.
+struct BearerScheme;
+
+impl utoipa::Modify for BearerScheme {
+    fn modify(&self, doc: &mut utoipa::openapi::OpenApi) {
+        use utoipa::openapi::security::{Http, HttpAuthScheme, SecurityScheme};
+        doc.components
+            .get_or_insert_with(Default::default)
+            .add_security_scheme(
+                "bearer",
+                SecurityScheme::Http(Http::new(HttpAuthScheme::Bearer)),
+            );
+    }
+}
+
+/// Every route, each with its part of the document.
+fn routes() -> OpenApiRouter<Arc<Ctx>> {
+    let api = OpenApiRouter::new()
+        .routes(routes!(openapi_json))
+        .routes(routes!(health))
+        .routes(routes!(create_scan, list_scans))
+        .routes(routes!(get_scan))
+        .routes(routes!(cancel_scan))
+        .routes(routes!(scan_events))
+        .routes(routes!(report))
+        .routes(routes!(list_images))
+        .routes(routes!(image))
+        .routes(routes!(frame))
+        .routes(routes!(session_tar))
+        .routes(routes!(rig_status))
+        .routes(routes!(rig_stop))
+        .routes(routes!(rig_reset))
+        .routes(routes!(rig_events))
+        .routes(routes!(calibration))
+        .routes(routes!(calibration_history))
+        .routes(routes!(all_events))
+        .fallback(|| async { ApiError::NotFound("no such endpoint".into()) });
+    OpenApiRouter::with_openapi(ApiDoc::openapi())
+        .routes(routes!(dashboard))
+        .nest("/api", api)
+}
+
+/// The OpenAPI 3.1 document of every route.
+pub fn openapi_document() -> utoipa::openapi::OpenApi {
+    routes().into_openapi()
+}
+
 /// Every route of the service.
 pub fn app(ctx: Arc<Ctx>) -> Router {
-    let api = Router::new()
-        .route("/openapi.json", get(openapi))
-        .route("/health", get(|| async { Json(json!({"ok": true})) }))
-        .route("/scans", post(create_scan).get(list_scans))
-        .route("/scans/{id}", get(get_scan))
-        .route("/scans/{id}/cancel", post(cancel_scan))
-        .route("/scans/{id}/events", get(scan_events))
-        .route("/scans/{id}/report", get(report))
-        .route("/scans/{id}/images", get(list_images))
-        .route("/scans/{id}/images/{name}", get(image))
-        .route("/scans/{id}/frames/{index}", get(frame))
-        .route("/scans/{id}/session.tar", get(session_tar))
-        .route("/rig", get(rig_status))
-        .route("/rig/stop", post(rig_stop))
-        .route("/rig/reset", post(rig_reset))
-        .route("/rig/events", get(rig_events))
-        .route("/calibration", get(calibration))
-        .route("/calibration/history", get(calibration_history))
-        .route("/events", get(all_events))
-        .fallback(|| async { ApiError::NotFound("no such endpoint".into()) });
-    Router::new()
-        .route("/", get(dashboard))
-        .nest("/api", api)
+    let (router, _) = routes().split_for_parts();
+    router
         .layer(middleware::from_fn_with_state(ctx.clone(), require_token))
         .layer(DefaultBodyLimit::max(BODY_LIMIT))
+        .layer(middleware::from_fn(super::access::log))
         .with_state(ctx)
 }
 
-/// The dashboard with the current queue and rig state embedded. `<` is escaped in the JSON so
-/// that no scan name can close the script element.
+/// Scans on the dashboard's first page (it asks for the same page size).
+const DASHBOARD_PAGE: usize = 20;
+
+/// The dashboard with its first page embedded: the newest scans, how many there are, the scans
+/// still running, the newest finished one and the rig state. `<` is escaped in the JSON so that
+/// no scan name can close the script element.
+#[utoipa::path(get, path = "/", tag = "service",
+    responses((status = 200, description = "The dashboard page (HTML, with its first page of scans embedded)", content_type = "text/html")))]
 async fn dashboard(State(ctx): State<Arc<Ctx>>) -> Html<String> {
-    let initial = json!({"scans": ctx.store.list(), "rig": rig_snapshot(&ctx)})
-        .to_string()
-        .replace('<', "\\u003c");
+    let scans = ctx.store.list();
+    let first = ScanQuery {
+        limit: Some(DASHBOARD_PAGE),
+        ..ScanQuery::default()
+    };
+    let (page, total) = first.select(&scans);
+    let live: Vec<&Scan> = scans.iter().filter(|s| !s.state.is_terminal()).collect();
+    let latest_done = scans.iter().rev().find(|s| s.state == ScanState::Done);
+    // Its images are listed too, so that the page builds the figures before its load event
+    // (a screenshot then shows them).
+    let latest_images = latest_done.map(|s| files::images_in(&ctx.images_dir(&s.id)));
+    // The rig panel names the scans it mentions, which may be on no page shown.
+    let rig = rig_snapshot(&ctx);
+    let names: serde_json::Map<String, Value> = scans
+        .iter()
+        .filter(|s| Some(&s.id) == rig.scan.as_ref() || Some(&s.id) == rig.last_scan.as_ref())
+        .map(|s| (s.id.clone(), Value::String(s.name.clone())))
+        .collect();
+    let initial = json!({
+        "names": names,
+        "scans": page,
+        "total": total,
+        "live": live,
+        "latest_done": latest_done,
+        "latest_images": latest_images,
+        "rig": rig,
+    })
+    .to_string()
+    .replace('<', "\\u003c");
     Html(DASHBOARD.replacen("/*INITIAL*/null", &initial, 1))
 }
 
@@ -82,16 +166,25 @@ async fn require_token(State(ctx): State<Arc<Ctx>>, req: Request, next: Next) ->
             Auth::Wrong => return ApiError::Unauthorized("wrong bearer token").into_response(),
         }
     }
-    let method = req.method().clone();
-    let path = req.uri().path().to_string();
-    let started = std::time::Instant::now();
-    let response = next.run(req).await;
-    tracing::debug!(%method, %path, status = response.status().as_u16(), ms = started.elapsed().as_secs_f64() * 1e3, "request");
-    response
+    next.run(req).await
 }
 
-async fn openapi() -> Response {
-    ([(header::CONTENT_TYPE, "application/json")], OPENAPI).into_response()
+#[utoipa::path(get, path = "/openapi.json", tag = "service",
+    responses((status = 200, description = "This document (OpenAPI 3.1)", content_type = "application/json")))]
+async fn openapi_json() -> Response {
+    static DOC: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    let doc = DOC.get_or_init(|| {
+        openapi_document()
+            .to_pretty_json()
+            .unwrap_or_else(|e| format!("{{\"error\": \"openapi: {e}\"}}"))
+    });
+    ([(header::CONTENT_TYPE, "application/json")], doc.as_str()).into_response()
+}
+
+#[utoipa::path(get, path = "/health", tag = "service",
+    responses((status = 200, description = "The service answers", body = Health)))]
+async fn health() -> Json<Health> {
+    Json(Health { ok: true })
 }
 
 fn unprocessable(field: &str, message: impl Into<String>) -> ApiError {
@@ -153,6 +246,17 @@ fn validate_request(ctx: &Ctx, req: &ScanRequest) -> Result<(), ApiError> {
     Ok(())
 }
 
+#[utoipa::path(post, path = "/scans", tag = "scans", request_body = ScanRequest,
+    security(("bearer" = [])),
+    responses(
+        (status = 201, description = "Queued; `Location` names it", body = Scan,
+            headers(("location" = String, description = "/api/scans/{id}"))),
+        (status = 400, description = "Malformed JSON", body = ErrorBody),
+        (status = 401, description = "Missing or wrong bearer token", body = ErrorBody),
+        (status = 413, description = "Body over 16 KiB", body = ErrorBody),
+        (status = 415, description = "Not application/json", body = ErrorBody),
+        (status = 422, description = "A field is wrong; `field` names it", body = ErrorBody),
+    ))]
 async fn create_scan(
     State(ctx): State<Arc<Ctx>>,
     StrictJson(req): StrictJson<ScanRequest>,
@@ -175,8 +279,33 @@ async fn create_scan(
         .into_response())
 }
 
-async fn list_scans(State(ctx): State<Arc<Ctx>>) -> Json<Vec<Scan>> {
-    Json(ctx.store.list())
+/// Header of `GET /api/scans`: how many scans match the filters (the page may hold fewer).
+pub const TOTAL_COUNT: &str = "x-total-count";
+
+#[utoipa::path(get, path = "/scans", tag = "scans",
+    params(
+        ("state" = Option<String>, Query, description = "Only these states, comma-separated (`failed,cancelled`)"),
+        ("name" = Option<String>, Query, description = "Only names containing this, ignoring case"),
+        ("from" = Option<String>, Query, description = "Submitted on or after this day (`2026-12-15`, UTC) or RFC 3339 time"),
+        ("to" = Option<String>, Query, description = "Submitted on or before this day (UTC), or before this RFC 3339 time"),
+        ("limit" = Option<usize>, Query, description = "At most this many (1..=1000; all when absent)"),
+        ("offset" = Option<usize>, Query, description = "Skip this many of the newest matches"),
+    ),
+    responses(
+        (status = 200, description = "The matching scans, newest first", body = Vec<Scan>,
+            headers(("x-total-count" = usize, description = "How many scans match in all"))),
+        (status = 400, description = "A bad parameter; `field` names it", body = ErrorBody),
+    ))]
+async fn list_scans(
+    State(ctx): State<Arc<Ctx>>,
+    Query(pairs): Query<Vec<(String, String)>>,
+) -> Result<Response, ApiError> {
+    let query = ScanQuery::parse(&pairs).map_err(|(field, message)| ApiError::BadRequest {
+        message: format!("{field}: {message}"),
+        field: Some(field),
+    })?;
+    let (page, total) = query.select(&ctx.store.list());
+    Ok(([(TOTAL_COUNT, total.to_string())], Json(page)).into_response())
 }
 
 /// The scan of a path id: 400 for a malformed id (it never reaches the file system), 404 for an
@@ -193,6 +322,13 @@ fn scan_of(ctx: &Ctx, id: &str) -> Result<Scan, ApiError> {
         .ok_or_else(|| ApiError::NotFound(format!("no scan {id}")))
 }
 
+#[utoipa::path(get, path = "/scans/{id}", tag = "scans",
+    params(("id" = String, Path, description = "Scan id: 16 lowercase hex digits")),
+    responses(
+        (status = 200, description = "The scan", body = Scan),
+        (status = 400, description = "Malformed id", body = ErrorBody),
+        (status = 404, description = "No such scan", body = ErrorBody),
+    ))]
 async fn get_scan(
     State(ctx): State<Arc<Ctx>>,
     Path(id): Path<String>,
@@ -200,6 +336,17 @@ async fn get_scan(
     Ok(Json(scan_of(&ctx, &id)?))
 }
 
+#[utoipa::path(post, path = "/scans/{id}/cancel", tag = "scans",
+    security(("bearer" = [])),
+    params(("id" = String, Path, description = "Scan id")),
+    responses(
+        (status = 200, description = "Cancelled (it was queued or fitting)", body = Scan),
+        (status = 202, description = "Capturing: it stops at its next cancel check, rig safe", body = Scan),
+        (status = 400, description = "Malformed id", body = ErrorBody),
+        (status = 401, description = "Missing or wrong bearer token", body = ErrorBody),
+        (status = 404, description = "No such scan", body = ErrorBody),
+        (status = 409, description = "Already done, failed or cancelled", body = ErrorBody),
+    ))]
 async fn cancel_scan(
     State(ctx): State<Arc<Ctx>>,
     Path(id): Path<String>,
@@ -250,6 +397,13 @@ async fn cancel_scan(
     }
 }
 
+#[utoipa::path(get, path = "/scans/{id}/events", tag = "scans",
+    params(("id" = String, Path, description = "Scan id")),
+    responses(
+        (status = 200, description = "Server-sent events `scan` (data: a Scan) from its current state until it ends", content_type = "text/event-stream", body = String),
+        (status = 400, description = "Malformed id", body = ErrorBody),
+        (status = 404, description = "No such scan", body = ErrorBody),
+    ))]
 async fn scan_events(
     State(ctx): State<Arc<Ctx>>,
     Path(id): Path<String>,
@@ -258,8 +412,10 @@ async fn scan_events(
     Ok(events::sse(&ctx, vec![Event::Scan(Box::new(scan))], Filter::Scan(id)).into_response())
 }
 
+#[utoipa::path(get, path = "/events", tag = "scans",
+    responses((status = 200, description = "Server-sent events: `rig` (data: RigStatus), then `scan` (data: a Scan) for every scan not yet ended and every change after", content_type = "text/event-stream", body = String)))]
 async fn all_events(State(ctx): State<Arc<Ctx>>) -> Response {
-    let mut initial: Vec<Event> = vec![Event::Rig(rig_snapshot(&ctx))];
+    let mut initial: Vec<Event> = vec![Event::Rig(Box::new(rig_snapshot(&ctx)))];
     initial.extend(
         ctx.store
             .list()
@@ -270,8 +426,15 @@ async fn all_events(State(ctx): State<Arc<Ctx>>) -> Response {
     events::sse(&ctx, initial, Filter::All).into_response()
 }
 
+#[utoipa::path(get, path = "/rig/events", tag = "rig",
+    responses((status = 200, description = "Server-sent events `rig` (data: RigStatus)", content_type = "text/event-stream", body = String)))]
 async fn rig_events(State(ctx): State<Arc<Ctx>>) -> Response {
-    events::sse(&ctx, vec![Event::Rig(rig_snapshot(&ctx))], Filter::Rig).into_response()
+    events::sse(
+        &ctx,
+        vec![Event::Rig(Box::new(rig_snapshot(&ctx)))],
+        Filter::Rig,
+    )
+    .into_response()
 }
 
 async fn serve_file(path: std::path::PathBuf, name: &str) -> Result<Response, ApiError> {
@@ -281,6 +444,14 @@ async fn serve_file(path: std::path::PathBuf, name: &str) -> Result<Response, Ap
     Ok(([(header::CONTENT_TYPE, files::content_type(name))], bytes).into_response())
 }
 
+#[utoipa::path(get, path = "/scans/{id}/report", tag = "results",
+    params(("id" = String, Path, description = "Scan id")),
+    responses(
+        (status = 200, description = "The fit's report.json (docs/session-format.md, DESIGN.md's keys)", content_type = "application/json", body = Object),
+        (status = 400, description = "Malformed id", body = ErrorBody),
+        (status = 404, description = "No such scan, or no report", body = ErrorBody),
+        (status = 409, description = "Not done yet", body = ErrorBody),
+    ))]
 async fn report(State(ctx): State<Arc<Ctx>>, Path(id): Path<String>) -> Result<Response, ApiError> {
     let scan = scan_of(&ctx, &id)?;
     if scan.state != ScanState::Done {
@@ -294,19 +465,35 @@ async fn report(State(ctx): State<Arc<Ctx>>, Path(id): Path<String>) -> Result<R
     serve_file(path, "report.json").await
 }
 
+#[utoipa::path(get, path = "/scans/{id}/images", tag = "results",
+    params(("id" = String, Path, description = "Scan id")),
+    responses(
+        (status = 200, description = "The images the fit wrote", body = ImageList),
+        (status = 400, description = "Malformed id", body = ErrorBody),
+        (status = 404, description = "No such scan", body = ErrorBody),
+    ))]
 async fn list_images(
     State(ctx): State<Arc<Ctx>>,
     Path(id): Path<String>,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<ImageList>, ApiError> {
     scan_of(&ctx, &id)?;
-    let names = files::images_in(&ctx.images_dir(&id));
-    let images: Vec<Value> = names
-        .iter()
-        .map(|n| json!({"name": n, "url": format!("/api/scans/{id}/images/{n}")}))
+    let images = files::images_in(&ctx.images_dir(&id))
+        .into_iter()
+        .map(|name| ImageRef {
+            url: format!("/api/scans/{id}/images/{name}"),
+            name,
+        })
         .collect();
-    Ok(Json(json!({ "images": images })))
+    Ok(Json(ImageList { images }))
 }
 
+#[utoipa::path(get, path = "/scans/{id}/images/{name}", tag = "results",
+    params(("id" = String, Path, description = "Scan id"), ("name" = String, Path, description = "A plain file name from the image list")),
+    responses(
+        (status = 200, description = "The image", content_type = "image/png", body = Vec<u8>),
+        (status = 400, description = "Malformed id or name", body = ErrorBody),
+        (status = 404, description = "No such scan or image", body = ErrorBody),
+    ))]
 async fn image(
     State(ctx): State<Arc<Ctx>>,
     Path((id, name)): Path<(String, String)>,
@@ -327,6 +514,13 @@ async fn image(
     serve_file(path, &name).await
 }
 
+#[utoipa::path(get, path = "/scans/{id}/frames/{index}", tag = "results",
+    params(("id" = String, Path, description = "Scan id"), ("index" = usize, Path, description = "Plan index of the frame")),
+    responses(
+        (status = 200, description = "The captured frame as recorded (PNG or TIFF), live during the capture", content_type = "image/png", body = Vec<u8>),
+        (status = 400, description = "Malformed id or index", body = ErrorBody),
+        (status = 404, description = "No such scan or frame", body = ErrorBody),
+    ))]
 async fn frame(
     State(ctx): State<Arc<Ctx>>,
     Path((id, index)): Path<(String, String)>,
@@ -391,6 +585,14 @@ impl std::io::Write for ChannelWriter {
     }
 }
 
+#[utoipa::path(get, path = "/scans/{id}/session.tar", tag = "results",
+    params(("id" = String, Path, description = "Scan id")),
+    responses(
+        (status = 200, description = "The recorded session as a tar archive (regular files only)", content_type = "application/x-tar", body = Vec<u8>),
+        (status = 400, description = "Malformed id", body = ErrorBody),
+        (status = 404, description = "No such scan or session", body = ErrorBody),
+        (status = 409, description = "Still queued or capturing", body = ErrorBody),
+    ))]
 async fn session_tar(
     State(ctx): State<Arc<Ctx>>,
     Path(id): Path<String>,
@@ -435,41 +637,66 @@ fn rig_snapshot(ctx: &Ctx) -> super::RigStatus {
     ctx.rig.lock().unwrap_or_else(|p| p.into_inner()).clone()
 }
 
+#[utoipa::path(get, path = "/rig", tag = "rig",
+    responses((status = 200, description = "What the rig is doing, the emergency-stop latch, the last position", body = super::RigStatus)))]
 async fn rig_status(State(ctx): State<Arc<Ctx>>) -> Json<super::RigStatus> {
     Json(rig_snapshot(&ctx))
 }
 
-async fn rig_stop(State(ctx): State<Arc<Ctx>>) -> Result<Json<Value>, ApiError> {
+#[utoipa::path(post, path = "/rig/stop", tag = "rig",
+    security(("bearer" = [])),
+    responses(
+        (status = 200, description = "The rig is made safe, the capture stopped, the latch set", body = StopAnswer),
+        (status = 401, description = "Missing or wrong bearer token", body = ErrorBody),
+    ))]
+async fn rig_stop(State(ctx): State<Arc<Ctx>>) -> Result<Json<StopAnswer>, ApiError> {
     // Rig safe first, then the capture's cancel, then the latch.
     let hardware = ctx.pipeline.emergency_stop().await;
     let stopped = worker::request_stop(&ctx, StopReason::EmergencyStop, None);
     worker::set_estop(&ctx, true).map_err(ApiError::internal)?;
-    tracing::warn!(scan = ?stopped, "emergency stop");
+    match &stopped {
+        Some(scan) => tracing::warn!(scan = %scan, "emergency stop: capture stopped"),
+        None => tracing::warn!("emergency stop: no capture was running"),
+    }
     if let Err(e) = &hardware {
         tracing::error!(error = %e, "emergency stop on the rig failed");
     }
-    Ok(Json(json!({
-        "rig": rig_snapshot(&ctx),
-        "stopped_scan": stopped,
-        "rig_stop_error": hardware.err(),
-    })))
+    Ok(Json(StopAnswer {
+        rig: rig_snapshot(&ctx),
+        stopped_scan: stopped,
+        rig_stop_error: hardware.err(),
+    }))
 }
 
+#[utoipa::path(post, path = "/rig/reset", tag = "rig",
+    security(("bearer" = [])),
+    responses(
+        (status = 200, description = "The emergency-stop latch is cleared", body = super::RigStatus),
+        (status = 401, description = "Missing or wrong bearer token", body = ErrorBody),
+    ))]
 async fn rig_reset(State(ctx): State<Arc<Ctx>>) -> Result<Json<super::RigStatus>, ApiError> {
     worker::set_estop(&ctx, false).map_err(ApiError::internal)?;
     tracing::info!("emergency stop cleared");
     Ok(Json(rig_snapshot(&ctx)))
 }
 
-async fn calibration(State(ctx): State<Arc<Ctx>>) -> Result<Json<Value>, ApiError> {
-    let (cal, scan) = ctx.calibration_in_force().map_err(ApiError::internal)?;
+#[utoipa::path(get, path = "/calibration", tag = "calibration",
+    responses((status = 200, description = "The calibration in force: the latest a fit refined, else the config's", body = CalibrationInForce)))]
+async fn calibration(State(ctx): State<Arc<Ctx>>) -> Result<Json<CalibrationInForce>, ApiError> {
+    let (calibration, scan) = ctx.calibration_in_force().map_err(ApiError::internal)?;
     let source = if scan.is_some() { "fit" } else { "config" };
-    Ok(Json(
-        json!({"calibration": cal, "source": source, "scan": scan}),
-    ))
+    Ok(Json(CalibrationInForce {
+        calibration,
+        source: source.into(),
+        scan,
+    }))
 }
 
-async fn calibration_history(State(ctx): State<Arc<Ctx>>) -> Result<Json<Value>, ApiError> {
+#[utoipa::path(get, path = "/calibration/history", tag = "calibration",
+    responses((status = 200, description = "Every refined calibration, oldest first", body = CalibrationHistory)))]
+async fn calibration_history(
+    State(ctx): State<Arc<Ctx>>,
+) -> Result<Json<CalibrationHistory>, ApiError> {
     let history = ctx.store.calibrations().map_err(ApiError::internal)?;
-    Ok(Json(json!({ "history": history })))
+    Ok(Json(CalibrationHistory { history }))
 }

@@ -21,7 +21,7 @@ pub enum Event {
     /// A scan changed (state or progress): the whole record.
     Scan(Box<Scan>),
     /// The rig changed.
-    Rig(RigStatus),
+    Rig(Box<RigStatus>),
 }
 
 /// Which events a stream forwards.

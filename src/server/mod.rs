@@ -3,13 +3,14 @@
 //! progress as server-sent events, results to download, and a dashboard page.
 //!
 //! Layout: `model` (records and DTOs), `store` (SQLite), `pipeline` (the capture/fit seam),
-//! `worker` (scheduling, crash recovery), `api` (routes), `events` (SSE), `auth`, `json`
-//! (strict bodies), `files` (safe paths), `tar` (session archives), `client` (the `btfrig scan`
-//! HTTP client).
+//! `worker` (scheduling, crash recovery), `api` (routes), `events` (SSE), `auth`, `access` (the
+//! access log), `json` (strict bodies), `files` (safe paths), `tar` (session archives),
+//! `client` (the `btfrig scan` HTTP client).
 //!
 //! Architecture Invariant: only `server` knows HTTP and JSON DTOs; it runs captures and fits only
 //! through [`pipeline::Pipeline`], never the rig or the estimator directly.
 
+pub mod access;
 pub mod api;
 pub mod auth;
 pub mod calibration;
@@ -81,6 +82,17 @@ pub enum StopReason {
     Shutdown,
 }
 
+impl StopReason {
+    /// The name in logs.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            StopReason::Cancel => "cancel",
+            StopReason::EmergencyStop => "emergency stop",
+            StopReason::Shutdown => "shutdown",
+        }
+    }
+}
+
 /// The capture on the rig right now.
 pub struct Running {
     /// Its scan.
@@ -92,10 +104,17 @@ pub struct Running {
 }
 
 /// The rig as the service sees it (`GET /api/rig`, rig events).
-#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct RigStatus {
     /// `idle`, `capturing` or `stopped` (emergency stop latched).
     pub state: String,
+    /// What the capture has the rig doing: `idle` (no capture: no lamp lit, the arm still, as
+    /// the last capture left it), `opening`, `homing`, `moving`, `lit` or `still`.
+    pub doing: String,
+    /// The lamp lit now, if any (as commanded).
+    pub lamp_lit: Option<usize>,
+    /// Whether the arm is moving now (as commanded).
+    pub moving: bool,
     /// Emergency stop latched: no capture starts until `POST /api/rig/reset`.
     pub estop: bool,
     /// The scan on the rig.
@@ -104,13 +123,14 @@ pub struct RigStatus {
     pub last_scan: Option<String>,
     /// Last frame captured (plan index).
     pub frame: Option<usize>,
-    /// Lamp height of the last position.
+    /// Lamp height of the last position captured.
     pub height: Option<usize>,
-    /// Rotation of the last position.
+    /// Where the arm stands or is moving to (the last position's angle when idle).
     pub angle_deg: Option<f64>,
     /// When this changed.
     pub updated: String,
     /// Which capture and fit are wired.
+    #[schema(value_type = Object)]
     pub pipeline: serde_json::Value,
 }
 
@@ -177,7 +197,7 @@ impl Ctx {
             rig.updated = model::now_rfc3339();
             rig.clone()
         };
-        self.publish(Event::Rig(status.clone()));
+        self.publish(Event::Rig(Box::new(status.clone())));
         status
     }
 
@@ -212,6 +232,7 @@ pub async fn serve(
     let (events, _) = broadcast::channel(1024);
     let rig = RigStatus {
         state: if estop { "stopped" } else { "idle" }.into(),
+        doing: "idle".into(),
         estop,
         updated: model::now_rfc3339(),
         pipeline: options.pipeline.describe(),

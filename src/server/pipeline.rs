@@ -15,7 +15,7 @@ use tokio::sync::watch;
 use crate::config::Config;
 
 /// Where a scan is in its current stage.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct Progress {
     /// `capture` or `fit`.
     pub stage: String,
@@ -38,6 +38,43 @@ pub struct Progress {
     /// Free text for people.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub message: Option<String>,
+    /// What the capture has the rig doing now; it goes to the rig's status (`GET /api/rig`),
+    /// not into the scan's record.
+    #[serde(skip)]
+    #[schema(ignore)]
+    pub rig: Option<RigNow>,
+}
+
+/// What the rig is doing, as the capture commanded it.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct RigNow {
+    /// `opening`, `homing`, `moving`, `lit` or `still`.
+    pub doing: &'static str,
+    /// The lamp lit, if any.
+    pub lamp_lit: Option<usize>,
+    /// Whether the arm is moving.
+    pub moving: bool,
+    /// The angle the arm stands at or moves to.
+    pub angle_deg: Option<f64>,
+}
+
+impl From<crate::capture::run::RigActivity> for RigNow {
+    fn from(a: crate::capture::run::RigActivity) -> RigNow {
+        use crate::capture::run::RigActivity as A;
+        let (doing, angle_deg) = match a {
+            A::Opening => ("opening", None),
+            A::Homing => ("homing", None),
+            A::Moving { angle_deg } => ("moving", Some(angle_deg)),
+            A::Lit { angle_deg, .. } => ("lit", Some(angle_deg)),
+            A::Still => ("still", None),
+        };
+        RigNow {
+            doing,
+            lamp_lit: a.lamp_lit(),
+            moving: a.moving(),
+            angle_deg,
+        }
+    }
 }
 
 /// Receives progress from a running stage; called from the capture task or the fit thread.
@@ -120,6 +157,7 @@ impl Pipeline for RigPipeline {
                     height: p.height,
                     angle_deg: p.angle_deg,
                     message: Some(p.message.clone()).filter(|m| !m.is_empty()),
+                    rig: Some(p.activity.into()),
                     ..Progress::default()
                 });
             };
@@ -200,8 +238,8 @@ fn run_fit(job: &FitJob) -> Result<Value, PipelineError> {
         total: report.iterations as u64,
         rms: Some(report.rms),
         message: Some(format!(
-            "done: rms {:.3} -> {:.3}",
-            report.rms_initial, report.rms
+            "fitted: rms {:.3} -> {:.3} in {:.1} s",
+            report.rms_initial, report.rms, report.wall_seconds
         )),
         ..Progress::default()
     });

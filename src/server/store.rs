@@ -38,7 +38,7 @@ pub enum StoreError {
 }
 
 /// A stored calibration: the refined one a fit produced.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
 pub struct CalibrationEntry {
     /// Order of production.
     pub seq: i64,
@@ -47,6 +47,7 @@ pub struct CalibrationEntry {
     /// When it was stored.
     pub created: String,
     /// `{q, t, eta}` as in report.json.
+    #[schema(value_type = crate::config::CalibrationConfig)]
     pub calibration: serde_json::Value,
     /// The fit's final RMS (8-bit), when a fit produced it.
     pub rms: Option<f64>,
@@ -197,8 +198,11 @@ impl Store {
         Ok(Some(changed))
     }
 
-    /// Record progress: always in memory, in SQLite at most every 500 ms.
+    /// Record progress of a live scan: always in memory, in SQLite at most every 500 ms. A
+    /// scan that ended (a fit finishing in the background after a cancel) keeps the progress
+    /// it ended with: `None`.
     pub fn progress(&self, id: &str, progress: Progress) -> Result<Option<Scan>, StoreError> {
+        const LIVE: [ScanState; 3] = [ScanState::Queued, ScanState::Capturing, ScanState::Fitting];
         let due = {
             let mut last = self
                 .last_progress_write
@@ -211,13 +215,16 @@ impl Store {
             due
         };
         if due {
-            return self.update(id, |s| s.progress = Some(progress));
+            return self.transition(id, &LIVE, |s| s.progress = Some(progress));
         }
         let mut cache = self.cache.write().unwrap_or_else(|p| p.into_inner());
-        Ok(cache.iter_mut().find(|s| s.id == id).map(|s| {
-            s.progress = Some(progress);
-            s.clone()
-        }))
+        Ok(cache
+            .iter_mut()
+            .find(|s| s.id == id && LIVE.contains(&s.state))
+            .map(|s| {
+                s.progress = Some(progress);
+                s.clone()
+            }))
     }
 
     /// Store a refined calibration.
@@ -315,6 +322,44 @@ mod tests {
             fit: None,
             not_before: None,
         }
+    }
+
+    #[test]
+    fn an_ended_scan_keeps_the_progress_it_ended_with() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let store = Store::open(&dir.path().join("q.sqlite3")).expect("open");
+        let a = store
+            .insert("a".repeat(16), request("a"), "t0".into())
+            .expect("insert");
+        let fit = |done, message: &str| Progress {
+            stage: "fit".into(),
+            done,
+            total: 10,
+            message: Some(message.into()),
+            ..Progress::default()
+        };
+        store
+            .progress(&a.id, fit(3, "iteration 3"))
+            .expect("progress");
+        store
+            .update(&a.id, |s| s.state = ScanState::Cancelled)
+            .expect("cancel");
+        // The fit goes on in the background after the cancel and reports its end.
+        for _ in 0..2 {
+            let r = store.progress(&a.id, fit(10, "fitted")).expect("progress");
+            assert!(r.is_none(), "no progress recorded on a cancelled scan");
+        }
+        let scan = store.get(&a.id).expect("scan");
+        assert_eq!(
+            scan.progress.map(|p| p.done),
+            Some(3),
+            "as it was at the cancel"
+        );
+        let reopened = Store::open(&dir.path().join("q.sqlite3")).expect("reopen");
+        assert_eq!(
+            reopened.get(&a.id).expect("scan").state,
+            ScanState::Cancelled
+        );
     }
 
     #[test]

@@ -147,16 +147,54 @@ pub async fn capture_loop(ctx: Arc<Ctx>) {
     }
 }
 
+/// Where a stage's progress goes: the scan's record (the last frame is kept across the rig
+/// activity updates between frames), the rig's status, and the log at info level (each frame
+/// captured, each fit iteration).
 fn progress_sink(ctx: &Arc<Ctx>, id: &str) -> ProgressSink {
     let ctx = ctx.clone();
     let id = id.to_string();
-    Arc::new(move |p: Progress| {
+    Arc::new(move |mut p: Progress| {
+        let rig = p.rig.take();
         if p.stage == "capture" {
             ctx.update_rig(|r| {
                 r.frame = p.frame.or(r.frame);
                 r.height = p.height.or(r.height);
                 r.angle_deg = p.angle_deg.or(r.angle_deg);
+                if let Some(now) = &rig {
+                    r.doing = now.doing.into();
+                    r.lamp_lit = now.lamp_lit;
+                    r.moving = now.moving;
+                    r.angle_deg = now.angle_deg.or(r.angle_deg);
+                }
             });
+            if let Some(frame) = p.frame {
+                tracing::info!(
+                    scan = %id,
+                    frame,
+                    done = p.done,
+                    total = p.total,
+                    height = p.height,
+                    angle_deg = p.angle_deg,
+                    "frame captured"
+                );
+            }
+            if p.frame.is_none() {
+                if let Some(last) = ctx.store.get(&id).and_then(|s| s.progress) {
+                    if last.stage == "capture" {
+                        p.frame = last.frame;
+                        p.height = last.height;
+                        p.angle_deg = last.angle_deg;
+                    }
+                }
+            }
+        } else if p.stage == "fit" {
+            tracing::info!(
+                scan = %id,
+                iteration = p.done,
+                max_iterations = p.total,
+                rms = p.rms,
+                "fit progress"
+            );
         }
         log_store(ctx.store.progress(&id, p), &ctx);
     })
@@ -260,7 +298,15 @@ async fn run_capture(ctx: &Arc<Ctx>, scan: Scan) {
         .unwrap_or_else(|p| p.into_inner())
         .take()
         .and_then(|r| r.reason);
-    tracing::info!(scan = %id, ?result, ?reason, "capture ended");
+    match (&result, reason) {
+        (Ok(()), None) => tracing::info!(scan = %id, outcome = "complete", "capture ended"),
+        (_, Some(reason)) => {
+            tracing::info!(scan = %id, outcome = "stopped", reason = reason.as_str(), "capture ended")
+        }
+        (Err(e), None) => {
+            tracing::warn!(scan = %id, outcome = "failed", error = %e, "capture ended")
+        }
+    }
     match (result, reason) {
         (_, Some(StopReason::Cancel)) => finish(ctx, &id, ScanState::Cancelled, None),
         (_, Some(StopReason::Shutdown)) => log_store(
@@ -302,9 +348,14 @@ async fn run_capture(ctx: &Arc<Ctx>, scan: Scan) {
             finish(ctx, &id, ScanState::Failed, Some(format!("capture: {m}")))
         }
     }
+    // The capture's end (complete, cancelled, stopped or failed) made the rig safe: lamps off,
+    // motion stopped.
     ctx.update_rig(|r| {
         r.state = if r.estop { "stopped" } else { "idle" }.into();
         r.scan = None;
+        r.doing = "idle".into();
+        r.lamp_lit = None;
+        r.moving = false;
     });
 }
 
@@ -390,7 +441,21 @@ pub async fn fit_loop(ctx: Arc<Ctx>, mut rx: mpsc::UnboundedReceiver<String>) {
                 Some(format!("fit panicked: {e}")),
             ),
         }
-        tracing::info!(scan = %id, "fit ended");
+        match ctx.store.get(&id) {
+            Some(s) if s.state == ScanState::Done => tracing::info!(
+                scan = %id,
+                outcome = "done",
+                rms = s.progress.and_then(|p| p.rms),
+                "fit ended"
+            ),
+            Some(s) => tracing::warn!(
+                scan = %id,
+                outcome = s.state.as_str(),
+                error = s.error.as_deref().unwrap_or(""),
+                "fit ended"
+            ),
+            None => {}
+        }
     }
 }
 

@@ -97,6 +97,7 @@ async fn submit_capture_fit_and_download() {
 
     // The rig's stream showed it idle, then capturing this scan frame by frame, then idle.
     let mut seen = Vec::new();
+    let mut doing = Vec::new();
     tokio::time::timeout(Duration::from_secs(10), async {
         loop {
             let (event, data) = rig_events
@@ -110,6 +111,11 @@ async fn submit_capture_fit_and_download() {
                 v["state"].as_str().unwrap_or("?").to_string(),
                 v["frame"].as_u64(),
             ));
+            doing.push((
+                v["doing"].as_str().unwrap_or("?").to_string(),
+                v["lamp_lit"].as_u64(),
+                v["moving"].as_bool(),
+            ));
             if seen.len() > 2 && v["state"] == "idle" {
                 break;
             }
@@ -121,6 +127,25 @@ async fn submit_capture_fit_and_download() {
     assert!(
         seen.iter().any(|(st, f)| st == "capturing" && f.is_some()),
         "{seen:?}"
+    );
+    // What is lit and what moves, as the capture commanded it; idle at the end: nothing lit,
+    // nothing moving.
+    assert!(
+        doing
+            .iter()
+            .any(|(d, lamp, moving)| d == "lit" && lamp.is_some() && *moving == Some(false)),
+        "{doing:?}"
+    );
+    assert!(
+        doing
+            .iter()
+            .any(|(d, lamp, moving)| d == "moving" && lamp.is_none() && *moving == Some(true)),
+        "{doing:?}"
+    );
+    assert_eq!(
+        doing.last(),
+        Some(&("idle".to_string(), None, Some(false))),
+        "{doing:?}"
     );
 
     let got = scan(s, &id).await;
@@ -215,31 +240,8 @@ async fn submit_capture_fit_and_download() {
     assert_eq!(hist.status, 200);
     let hist = hist.json().expect("json");
     assert_eq!(hist["history"].as_array().map(Vec::len), Some(1), "{hist}");
-    let doc = get(s, "/api/openapi.json")
-        .await
-        .json()
-        .expect("openapi json");
-    assert_eq!(doc["openapi"], "3.1.0");
-    for p in [
-        "/api/scans",
-        "/api/scans/{id}",
-        "/api/scans/{id}/cancel",
-        "/api/scans/{id}/events",
-        "/api/scans/{id}/report",
-        "/api/scans/{id}/images",
-        "/api/scans/{id}/images/{name}",
-        "/api/scans/{id}/frames/{index}",
-        "/api/scans/{id}/session.tar",
-        "/api/rig",
-        "/api/rig/stop",
-        "/api/rig/reset",
-        "/api/rig/events",
-        "/api/calibration",
-        "/api/calibration/history",
-        "/api/events",
-    ] {
-        assert!(doc["paths"][p].is_object(), "openapi lacks {p}");
-    }
+    // The generated OpenAPI document: every route, every answer validates (openapi.rs).
+    crate::openapi::check_document(s, &id).await;
     let page = get(s, "/").await;
     assert_eq!(page.status, 200);
     assert!(page.text().contains("EMERGENCY STOP"));
@@ -471,17 +473,19 @@ async fn path_traversal_is_refused() {
         "/secret.png".to_string(),
         "/api/secret.png".to_string(),
     ];
+    // Raw requests: an HTTP client library would normalise `..` and `%2e%2e` away before
+    // sending, and the point is what the server does with them.
     for path in &attempts {
-        let r = get(s, path).await;
+        let answer = raw(
+            s,
+            &format!("GET {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n"),
+        )
+        .await;
+        let status = answer.split_whitespace().nth(1).unwrap_or("");
+        assert!(matches!(status, "400" | "404"), "{path}: {answer}");
+        assert!(!answer.contains(secret), "{path} leaked the secret");
         assert!(
-            matches!(r.status, 400 | 404),
-            "{path}: {} {}",
-            r.status,
-            r.text()
-        );
-        assert!(!r.text().contains(secret), "{path} leaked the secret");
-        assert!(
-            !r.text().contains("SQLite format"),
+            !answer.contains("SQLite format"),
             "{path} leaked the database"
         );
     }

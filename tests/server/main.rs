@@ -9,5 +9,6 @@ mod api;
 mod common;
 mod dashboard;
 mod load;
+mod openapi;
 mod restart;
 mod scheduling;

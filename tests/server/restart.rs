@@ -94,8 +94,8 @@ async fn restart_mid_scan_resumes_and_loses_nothing() {
         .collect();
     assert_eq!(
         ids,
-        [a.as_str(), b.as_str()],
-        "every scan survives, in order"
+        [b.as_str(), a.as_str()],
+        "every scan survives, in order (the listing is newest first)"
     );
     let va = wait_for(&d.server, &a, LONG, is_terminal).await;
     println!(
