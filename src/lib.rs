@@ -5,6 +5,7 @@
 pub mod camera;
 pub mod capture;
 pub mod config;
+pub mod doctor;
 pub mod fit;
 pub mod geometry;
 pub mod model;

@@ -5,7 +5,6 @@ use std::time::Instant;
 
 use anyhow::Context as _;
 use clap::{Args, Parser, Subcommand};
-use tracing_subscriber::EnvFilter;
 
 mod cmd;
 
@@ -21,6 +20,10 @@ use btfrig::synth::{Scene, Size};
 #[derive(Debug, Parser)]
 #[command(name = "btfrig", version, about)]
 struct Cli {
+    /// Log format on stderr: text for people (coloured on a terminal unless NO_COLOR is set),
+    /// or one JSON object per line.
+    #[arg(long, global = true, value_enum, default_value = "text")]
+    log_format: cmd::logging::LogFormat,
     #[command(subcommand)]
     command: Command,
 }
@@ -73,6 +76,14 @@ enum Command {
     },
     /// Talk to a running `btfrig serve`: submit, list, watch or cancel scans.
     Scan(ScanCli),
+    /// Check what this machine needs: serial port access, the camera command, the state
+    /// directory, free disk for a session, chromium for the dashboard test. One line per
+    /// check, with the fix; exits non-zero when one fails.
+    Doctor {
+        /// Config file (TOML); the embedded default when omitted.
+        #[arg(long, value_name = "FILE")]
+        config: Option<PathBuf>,
+    },
     /// Run the simulated rig firmware on a pseudo-terminal and print its device path.
     #[command(long_about = RIG_SIM_HELP, after_long_help = FAULT_HELP)]
     RigSim {
@@ -144,9 +155,11 @@ struct ReplayArgs {
     /// Write the differences as JSON to stdout instead of text.
     #[arg(long)]
     json: bool,
-    /// Re-fit the session into this directory (the options of `btfrig fit`).
-    #[arg(long, value_name = "DIR")]
+    /// Re-fit the session into this directory, with the options below (those of `btfrig fit`).
+    #[arg(long, value_name = "DIR", conflicts_with = "rig")]
     out: Option<PathBuf>,
+    #[command(flatten)]
+    fit: cmd::fit::FitOptionArgs,
 }
 
 #[derive(Debug, Args)]
@@ -246,12 +259,8 @@ enum LevelArg {
 }
 
 fn main() -> anyhow::Result<()> {
-    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .init();
     let cli = Cli::parse();
+    cmd::logging::install(cli.log_format);
     match cli.command {
         Command::Plan { config, json } => plan(config, json),
         Command::Rig(rig) => rig_command(rig),
@@ -274,6 +283,7 @@ fn main() -> anyhow::Result<()> {
         Command::Fit(args) => cmd::fit::fit(args),
         Command::Calibration(args) => write_stdout(&cmd::calibration::run(args)?),
         Command::FitBench(args) => fit_bench(args),
+        Command::Doctor { config } => doctor(config),
     }
 }
 
@@ -291,8 +301,32 @@ fn load_config(path: Option<PathBuf>) -> anyhow::Result<Config> {
         Some(path) => Config::load(path)?,
         None => Config::embedded_default()?,
     };
-    tracing::debug!(config = ?path, "config loaded");
+    if let Some(path) = &path {
+        tracing::debug!(config = %path.display(), "config loaded");
+    }
     Ok(config)
+}
+
+/// `btfrig doctor`: one line per check; an error (exit status 1) when one fails.
+fn doctor(config: Option<PathBuf>) -> anyhow::Result<()> {
+    use btfrig::doctor::{config_failed, run, Status};
+    let origin = config.as_ref().map_or_else(
+        || "<embedded default>".to_string(),
+        |p| p.display().to_string(),
+    );
+    let loaded = match &config {
+        Some(path) => Config::load(path),
+        None => Config::embedded_default(),
+    };
+    let checks = match loaded {
+        Ok(config) => run(&config, &origin),
+        Err(e) => vec![config_failed(&origin, &e.to_string())],
+    };
+    let text: String = checks.iter().map(|c| format!("{c}\n")).collect();
+    write_stdout(&text)?;
+    let failed = checks.iter().filter(|c| c.status == Status::Fail).count();
+    anyhow::ensure!(failed == 0, "{failed} check(s) failed");
+    Ok(())
 }
 
 fn plan(config: Option<PathBuf>, json: bool) -> anyhow::Result<()> {
@@ -497,7 +531,11 @@ fn replay(args: ReplayArgs) -> anyhow::Result<()> {
         );
     }
     if let Some(out) = args.out {
-        text.push_str(&cmd::fit::demo_fit(&args.dir, &out)?);
+        text.push_str(&cmd::fit::fit_with(
+            &args.dir,
+            &out,
+            &args.fit.to_options(),
+        )?);
         text.push('\n');
     }
     write_stdout(&text)

@@ -5,7 +5,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context as _;
 use btfrig::config::{CalibrationConfig, Config};
-use btfrig::server::calibration::{history, in_force, open_store, record_fit, revert, HistoryRow};
+use btfrig::server::calibration::{
+    history, in_force, open_existing_store, open_store, record_fit, revert, HistoryRow,
+};
 
 /// Arguments of `btfrig calibration`.
 #[derive(Debug, clap::Args)]
@@ -31,7 +33,8 @@ pub enum CalibrationAction {
     Show,
     /// Every stored calibration with session, date, RMS and the value it replaced.
     History,
-    /// Put back the value in force before the latest entry (recorded as a new entry).
+    /// Undo the latest entry still in effect (recorded as a new entry); a second revert goes
+    /// one entry further back.
     Revert,
 }
 
@@ -63,11 +66,35 @@ fn row_text(r: &HistoryRow) -> String {
     )
 }
 
-/// Run `btfrig calibration`.
+/// Run `btfrig calibration`. Nothing here creates the state directory or its database: a
+/// directory without one has no history.
 pub fn run(args: CalibrationArgs) -> anyhow::Result<String> {
     let dir = args.state_dir.context("give --state-dir DIR")?;
     let config = config_calibration(args.config.as_deref())?;
-    let store = open_store(&dir)?;
+    anyhow::ensure!(
+        dir.is_dir(),
+        "state directory {} does not exist (it is made by `btfrig serve`, `fit --state-dir` or \
+         `capture --state-dir`)",
+        dir.display()
+    );
+    let Some(store) = open_existing_store(&dir)? else {
+        let none = format!(
+            "{} has no calibration history (no queue.sqlite3)",
+            dir.display()
+        );
+        return Ok(match args.action {
+            CalibrationAction::Revert => anyhow::bail!("nothing to revert: {none}"),
+            CalibrationAction::History if args.json => to_json(&Vec::<HistoryRow>::new())?,
+            CalibrationAction::History => format!("no calibration history: {none}\n"),
+            CalibrationAction::Show if args.json => {
+                to_json(&serde_json::json!({"calibration": config, "entry": null}))?
+            }
+            CalibrationAction::Show => format!(
+                "in force: the config's [calibration] ({none})\n  q {:?} t {:?} eta {:?}\n",
+                config.q, config.t, config.eta
+            ),
+        });
+    };
     Ok(match args.action {
         CalibrationAction::Show => {
             let (cal, row) = in_force(&store, &config)?;

@@ -6,14 +6,24 @@ use anyhow::Context as _;
 
 use super::progress::Progress;
 
-/// Fits a session with the default options (the demo, `replay --out`); returns the summary.
+/// Fits a session with the default options (the demo); returns the summary.
 pub fn demo_fit(session: &Path, out: &Path) -> anyhow::Result<String> {
-    use btfrig::fit::run::{fit_session, Estimate, FitOptions, FitProgress};
+    use btfrig::fit::run::{Estimate, FitOptions};
     // `auto`: everything the session supports (the joint fit where range data is present).
     let options = FitOptions {
         estimate: Estimate::Auto,
         ..FitOptions::default()
     };
+    fit_with(session, out, &options)
+}
+
+/// Fits a session with `options`, a progress bar on stderr; returns the summary.
+pub fn fit_with(
+    session: &Path,
+    out: &Path,
+    options: &btfrig::fit::run::FitOptions,
+) -> anyhow::Result<String> {
+    use btfrig::fit::run::{fit_session, FitProgress};
     let max = options.max_iterations as u64;
     let bar = Progress::new("fit", max);
     let progress = |p: &FitProgress| {
@@ -23,7 +33,7 @@ pub fn demo_fit(session: &Path, out: &Path) -> anyhow::Result<String> {
         );
         bar.update((p.iteration as u64).min(max), max, &message, None)
     };
-    let result = fit_session(session, out, &options, &progress);
+    let result = fit_session(session, out, options, &progress);
     bar.finish();
     let report = result.with_context(|| format!("fitting {}", session.display()))?;
     Ok(summary(&report, out))
@@ -103,6 +113,17 @@ pub struct FitArgs {
     /// Output directory (created if needed).
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
+    #[command(flatten)]
+    pub options: FitOptionArgs,
+    /// Append a `full` fit's calibration to this state directory's history (the calibration
+    /// the next `capture --state-dir` / `serve` uses; see `btfrig calibration`).
+    #[arg(long, value_name = "DIR")]
+    pub state_dir: Option<PathBuf>,
+}
+
+/// The fit's options, shared by `btfrig fit` and `btfrig replay --out`.
+#[derive(Debug, clap::Args)]
+pub struct FitOptionArgs {
     /// Parameter groups: `full` fits reflectance, shape (a distance along every pixel's ray,
     /// starting from the range map) and the rig calibration (q, t, eta) together; `reflectance`
     /// holds shape and lights as recorded; `calibration` fits the rig calibration with the
@@ -122,10 +143,33 @@ pub struct FitArgs {
     /// Skip the images.
     #[arg(long)]
     pub no_images: bool,
-    /// Append a `full` fit's calibration to this state directory's history (the calibration
-    /// the next `capture --state-dir` / `serve` uses; see `btfrig calibration`).
-    #[arg(long, value_name = "DIR")]
-    pub state_dir: Option<PathBuf>,
+}
+
+impl FitOptionArgs {
+    /// The library's options.
+    pub fn to_options(&self) -> btfrig::fit::run::FitOptions {
+        use btfrig::fit::run::{Estimate, FitOptions};
+        use btfrig::fit::SolverKind;
+        let mut options = FitOptions {
+            estimate: match self.estimate {
+                EstimateArg::Reflectance => Estimate::Reflectance,
+                EstimateArg::Full => Estimate::Full,
+                EstimateArg::Auto => Estimate::Auto,
+                EstimateArg::Calibration => Estimate::Calibration,
+            },
+            solver: match self.solver {
+                SolverArg::Varpro => SolverKind::VarPro,
+                SolverArg::Alternation => SolverKind::Alternation,
+            },
+            specular_bases: self.specular_bases,
+            images: !self.no_images,
+            ..FitOptions::default()
+        };
+        if let Some(n) = self.max_iterations {
+            options.max_iterations = n;
+        }
+        options
+    }
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -144,39 +188,7 @@ pub enum SolverArg {
 
 /// `btfrig fit`: fit, print a summary, progress on stderr.
 pub fn fit(args: FitArgs) -> anyhow::Result<()> {
-    use btfrig::fit::run::{fit_session, Estimate, FitOptions, FitProgress};
-    use btfrig::fit::SolverKind;
-    let mut options = FitOptions {
-        estimate: match args.estimate {
-            EstimateArg::Reflectance => Estimate::Reflectance,
-            EstimateArg::Full => Estimate::Full,
-            EstimateArg::Auto => Estimate::Auto,
-            EstimateArg::Calibration => Estimate::Calibration,
-        },
-        solver: match args.solver {
-            SolverArg::Varpro => SolverKind::VarPro,
-            SolverArg::Alternation => SolverKind::Alternation,
-        },
-        specular_bases: args.specular_bases,
-        images: !args.no_images,
-        ..FitOptions::default()
-    };
-    if let Some(n) = args.max_iterations {
-        options.max_iterations = n;
-    }
-    let bar = Progress::new("fit", options.max_iterations as u64);
-    let max = options.max_iterations as u64;
-    let progress = |p: &FitProgress| {
-        let message = format!(
-            "iteration {}, rms {:.4}, {:.1} s",
-            p.iteration, p.rms, p.seconds
-        );
-        bar.update((p.iteration as u64).min(max), max, &message, None)
-    };
-    let result = fit_session(&args.session, &args.out, &options, &progress);
-    bar.finish();
-    let report = result.with_context(|| format!("fitting {}", args.session.display()))?;
-    let mut text = summary(&report, &args.out);
+    let mut text = fit_with(&args.session, &args.out, &args.options.to_options())?;
     if let Some(state) = &args.state_dir {
         match super::calibration::record(state, &args.session, &args.out) {
             Ok(Some(seq)) => text.push_str(&format!("\ncalibration history entry #{seq} in force")),

@@ -4,6 +4,7 @@
 pub mod calibration;
 pub mod capture;
 pub mod fit;
+pub mod logging;
 pub mod progress;
 pub mod rig;
 pub mod server;

@@ -19,8 +19,9 @@ pseudo-terminal. The first line on stdout is the device path to open (a symlink 
 simulated unplug); it runs until Ctrl-C.
 
 Talk to it by hand, e.g.:
-    picocom -b 115200 --nolock --echo --omap crlf PATH
-(--nolock: the simulator holds the pty itself). Every line needs its checksum; get it with
+    picocom -b 115200 --nolock --echo --omap crlf --imap lfcrlf PATH
+(--nolock: the simulator holds the pty itself; --imap lfcrlf: the rig ends its lines with LF
+alone, which a terminal shows as a staircase without it). Every line needs its checksum; get it with
     btfrig rig crc \"1 HELLO 1\"      ->  1 HELLO 1 *1E
 then type `1 HELLO 1 *1E` and Enter, `2 HOME *17`, `3 STAT *..`, ... Or point the driver at it:
     btfrig rig status --port PATH
@@ -97,7 +98,17 @@ pub fn rig_sim(
     options.seed = seed;
     let sim = Simulator::start(options).context("starting the simulated rig")?;
     write_stdout(&format!("{}\n", sim.path().display()))?;
-    tracing::info!(path = %sim.path().display(), caps = ?sim.handle().capabilities(), "simulated rig running; Ctrl-C to stop");
+    let caps = sim.handle().capabilities();
+    tracing::info!(
+        path = %sim.path().display(),
+        firmware = caps.firmware.as_str(),
+        version = caps.version.as_str(),
+        proto = caps.proto,
+        heights = caps.heights,
+        settle_ms = caps.settle_ms,
+        warmup_ms = caps.warmup_ms,
+        "simulated rig running; Ctrl-C to stop"
+    );
     runtime()?
         .block_on(tokio::signal::ctrl_c())
         .context("waiting for Ctrl-C")?;
@@ -121,7 +132,16 @@ pub fn rig_command(cli: RigCli) -> anyhow::Result<()> {
         .with_context(|| format!("opening the rig on {port}"))?;
         let text = rig_action(&rig, cli.action).await?;
         let stats = rig.stats();
-        tracing::debug!(?stats, "rig link statistics");
+        tracing::debug!(
+            lines_sent = stats.lines_sent,
+            lines_received = stats.lines_received,
+            resends = stats.resends,
+            timeouts = stats.timeouts,
+            checksum_errors = stats.checksum_errors,
+            events_lost = stats.events_lost,
+            reconnects = stats.reconnects,
+            "rig link statistics"
+        );
         write_stdout(&text)
     })
 }

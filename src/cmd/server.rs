@@ -56,8 +56,30 @@ pub enum ScanAction {
         #[arg(long)]
         watch: bool,
     },
-    /// List every scan.
-    List,
+    /// List scans, newest first: a page of them, filtered by state, name and date.
+    List {
+        /// Only scans in this state (repeatable, or comma-separated: failed,cancelled).
+        #[arg(long, value_name = "STATE", value_delimiter = ',')]
+        state: Vec<String>,
+        /// Only scans whose name contains this (ignoring case).
+        #[arg(long)]
+        name: Option<String>,
+        /// Only scans submitted on or after this day (2026-12-15, UTC) or RFC 3339 time.
+        #[arg(long, value_name = "DATE")]
+        from: Option<String>,
+        /// Only scans submitted on or before this day (UTC), or before this RFC 3339 time.
+        #[arg(long, value_name = "DATE")]
+        to: Option<String>,
+        /// At most this many (1..=1000).
+        #[arg(long, value_name = "N", default_value_t = 20)]
+        limit: usize,
+        /// Skip this many of the newest matches (the next page: --offset 20).
+        #[arg(long, value_name = "N", default_value_t = 0)]
+        offset: usize,
+        /// Print the page as JSON (the scan records, as GET /api/scans answers).
+        #[arg(long)]
+        json: bool,
+    },
     /// Follow a scan's progress until it ends; exits non-zero unless it is done.
     Watch {
         /// Scan id.
@@ -223,22 +245,36 @@ pub fn scan(cli: ScanCli) -> anyhow::Result<()> {
                     watch_scan(&server, &id).await?;
                 }
             }
-            ScanAction::List => {
-                let scans = call("GET", "/api/scans".into(), None).await?;
-                let mut text = format!(
-                    "{:<16}  {:<9}  {:<16}  {}\n",
-                    "id", "state", "progress", "name"
-                );
-                for s in scans.as_array().into_iter().flatten() {
-                    text.push_str(&format!(
-                        "{:<16}  {:<9}  {:<16}  {}\n",
-                        s["id"].as_str().unwrap_or("?"),
-                        s["state"].as_str().unwrap_or("?"),
-                        progress_text(&s["progress"]),
-                        s["name"].as_str().unwrap_or("")
-                    ));
+            ScanAction::List {
+                state,
+                name,
+                from,
+                to,
+                limit,
+                offset,
+                json,
+            } => {
+                let mut url = reqwest::Url::parse("http://list/api/scans").context("list url")?;
+                {
+                    let mut q = url.query_pairs_mut();
+                    if !state.is_empty() {
+                        q.append_pair("state", &state.join(","));
+                    }
+                    for (key, value) in [("name", &name), ("from", &from), ("to", &to)] {
+                        if let Some(v) = value {
+                            q.append_pair(key, v);
+                        }
+                    }
+                    q.append_pair("limit", &limit.to_string());
+                    q.append_pair("offset", &offset.to_string());
                 }
-                write_stdout(&text)?;
+                let path = format!("{}?{}", url.path(), url.query().unwrap_or(""));
+                let (scans, total) = call_listing(&server, &path).await?;
+                if json {
+                    write_stdout(&format!("{}\n", serde_json::to_string_pretty(&scans)?))?;
+                } else {
+                    write_stdout(&listing_text(&scans, total, offset))?;
+                }
             }
             ScanAction::Watch { id } => watch_scan(&server, &id).await?,
             ScanAction::Cancel { id } => {
@@ -249,6 +285,68 @@ pub fn scan(cli: ScanCli) -> anyhow::Result<()> {
         }
         anyhow::Ok(())
     })
+}
+
+/// `GET path` of the scan list: the page and the total count of matches.
+async fn call_listing(
+    server: &btfrig::server::client::Server,
+    path: &str,
+) -> anyhow::Result<(serde_json::Value, Option<usize>)> {
+    use btfrig::server::client::{self, Request};
+    let r = client::send(
+        server,
+        &Request {
+            method: "GET",
+            path,
+            ..Request::default()
+        },
+    )
+    .await?;
+    let value = r.json().unwrap_or(serde_json::Value::Null);
+    if r.status != 200 {
+        let msg = value["error"]
+            .as_str()
+            .map_or_else(|| r.text(), str::to_string);
+        anyhow::bail!("GET {path}: {} {msg}", r.status);
+    }
+    let total = r
+        .header(btfrig::server::api::TOTAL_COUNT)
+        .and_then(|t| t.parse().ok());
+    Ok((value, total))
+}
+
+/// The table `btfrig scan list` prints, newest first, with how many more there are.
+pub fn listing_text(scans: &serde_json::Value, total: Option<usize>, offset: usize) -> String {
+    let rows = scans.as_array().map_or(&[][..], Vec::as_slice);
+    let mut text = format!(
+        "{:<16}  {:<9}  {:<19}  {:<24}  {}\n",
+        "id", "state", "submitted (UTC)", "progress", "name"
+    );
+    for s in rows {
+        let created = s["created"].as_str().unwrap_or("");
+        text.push_str(&format!(
+            "{:<16}  {:<9}  {:<19}  {:<24}  {}\n",
+            s["id"].as_str().unwrap_or("?"),
+            s["state"].as_str().unwrap_or("?"),
+            created.get(..19).unwrap_or(created).replace('T', " "),
+            progress_text(&s["progress"]),
+            s["name"].as_str().unwrap_or("")
+        ));
+    }
+    match total {
+        Some(0) => text = "no scan matches\n".into(),
+        Some(total) if rows.is_empty() => {
+            text = format!("no scan at --offset {offset}: {total} match\n")
+        }
+        Some(total) if offset + rows.len() < total || offset > 0 => text.push_str(&format!(
+            "{}-{} of {total}, newest first; --offset {} for older ones\n",
+            offset + 1,
+            offset + rows.len(),
+            offset + rows.len()
+        )),
+        _ => {}
+    }
+    text
 }
 
 pub fn progress_text(p: &serde_json::Value) -> String {

@@ -1,8 +1,10 @@
 //! The calibration loop: the rig calibration in force is the latest entry of the state
 //! directory's calibration history (the `calibrations` table of `queue.sqlite3`, see
 //! [`super::store`]), else the config's `[calibration]`. A `full` fit appends its fitted
-//! `{q, t, eta}` with the session, date and RMS; `revert` appends the value in force before the
-//! latest entry (history is append-only, so a revert is itself recorded and can be reverted).
+//! `{q, t, eta}` with the session, date and RMS; `revert` undoes the latest entry not yet
+//! reverted, appending the value in force before it (history is append-only, so a revert is
+//! itself recorded). Reverts step back one entry each, like an undo: a second revert goes one
+//! further back, it does not re-apply what the first one removed.
 //! The server (`btfrig serve`) and the CLI (`btfrig calibration`, `btfrig fit --state-dir`,
 //! `btfrig capture --state-dir`) go through these functions, so they tell one story.
 //!
@@ -33,6 +35,12 @@ pub enum CalibrationLoopError {
     /// `revert` with an empty history.
     #[error("calibration history is empty: nothing to revert")]
     Empty,
+    /// `revert` when every entry has been reverted already.
+    #[error(
+        "every calibration in the history has been reverted: the config's [calibration] is in \
+         force, nothing left to revert"
+    )]
+    NothingToRevert,
     /// A fit whose RMS ended above the RMS with the lights as commanded (a failed or diverged
     /// fit): its calibration would make the next session worse.
     #[error(
@@ -81,6 +89,46 @@ pub fn open_store(state_dir: &Path) -> Result<Store, CalibrationLoopError> {
         source,
     })?;
     Ok(Store::open(&state_dir.join("queue.sqlite3"))?)
+}
+
+/// The store of `state_dir` if it has one (`queue.sqlite3`); creates nothing otherwise, so
+/// that looking at the calibration does not leave a state directory behind.
+pub fn open_existing_store(state_dir: &Path) -> Result<Option<Store>, CalibrationLoopError> {
+    let path = state_dir.join("queue.sqlite3");
+    if !path.is_file() {
+        return Ok(None);
+    }
+    Ok(Some(Store::open(&path)?))
+}
+
+/// The note a revert entry carries, naming the entry it undid.
+fn revert_note(seq: i64) -> String {
+    format!("revert of #{seq}")
+}
+
+/// The entry a revert undid, from its note.
+fn reverted_seq(row: &HistoryRow) -> Option<i64> {
+    row.note
+        .as_deref()?
+        .strip_prefix("revert of #")?
+        .parse()
+        .ok()
+}
+
+/// The entries still in effect, oldest first: every entry, less those a later revert undid
+/// (and the reverts themselves). A revert whose entry is not in effect (written by an older
+/// btfrig, whose second revert re-applied a value) counts as an entry of its own.
+fn in_effect(rows: &[HistoryRow]) -> Vec<&HistoryRow> {
+    let mut stack: Vec<&HistoryRow> = Vec::new();
+    for row in rows {
+        match reverted_seq(row).and_then(|n| stack.iter().position(|r| r.seq == n)) {
+            Some(at) => {
+                stack.remove(at);
+            }
+            None => stack.push(row),
+        }
+    }
+    stack
 }
 
 fn parse(entry: &CalibrationEntry) -> Result<CalibrationConfig, CalibrationLoopError> {
@@ -196,17 +244,29 @@ pub fn record_fit(
     )?))
 }
 
-/// Put back the value in force before the latest entry (appended as a new entry).
+/// Undo the latest entry still in effect: append the value in force before it (the entry
+/// below it, or the config's `[calibration]`), noted `revert of #N`.
 pub fn revert(
     store: &Store,
     config: &CalibrationConfig,
 ) -> Result<HistoryRow, CalibrationLoopError> {
-    let last = history(store, config)?
+    let rows = history(store, config)?;
+    if rows.is_empty() {
+        return Err(CalibrationLoopError::Empty);
+    }
+    let mut effective = in_effect(&rows);
+    let undone = effective
         .pop()
-        .ok_or(CalibrationLoopError::Empty)?;
-    let value = serde_json::to_value(&last.previous).map_err(StoreError::from)?;
-    let note = format!("revert of #{}", last.seq);
-    store.add_calibration_entry(&last.session, &now_rfc3339(), &value, None, Some(&note))?;
+        .ok_or(CalibrationLoopError::NothingToRevert)?;
+    let back_to = effective.last().map_or(config, |r| &r.calibration);
+    let value = serde_json::to_value(back_to).map_err(StoreError::from)?;
+    store.add_calibration_entry(
+        &undone.session,
+        &now_rfc3339(),
+        &value,
+        None,
+        Some(&revert_note(undone.seq)),
+    )?;
     history(store, config)?
         .pop()
         .ok_or(CalibrationLoopError::Empty)
@@ -268,7 +328,8 @@ mod tests {
         assert_eq!(h[0].previous, config);
         assert_eq!(h[1].previous, cal(1.0));
         assert_eq!(in_force(&store, &config).expect("in force").0, cal(2.0));
-        // Revert twice: back to s1's value, then (reverting the revert) to s2's.
+        // Revert steps back like an undo: to s1's value, then to the config's, then there is
+        // nothing left; it never re-applies what a revert removed.
         let r = revert(&store, &config).expect("revert");
         assert_eq!(r.calibration, cal(1.0));
         assert_eq!(
@@ -276,9 +337,32 @@ mod tests {
             Some(format!("revert of #{}", h[1].seq).as_str())
         );
         assert_eq!(in_force(&store, &config).expect("in force").0, cal(1.0));
+        let r = revert(&store, &config).expect("second revert");
         assert_eq!(
-            revert(&store, &config).expect("revert").calibration,
-            cal(2.0)
+            r.calibration, config,
+            "the second revert goes one further back"
+        );
+        assert_eq!(
+            r.note.as_deref(),
+            Some(format!("revert of #{}", h[0].seq).as_str())
+        );
+        assert_eq!(in_force(&store, &config).expect("in force").0, config);
+        let e = revert(&store, &config).expect_err("nothing left");
+        assert!(matches!(e, CalibrationLoopError::NothingToRevert), "{e}");
+        // A new fit after the reverts is in force, and reverting it goes back to the config.
+        let full = ["reflection", "weights", "light_position", "light_intensity"];
+        record_fit(&store, "s5", &report(&full, &cal(5.0), 2.0)).expect("s5");
+        assert_eq!(in_force(&store, &config).expect("in force").0, cal(5.0));
+        assert_eq!(
+            revert(&store, &config).expect("revert s5").calibration,
+            config
+        );
+        assert!(
+            open_existing_store(&dir.join("nowhere"))
+                .expect("no store")
+                .is_none()
+                && !dir.join("nowhere").exists(),
+            "looking creates nothing"
         );
         let empty = open_store(&dir.join("empty")).expect("empty store");
         assert!(matches!(

@@ -12,9 +12,16 @@ use super::{Manifest, SessionError};
 #[derive(Debug, Clone, Serialize)]
 pub struct Inspection {
     pub name: String,
+    /// The manifest says the capture finished and every planned position has a frame.
     pub complete: bool,
+    /// The manifest's `complete` flag as written (a hand-made session defaults to true).
+    pub marked_complete: bool,
     pub planned: usize,
     pub frames: usize,
+    /// Frames whose file was checked against a sha256 in the manifest.
+    pub verified: usize,
+    /// Planned positions with no frame.
+    pub missing: usize,
     /// Frames per lamp height index.
     pub frames_per_height: [usize; crate::geometry::calibration::HEIGHTS],
     /// Frames with flags (occlusion), by file.
@@ -33,20 +40,30 @@ pub struct Inspection {
 
 impl std::fmt::Display for Inspection {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let state = if self.complete {
+            "complete".to_string()
+        } else if self.marked_complete {
+            // A manifest may say complete while planned positions have no frame (a session
+            // assembled by hand from part of a plan): say so rather than call it complete.
+            format!(
+                "INCOMPLETE: marked complete, but {} planned position(s) have no frame",
+                self.missing
+            )
+        } else {
+            "INCOMPLETE: resume it with btfrig capture --resume".to_string()
+        };
+        let counted = if self.planned == 0 {
+            format!("{} frames (session.json lists no plan)", self.frames)
+        } else {
+            format!(
+                "{} of {} planned frames ({state})",
+                self.frames, self.planned
+            )
+        };
         writeln!(
             f,
-            "session {}: {} of {} planned frames ({}), {}x{} pixels, frames per height {:?}",
-            self.name,
-            self.frames,
-            self.planned,
-            if self.complete {
-                "complete"
-            } else {
-                "INCOMPLETE: resume it with btfrig capture --resume"
-            },
-            self.width,
-            self.height,
-            self.frames_per_height
+            "session {}: {counted}, {}x{} pixels, frames per height {:?}",
+            self.name, self.width, self.height, self.frames_per_height
         )?;
         writeln!(
             f,
@@ -64,7 +81,21 @@ impl std::fmt::Display for Inspection {
             writeln!(f, "BAD {file}: {why}")?;
         }
         if self.bad_frames.is_empty() {
-            write!(f, "all {} frame checksums verified", self.frames)?;
+            let unchecked = self.frames - self.verified;
+            match (self.verified, unchecked) {
+                (0, 0) => write!(f, "no frames")?,
+                (v, 0) => write!(f, "all {v} frame checksums verified")?,
+                (0, u) => write!(
+                    f,
+                    "no frame has a checksum (sha256) in session.json: {u} frame file(s) present \
+                     and readable, none verified"
+                )?,
+                (v, u) => write!(
+                    f,
+                    "{v} frame checksum(s) verified; {u} frame(s) have no sha256 in session.json \
+                     (present and readable, not verified)"
+                )?,
+            }
         }
         Ok(())
     }
@@ -76,13 +107,16 @@ pub fn inspect(dir: &Path) -> Result<Inspection, SessionError> {
     let mut per_height = [0; crate::geometry::calibration::HEIGHTS];
     let mut flagged = Vec::new();
     let mut bad = Vec::new();
+    let mut verified = 0;
     for frame in &m.frames {
         per_height[frame.height] += 1;
         if !frame.flags.is_empty() {
             flagged.push((frame.file.clone(), frame.flags.clone()));
         }
-        if let Err(why) = verify_frame(dir, frame) {
-            bad.push((frame.file.clone(), why));
+        match verify_frame(dir, frame) {
+            Ok(()) if frame.sha256.is_some() => verified += 1,
+            Ok(()) => {}
+            Err(why) => bad.push((frame.file.clone(), why)),
         }
     }
     let (entries, torn_lines) = journal::read(dir).unwrap_or_default();
@@ -96,11 +130,17 @@ pub fn inspect(dir: &Path) -> Result<Inspection, SessionError> {
                 .map(String::from)
         })
         .collect();
+    // Without a plan (a hand-made session) the frames are all there is.
+    let taken: std::collections::HashSet<usize> = m.frames.iter().map(|f| f.index).collect();
+    let missing = m.plan.iter().filter(|p| !taken.contains(&p.index)).count();
     Ok(Inspection {
         name: m.name.clone(),
-        complete: m.complete,
+        complete: m.complete && missing == 0,
+        marked_complete: m.complete,
         planned: m.plan.len(),
         frames: m.frames.len(),
+        verified,
+        missing,
         frames_per_height: per_height,
         flagged,
         bad_frames: bad,

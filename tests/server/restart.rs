@@ -29,6 +29,7 @@ impl Drop for Daemon {
 fn start(dir: &Path, run: usize) -> Daemon {
     let log = std::fs::File::create(dir.join(format!("serve-{run}.log"))).expect("log file");
     let mut child = Command::new(env!("CARGO_BIN_EXE_btfrig"))
+        .args(["--log-format", "json"])
         .args(["serve", "--listen", "127.0.0.1:0", "--config"])
         .arg(dir.join("config.toml"))
         .arg("--state-dir")
@@ -53,6 +54,57 @@ fn start(dir: &Path, run: usize) -> Daemon {
         child,
         server: Server::parse(&url).expect("url"),
     }
+}
+
+/// The daemon's log (`--log-format json`): one JSON object per line, no colour; an access line
+/// (method, path, status, latency) for requests, without the token; each captured frame and
+/// fit iteration at info level.
+fn check_log(path: &Path) {
+    let text = std::fs::read_to_string(path).expect("daemon log");
+    assert!(!text.contains("\x1b["), "colour codes in a file");
+    assert!(!text.contains(TOKEN), "the token is in the log");
+    let lines: Vec<serde_json::Value> = text
+        .lines()
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{l:?}: {e}")))
+        .collect();
+    let access: Vec<&serde_json::Value> = lines
+        .iter()
+        .filter(|v| v["target"] == "btfrig::access")
+        .collect();
+    assert!(
+        access.iter().any(|v| v["method"] == "POST"
+            && v["path"] == "/api/scans"
+            && v["status"] == 201
+            && v["latency_ms"].is_number()
+            && v["level"] == "INFO"),
+        "no access line for the submission"
+    );
+    assert!(
+        access
+            .iter()
+            .any(|v| v["method"] == "GET" && v["status"] == 200),
+        "no access line for a read"
+    );
+    let frame = lines
+        .iter()
+        .find(|v| v["message"] == "frame captured")
+        .expect("capture progress at info level");
+    assert!(
+        frame["level"] == "INFO" && frame["frame"].is_u64() && frame["total"].is_u64(),
+        "{frame}"
+    );
+    let fit = lines
+        .iter()
+        .find(|v| v["message"] == "fit progress")
+        .expect("fit progress at info level");
+    assert!(fit["iteration"].is_u64() && fit["rms"].is_number(), "{fit}");
+    assert!(
+        lines
+            .iter()
+            .any(|v| v["message"] == "capture ended" && v["outcome"].is_string()),
+        "the capture's end with its outcome as a field"
+    );
 }
 
 async fn wait_exit(child: &mut Child, within: Duration) -> std::process::ExitStatus {
@@ -144,6 +196,7 @@ async fn restart_mid_scan_resumes_and_loses_nothing() {
     assert!(kill.success());
     let status = wait_exit(&mut d.child, Duration::from_secs(15)).await;
     assert!(status.success(), "graceful exit: {status:?}");
+    check_log(&dir.path().join("serve-2.log"));
 
     // Run 3: the terminated scan resumes; the finished ones are untouched.
     let before = files_under(&dir.path().join("state/scans").join(&b));
