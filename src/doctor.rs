@@ -359,11 +359,16 @@ fn command_answers(path: &Path, program: &str) -> Check {
         };
     }
     match probe(path, &["--version"], limit) {
-        Ok(_) => Check::ok(
+        Ok((answered, _)) => Check::ok(
             NAME,
             format!(
-                "{} found and answers (`--version`; it was not asked to capture)",
-                path.display()
+                "{} found and runs (`--version` {}; it was not asked to capture)",
+                path.display(),
+                if answered {
+                    "answered"
+                } else {
+                    "exited with a failure status"
+                }
             ),
         ),
         Err(e) => Check::bad(

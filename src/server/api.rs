@@ -133,6 +133,8 @@ async fn dashboard(State(ctx): State<Arc<Ctx>>) -> Html<String> {
     // Its images are listed too, so that the page builds the figures before its load event
     // (a screenshot then shows them).
     let latest_images = latest_done.map(|s| files::images_in(&ctx.images_dir(&s.id)));
+    // And its speed-against-error curve: the report's solver and (iteration, seconds, rms).
+    let latest_curve = latest_done.and_then(|s| curve_of(&ctx.fit_dir(&s.id)));
     // The rig panel names the scans it mentions, which may be on no page shown.
     let rig = rig_snapshot(&ctx);
     let names: serde_json::Map<String, Value> = scans
@@ -147,11 +149,25 @@ async fn dashboard(State(ctx): State<Arc<Ctx>>) -> Html<String> {
         "live": live,
         "latest_done": latest_done,
         "latest_images": latest_images,
+        "latest_curve": latest_curve,
         "rig": rig,
     })
     .to_string()
     .replace('<', "\\u003c");
     Html(DASHBOARD.replacen("/*INITIAL*/null", &initial, 1))
+}
+
+/// The part of a fit's report.json the dashboard's speed-against-error curve draws: `solver`,
+/// `history` and `note`; `None` when the report is missing or unreadable (the page then asks
+/// for it).
+fn curve_of(fit_dir: &std::path::Path) -> Option<Value> {
+    let path = files::regular_file_in(fit_dir, "report.json")?;
+    let report: Value = serde_json::from_slice(&std::fs::read(path).ok()?).ok()?;
+    Some(json!({
+        "solver": report.get("solver"),
+        "history": report.get("history"),
+        "note": report.get("note"),
+    }))
 }
 
 /// Mutating requests need `Authorization: Bearer <token>`.
@@ -517,7 +533,8 @@ async fn image(
 #[utoipa::path(get, path = "/scans/{id}/frames/{index}", tag = "results",
     params(("id" = String, Path, description = "Scan id"), ("index" = usize, Path, description = "Plan index of the frame")),
     responses(
-        (status = 200, description = "The captured frame as recorded (PNG or TIFF), live during the capture", content_type = "image/png", body = Vec<u8>),
+        (status = 200, description = "The captured frame as recorded (PNG or TIFF), live during the capture",
+            content((Vec<u8> = "image/png"), (Vec<u8> = "image/tiff"))),
         (status = 400, description = "Malformed id or index", body = ErrorBody),
         (status = 404, description = "No such scan or frame", body = ErrorBody),
     ))]

@@ -20,25 +20,29 @@ fn no_colour_when_stderr_is_a_pipe() {
     assert!(!err.contains(ESC), "ANSI codes in a pipe: {err:?}");
 }
 
-/// stderr on a real pseudo-terminal: everything the child writes there, until it exits.
+/// stderr of `btfrig plan` on a real pseudo-terminal.
 fn stderr_on_a_terminal(no_color: Option<&str>) -> String {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let config = crate::write_config(dir.path(), "");
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_btfrig"));
+    cmd.args(["plan", "--config", &config])
+        .env("RUST_LOG", "debug")
+        .env_remove("NO_COLOR");
+    if let Some(v) = no_color {
+        cmd.env("NO_COLOR", v);
+    }
+    run_on_a_terminal(cmd)
+}
+
+/// Everything `cmd` writes to its stderr, a real pseudo-terminal, until it exits.
+fn run_on_a_terminal(mut cmd: Command) -> String {
     let mut pty = btfrig::rig::pty::open_pair().expect("pty");
     let slave = std::fs::OpenOptions::new()
         .read(true)
         .write(true)
         .open(&pty.slave_path)
         .expect("open the pty slave");
-    let dir = tempfile::tempdir().expect("tempdir");
-    let config = crate::write_config(dir.path(), "");
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_btfrig"));
-    cmd.args(["plan", "--config", &config])
-        .env("RUST_LOG", "debug")
-        .env_remove("NO_COLOR")
-        .stdout(Stdio::null())
-        .stderr(slave);
-    if let Some(v) = no_color {
-        cmd.env("NO_COLOR", v);
-    }
+    cmd.stdout(Stdio::null()).stderr(slave);
     let mut child = cmd.spawn().expect("spawn");
     serialport::SerialPort::set_timeout(&mut pty.master, Duration::from_millis(100))
         .expect("timeout");
@@ -73,6 +77,34 @@ fn colour_on_a_terminal_unless_no_color() {
     let plain = stderr_on_a_terminal(Some("1"));
     assert!(plain.contains("DEBUG"), "{plain:?}");
     assert!(!plain.contains(ESC), "NO_COLOR=1 still coloured: {plain:?}");
+}
+
+/// A capture on a terminal: a spinner with what happens while the rig opens and homes (the
+/// amount of work is not known yet), then a bar counting frames (cleared at the end); never a
+/// "0/0" bar.
+#[test]
+fn capture_progress_never_shows_an_empty_count() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let config = crate::write_config(
+        dir.path(),
+        "[rig.sim]\nspeedup = 25.0\n\
+         [plan]\nheights = [2]\nstart_deg = -40.0\nstop_deg = 40.0\nstep_deg = 20.0\n\
+         [camera]\nwidth = 96\nheight = 72\nfx = 195.0\nfy = 195.0\ncx = 47.5\ncy = 35.5\n",
+    );
+    let out = dir.path().join("session");
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_btfrig"));
+    cmd.args(["capture", "--config", &config, "--out"])
+        .arg(&out)
+        .env("NO_COLOR", "1")
+        .env_remove("RUST_LOG");
+    let seen = run_on_a_terminal(cmd);
+    assert!(out.join("session.json").is_file(), "capture failed: {seen}");
+    assert!(seen.contains("opening the rig on sim"), "{seen:?}");
+    assert!(
+        seen.contains("] 1/5 "),
+        "the bar counts the frames: {seen:?}"
+    );
+    assert!(!seen.contains("0/0"), "an empty count was shown: {seen:?}");
 }
 
 #[test]

@@ -142,6 +142,14 @@ async fn submit_capture_fit_and_download() {
             .any(|(d, lamp, moving)| d == "moving" && lamp.is_none() && *moving == Some(true)),
         "{doing:?}"
     );
+    // The capture never moves the arm with a lamp lit, and a lamp is named only when lit.
+    assert!(
+        doing
+            .iter()
+            .all(|(d, lamp, moving)| (d == "lit") == lamp.is_some()
+                && !(lamp.is_some() && *moving == Some(true))),
+        "{doing:?}"
+    );
     assert_eq!(
         doing.last(),
         Some(&("idle".to_string(), None, Some(false))),

@@ -1,6 +1,7 @@
 //! The dashboard in headless Chromium (Debian package `chromium`): the page's JavaScript renders
-//! the first page of the queue, the rig panel and a finished scan's figures; screenshots at a
-//! desktop and a phone size are saved as artefacts under target/tmp/.
+//! the first page of the queue, the rig panel (idle, and during a capture), a finished scan's
+//! figures and its speed-against-error curve; screenshots at a desktop and a phone size are saved
+//! as artefacts under target/tmp/.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -65,6 +66,81 @@ fn run_chromium_sized(
     reader.join().unwrap_or_default()
 }
 
+/// The DOM after the page's first render (`--dump-dom` prints it at the load event; a virtual
+/// time budget would never end, the event stream stays open). Retried in case a slow start
+/// missed the render: until it holds `<body data-ready>` and `want`.
+async fn dump_dom(bin: &Path, profile: &Path, url: &str, want: &str) -> String {
+    let mut dom = String::new();
+    for _ in 0..5 {
+        let (bin, profile, url) = (bin.to_path_buf(), profile.to_path_buf(), url.to_string());
+        dom = tokio::task::spawn_blocking(move || {
+            run_chromium(&bin, &profile, &["--dump-dom".into()], &url)
+        })
+        .await
+        .expect("chromium task");
+        if dom.contains("data-ready=\"1\"") && dom.contains(want) {
+            break;
+        }
+    }
+    dom
+}
+
+/// The text of the element `<TAG id="ID" ...>TEXT</TAG>` in a dumped DOM.
+fn text_of<'a>(dom: &'a str, id: &str) -> &'a str {
+    let open = format!("id=\"{id}\"");
+    let at = dom
+        .find(&open)
+        .unwrap_or_else(|| panic!("no #{id}:\n{dom}"));
+    let rest = &dom[at..];
+    let start = rest.find('>').expect("tag end") + 1;
+    let end = rest[start..].find('<').expect("text end");
+    &rest[start..start + end]
+}
+
+/// A screenshot of `url` at `(w, h)` saved as `target/tmp/server-dashboard-NAME.png` (the
+/// window's size, checked in the PNG header).
+async fn screenshot(bin: &Path, profile: &Path, url: &str, name: &str, (w, h): (u32, u32)) {
+    let shot =
+        PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("server-dashboard-{name}.png"));
+    let _ = std::fs::remove_file(&shot);
+    {
+        let (bin, profile, url, shot) = (
+            bin.to_path_buf(),
+            profile.to_path_buf(),
+            url.to_string(),
+            shot.clone(),
+        );
+        tokio::task::spawn_blocking(move || {
+            run_chromium_sized(
+                &bin,
+                &profile,
+                &[
+                    "--timeout=4000".into(),
+                    format!("--screenshot={}", shot.display()),
+                ],
+                &url,
+                (w, h),
+            )
+        })
+        .await
+        .expect("chromium task");
+    }
+    let png = std::fs::read(&shot).expect("screenshot written");
+    assert!(
+        png.starts_with(b"\x89PNG") && png.len() > 10_000,
+        "screenshot {} bytes",
+        png.len()
+    );
+    let be = |b: &[u8]| u32::from_be_bytes([b[0], b[1], b[2], b[3]]);
+    assert_eq!(
+        (be(&png[16..20]), be(&png[20..24])),
+        (w, h),
+        "{}",
+        shot.display()
+    );
+    println!("dashboard screenshot: {}", shot.display());
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn dashboard_renders_in_headless_chromium() {
     let Some(bin) = chromium() else {
@@ -97,22 +173,9 @@ async fn dashboard_renders_in_headless_chromium() {
     let url = format!("http://{}/", s.authority);
     let profile = ts.dir.path().join("chromium-profile");
 
-    // --dump-dom prints the DOM at the load event (a virtual time budget would never end: the
-    // event stream stays open). The page renders its embedded first page, the rig and the
-    // latest finished scan's figures before that event and then marks <body data-ready>;
-    // retry in case a slow start missed it.
-    let mut dom = String::new();
-    for _ in 0..5 {
-        let (bin, profile, url) = (bin.clone(), profile.clone(), url.clone());
-        dom = tokio::task::spawn_blocking(move || {
-            run_chromium(&bin, &profile, &["--dump-dom".into()], &url)
-        })
-        .await
-        .expect("chromium task");
-        if dom.contains("data-ready=\"1\"") && dom.contains("normals after") {
-            break;
-        }
-    }
+    // The page renders its embedded first page, the rig and the latest finished scan's figures
+    // before the load event and then marks <body data-ready>.
+    let dom = dump_dom(&bin, &profile, &url, "<polyline").await;
     assert!(
         dom.contains("data-ready=\"1\""),
         "page never finished its first render:\n{dom}"
@@ -160,44 +223,63 @@ async fn dashboard_renders_in_headless_chromium() {
         dom.contains(&format!("/api/scans/{done}/frames/")),
         "input frames and the last frame shown: {dom}"
     );
+    // Its speed-against-error curve: the report's (seconds, rms) history as a line.
+    assert!(
+        dom.contains("<polyline") && text_of(&dom, "curve").is_empty(),
+        "curve drawn:\n{dom}"
+    );
+    assert!(dom.contains(" s</div>") && dom.contains(": rms "), "{dom}");
 
-    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR"));
-    for (w, h) in [(1400, 1000), (390, 844)] {
-        let shot = dir.join(format!("server-dashboard-{w}x{h}.png"));
-        let _ = std::fs::remove_file(&shot);
-        {
-            let (bin, profile, url, shot) =
-                (bin.clone(), profile.clone(), url.clone(), shot.clone());
-            tokio::task::spawn_blocking(move || {
-                run_chromium_sized(
-                    &bin,
-                    &profile,
-                    &[
-                        "--timeout=4000".into(),
-                        format!("--screenshot={}", shot.display()),
-                    ],
-                    &url,
-                    (w, h),
-                )
-            })
-            .await
-            .expect("chromium task");
-        }
-        let png = std::fs::read(&shot).expect("screenshot written");
-        assert!(
-            png.starts_with(b"\x89PNG") && png.len() > 10_000,
-            "screenshot {} bytes",
-            png.len()
-        );
-        // The PNG's size is the window's: IHDR width and height.
-        let be = |b: &[u8]| u32::from_be_bytes([b[0], b[1], b[2], b[3]]);
-        assert_eq!(
-            (be(&png[16..20]), be(&png[20..24])),
-            (w, h),
-            "{}",
-            shot.display()
-        );
-        println!("dashboard screenshot: {}", shot.display());
+    // The page at a desktop and a phone width, and the whole page with the figures further
+    // down in a tall window.
+    for (name, size) in [
+        ("1400x1000", (1400, 1000)),
+        ("390x844", (390, 844)),
+        ("full-1400x3200", (1400, 3200)),
+    ] {
+        screenshot(&bin, &profile, &url, name, size).await;
     }
     ts.stop().await;
+
+    // During a capture (slowed to ~18 s) the rig panel says in words which lamp is lit or that
+    // the arm moves, and names the scan; never "idle".
+    let slow = TestServer::start(0.5).await;
+    let s = slow.server.clone();
+    let id = submit(&s, r#"{"name": "slow pot"}"#).await;
+    wait_for(&s, &id, Duration::from_secs(30), |v| frames_done(v) >= 1).await;
+    let url = format!("http://{}/", s.authority);
+    let profile = slow.dir.path().join("chromium-profile");
+    let dom = dump_dom(&bin, &profile, &url, "capturing scan").await;
+    let after = scan(&s, &id).await;
+    assert_eq!(
+        state(&after),
+        "capturing",
+        "the capture ended before the page was read; slow it down: {after}"
+    );
+    let head = text_of(&dom, "rig-state");
+    let lit =
+        head.starts_with("Lamp ") && head.contains(" lit at ") && head.ends_with("; arm still");
+    let moving = head.starts_with("Arm moving to ") && head.ends_with("; no lamp lit");
+    let still = head.starts_with("Arm still at ") && head.ends_with("; no lamp lit");
+    assert!(
+        lit || moving || still,
+        "rig panel during a capture: {head:?}"
+    );
+    assert_eq!(
+        dom.contains("id=\"rig-state\" class=\"lit\""),
+        lit,
+        "highlighted exactly when lit:\n{dom}"
+    );
+    assert!(
+        text_of(&dom, "rig-detail").contains("capturing scan “slow pot”"),
+        "{dom}"
+    );
+    assert!(
+        text_of(&dom, "live").starts_with("slow pot: capturing, "),
+        "{dom}"
+    );
+    screenshot(&bin, &profile, &url, "capturing-1400x1000", (1400, 1000)).await;
+    let r = post(&s, &format!("/api/scans/{id}/cancel"), None, Some(TOKEN)).await;
+    assert!(r.status == 200 || r.status == 202, "{}", r.text());
+    slow.stop().await;
 }

@@ -8,6 +8,7 @@
 mod api;
 mod common;
 mod dashboard;
+mod listing;
 mod load;
 mod openapi;
 mod restart;
