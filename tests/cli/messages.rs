@@ -1,6 +1,6 @@
 //! Messages people read, pinned: `replay`'s checksum and completeness lines say what was
 //! checked, `replay --out` takes `fit`'s options, and `calibration` on a directory without a
-//! history says so and creates nothing.
+//! history says so and creates nothing; the README counts the plan it describes.
 
 use std::path::Path;
 
@@ -152,5 +152,34 @@ fn calibration_without_a_history_says_so_and_creates_nothing() {
         std::fs::read_dir(&state).expect("read").count(),
         0,
         "nothing written into the state directory"
+    );
+}
+
+/// The README's description of the demo's plan is the embedded default's plan.
+#[test]
+fn the_readme_counts_the_plan_it_describes() {
+    let out = btfrig(&["plan", "--json"], &[]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let plan: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    let mut per_height = std::collections::BTreeMap::<u64, usize>::new();
+    for p in plan["positions"].as_array().expect("positions") {
+        *per_height
+            .entry(p["height"].as_u64().expect("height"))
+            .or_default() += 1;
+    }
+    let counts: Vec<String> = per_height.values().map(usize::to_string).collect();
+    let total: usize = per_height.values().sum();
+    let sentence = format!("{} = {total} frames", counts.join(" + "));
+    let readme = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/README.md"))
+        .expect("README.md");
+    // Line breaks as spaces.
+    let readme = readme.split_whitespace().collect::<Vec<_>>().join(" ");
+    assert!(
+        readme.contains(&sentence),
+        "README.md should say {sentence:?} (3 heights)"
+    );
+    assert!(
+        readme.contains(&format!("{} lamp heights x 35 angles", per_height.len())),
+        "README.md names the heights"
     );
 }
