@@ -6,6 +6,7 @@ pub mod camera;
 pub mod capture;
 pub mod config;
 pub mod fit;
+pub mod flock;
 pub mod geometry;
 pub mod model;
 pub mod rig;

@@ -99,15 +99,27 @@ Each frame is written atomically and journalled (log.jsonl, fsynced) before the 
 so an interrupted capture (Ctrl-C, SIGTERM, a crash, a power cut) continues with --resume DIR,
 which verifies every frame's checksum and retakes what is missing or damaged.
 
+A resume uses the session's own capture.toml: only the port (--port, when the rig's device name
+changed or a simulator was restarted) and the simulator's speed-up (--speedup) may be overridden;
+a --config that differs in anything else is refused with the differing keys. Resuming a complete
+session does nothing (no rig, no write). One capture at a time per session (capture.lock) and
+per port: a second one is refused with the holder's pid.
+
+A capture never clears an emergency stop or a motor fault: it refuses and says so; an operator
+runs `btfrig rig reset --port PORT` after checking the rig. Ctrl-C: lamps off, the current
+motion finished, session resumable; Ctrl-C again (or SIGUSR1, which `btfrig rig stop --port`
+sends) is an emergency stop.
+
 Examples:
     btfrig capture --config config/default.toml --out sessions/pot1
     btfrig capture --resume sessions/pot1
+    btfrig capture --resume sessions/pot1 --port /dev/ttyUSB1
     btfrig capture --config lab.toml --port /dev/ttyUSB0 --out sessions/pot2";
 
 #[derive(Debug, Args)]
 struct CaptureArgs {
-    /// Config file (TOML); the embedded default when omitted (with --resume: the config saved
-    /// in the session).
+    /// Config file (TOML); the embedded default when omitted. With --resume the session's own
+    /// capture.toml is used: a --config must not differ from it (but for port and speed-up).
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
     /// New session directory (must not exist or be empty).
@@ -121,7 +133,7 @@ struct CaptureArgs {
     /// Continue the interrupted session in DIR.
     #[arg(long, value_name = "DIR")]
     resume: Option<PathBuf>,
-    /// Serial device or `sim` (overrides rig.port).
+    /// Serial device or `sim` (overrides rig.port; with --resume: the rig's port now).
     #[arg(long, value_name = "PATH|sim")]
     port: Option<String>,
     /// Simulated rig's time compression (overrides rig.sim.speedup).

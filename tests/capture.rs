@@ -231,7 +231,8 @@ fn a_corrupted_frame_is_detected_on_resume_named_and_retaken() {
         "{inspection}"
     );
 
-    let (store, report) = SessionStore::resume(&session).expect("resume");
+    let lock = btfrig::session::lock::SessionLock::acquire(&session).expect("lock");
+    let (store, report) = SessionStore::resume(&session, lock).expect("resume");
     assert_eq!(report.rejected.len(), 1, "{report:?}");
     assert_eq!(report.rejected[0].0, "frames/0003.png");
     assert!(report.rejected[0].1.contains("checksum"), "{report:?}");
@@ -318,7 +319,7 @@ fn a_flaky_camera_command_is_retried_and_a_broken_one_leaves_a_resumable_session
         .block_on(capture(&config, &broken, false, &|_| {}, no_cancel()))
         .expect_err("a broken camera ends the capture");
     assert!(
-        matches!(err, CaptureError::Camera { index: 0, .. }),
+        matches!(err.cause(), CaptureError::Camera { index: 0, .. }),
         "{err}"
     );
     let text = err.to_string();
@@ -326,6 +327,7 @@ fn a_flaky_camera_command_is_retried_and_a_broken_one_leaves_a_resumable_session
         text.contains("camera not found") && text.contains("camera.sh"),
         "{text}"
     );
+    assert!(text.contains("--resume"), "says how to continue: {text}");
     assert!(err.resumable());
     // Fixed, the capture continues from where it stopped.
     std::fs::write(root.join("mode"), "ok").expect("mode");
@@ -610,9 +612,12 @@ fn sigterm_makes_the_rig_safe_and_leaves_a_resumable_session() {
         .find(|e| e.kind == Kind::Session)
         .expect("lifecycle");
     assert_eq!(last_session.data["what"], "interrupted");
+    // Lamps off and the current motion finished, without a STOP (which would latch an estop
+    // that only an operator may clear).
     assert!(entries.iter().any(|e| e.kind == Kind::Note
         && e.data["what"] == "safe state"
-        && e.data.contains_key("stop")));
+        && e.data["emergency_stop"] == false
+        && e.data["motion"] != "still moving"));
     let m = Manifest::load(&session).expect("manifest");
     assert!(!m.complete && m.frames.len() < m.plan.len());
 

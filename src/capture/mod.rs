@@ -4,8 +4,10 @@
 //! lamp on, settle, trigger, frame, lamp off) and nothing else; bytes on disk go through
 //! `session::store`, bytes on the wire through `rig::driver`.
 
+pub mod error;
 pub mod occlusion;
 pub mod occlusion_data;
 pub mod replay;
+pub mod resume;
 pub mod run;
 pub mod source;

@@ -9,8 +9,11 @@ use std::time::{Duration, Instant};
 use serde_json::json;
 use tokio::sync::{broadcast, watch};
 
+use super::error::retryable;
+pub use super::error::CaptureError;
+use super::resume::{already_complete, check_resume_config};
+pub use super::resume::{resume_config, saved_config};
 use super::source::{Shot, Source};
-use crate::camera::CameraError;
 use crate::config::{CameraBackend, Config};
 use crate::rig::driver::{Rig, RigError, RigEvent, RigOptions};
 use crate::rig::plan::Plan;
@@ -18,10 +21,10 @@ use crate::rig::sim::SimOptions;
 use crate::rig::transport::Connector;
 use crate::session::format::{planned, CameraRecord, PlannedPosition, Response, RigRecord};
 use crate::session::journal::Kind;
-use crate::session::store::{now, ResumeReport, SessionStore, StoreError};
+use crate::session::lock::SessionLock;
+use crate::session::store::{now, ResumeReport, SessionStore};
 use crate::session::{FrameRecord, Manifest, FORMAT_VERSION};
 use crate::synth::session::{plan_stats, session_manifest, write_truth};
-use crate::synth::SynthError;
 
 /// The config a session was captured with, saved beside its manifest.
 pub const CONFIG_FILE: &str = "capture.toml";
@@ -70,6 +73,8 @@ pub struct CaptureSummary {
     /// Positions captured again after a link loss.
     pub retried_positions: usize,
     pub complete: bool,
+    /// `--resume` found the session complete and did nothing (no rig, no write).
+    pub already_complete: bool,
     pub wall_seconds: f64,
     /// Mean time to commit one frame (write, fsync, journal fsync, manifest), ms.
     pub commit_ms_mean: f64,
@@ -77,6 +82,15 @@ pub struct CaptureSummary {
 
 impl std::fmt::Display for CaptureSummary {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        if self.already_complete {
+            return write!(
+                f,
+                "{}: already complete ({} of {} frames, every checksum verified); nothing to do",
+                self.dir.display(),
+                self.frames,
+                self.total
+            );
+        }
         write!(
             f,
             "{}: {} of {} frames on disk ({} captured now{}), {} flagged, {:.1} s, \
@@ -102,66 +116,47 @@ impl std::fmt::Display for CaptureSummary {
     }
 }
 
-/// Why a capture stopped early.
-#[derive(Debug, thiserror::Error)]
-pub enum CaptureError {
-    #[error("{0}")]
-    Setup(String),
-    #[error(transparent)]
-    Store(#[from] StoreError),
-    #[error(transparent)]
-    Synth(#[from] SynthError),
-    /// Not `#[from]`: that would make the error its own source and print it twice.
-    #[error("rig: {0}")]
-    Rig(RigError),
-    #[error("camera, plan position {index}: {error}")]
-    Camera { index: usize, error: CameraError },
-    #[error(
-        "capture interrupted with {done} of {total} frames on disk; the rig is safe; \
-         continue with `btfrig capture --resume {}`", dir.display()
-    )]
-    Interrupted {
-        done: usize,
-        total: usize,
-        dir: PathBuf,
-    },
-}
-
-impl CaptureError {
-    /// A failure that leaves a session worth resuming (everything but setup problems).
-    pub fn resumable(&self) -> bool {
-        !matches!(self, CaptureError::Setup(_))
-    }
-}
-
 fn validate(config: &Config) -> Result<(), CaptureError> {
     config
         .validate()
         .map_err(|e| CaptureError::Setup(e.to_string()))
 }
 
-/// The config saved in a session directory by [`capture`], if any.
-pub fn saved_config(dir: &Path) -> Result<Option<Config>, CaptureError> {
-    let path = dir.join(CONFIG_FILE);
-    if !path.exists() {
-        return Ok(None);
-    }
-    Config::load(&path)
-        .map(Some)
-        .map_err(|e| CaptureError::Setup(format!("{}: {e}", path.display())))
-}
-
 /// Runs (or with `resume`, continues) the capture of `config`'s plan into `dir` on the rig
-/// `config.rig.port` names. `cancel` turning true stops at once with the rig made safe; the
-/// session stays resumable.
+/// `config.rig.port` names. `cancel` turning true stops after making the rig safe (lamps off,
+/// the current motion finished); the session stays resumable.
 pub async fn capture(
     config: &Config,
     dir: &Path,
     resume: bool,
     progress: &(dyn Fn(&CaptureProgress) + Sync),
-    mut cancel: watch::Receiver<bool>,
+    cancel: watch::Receiver<bool>,
 ) -> Result<CaptureSummary, CaptureError> {
-    validate(config)?;
+    capture_with_estop(config, dir, resume, progress, cancel, None).await
+}
+
+/// [`capture`], plus `estop`: turning true sends the rig an emergency STOP at once (it jumps
+/// the driver's queue) and ends the capture; the stop stays latched until an operator resets.
+pub async fn capture_with_estop(
+    config: &Config,
+    dir: &Path,
+    resume: bool,
+    progress: &(dyn Fn(&CaptureProgress) + Sync),
+    mut cancel: watch::Receiver<bool>,
+    estop: Option<watch::Receiver<bool>>,
+) -> Result<CaptureSummary, CaptureError> {
+    let started = Instant::now();
+    let lock = match begin(config, dir, resume, started)? {
+        Begin::Done(summary) => return Ok(summary),
+        Begin::Locked(lock) => lock,
+    };
+    let (mut source, _scratch) = open_source(config)?;
+    // A resumed session is opened (and its frames verified) before the rig: with nothing left to
+    // take, the rig is not touched at all.
+    let prepared = match prepare(dir, resume, lock, started)? {
+        Prepared::Finished(summary) => return Ok(summary),
+        prepared => prepared,
+    };
     progress(&CaptureProgress {
         done: 0,
         total: 0,
@@ -173,12 +168,73 @@ pub async fn capture(
         message: format!("opening the rig on {}", config.rig.port),
     });
     let rig = tokio::select! {
-        rig = open_rig(config) => rig?,
-        _ = cancelled(&mut cancel) => {
-            return Err(CaptureError::Setup("cancelled while opening the rig".into()));
-        }
+        rig = open_rig(config, dir, resume) => rig,
+        _ = cancelled(&mut cancel) => Err(CaptureError::Setup("cancelled while opening the rig".into())),
     };
-    capture_on(&rig, config, dir, resume, progress, cancel).await
+    let rig = match (rig, &prepared) {
+        (Ok(rig), _) => rig,
+        (Err(e), Prepared::Resumed(store, _)) => return Err(ended_in(store, e, &config.rig.port)),
+        (Err(e), _) => return Err(e),
+    };
+    let (store, report) = prepared.into_store(config, dir, &source)?;
+    run_on(
+        &rig,
+        store,
+        report,
+        &mut source,
+        config,
+        progress,
+        cancel,
+        estop,
+        started,
+    )
+    .await
+}
+
+/// A session ready for the rig.
+enum Prepared {
+    /// Resumed: frames verified, what is missing pending.
+    Resumed(SessionStore, ResumeReport),
+    /// New: created once the rig is open (a rig that cannot be opened leaves no session).
+    New(SessionLock),
+    /// Resumed, and nothing was missing: marked complete without the rig.
+    Finished(CaptureSummary),
+}
+
+fn prepare(
+    dir: &Path,
+    resume: bool,
+    lock: SessionLock,
+    started: Instant,
+) -> Result<Prepared, CaptureError> {
+    if !resume {
+        return Ok(Prepared::New(lock));
+    }
+    let (store, report) = SessionStore::resume(dir, lock)?;
+    if store.pending().is_empty() {
+        return finish_offline(store, report, started).map(Prepared::Finished);
+    }
+    Ok(Prepared::Resumed(store, report))
+}
+
+impl Prepared {
+    fn into_store(
+        self,
+        config: &Config,
+        dir: &Path,
+        source: &Source,
+    ) -> Result<(SessionStore, ResumeReport), CaptureError> {
+        match self {
+            Prepared::Resumed(store, report) => Ok((store, report)),
+            Prepared::New(lock) => Ok((
+                create_session(config, dir, source, lock)?,
+                ResumeReport::default(),
+            )),
+            Prepared::Finished(_) => Err(CaptureError::Setup(
+                "the session is complete: nothing to capture".into(),
+            )),
+        }
+    }
 }
 
 /// [`capture`] on a rig that is already open (the HTTP service keeps one; tests reach its
@@ -189,24 +245,113 @@ pub async fn capture_on(
     dir: &Path,
     resume: bool,
     progress: &(dyn Fn(&CaptureProgress) + Sync),
-    mut cancel: watch::Receiver<bool>,
+    cancel: watch::Receiver<bool>,
 ) -> Result<CaptureSummary, CaptureError> {
     let started = Instant::now();
+    let lock = match begin(config, dir, resume, started)? {
+        Begin::Done(summary) => return Ok(summary),
+        Begin::Locked(lock) => lock,
+    };
+    let (mut source, _scratch) = open_source(config)?;
+    let (store, report) = match prepare(dir, resume, lock, started)? {
+        Prepared::Finished(summary) => return Ok(summary),
+        prepared => prepared.into_store(config, dir, &source)?,
+    };
+    run_on(
+        rig,
+        store,
+        report,
+        &mut source,
+        config,
+        progress,
+        cancel,
+        None,
+        started,
+    )
+    .await
+}
+
+/// How a capture starts.
+enum Begin {
+    /// `--resume` of a complete session: nothing to do, nothing written.
+    Done(CaptureSummary),
+    /// The session directory is ours.
+    Locked(SessionLock),
+}
+
+/// The checks before anything is written, then the session's lock.
+fn begin(
+    config: &Config,
+    dir: &Path,
+    resume: bool,
+    started: Instant,
+) -> Result<Begin, CaptureError> {
     validate(config)?;
-    // The command camera's files land outside the session, in a directory of this process.
+    if resume {
+        if let Some(summary) = already_complete(dir, started) {
+            return Ok(Begin::Done(summary));
+        }
+        check_resume_config(dir, config)?;
+    } else {
+        SessionStore::check_new(dir)?;
+    }
+    Ok(Begin::Locked(SessionLock::acquire(dir)?))
+}
+
+/// The camera backend, with a scratch directory of this process for a command camera's files.
+fn open_source(config: &Config) -> Result<(Source, PathBuf), CaptureError> {
     let scratch = std::env::temp_dir().join(format!("btfrig-camera-{}", std::process::id()));
     std::fs::create_dir_all(&scratch)
         .map_err(|e| CaptureError::Setup(format!("{}: {e}", scratch.display())))?;
-    let mut source = Source::from_config(config, &scratch)?;
-    let (mut store, report) = if resume {
-        // `resume` journals what it found (kept, rejected, removed).
-        SessionStore::resume(dir)?
-    } else {
-        (
-            create_session(config, dir, &source)?,
-            ResumeReport::default(),
-        )
-    };
+    Ok((Source::from_config(config, &scratch)?, scratch))
+}
+
+/// A resumed session with every frame already on disk: marked complete without the rig.
+fn finish_offline(
+    mut store: SessionStore,
+    report: ResumeReport,
+    started: Instant,
+) -> Result<CaptureSummary, CaptureError> {
+    let complete = store.finish()?;
+    let m = store.manifest();
+    Ok(CaptureSummary {
+        dir: store.dir().to_path_buf(),
+        captured: 0,
+        frames: m.frames.len(),
+        total: m.plan.len(),
+        kept: report.kept,
+        rejected: report.rejected,
+        flagged: m.frames.iter().filter(|f| !f.flags.is_empty()).count(),
+        retried_positions: 0,
+        complete,
+        already_complete: false,
+        wall_seconds: started.elapsed().as_secs_f64(),
+        commit_ms_mean: 0.0,
+    })
+}
+
+/// `e`, ended in `store`'s session: with what is on disk and how to continue.
+fn ended_in(store: &SessionStore, e: CaptureError, port: &str) -> CaptureError {
+    e.ended(
+        store.manifest().frames.len(),
+        store.manifest().plan.len(),
+        store.dir().to_path_buf(),
+        port,
+    )
+}
+
+#[allow(clippy::too_many_arguments)]
+async fn run_on(
+    rig: &Rig,
+    mut store: SessionStore,
+    report: ResumeReport,
+    source: &mut Source,
+    config: &Config,
+    progress: &(dyn Fn(&CaptureProgress) + Sync),
+    mut cancel: watch::Receiver<bool>,
+    mut estop: Option<watch::Receiver<bool>>,
+    started: Instant,
+) -> Result<CaptureSummary, CaptureError> {
     let total = store.manifest().plan.len();
     if let Some(sim) = rig.sim() {
         source.follow_pulses(sim.subscribe_triggers());
@@ -215,23 +360,25 @@ pub async fn capture_on(
     let mut run = Run {
         rig,
         store: &mut store,
-        source: &mut source,
+        source,
         events: &mut events,
         settle: Duration::ZERO,
         reconnected: false,
         occlusion: None,
     };
     let outcome = tokio::select! {
-        r = run.session(config, started, total, progress) => Some(r),
-        _ = cancelled(&mut cancel) => None,
+        r = run.session(config, started, total, progress) => Outcome::Ran(r),
+        _ = cancelled(&mut cancel) => Outcome::Cancelled,
+        _ = raised(&mut estop) => Outcome::EmergencyStop,
     };
     drop(run);
+    let port = config.rig.port.as_str();
     match outcome {
-        Some(Ok(stats)) => {
-            make_safe(rig, &mut store, false).await;
+        Outcome::Ran(Ok(stats)) => {
+            make_safe(rig, &mut store).await;
             let complete = store.finish()?;
             Ok(CaptureSummary {
-                dir: dir.to_path_buf(),
+                dir: store.dir().to_path_buf(),
                 captured: stats.captured,
                 frames: store.manifest().frames.len(),
                 total,
@@ -240,21 +387,45 @@ pub async fn capture_on(
                 flagged: stats.flagged,
                 retried_positions: stats.retried,
                 complete,
+                already_complete: false,
                 wall_seconds: started.elapsed().as_secs_f64(),
                 commit_ms_mean: stats.commit_ms / stats.captured.max(1) as f64,
             })
         }
-        None => {
-            // Cancelled: stop motion and lamps before anything else.
-            make_safe(rig, &mut store, true).await;
+        Outcome::Cancelled => {
+            make_safe(rig, &mut store).await;
             Err(interrupted(&mut store, "cancelled"))
         }
-        Some(Err(e)) => {
-            make_safe(rig, &mut store, false).await;
+        Outcome::EmergencyStop => {
+            // STOP first: it halts motion and switches every lamp off on the rig itself.
+            let r = tokio::time::timeout(Duration::from_secs(3), rig.stop()).await;
+            tracing::warn!(result = ?r, "emergency stop sent to the rig");
+            let _ = store.journal().record(
+                Kind::Note,
+                json!({"what": "emergency stop", "by": "operator", "result": format!("{r:?}")}),
+            );
+            let e = CaptureError::RigHalted {
+                state: "was stopped by the operator's emergency stop (estop latched)".into(),
+                port: port.to_string(),
+            };
             let _ = store.note_session("failed", json!({"error": e.to_string()}));
-            Err(e)
+            Err(ended_in(&store, e, port))
+        }
+        Outcome::Ran(Err(e)) => {
+            if !e.halted() {
+                make_safe(rig, &mut store).await;
+            }
+            let _ = store.note_session("failed", json!({"error": e.to_string()}));
+            Err(ended_in(&store, e, port))
         }
     }
+}
+
+/// How the loop ended.
+enum Outcome {
+    Ran(Result<LoopStats, CaptureError>),
+    Cancelled,
+    EmergencyStop,
 }
 
 async fn cancelled(cancel: &mut watch::Receiver<bool>) {
@@ -269,6 +440,14 @@ async fn cancelled(cancel: &mut watch::Receiver<bool>) {
     }
 }
 
+/// Resolves when the (optional) flag turns true; never without one.
+async fn raised(flag: &mut Option<watch::Receiver<bool>>) {
+    match flag {
+        Some(rx) => cancelled(rx).await,
+        None => std::future::pending().await,
+    }
+}
+
 fn interrupted(store: &mut SessionStore, why: &str) -> CaptureError {
     let done = store.manifest().frames.len();
     let total = store.manifest().plan.len();
@@ -280,35 +459,60 @@ fn interrupted(store: &mut SessionStore, why: &str) -> CaptureError {
     }
 }
 
-/// Lamps off and (when `stop`) motion halted by an emergency stop, best effort: called on the
-/// way out, when the link may be gone.
-async fn make_safe(rig: &Rig, store: &mut SessionStore, stop: bool) {
+/// On the way out, best effort (the link may be gone): lamps off and the current motion
+/// finished. No STOP: a cancel is not an emergency, and a STOP would latch an estop that only
+/// an operator may clear. (The emergency stop is [`capture_with_estop`]'s `estop`, the service's
+/// `POST /api/rig/stop`, or the rig's own button.)
+async fn make_safe(rig: &Rig, store: &mut SessionStore) {
     let timeout = Duration::from_secs(3);
-    if stop {
-        let r = tokio::time::timeout(timeout, rig.stop()).await;
+    let Ok(Ok(status)) = tokio::time::timeout(timeout, rig.status()).await else {
         let _ = store.journal().record(
             Kind::Note,
-            json!({"what": "safe state", "stop": format!("{r:?}")}),
+            json!({"what": "safe state", "result": "rig not reachable", "emergency_stop": false}),
         );
+        return;
+    };
+    let mut lamp_off = None;
+    if let Some(h) = status.lamp {
+        let r = tokio::time::timeout(timeout, rig.lamp(h, false)).await;
+        lamp_off = Some(format!("lamp {h}: {r:?}"));
     }
-    if let Ok(Ok(status)) = tokio::time::timeout(timeout, rig.status()).await {
-        if let Some(h) = status.lamp {
-            let r = tokio::time::timeout(timeout, rig.lamp(h, false)).await;
-            let _ = store.journal().record(
-                Kind::Note,
-                json!({"what": "safe state", "lamp_off": h, "result": format!("{r:?}")}),
-            );
+    let mut motion = "none";
+    if status.moving {
+        // A move takes seconds at most; the HELLO capabilities bound it.
+        let limit = rig.capabilities().map_or(60_000, |c| c.home_timeout_ms());
+        let until = Instant::now() + Duration::from_millis(u64::from(limit));
+        motion = "still moving";
+        while Instant::now() < until {
+            tokio::time::sleep(Duration::from_millis(50)).await;
+            if matches!(tokio::time::timeout(timeout, rig.status()).await, Ok(Ok(s)) if !s.moving) {
+                motion = "finished";
+                break;
+            }
         }
     }
+    let _ = store.journal().record(
+        Kind::Note,
+        json!({"what": "safe state", "lamp_off": lamp_off, "motion": motion, "emergency_stop": false}),
+    );
     let _ = store.journal().sync();
 }
 
-async fn open_rig(config: &Config) -> Result<Rig, CaptureError> {
+/// Opens the rig `config.rig.port` names. A resumed session whose recorded device is gone
+/// gets [`CaptureError::PortGone`] (and the `--port NEW` to give).
+async fn open_rig(config: &Config, dir: &Path, resume: bool) -> Result<Rig, CaptureError> {
     let options = RigOptions::from_config(&config.rig);
-    let rig = if config.rig.port == "sim" {
+    let port = &config.rig.port;
+    if resume && port != "sim" && !Path::new(port).exists() {
+        return Err(CaptureError::PortGone {
+            port: port.clone(),
+            dir: dir.to_path_buf(),
+        });
+    }
+    let rig = if port == "sim" {
         Rig::open_sim(SimOptions::from_config(&config.rig.sim), options).await?
     } else {
-        Rig::open(Connector::new(&config.rig.port, options.baud), options).await?
+        Rig::open(Connector::new(port, options.baud), options).await?
     };
     Ok(rig)
 }
@@ -319,6 +523,7 @@ fn create_session(
     config: &Config,
     dir: &Path,
     source: &Source,
+    lock: SessionLock,
 ) -> Result<SessionStore, CaptureError> {
     let plan = Plan::from_config(config).map_err(|e| CaptureError::Setup(e.to_string()))?;
     let manifest = match source.synthetic() {
@@ -331,8 +536,9 @@ fn create_session(
         }
         None => lab_manifest(config, &plan)?,
     };
-    let store = SessionStore::create(dir, manifest)?;
-    let text = toml::to_string_pretty(config)
+    let store = SessionStore::create(dir, manifest, lock)?;
+    // The session keeps its config, without secrets (it is downloaded, archived, shared).
+    let text = toml::to_string_pretty(&config.without_secrets())
         .map_err(|e| CaptureError::Setup(format!("saving the config: {e}")))?;
     store.write_file(CONFIG_FILE, text.as_bytes())?;
     match source.synthetic() {
@@ -471,17 +677,7 @@ impl Run<'_> {
             Kind::Note,
             json!({"what": "rig", "port": config.rig.port, "capabilities": format!("{caps:?}")}),
         )?;
-        let status = self
-            .exchange(json!({"cmd": "STAT"}), self.rig.status())
-            .await?;
-        if status.estop || status.fault.is_some() {
-            self.exchange(json!({"cmd": "RESET"}), self.rig.reset())
-                .await?;
-        }
-        if !status.homed || status.estop || status.fault.is_some() {
-            self.exchange(json!({"cmd": "HOME"}), self.rig.home())
-                .await?;
-        }
+        self.ready_rig(&config.rig.port).await?;
         self.occlusion = super::occlusion_data::OcclusionData::load(self.store, config);
         let pending = self.store.pending();
         let mut stats = LoopStats::default();
@@ -499,15 +695,17 @@ impl Run<'_> {
                             Kind::Note,
                             json!({"what": "position retried", "index": position.index, "error": e.to_string()}),
                         )?;
-                        self.settle_rig().await?;
+                        self.settle_rig(&config.rig.port).await?;
                     }
                     Err(e) => return Err(e),
                 }
                 if attempt >= POSITION_ATTEMPTS {
-                    return Err(CaptureError::Setup(format!(
-                        "plan position {} failed {POSITION_ATTEMPTS} times (the rig kept reconnecting)",
-                        position.index
-                    )));
+                    return Err(CaptureError::Rig(RigError::Disconnected {
+                        reason: format!(
+                            "plan position {} failed {POSITION_ATTEMPTS} times (the rig kept reconnecting)",
+                            position.index
+                        ),
+                    }));
                 }
                 stats.retried += 1;
                 tracing::warn!(
@@ -543,19 +741,48 @@ impl Run<'_> {
         Ok(stats)
     }
 
+    /// Before the first position: the rig answers, is neither stopped nor faulted, and is
+    /// homed. A link lost on the way (during the first HOME, say) goes through the driver's
+    /// reconnect: the next command waits for it, and the recovery homes the rig.
+    async fn ready_rig(&mut self, port: &str) -> Result<(), CaptureError> {
+        let mut attempt = 0;
+        loop {
+            attempt += 1;
+            let ready = async {
+                let s = self
+                    .exchange(json!({"cmd": "STAT"}), self.rig.status())
+                    .await?;
+                halted(&s, port)?;
+                if !s.homed {
+                    self.exchange(json!({"cmd": "HOME"}), self.rig.home())
+                        .await?;
+                }
+                Ok(())
+            }
+            .await;
+            match ready {
+                Err(e) if attempt < POSITION_ATTEMPTS && retryable(&e) => {
+                    tracing::warn!(error = %e, "the rig is not ready yet; trying again once the link is back");
+                    self.store.journal().record(
+                        Kind::Note,
+                        json!({"what": "rig not ready; retried", "error": e.to_string()}),
+                    )?;
+                }
+                other => return other,
+            }
+        }
+    }
+
     /// After a reconnect or a refused command: wait for the arm to stop, home it if it lost
-    /// its position, so that the position can be taken again from a known state.
-    async fn settle_rig(&mut self) -> Result<(), CaptureError> {
+    /// its position, so that the position can be taken again from a known state. A latched
+    /// estop or fault ends the capture: clearing it is an operator's decision.
+    async fn settle_rig(&mut self, port: &str) -> Result<(), CaptureError> {
         let deadline = Instant::now() + Duration::from_secs(60);
         loop {
             let s = self
                 .exchange(json!({"cmd": "STAT"}), self.rig.status())
                 .await?;
-            if s.estop || s.fault.is_some() {
-                self.exchange(json!({"cmd": "RESET"}), self.rig.reset())
-                    .await?;
-                continue;
-            }
+            halted(&s, port)?;
             if !s.moving {
                 if !s.homed {
                     self.exchange(json!({"cmd": "HOME"}), self.rig.home())
@@ -684,31 +911,17 @@ impl Run<'_> {
     }
 }
 
-impl From<RigError> for CaptureError {
-    fn from(e: RigError) -> Self {
-        CaptureError::Rig(e)
-    }
-}
-
-impl From<std::io::Error> for CaptureError {
-    fn from(e: std::io::Error) -> Self {
-        CaptureError::Store(StoreError::Io {
-            path: PathBuf::from(crate::session::journal::JOURNAL),
-            source: e,
-        })
-    }
-}
-
-/// Errors after which capturing the same position again may work.
-fn retryable(e: &CaptureError) -> bool {
-    match e {
-        CaptureError::Rig(RigError::Disconnected { .. } | RigError::Timeout { .. }) => true,
-        // A command that raced a recovery's homing.
-        CaptureError::Rig(RigError::Device { name, .. }) => {
-            matches!(*name, "BUSY" | "NOT_HOMED")
-        }
-        _ => false,
-    }
+/// [`CaptureError::RigHalted`] when STAT shows a latched estop or fault.
+fn halted(s: &firmware_protocol::Status, port: &str) -> Result<(), CaptureError> {
+    let state = match (s.estop, s.fault) {
+        (true, _) => "is in emergency stop (estop=1)".to_string(),
+        (false, Some(f)) => format!("has a latched motor fault {} (code {})", f.name(), f.code()),
+        (false, None) => return Ok(()),
+    };
+    Err(CaptureError::RigHalted {
+        state,
+        port: port.to_string(),
+    })
 }
 
 /// Whether the config's camera renders synthetic frames.

@@ -1,12 +1,13 @@
 //! `btfrig rig ...` and `btfrig rig-sim`: drive a rig (or the simulated one) by hand.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::Context as _;
 use clap::{Args, Subcommand};
 
 use btfrig::rig::driver::{Rig, RigOptions};
+use btfrig::rig::oplog::{self, OperatorEntry};
 use btfrig::rig::sim::faults::Fault;
 use btfrig::rig::sim::{SimOptions, Simulator};
 use btfrig::rig::transport::Connector;
@@ -19,8 +20,9 @@ pseudo-terminal. The first line on stdout is the device path to open (a symlink 
 simulated unplug); it runs until Ctrl-C.
 
 Talk to it by hand, e.g.:
-    picocom -b 115200 --nolock --echo --omap crlf PATH
-(--nolock: the simulator holds the pty itself). Every line needs its checksum; get it with
+    picocom -b 115200 --echo --omap crlf PATH
+(while picocom holds the port, btfrig reports it in use by pid N (picocom): one owner per
+port). Every line needs its checksum; get it with
     btfrig rig crc \"1 HELLO 1\"      ->  1 HELLO 1 *1E
 then type `1 HELLO 1 *1E` and Enter, `2 HOME *17`, `3 STAT *..`, ... Or point the driver at it:
     btfrig rig status --port PATH
@@ -32,6 +34,17 @@ pub struct RigCli {
     /// Serial device, or `sim` for the in-process simulated firmware (default: rig.port).
     #[arg(long, global = true, value_name = "PATH|sim")]
     port: Option<String>,
+    /// Send `stop` or `reset` to a running `btfrig serve` (the port's owner) instead.
+    #[arg(long, global = true, value_name = "URL", conflicts_with = "port")]
+    server: Option<String>,
+    /// API token for `reset --server` (default: the BTFRIG_TOKEN environment variable); `stop`
+    /// needs none.
+    #[arg(long, global = true, value_name = "TOKEN")]
+    token: Option<String>,
+    /// State directory whose operator.jsonl journals `stop` and `reset` on a port (default:
+    /// server.state_dir of the config, the scan service's).
+    #[arg(long, global = true, value_name = "DIR")]
+    state_dir: Option<PathBuf>,
     /// Config file (TOML); the embedded default when omitted.
     #[arg(long, global = true, value_name = "FILE")]
     config: Option<PathBuf>,
@@ -63,8 +76,12 @@ pub enum RigAction {
         #[arg(long)]
         off: bool,
     },
-    /// Emergency stop.
+    /// Emergency stop: motion halted, lamps off, latched on the rig until `reset`. Needs no
+    /// token. When a `btfrig capture` holds the port, it is asked to send the STOP itself.
     Stop,
+    /// Clear a latched emergency stop, motor fault or failed lamp: an operator's decision, after
+    /// checking the rig (it must be homed again). Journalled.
+    Reset,
     /// Measure the round-trip time of STAT commands.
     Bench {
         /// How many STATs.
@@ -109,8 +126,24 @@ pub fn rig_command(cli: RigCli) -> anyhow::Result<()> {
     if let RigAction::Crc { line } = &cli.action {
         return write_stdout(&format!("{}\n", firmware_protocol::seal_line(line)));
     }
+    if let Some(url) = &cli.server {
+        let token = cli
+            .token
+            .clone()
+            .or_else(|| std::env::var(btfrig::server::auth::TOKEN_ENV).ok());
+        return runtime()?.block_on(server_action(url, token.as_deref(), &cli.action));
+    }
     let config = load_config(cli.config)?;
     let port = cli.port.unwrap_or_else(|| config.rig.port.clone());
+    let state_dir = cli
+        .state_dir
+        .unwrap_or_else(|| config.server.state_dir.clone());
+    if matches!(cli.action, RigAction::Stop) {
+        if let Some(text) = stop_through_holder(&port)? {
+            journal(&state_dir, "stop", &port, &Ok(()));
+            return write_stdout(&text);
+        }
+    }
     let options = RigOptions::from_config(&config.rig);
     runtime()?.block_on(async move {
         let rig = if port == "sim" {
@@ -119,11 +152,143 @@ pub fn rig_command(cli: RigCli) -> anyhow::Result<()> {
             Rig::open(Connector::new(&port, options.baud), options).await
         }
         .with_context(|| format!("opening the rig on {port}"))?;
-        let text = rig_action(&rig, cli.action).await?;
+        let action = match cli.action {
+            RigAction::Stop => Some("stop"),
+            RigAction::Reset => Some("reset"),
+            _ => None,
+        };
+        let result = rig_action(&rig, cli.action).await;
+        if let Some(action) = action {
+            let outcome = result.as_ref().map(|_| ()).map_err(|e| format!("{e:#}"));
+            journal(&state_dir, action, &port, &outcome);
+        }
         let stats = rig.stats();
         tracing::debug!(?stats, "rig link statistics");
-        write_stdout(&text)
+        write_stdout(&result?)
     })
+}
+
+/// Appends to the operator log; a failure to write it is a warning, never a reason to fail a
+/// stop that happened.
+fn journal(state_dir: &Path, action: &str, port: &str, result: &Result<(), String>) {
+    let entry = OperatorEntry::now(action, oplog::cli_operator(), port, result);
+    match oplog::append(state_dir, &entry) {
+        Ok(()) => tracing::info!(log = %oplog::path(state_dir).display(), action, "journalled"),
+        Err(e) => {
+            tracing::warn!(error = %e, log = %oplog::path(state_dir).display(), "cannot write the operator log")
+        }
+    }
+}
+
+/// `stop` and `reset` sent to a running scan service.
+async fn server_action(url: &str, token: Option<&str>, action: &RigAction) -> anyhow::Result<()> {
+    use btfrig::server::client::{self, Request, Server};
+    let path = match action {
+        RigAction::Stop => "/api/rig/stop",
+        RigAction::Reset => "/api/rig/reset",
+        _ => anyhow::bail!(
+            "--server takes only `rig stop` and `rig reset`; the other actions need --port"
+        ),
+    };
+    let server = Server::parse(url)?;
+    let response = client::send(
+        &server,
+        &Request {
+            method: "POST",
+            path,
+            token: if matches!(action, RigAction::Reset) {
+                token
+            } else {
+                None
+            },
+            json: None,
+            headers: &[],
+        },
+    )
+    .await
+    .with_context(|| format!("POST {url}{path}"))?;
+    let body = response.json().unwrap_or(serde_json::Value::Null);
+    if !(200..300).contains(&response.status) {
+        let msg = body["error"]
+            .as_str()
+            .map_or_else(|| response.text(), str::to_string);
+        anyhow::bail!("POST {path}: {} {msg}", response.status);
+    }
+    match action {
+        RigAction::Stop => {
+            let scan = body["stopped_scan"]
+                .as_str()
+                .map_or_else(String::new, |s| format!(", scan {s} stopped"));
+            if let Some(e) = body["rig_stop_error"].as_str() {
+                write_stdout(&format!("emergency stop latched by the service{scan}\n"))?;
+                anyhow::bail!(
+                    "the rig did not confirm the STOP: {e}; use the rig's own stop button"
+                );
+            }
+            write_stdout(&format!(
+                "stopped (estop latched{scan}; clear it with `btfrig rig reset --server {url}`)\n"
+            ))
+        }
+        _ => write_stdout(
+            "rig reset: emergency stop cleared (the rig homes again before the next capture)\n",
+        ),
+    }
+}
+
+/// When another process holds `port`: a `btfrig capture` gets SIGUSR1 (it sends STOP through its
+/// own link and ends its capture); anyone else is an error that says what to do instead.
+/// `None`: nobody else holds it.
+fn stop_through_holder(port: &str) -> anyhow::Result<Option<String>> {
+    if port == "sim" {
+        return Ok(None);
+    }
+    let Some(holder) = btfrig::rig::lock::holder(Path::new(port)) else {
+        return Ok(None);
+    };
+    if holder.pid == std::process::id() {
+        return Ok(None);
+    }
+    let args: Vec<String> = std::fs::read(format!("/proc/{}/cmdline", holder.pid))
+        .map(|b| {
+            b.split(|&c| c == 0)
+                .map(|a| String::from_utf8_lossy(a).into_owned())
+                .collect()
+        })
+        .unwrap_or_default();
+    let btfrig = std::fs::read_link(format!("/proc/{}/exe", holder.pid))
+        .ok()
+        .and_then(|p| {
+            p.file_name()
+                .map(|n| n.to_string_lossy().starts_with("btfrig"))
+        })
+        .unwrap_or(false);
+    let sub = args.get(1).map(String::as_str);
+    match (btfrig, sub) {
+        (true, Some("capture" | "demo")) => {
+            // SAFETY: kill(2) with a pid and a signal number; no memory is involved.
+            let rc = unsafe { libc::kill(holder.pid as libc::pid_t, libc::SIGUSR1) };
+            anyhow::ensure!(
+                rc == 0,
+                "port {port} is held by btfrig capture ({holder}) but it cannot be signalled: {}; \
+                 use the rig's own stop button",
+                std::io::Error::last_os_error()
+            );
+            Ok(Some(format!(
+                "port {port} is held by `btfrig {}` ({holder}): sent it the emergency stop \
+                 (SIGUSR1); it sends STOP through its link and ends its capture. Clear the stop \
+                 with `btfrig rig reset --port {port}` once it has exited.\n",
+                sub.unwrap_or("capture")
+            )))
+        }
+        (true, Some("serve")) => anyhow::bail!(
+            "port {port} is held by the scan service ({holder}): use `btfrig rig stop --server URL` \
+             or the dashboard's EMERGENCY STOP"
+        ),
+        _ => anyhow::bail!(
+            "port {port} in use by {holder}: btfrig cannot send STOP through it; use the rig's own \
+             stop button (or stop that program)"
+        ),
+    }
 }
 
 pub async fn rig_action(rig: &Rig, action: RigAction) -> anyhow::Result<String> {
@@ -175,7 +340,22 @@ pub async fn rig_action(rig: &Rig, action: RigAction) -> anyhow::Result<String> 
         }
         RigAction::Stop => {
             rig.stop().await?;
-            "stopped (estop latched; RESET and HOME to continue)\n".to_string()
+            "stopped (estop latched; once the rig is checked: `btfrig rig reset`, then it homes \
+             again)\n"
+                .to_string()
+        }
+        RigAction::Reset => {
+            let before = rig.status().await?;
+            rig.reset().await?;
+            let after = rig.status().await?;
+            format!(
+                "rig reset (was estop={} fault={}; now estop={} fault={}, un-homed: a capture or \
+                 `btfrig rig home` homes it)\n",
+                u8::from(before.estop),
+                before.fault.map_or("none", |f| f.name()),
+                u8::from(after.estop),
+                after.fault.map_or("none", |f| f.name()),
+            )
         }
         RigAction::Bench { count } => bench(rig, count).await?,
         RigAction::Crc { .. } => String::new(),

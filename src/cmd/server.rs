@@ -14,10 +14,17 @@ download, live progress as server-sent events, and a dashboard at /. The API is 
 /api/openapi.json.
 
 The first line on stdout is `listening on http://ADDR:PORT`. Mutating requests need
-`Authorization: Bearer TOKEN`: the token is BTFRIG_TOKEN, else server.token of the config, else
-the one stored in STATE_DIR/token; when there is none, one is generated, stored there (mode
-0600) and shown once on stderr. SIGTERM or Ctrl-C stops the capture with the rig safe and
-leaves the scan queued to resume on the next start.";
+`Authorization: Bearer TOKEN`, and so do reads of scans, frames, reports and archives unless
+server.public_read (default: only on a loopback address). The token is BTFRIG_TOKEN, else the
+file server.token_file (mode 0600), else server.token, else the one stored in STATE_DIR/token;
+when there is none, one is generated, stored there (mode 0600) and shown once on stderr.
+
+The emergency stop, POST /api/rig/stop (the dashboard's button, `btfrig rig stop --server
+URL`), needs no token and is never refused; a reset, POST /api/rig/reset, needs it. Both are
+journalled in STATE_DIR/operator.jsonl with the client's address. The service keeps the rig's
+port open (its one owner) for its whole life. SIGTERM or Ctrl-C stops the capture with the rig
+safe (lamps off, the current motion finished) and leaves the scan queued to resume on the next
+start.";
 
 #[derive(Debug, Args)]
 pub struct ScanCli {
@@ -95,6 +102,7 @@ pub fn serve(
     let (token, source) = resolve_token(
         std::env::var(TOKEN_ENV).ok(),
         config.server.token.as_deref(),
+        config.server.token_file.as_deref(),
         &state_dir,
     )?;
     match &source {
@@ -106,7 +114,13 @@ pub fn serve(
             tracing::info!(file = %path.display(), "API token read from the state directory")
         }
         TokenSource::Env => tracing::info!("API token from {TOKEN_ENV}"),
-        TokenSource::Config => tracing::info!("API token from server.token"),
+        TokenSource::TokenFile(path) => {
+            tracing::info!(file = %path.display(), "API token from server.token_file")
+        }
+        TokenSource::Config => tracing::warn!(
+            "API token from server.token in the config file: a config is easily copied and \
+             shared; prefer server.token_file (mode 0600) or {TOKEN_ENV}"
+        ),
     }
     let rt = runtime()?;
     let result = rt.block_on(async move {

@@ -152,6 +152,49 @@ impl Config {
         Ok(config)
     }
 
+    /// This config with its secrets removed (`server.token`): what a session keeps, what a
+    /// report or an archive may show.
+    pub fn without_secrets(&self) -> Config {
+        let mut c = self.clone();
+        c.server.token = None;
+        c
+    }
+
+    /// The dotted keys whose values differ between `self` and `other`, sorted: tables compared
+    /// key by key, arrays and plain values whole (`camera.exposure_s`, `plan.heights`).
+    pub fn differing_keys(&self, other: &Config) -> Vec<String> {
+        fn walk(
+            prefix: &str,
+            a: Option<&toml::Value>,
+            b: Option<&toml::Value>,
+            out: &mut Vec<String>,
+        ) {
+            match (a, b) {
+                (Some(toml::Value::Table(x)), Some(toml::Value::Table(y))) => {
+                    let keys: std::collections::BTreeSet<&String> =
+                        x.keys().chain(y.keys()).collect();
+                    for k in keys {
+                        let path = if prefix.is_empty() {
+                            k.clone()
+                        } else {
+                            format!("{prefix}.{k}")
+                        };
+                        walk(&path, x.get(k), y.get(k), out);
+                    }
+                }
+                (a, b) if a != b => out.push(prefix.to_string()),
+                _ => {}
+            }
+        }
+        let (a, b) = (
+            toml::Value::try_from(self).ok(),
+            toml::Value::try_from(other).ok(),
+        );
+        let mut out = Vec::new();
+        walk("", a.as_ref(), b.as_ref(), &mut out);
+        out
+    }
+
     /// The calibration in force.
     pub fn calibration(&self) -> Calibration {
         self.calibration.calibration()

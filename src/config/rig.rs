@@ -14,6 +14,8 @@ pub struct RigConfig {
     pub reply_timeout_ms: u64,
     /// How many times a command is resent before the link counts as lost (protocol default 3).
     pub retries: u32,
+    /// How long the driver keeps reconnecting a lost link before the capture gives up (30 s).
+    pub reconnect_s: f64,
     /// Behaviour of the simulated firmware (used only when `port = "sim"`).
     pub sim: SimConfig,
     /// Where the lamps are.
@@ -27,6 +29,7 @@ impl Default for RigConfig {
             baud: 115_200,
             reply_timeout_ms: 250,
             retries: 3,
+            reconnect_s: 30.0,
             sim: SimConfig::default(),
             geometry: GeometryConfig::default(),
         }

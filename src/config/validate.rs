@@ -35,6 +35,13 @@ impl Config {
         }
         positive_int("rig.baud", rig.baud as u64)?;
         positive_int("rig.reply_timeout_ms", rig.reply_timeout_ms)?;
+        positive("rig.reconnect_s", rig.reconnect_s)?;
+        if rig.reconnect_s > 86_400.0 {
+            return Err(ValidationError::new(
+                "rig.reconnect_s",
+                format!("({}) must be at most a day (86400)", rig.reconnect_s),
+            ));
+        }
         let sim = &rig.sim;
         positive("rig.sim.speedup", sim.speedup)?;
         positive("rig.sim.rotation_speed_deg_s", sim.rotation_speed_deg_s)?;
@@ -269,6 +276,20 @@ impl Config {
                 "server.token",
                 "is empty: omit it to have one generated",
             ));
+        }
+        if let Some(file) = &s.token_file {
+            if file.as_os_str().is_empty() {
+                return Err(ValidationError::new(
+                    "server.token_file",
+                    "must name a file (mode 0600) holding the token",
+                ));
+            }
+            if s.token.is_some() {
+                return Err(ValidationError::new(
+                    "server.token_file",
+                    "and server.token are both set: keep only token_file",
+                ));
+            }
         }
         if s.state_dir.as_os_str().is_empty() {
             return Err(ValidationError::new(

@@ -3,6 +3,8 @@
 //! a pseudo-terminal.
 
 pub mod driver;
+pub mod lock;
+pub mod oplog;
 pub mod plan;
 pub mod pty;
 pub mod sim;

@@ -55,14 +55,14 @@ impl std::fmt::Debug for Pty {
     }
 }
 
-/// Creates a pty pair (under the global lock), keeps the slave open and non-exclusive.
+/// Creates a pty pair (under the global lock) and keeps the slave open, unlocked: `pair()` sets
+/// neither `TIOCEXCL` nor an `flock` on it, so a client (the driver, picocom) can open the slave
+/// and take its exclusive `flock` while we hold it.
 pub fn open_pair() -> Result<Pty, PtyError> {
-    let (master, mut slave) = {
+    let (master, slave) = {
         let _guard = PAIR_LOCK.lock().unwrap_or_else(|p| p.into_inner());
         TTYPort::pair().map_err(PtyError::Create)?
     };
-    // Clients (the driver, picocom) must be able to open the slave while we hold it.
-    slave.set_exclusive(false).map_err(PtyError::Create)?;
     let slave_path = serialport::SerialPort::name(&slave)
         .map(PathBuf::from)
         .ok_or(PtyError::NoPath)?;
@@ -73,8 +73,8 @@ pub fn open_pair() -> Result<Pty, PtyError> {
     })
 }
 
-/// Whether `path` (after following symlinks) is a pseudo-terminal slave. Such ports are opened
-/// shared: the simulator holds the slave itself (with a shared lock).
+/// Whether `path` (after following symlinks) is a pseudo-terminal slave. Such ports get no
+/// `TIOCEXCL` (only the exclusive `flock`): the simulator holds the slave open itself.
 pub fn is_pty(path: &Path) -> bool {
     std::fs::canonicalize(path)
         .map(|p| p.starts_with("/dev/pts"))

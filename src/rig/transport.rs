@@ -46,8 +46,9 @@ pub struct Connector {
     pub path: PathBuf,
     /// Line speed (115200 for protocol 1; ignored by pseudo-terminals).
     pub baud: u32,
-    /// Take the port exclusively (TIOCEXCL + flock). Real devices: yes. Pseudo-terminals served
-    /// by the simulator: no, because the simulator itself holds the slave with a shared lock.
+    /// Also set `TIOCEXCL` (refuses non-root openers that ignore `flock`). Real devices: yes.
+    /// Pseudo-terminals: no, a killed client would leave it set while the simulator keeps the
+    /// pty open. Every port is `flock`ed exclusively either way ([`crate::rig::lock`]).
     pub exclusive: bool,
 }
 
@@ -73,11 +74,21 @@ impl Connector {
         // A pty chosen before `is_pty` could see it (a symlink re-pointed later) is fine: we
         // decide per open.
         let exclusive = self.exclusive && !crate::rig::pty::is_pty(&self.path);
-        let port = serialport::new(self.path.to_string_lossy(), self.baud)
+        let mut port = serialport::new(self.path.to_string_lossy(), self.baud)
             .timeout(READ_POLL)
-            .exclusive(exclusive)
+            .exclusive(false)
             .open_native()
-            .map_err(|e| err(e.to_string()))?;
+            .map_err(|e| {
+                err(crate::rig::lock::explain_open_failure(
+                    &self.path,
+                    e.to_string(),
+                ))
+            })?;
+        // One owner per port (root included): "port in use by pid N" for a second opener.
+        crate::rig::lock::acquire(&port, &self.path).map_err(|e| err(e.to_string()))?;
+        if exclusive {
+            port.set_exclusive(true).map_err(|e| err(e.to_string()))?;
+        }
         // Whatever the device sent while nobody listened is stale.
         let _ = port.clear(ClearBuffer::Input);
         Link::start(port, self.path.clone()).map_err(|e| err(e.to_string()))

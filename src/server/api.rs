@@ -1,5 +1,8 @@
-//! The routes: `fn app(ctx) -> Router`. Reads are open (the service listens on loopback by
-//! default); every mutating request needs the bearer token.
+//! The routes: `fn app(ctx) -> Router`. Every mutating request needs the bearer token, and so
+//! does every read of scans, frames, reports and archives unless `[server] public_read` (by
+//! default: only on a loopback address). Always open: the emergency stop (`POST /api/rig/stop`,
+//! never refused, logged with the client's address), the rig's state and events, the dashboard
+//! page, health and the OpenAPI document.
 
 use std::sync::Arc;
 
@@ -61,26 +64,54 @@ pub fn app(ctx: Arc<Ctx>) -> Router {
         .with_state(ctx)
 }
 
-/// The dashboard with the current queue and rig state embedded. `<` is escaped in the JSON so
-/// that no scan name can close the script element.
+/// The dashboard with the current queue and rig state embedded (the queue only when reads are
+/// public: the page itself needs no token). `<` is escaped in the JSON so that no scan name can
+/// close the script element.
 async fn dashboard(State(ctx): State<Arc<Ctx>>) -> Html<String> {
-    let initial = json!({"scans": ctx.store.list(), "rig": rig_snapshot(&ctx)})
-        .to_string()
-        .replace('<', "\\u003c");
+    let scans = if ctx.public_read {
+        json!(ctx.store.list())
+    } else {
+        Value::Null
+    };
+    let initial =
+        json!({"scans": scans, "rig": rig_snapshot(&ctx), "reads_need_token": !ctx.public_read})
+            .to_string()
+            .replace('<', "\\u003c");
     Html(DASHBOARD.replacen("/*INITIAL*/null", &initial, 1))
 }
 
-/// Mutating requests need `Authorization: Bearer <token>`.
+/// Requests that need no token whatever the config: the emergency stop, the rig's state, the
+/// page, health and the API description.
+fn is_open(method: &Method, path: &str) -> bool {
+    match *method {
+        Method::POST => path == "/api/rig/stop",
+        Method::GET | Method::HEAD => matches!(
+            path,
+            "/" | "/api/health" | "/api/openapi.json" | "/api/rig" | "/api/rig/events"
+        ),
+        _ => false,
+    }
+}
+
+/// Mutating requests need `Authorization: Bearer <token>`; reads too unless they are public
+/// (the dashboard's cookie counts for reads).
 async fn require_token(State(ctx): State<Arc<Ctx>>, req: Request, next: Next) -> Response {
     let reads = [Method::GET, Method::HEAD, Method::OPTIONS];
-    if !reads.contains(req.method()) {
-        match ctx.token.check(req.headers()) {
-            Auth::Ok => {}
-            Auth::Missing => {
-                return ApiError::Unauthorized("missing bearer token").into_response();
-            }
-            Auth::Wrong => return ApiError::Unauthorized("wrong bearer token").into_response(),
+    let auth = if is_open(req.method(), req.uri().path()) {
+        Auth::Ok
+    } else if reads.contains(req.method()) {
+        if ctx.public_read {
+            Auth::Ok
+        } else {
+            ctx.token.check_read(req.headers())
         }
+    } else {
+        ctx.token.check(req.headers())
+    };
+    match auth {
+        Auth::Ok => {}
+        Auth::Missing => return ApiError::Unauthorized("missing bearer token").into_response(),
+        Auth::Wrong => return ApiError::Unauthorized("wrong bearer token").into_response(),
     }
     let method = req.method().clone();
     let path = req.uri().path().to_string();
@@ -439,26 +470,90 @@ async fn rig_status(State(ctx): State<Arc<Ctx>>) -> Json<super::RigStatus> {
     Json(rig_snapshot(&ctx))
 }
 
-async fn rig_stop(State(ctx): State<Arc<Ctx>>) -> Result<Json<Value>, ApiError> {
-    // Rig safe first, then the capture's cancel, then the latch.
-    let hardware = ctx.pipeline.emergency_stop().await;
+/// Who sent `req`: the peer address (and a proxy's `X-Forwarded-For`, as given).
+fn client_of(req: &Request) -> String {
+    let peer = req
+        .extensions()
+        .get::<axum::extract::ConnectInfo<std::net::SocketAddr>>()
+        .map_or_else(|| "unknown".to_string(), |c| c.0.to_string());
+    match req
+        .headers()
+        .get("x-forwarded-for")
+        .and_then(|v| v.to_str().ok())
+    {
+        Some(f) => format!(
+            "http {peer} (forwarded for {})",
+            f.chars().take(100).collect::<String>()
+        ),
+        None => format!("http {peer}"),
+    }
+}
+
+/// Journals an operator action in `STATE_DIR/operator.jsonl` (a failure to write it is logged,
+/// never a reason to refuse a stop).
+fn journal(ctx: &Ctx, action: &str, by: String, result: &Result<(), String>, scan: Option<String>) {
+    let mut entry = crate::rig::oplog::OperatorEntry::now(action, by, &ctx.config.rig.port, result);
+    entry.scan = scan;
+    if let Err(e) = crate::rig::oplog::append(&ctx.state_dir, &entry) {
+        tracing::error!(error = %e, action, "cannot write the operator log");
+    }
+}
+
+/// The emergency stop: no token, never refused (always 200; what failed is in the body).
+async fn rig_stop(State(ctx): State<Arc<Ctx>>, req: Request) -> Json<Value> {
+    let client = client_of(&req);
+    // Rig safe first (STOP straight to the rig), then the capture's cancel, then the latch.
+    let hardware = match tokio::time::timeout(
+        std::time::Duration::from_secs(5),
+        ctx.pipeline.emergency_stop(&ctx.config.rig),
+    )
+    .await
+    {
+        Ok(r) => r,
+        Err(_) => Err("the rig did not acknowledge STOP within 5 s".to_string()),
+    };
     let stopped = worker::request_stop(&ctx, StopReason::EmergencyStop, None);
-    worker::set_estop(&ctx, true).map_err(ApiError::internal)?;
-    tracing::warn!(scan = ?stopped, "emergency stop");
+    let latched = worker::set_estop(&ctx, true).map_err(|e| e.to_string());
+    tracing::warn!(%client, scan = ?stopped, rig = ?hardware, "emergency stop");
     if let Err(e) = &hardware {
         tracing::error!(error = %e, "emergency stop on the rig failed");
     }
-    Ok(Json(json!({
+    journal(&ctx, "stop", client, &hardware, stopped.clone());
+    Json(json!({
         "rig": rig_snapshot(&ctx),
         "stopped_scan": stopped,
         "rig_stop_error": hardware.err(),
-    })))
+        "latch_error": latched.err(),
+    }))
 }
 
-async fn rig_reset(State(ctx): State<Arc<Ctx>>) -> Result<Json<super::RigStatus>, ApiError> {
-    worker::set_estop(&ctx, false).map_err(ApiError::internal)?;
-    tracing::info!("emergency stop cleared");
-    Ok(Json(rig_snapshot(&ctx)))
+/// RESET: an operator's decision (token checked by the middleware), journalled. Refused while a
+/// capture runs; the service's latch is cleared only once the rig acknowledged.
+async fn rig_reset(
+    State(ctx): State<Arc<Ctx>>,
+    req: Request,
+) -> Result<Json<super::RigStatus>, ApiError> {
+    let client = client_of(&req);
+    if let Some(id) = rig_snapshot(&ctx).scan {
+        return Err(ApiError::Conflict(format!(
+            "scan {id} is capturing on the rig: stop it first (POST /api/rig/stop or cancel it)"
+        )));
+    }
+    let result = ctx.pipeline.reset(&ctx.config.rig).await;
+    journal(&ctx, "reset", client.clone(), &result, None);
+    match result {
+        Ok(()) => {
+            worker::set_estop(&ctx, false).map_err(ApiError::internal)?;
+            tracing::warn!(%client, "rig reset by the operator; emergency stop cleared");
+            Ok(Json(rig_snapshot(&ctx)))
+        }
+        Err(e) => {
+            tracing::error!(%client, error = %e, "rig reset failed; the stop stays latched");
+            Err(ApiError::Unavailable(format!(
+                "the rig did not reset ({e}); the emergency stop stays latched"
+            )))
+        }
+    }
 }
 
 async fn calibration(State(ctx): State<Arc<Ctx>>) -> Result<Json<Value>, ApiError> {

@@ -39,6 +39,9 @@ pub enum ApiError {
     /// Not `application/json`.
     #[error("expected content-type application/json")]
     UnsupportedMediaType,
+    /// The rig could not do what was asked (it did not answer, the port is held elsewhere).
+    #[error("{0}")]
+    Unavailable(String),
     /// A fault on our side; the detail is logged, not sent.
     #[error("internal error")]
     Internal(String),
@@ -63,6 +66,7 @@ impl IntoResponse for ApiError {
             ApiError::Conflict(_) => (StatusCode::CONFLICT, None),
             ApiError::TooLarge(_) => (StatusCode::PAYLOAD_TOO_LARGE, None),
             ApiError::UnsupportedMediaType => (StatusCode::UNSUPPORTED_MEDIA_TYPE, None),
+            ApiError::Unavailable(_) => (StatusCode::SERVICE_UNAVAILABLE, None),
             ApiError::Internal(detail) => {
                 tracing::error!(%detail, "internal error answering a request");
                 (StatusCode::INTERNAL_SERVER_ERROR, None)

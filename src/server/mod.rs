@@ -128,6 +128,8 @@ pub struct Ctx {
     pub events: broadcast::Sender<Event>,
     /// The token's digest.
     pub token: TokenCheck,
+    /// Reads need no token (`[server] public_read`, by default only on loopback).
+    pub public_read: bool,
     /// Wakes the capture worker (new scan, reset).
     pub wake: Notify,
     /// The capture in progress.
@@ -205,6 +207,11 @@ pub async fn serve(
             source,
         })?;
     }
+    let local = listener.local_addr().map_err(ServerError::Serve)?;
+    let public_read = options.config.server.reads_are_public(local.ip());
+    if !public_read {
+        tracing::info!("reads need the API token (server.public_read is off)");
+    }
     let store = Store::open(&state_dir.join("queue.sqlite3"))?;
     let estop = store.meta(ESTOP_KEY)?.as_deref() == Some("1");
     let (shutdown_tx, shutdown_rx) = watch::channel(false);
@@ -224,6 +231,7 @@ pub async fn serve(
         pipeline: options.pipeline,
         events,
         token: TokenCheck::new(&options.token),
+        public_read,
         wake: Notify::new(),
         running: Mutex::new(None),
         rig: Mutex::new(rig),
@@ -234,6 +242,8 @@ pub async fn serve(
     let capture = tokio::spawn(worker::capture_loop(ctx.clone()));
     let fit = tokio::spawn(worker::fit_loop(ctx.clone(), fit_rx));
     let app = api::app(ctx.clone());
+    // The client's address reaches the handlers: every emergency stop is logged with it.
+    let app = app.into_make_service_with_connect_info::<std::net::SocketAddr>();
     let result = axum::serve(listener, app)
         .with_graceful_shutdown(async move {
             shutdown.await;

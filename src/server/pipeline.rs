@@ -1,8 +1,10 @@
 //! The seam between the scan service and the work it schedules: a [`Pipeline`] captures a
 //! session on the rig and fits it. The server only ever calls these functions, so the capture
 //! and the fit can change without touching the queue, the workers or the HTTP layer.
-//! [`RigPipeline`] (the default) runs the real capture (`capture::run::capture`) and the real
-//! fit (`fit::run::fit_session`).
+//! [`RigPipeline`] (the default) keeps the rig open for the daemon's life (the service is the
+//! port's one owner, so its emergency stop and reset reach the rig whether or not a capture
+//! runs), runs the real capture on it (`capture::run::capture_on`) and the real fit
+//! (`fit::run::fit_session`).
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -12,7 +14,8 @@ use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 use tokio::sync::watch;
 
-use crate::config::Config;
+use crate::config::{Config, RigConfig};
+use crate::rig::driver::{Rig, RigError, RigOptions};
 
 /// Where a scan is in its current stage.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -49,6 +52,10 @@ pub enum PipelineError {
     /// The cancel flag was raised and the stage stopped with the rig safe.
     #[error("cancelled")]
     Cancelled,
+    /// The rig is in emergency stop or has a latched fault: no capture runs until an operator
+    /// resets it (the service latches its own stop too).
+    #[error("{0}")]
+    Halted(String),
     /// Anything else; the message becomes the scan's failure reason.
     #[error("{0}")]
     Failed(String),
@@ -89,8 +96,12 @@ pub trait Pipeline: Send + Sync + 'static {
     fn fit(&self, job: FitJob) -> Result<Value, PipelineError>;
     /// Validate a scan's fit options at submission; the error names the bad field.
     fn check_fit_options(&self, options: &Value) -> Result<(), String>;
-    /// Make the rig safe now (lamps off, motion stopped), beside cancelling the capture.
-    fn emergency_stop(&self) -> BoxFuture<'_, Result<(), String>>;
+    /// Emergency STOP on the rig `rig` configures, now (motion halted, lamps off, latched on
+    /// the rig), beside cancelling the capture. Called without any token check: never refuse.
+    fn emergency_stop<'a>(&'a self, rig: &'a RigConfig) -> BoxFuture<'a, Result<(), String>>;
+    /// RESET on the rig: an operator's decision (the HTTP layer checked the token and journals
+    /// it); never called by the pipeline itself.
+    fn reset<'a>(&'a self, rig: &'a RigConfig) -> BoxFuture<'a, Result<(), String>>;
     /// A short description for `GET /api/rig` (which capture and fit are wired).
     fn describe(&self) -> Value;
 }
@@ -98,18 +109,55 @@ pub trait Pipeline: Send + Sync + 'static {
 /// The pipeline `btfrig serve` and the server tests use: the real capture on the rig (or the
 /// simulated rig over a pseudo-terminal when `rig.port = "sim"`) and the reflectance fit.
 pub fn default_pipeline() -> Arc<dyn Pipeline> {
-    Arc::new(RigPipeline)
+    Arc::new(RigPipeline::default())
 }
 
-/// The real capture (`capture::run::capture`). Its cancel path stops motion and switches the
-/// lamps off before returning, so cancel, emergency stop and shutdown all leave the rig safe.
-#[derive(Debug, Default, Clone, Copy)]
-pub struct RigPipeline;
+/// The real capture (`capture::run::capture_on`) on the rig this pipeline keeps open. A
+/// capture's cancel path switches the lamps off and lets the current motion finish; the
+/// emergency stop sends STOP straight to the rig.
+#[derive(Debug, Default)]
+pub struct RigPipeline {
+    /// The open rig (opened on first use; reopened when its link was given up).
+    rig: tokio::sync::Mutex<Option<Rig>>,
+}
+
+impl RigPipeline {
+    /// The open rig, opening it on first use or when the last one stopped answering.
+    async fn rig(&self, config: &RigConfig) -> Result<Rig, String> {
+        let mut slot = self.rig.lock().await;
+        if let Some(rig) = slot.as_ref() {
+            let alive = tokio::time::timeout(std::time::Duration::from_secs(2), rig.status()).await;
+            if matches!(alive, Ok(Ok(_))) {
+                return Ok(rig.clone());
+            }
+            tracing::warn!(?alive, "the rig stopped answering; opening it again");
+            *slot = None;
+        }
+        let options = RigOptions::from_config(config);
+        let rig = if config.is_simulated() {
+            Rig::open_sim(
+                crate::rig::sim::SimOptions::from_config(&config.sim),
+                options,
+            )
+            .await
+        } else {
+            let connector = crate::rig::transport::Connector::new(&config.port, options.baud);
+            Rig::open(connector, options).await
+        }
+        .map_err(|e| format!("opening the rig on {}: {e}", config.port))?;
+        *slot = Some(rig.clone());
+        Ok(rig)
+    }
+}
 
 impl Pipeline for RigPipeline {
     fn capture(&self, job: CaptureJob) -> BoxFuture<'_, Result<(), PipelineError>> {
         Box::pin(async move {
-            use crate::capture::run::{capture, CaptureError, CaptureProgress};
+            use crate::capture::run::{capture_on, CaptureError, CaptureProgress};
+            let rig = self
+                .rig(&job.config.rig)
+                .await
+                .map_err(PipelineError::Failed)?;
             let sink = job.progress.clone();
             let progress = move |p: &CaptureProgress| {
                 sink(Progress {
@@ -123,7 +171,8 @@ impl Pipeline for RigPipeline {
                     ..Progress::default()
                 });
             };
-            match capture(
+            match capture_on(
+                &rig,
                 &job.config,
                 &job.session_dir,
                 job.resume,
@@ -135,6 +184,7 @@ impl Pipeline for RigPipeline {
                 Ok(summary) if summary.complete => Ok(()),
                 Ok(summary) => Err(PipelineError::Failed(format!("incomplete: {summary}"))),
                 Err(CaptureError::Interrupted { .. }) => Err(PipelineError::Cancelled),
+                Err(e) if e.halted() => Err(PipelineError::Halted(e.to_string())),
                 Err(e) => Err(PipelineError::Failed(e.to_string())),
             }
         })
@@ -148,10 +198,32 @@ impl Pipeline for RigPipeline {
         fit_options(options).map(|_| ())
     }
 
-    fn emergency_stop(&self) -> BoxFuture<'_, Result<(), String>> {
-        // The rig port belongs to the running capture; its cancel (raised right after this)
-        // stops motion and lamps. A real rig's hardware E-stop stays the primary safety.
-        Box::pin(async { Ok(()) })
+    fn emergency_stop<'a>(&'a self, rig: &'a RigConfig) -> BoxFuture<'a, Result<(), String>> {
+        Box::pin(async move {
+            // The open rig at once (STOP jumps its queue, also mid-command); only when there is
+            // none, or it is dead, the port is opened for the STOP.
+            let open = self.rig.lock().await.clone();
+            if let Some(rig) = open {
+                match rig.stop().await {
+                    Ok(()) => return Ok(()),
+                    Err(e @ (RigError::Closed | RigError::Disconnected { .. })) => {
+                        tracing::warn!(error = %e, "emergency stop: the rig link is down; reopening");
+                    }
+                    Err(e) => return Err(e.to_string()),
+                }
+            }
+            self.rig(rig).await?.stop().await.map_err(|e| e.to_string())
+        })
+    }
+
+    fn reset<'a>(&'a self, rig: &'a RigConfig) -> BoxFuture<'a, Result<(), String>> {
+        Box::pin(async move {
+            self.rig(rig)
+                .await?
+                .reset()
+                .await
+                .map_err(|e| e.to_string())
+        })
     }
 
     fn describe(&self) -> Value {

@@ -183,6 +183,30 @@ async fn run_capture(ctx: &Arc<Ctx>, scan: Scan) {
     };
     let session_dir = ctx.session_dir(&id);
     let resume = session_dir.join("session.json").is_file();
+    // A resume runs with the session's own config (the calibration in force may have moved on
+    // since), on the daemon's rig.
+    let config = if resume {
+        let rig = &ctx.config.rig;
+        match crate::capture::run::resume_config(
+            &session_dir,
+            Some(rig.port.clone()),
+            Some(rig.sim.speedup),
+            config,
+        ) {
+            Ok(c) => c,
+            Err(e) => {
+                finish(
+                    ctx,
+                    &id,
+                    ScanState::Failed,
+                    Some(format!("configuration: {e}")),
+                );
+                return;
+            }
+        }
+    } else {
+        config
+    };
     if !resume && session_dir.exists() {
         if let Err(e) = set_aside(&session_dir) {
             finish(ctx, &id, ScanState::Failed, Some(e));
@@ -299,6 +323,14 @@ async fn run_capture(ctx: &Arc<Ctx>, scan: Scan) {
             Some("capture stopped without a request".into()),
         ),
         (Err(PipelineError::Failed(m)), None) => {
+            finish(ctx, &id, ScanState::Failed, Some(format!("capture: {m}")))
+        }
+        (Err(PipelineError::Halted(m)), None) => {
+            // Found stopped or faulted: latch the service's stop too, so that the queue waits
+            // for an operator's POST /api/rig/reset instead of failing scan after scan.
+            if let Err(e) = set_estop(ctx, true) {
+                tracing::error!(error = %e, "cannot latch the emergency stop");
+            }
             finish(ctx, &id, ScanState::Failed, Some(format!("capture: {m}")))
         }
     }

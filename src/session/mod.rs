@@ -8,6 +8,7 @@ pub mod atomic;
 pub mod format;
 pub mod inspect;
 pub mod journal;
+pub mod lock;
 pub mod npy;
 pub mod store;
 

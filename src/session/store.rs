@@ -13,6 +13,7 @@ use sha2::{Digest, Sha256};
 use super::atomic::{self, TMP_SUFFIX};
 use super::format::{FrameRecord, Manifest, PlannedPosition, SessionError, MANIFEST};
 use super::journal::{self, Journal, Kind};
+use super::lock::{SessionLock, LOCK_FILE};
 
 /// Subdirectory of the frames.
 pub const FRAMES_DIR: &str = "frames";
@@ -35,6 +36,17 @@ pub enum StoreError {
     UnknownPosition { index: usize },
 }
 
+impl StoreError {
+    /// Whether the disk (or quota) is full: the capture stops and says to free space.
+    pub fn is_disk_full(&self) -> bool {
+        match self {
+            StoreError::Io { source, .. }
+            | StoreError::Session(SessionError::Io { source, .. }) => atomic::is_disk_full(source),
+            _ => false,
+        }
+    }
+}
+
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> StoreError + '_ {
     move |source| StoreError::Io {
         path: path.to_path_buf(),
@@ -55,12 +67,17 @@ pub struct ResumeReport {
     pub orphans: Vec<String>,
 }
 
-/// An open session directory.
+/// An open session directory, held by this process alone ([`SessionLock`]).
 #[derive(Debug)]
 pub struct SessionStore {
     dir: PathBuf,
     manifest: Manifest,
     journal: Journal,
+    /// Released when the store is dropped.
+    _lock: SessionLock,
+    /// Bytes frame writes may still use: a test's full disk.
+    #[cfg(test)]
+    space_left: Option<usize>,
 }
 
 /// Hex SHA-256 of `bytes`.
@@ -72,17 +89,28 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
 }
 
 impl SessionStore {
-    /// Starts a new session in `dir` (created if missing; must be empty if present).
-    pub fn create(dir: &Path, mut manifest: Manifest) -> Result<SessionStore, StoreError> {
+    /// Whether a new session may go into `dir`: missing, or empty but for a lock file. Call it
+    /// before taking the lock, so that a foreign directory does not get a lock file either.
+    pub fn check_new(dir: &Path) -> Result<(), StoreError> {
         if dir.join(MANIFEST).exists() {
             return Err(StoreError::Exists(dir.to_path_buf()));
         }
         if dir.exists() {
             let mut entries = std::fs::read_dir(dir).map_err(io_err(dir))?;
-            if entries.next().is_some() {
+            if entries.any(|e| e.map_or(true, |e| e.file_name() != LOCK_FILE)) {
                 return Err(StoreError::NotEmpty(dir.to_path_buf()));
             }
         }
+        Ok(())
+    }
+
+    /// Starts a new session in `dir` (see [`SessionStore::check_new`]), holding its `lock`.
+    pub fn create(
+        dir: &Path,
+        mut manifest: Manifest,
+        lock: SessionLock,
+    ) -> Result<SessionStore, StoreError> {
+        Self::check_new(dir)?;
         let frames = dir.join(FRAMES_DIR);
         std::fs::create_dir_all(&frames).map_err(io_err(&frames))?;
         manifest.complete = false;
@@ -100,12 +128,19 @@ impl SessionStore {
             dir: dir.to_path_buf(),
             manifest,
             journal,
+            _lock: lock,
+            #[cfg(test)]
+            space_left: None,
         })
     }
 
-    /// Reopens an interrupted session: removes half-written files, verifies every listed
-    /// frame's checksum, and moves aside what cannot be trusted so that it is captured again.
-    pub fn resume(dir: &Path) -> Result<(SessionStore, ResumeReport), StoreError> {
+    /// Reopens an interrupted session, holding its `lock`: removes half-written files, verifies
+    /// every listed frame's checksum, and moves aside what cannot be trusted so that it is
+    /// captured again.
+    pub fn resume(
+        dir: &Path,
+        lock: SessionLock,
+    ) -> Result<(SessionStore, ResumeReport), StoreError> {
         let mut manifest = Manifest::load(dir)?;
         let mut report = ResumeReport::default();
         let frames_dir = dir.join(FRAMES_DIR);
@@ -152,17 +187,18 @@ impl SessionStore {
         manifest.complete = false;
         manifest.save(dir)?;
         let mut journal = Journal::open(dir).map_err(io_err(dir))?;
+        let mut resumed = serde_json::json!({
+            "what": "resumed",
+            "kept": report.kept,
+            "rejected": report.rejected,
+            "tmp_removed": report.tmp_removed,
+            "orphans": report.orphans,
+        });
+        if let Some(stale) = lock.taken_over() {
+            resumed["stale_lock_taken_over"] = serde_json::json!(stale);
+        }
         journal
-            .record(
-                Kind::Session,
-                serde_json::json!({
-                    "what": "resumed",
-                    "kept": report.kept,
-                    "rejected": report.rejected,
-                    "tmp_removed": report.tmp_removed,
-                    "orphans": report.orphans,
-                }),
-            )
+            .record(Kind::Session, resumed)
             .and_then(|_| journal.sync())
             .map_err(io_err(journal.path()))?;
         Ok((
@@ -170,6 +206,9 @@ impl SessionStore {
                 dir: dir.to_path_buf(),
                 manifest,
                 journal,
+                _lock: lock,
+                #[cfg(test)]
+                space_left: None,
             },
             report,
         ))
@@ -218,7 +257,8 @@ impl SessionStore {
             // Never overwrite: whatever is there was not listed, so keep it aside.
             set_aside(&path, "orphan")?;
         }
-        atomic::write_atomic(&path, bytes).map_err(io_err(&path))?;
+        // On a full disk this fails before anything is listed: no half-committed frame.
+        self.write_frame(&path, bytes).map_err(io_err(&path))?;
         record.file = rel;
         record.sha256 = Some(sha256_hex(bytes));
         self.journal
@@ -233,6 +273,21 @@ impl SessionStore {
         self.manifest.frames.sort_by_key(|f| f.index);
         self.manifest.save(&self.dir)?;
         Ok(record)
+    }
+
+    fn write_frame(&mut self, path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+        #[cfg(test)]
+        if let Some(left) = self.space_left {
+            if bytes.len() > left {
+                // What a full disk does: part of the file lands, then ENOSPC.
+                return atomic::write_atomic_with(path, |file| {
+                    std::io::Write::write_all(file, &bytes[..left])?;
+                    Err(std::io::Error::from_raw_os_error(libc::ENOSPC))
+                });
+            }
+            self.space_left = Some(left - bytes.len());
+        }
+        atomic::write_atomic(path, bytes)
     }
 
     /// Records a lifecycle event (`interrupted`, `completed`, `failed`) and fsyncs.
@@ -378,6 +433,10 @@ mod tests {
         }
     }
 
+    fn lock(dir: &Path) -> SessionLock {
+        SessionLock::acquire(dir).expect("session lock")
+    }
+
     fn tmpdir(tag: &str) -> PathBuf {
         let d = std::env::temp_dir().join(format!("btfrig-store-{tag}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&d);
@@ -387,7 +446,7 @@ mod tests {
     #[test]
     fn resume_keeps_good_frames_and_retakes_corrupt_torn_and_orphaned_ones() {
         let dir = tmpdir("resume");
-        let mut store = SessionStore::create(&dir, manifest(5)).unwrap();
+        let mut store = SessionStore::create(&dir, manifest(5), lock(&dir)).unwrap();
         for i in 0..4 {
             store
                 .commit_frame(format!("frame {i}").as_bytes(), "png", record(i))
@@ -401,7 +460,7 @@ mod tests {
         m.frames.retain(|f| f.index != 3);
         m.save(&dir).unwrap();
 
-        let (store, report) = SessionStore::resume(&dir).unwrap();
+        let (store, report) = SessionStore::resume(&dir, lock(&dir)).unwrap();
         assert_eq!(report.kept, 2);
         assert_eq!(report.rejected.len(), 1);
         assert!(
@@ -431,14 +490,17 @@ mod tests {
     #[test]
     fn create_refuses_existing_session_and_foreign_directory() {
         let dir = tmpdir("exists");
-        SessionStore::create(&dir, manifest(1)).unwrap();
-        let e = SessionStore::create(&dir, manifest(1)).unwrap_err();
+        drop(SessionStore::create(&dir, manifest(1), lock(&dir)).unwrap());
+        let e = SessionStore::create(&dir, manifest(1), lock(&dir)).unwrap_err();
+        assert!(matches!(e, StoreError::Exists(_)), "{e}");
+        let e = SessionStore::check_new(&dir).unwrap_err();
         assert!(matches!(e, StoreError::Exists(_)), "{e}");
         let other = tmpdir("foreign");
         std::fs::create_dir_all(&other).unwrap();
         std::fs::write(other.join("thesis.tex"), "precious").unwrap();
-        let e = SessionStore::create(&other, manifest(1)).unwrap_err();
+        let e = SessionStore::check_new(&other).unwrap_err();
         assert!(matches!(e, StoreError::NotEmpty(_)), "{e}");
+        assert!(!other.join(LOCK_FILE).exists(), "nothing written into it");
         assert_eq!(
             std::fs::read_to_string(other.join("thesis.tex")).unwrap(),
             "precious"
@@ -448,9 +510,45 @@ mod tests {
     }
 
     #[test]
+    fn a_full_disk_commits_no_frame_by_half_and_resume_continues_once_space_is_freed() {
+        let dir = tmpdir("full");
+        let mut store = SessionStore::create(&dir, manifest(4), lock(&dir)).unwrap();
+        store.commit_frame(b"frame 0", "png", record(0)).unwrap();
+        store.space_left = Some(10); // room for one more 7-byte frame
+        store.commit_frame(b"frame 1", "png", record(1)).unwrap();
+        let e = store
+            .commit_frame(b"frame 2", "png", record(2))
+            .unwrap_err();
+        assert!(e.is_disk_full(), "{e}");
+        assert!(e.to_string().contains("frames/0002.png"), "{e}");
+        // Nothing of frame 2 is on disk or listed; the frames listed are whole.
+        assert!(!dir.join("frames/0002.png").exists());
+        assert!(!dir.join("frames/0002.png.tmp").exists());
+        let m = Manifest::load(&dir).unwrap();
+        let listed: Vec<usize> = m.frames.iter().map(|f| f.index).collect();
+        assert_eq!(listed, [0, 1]);
+        for f in &m.frames {
+            verify_frame(&dir, f).unwrap();
+        }
+        drop(store);
+        // Space freed: a resume keeps both frames and takes the rest.
+        let (mut store, report) = SessionStore::resume(&dir, lock(&dir)).unwrap();
+        assert_eq!(report.kept, 2);
+        assert!(report.rejected.is_empty() && report.tmp_removed.is_empty());
+        assert!(report.orphans.is_empty());
+        for i in 2..4 {
+            store
+                .commit_frame(format!("frame {i}").as_bytes(), "png", record(i))
+                .unwrap();
+        }
+        assert!(store.finish().unwrap());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
     fn finish_marks_complete_only_when_all_positions_are_captured() {
         let dir = tmpdir("finish");
-        let mut store = SessionStore::create(&dir, manifest(2)).unwrap();
+        let mut store = SessionStore::create(&dir, manifest(2), lock(&dir)).unwrap();
         store.commit_frame(b"a", "png", record(0)).unwrap();
         assert!(!store.finish().unwrap());
         store.commit_frame(b"b", "png", record(1)).unwrap();

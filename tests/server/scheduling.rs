@@ -4,7 +4,7 @@
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::Duration;
 
-use btfrig::config::Config;
+use btfrig::config::{Config, RigConfig};
 use btfrig::server::pipeline::{default_pipeline, CaptureJob, FitJob, Pipeline, PipelineError};
 use btfrig::server::{serve, ServeOptions};
 use futures_util::future::BoxFuture;
@@ -38,8 +38,11 @@ impl Pipeline for Gated {
     fn check_fit_options(&self, options: &Value) -> Result<(), String> {
         self.inner.check_fit_options(options)
     }
-    fn emergency_stop(&self) -> BoxFuture<'_, Result<(), String>> {
-        self.inner.emergency_stop()
+    fn emergency_stop<'a>(&'a self, rig: &'a RigConfig) -> BoxFuture<'a, Result<(), String>> {
+        self.inner.emergency_stop(rig)
+    }
+    fn reset<'a>(&'a self, rig: &'a RigConfig) -> BoxFuture<'a, Result<(), String>> {
+        self.inner.reset(rig)
     }
     fn describe(&self) -> Value {
         self.inner.describe()

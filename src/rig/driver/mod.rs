@@ -109,6 +109,7 @@ impl RigOptions {
             baud: c.baud,
             reply_timeout: Duration::from_millis(c.reply_timeout_ms),
             max_resends: c.retries,
+            reconnect_for: Duration::from_secs_f64(c.reconnect_s),
             ..Self::default()
         }
     }

@@ -240,6 +240,12 @@ impl Port {
                     if s.lamp == Some(height) && s.ready {
                         return Ok(());
                     }
+                    if s.estop {
+                        // Stopped (by another handle, the rig's button): say so, not "timeout".
+                        return Err(RigError::Stopped {
+                            what: "LAMP warm-up",
+                        });
+                    }
                     return Err(RigError::NotCompleted {
                         what: "LAMP warm-up",
                         ms,
