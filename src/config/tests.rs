@@ -140,6 +140,44 @@ fn camera_intrinsics_nonsense_is_rejected() {
 }
 
 #[test]
+fn sizes_counts_and_secrets_are_bounded() {
+    let e = err_of("[camera]\nwidth = 20000\ncx = 100.0\n");
+    assert!(
+        e.contains("camera.width (20000) must be in 1..=16384"),
+        "{e}"
+    );
+    // 6 heights x 18,001 angles is more than a session can hold.
+    let e = err_of(
+        "[rig.sim]\ntravel_limits_deg = [-200.0, 200.0]\n\
+         [plan]\nheights = [0, 1, 2, 3, 4, 5]\nstart_deg = -90.0\nstop_deg = 90.0\nstep_deg = 0.01\n",
+    );
+    assert!(e.contains("plan.step_deg gives 108006 positions"), "{e}");
+    let e = err_of("[server]\ntoken = \"a\"\ntoken_file = \"/etc/btfrig/token\"\n");
+    assert!(e.contains("server.token_file"), "{e}");
+    let c = Config::from_toml_str("[server]\ntoken = \"hunter2\"\n").expect("config");
+    assert!(
+        !format!("{c:?}").contains("hunter2"),
+        "Debug redacts the token"
+    );
+    let saved = toml::to_string(&c.without_secrets()).expect("toml");
+    assert!(!saved.contains("hunter2"), "{saved}");
+}
+
+#[test]
+fn differing_keys_are_named_by_their_dotted_paths() {
+    let a = Config::default();
+    let mut b = a.clone();
+    b.camera.exposure_s = 0.5;
+    b.plan.heights = vec![1];
+    b.server.token = Some("x".into());
+    assert_eq!(
+        a.differing_keys(&b),
+        ["camera.exposure_s", "plan.heights", "server.token"]
+    );
+    assert!(a.differing_keys(&a).is_empty());
+}
+
+#[test]
 fn other_ranges_are_rejected() {
     let e = err_of("[plan]\nstart_deg = 10.0\nstop_deg = -10.0\n");
     assert!(e.contains("plan.stop_deg must be >= plan.start_deg"), "{e}");

@@ -102,6 +102,19 @@ impl Config {
                 format!("gives more than {MAX_ANGLES_PER_HEIGHT} angles per height"),
             ));
         }
+        let max = crate::session::format::MAX_FRAMES;
+        let positions = p.heights.len().saturating_mul(p.angles().len());
+        if positions > max {
+            return Err(ValidationError::new(
+                "plan.step_deg",
+                format!(
+                    "gives {positions} positions ({} heights x {} angles); a session holds at \
+                     most {max}",
+                    p.heights.len(),
+                    p.angles().len()
+                ),
+            ));
+        }
         non_negative("plan.occlusion_margin_mm", p.occlusion_margin_mm)?;
         for (list, entries) in [
             ("plan.force_include", &p.force_include),
@@ -183,6 +196,8 @@ impl Config {
         positive("camera.exposure_s", c.exposure_s)?;
         positive_int("camera.width", c.width as u64)?;
         positive_int("camera.height", c.height as u64)?;
+        crate::session::format::check_image_size(c.width, c.height)
+            .map_err(|(field, why)| ValidationError::new(field, why))?;
         if let Some(p) = &c.projection {
             for (r, row) in p.iter().enumerate() {
                 finite_all(&format!("camera.projection[{r}]"), row)?;

@@ -14,6 +14,32 @@ pub const FORMAT_VERSION: u32 = 1;
 /// File name of the manifest inside a session directory.
 pub const MANIFEST: &str = "session.json";
 
+/// Most positions a plan, and frames a session, may have: the fit numbers frames in 16 bits.
+pub const MAX_FRAMES: usize = u16::MAX as usize;
+
+/// Longest image side, in pixels.
+pub const MAX_SIDE: u32 = 16_384;
+
+/// Most pixels of an image (64 Mi: a frame decodes to 4 bytes a pixel or more).
+pub const MAX_PIXELS: u64 = 1 << 26;
+
+/// The first of `camera.width`, `camera.height` out of bounds, as (field, why).
+pub fn check_image_size(width: u32, height: u32) -> Result<(), (&'static str, String)> {
+    for (field, v) in [("camera.width", width), ("camera.height", height)] {
+        if v == 0 || v > MAX_SIDE {
+            return Err((field, format!("({v}) must be in 1..={MAX_SIDE} pixels")));
+        }
+    }
+    let pixels = u64::from(width) * u64::from(height);
+    if pixels > MAX_PIXELS {
+        return Err((
+            "camera.width",
+            format!("{width}x{height} is {pixels} pixels, more than {MAX_PIXELS}"),
+        ));
+    }
+    Ok(())
+}
+
 /// Why a session could not be read or written.
 #[derive(Debug, thiserror::Error)]
 pub enum SessionError {
@@ -254,8 +280,42 @@ impl Manifest {
             why,
         };
         let cam = &self.camera;
-        if cam.width == 0 || cam.height == 0 {
-            return Err(invalid("camera.width/height".into(), "must be > 0".into()));
+        check_image_size(cam.width, cam.height)
+            .map_err(|(field, why)| invalid(field.into(), why))?;
+        for (field, n) in [("frames", self.frames.len()), ("plan", self.plan.len())] {
+            if n > MAX_FRAMES {
+                return Err(invalid(
+                    field.into(),
+                    format!("has {n} entries, at most {MAX_FRAMES} are supported"),
+                ));
+            }
+        }
+        let mut planned = std::collections::HashSet::new();
+        for (i, p) in self.plan.iter().enumerate() {
+            let field = |name: &str| format!("plan[{i}].{name}");
+            if !planned.insert(p.index) {
+                return Err(invalid(
+                    field("index"),
+                    format!("index {} appears twice", p.index),
+                ));
+            }
+            if p.height >= HEIGHTS {
+                return Err(invalid(
+                    field("height"),
+                    format!("{} is not a lamp height index 0..{}", p.height, HEIGHTS - 1),
+                ));
+            }
+            let finite = p.angle_deg.is_finite()
+                && p.light_rig
+                    .iter()
+                    .chain(&p.light_object)
+                    .all(|v| v.is_finite());
+            if !finite {
+                return Err(invalid(
+                    field("angle_deg"),
+                    "angle or light not finite".into(),
+                ));
+            }
         }
         for (r, row) in cam.projection.iter().enumerate() {
             for (c, v) in row.iter().enumerate() {
@@ -422,6 +482,46 @@ mod tests {
         m.frames.push(m.frames[0].clone());
         let e = m.validate(p).unwrap_err().to_string();
         assert!(e.contains("frames[1].index"), "{e}");
+    }
+
+    #[test]
+    fn counts_and_sizes_are_bounded_naming_the_field() {
+        let p = Path::new("s/session.json");
+        let mut m = minimal();
+        m.camera.width = MAX_SIDE + 1;
+        let e = m.validate(p).unwrap_err().to_string();
+        assert!(e.contains("camera.width"), "{e}");
+        let mut m = minimal();
+        m.camera.width = MAX_SIDE;
+        m.camera.height = MAX_SIDE;
+        m.camera.projection[0][2] = 8000.0;
+        let e = m.validate(p).unwrap_err().to_string();
+        assert!(e.contains("camera.width") && e.contains("pixels"), "{e}");
+        let mut m = minimal();
+        m.camera.height = 0;
+        let e = m.validate(p).unwrap_err().to_string();
+        assert!(e.contains("camera.height"), "{e}");
+        let mut m = minimal();
+        let f = m.frames[0].clone();
+        m.frames = (0..=MAX_FRAMES)
+            .map(|i| FrameRecord {
+                index: i,
+                file: format!("frames/{i}.png"),
+                ..f.clone()
+            })
+            .collect();
+        let e = m.validate(p).unwrap_err().to_string();
+        assert!(e.contains("frames") && e.contains("65535"), "{e}");
+        let mut m = minimal();
+        m.plan = vec![PlannedPosition {
+            index: 0,
+            height: 6,
+            angle_deg: 0.0,
+            light_rig: [1.0; 3],
+            light_object: [1.0; 3],
+        }];
+        let e = m.validate(p).unwrap_err().to_string();
+        assert!(e.contains("plan[0].height"), "{e}");
     }
 
     #[test]
