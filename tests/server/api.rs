@@ -288,12 +288,9 @@ async fn auth_missing_wrong_right() {
         assert_eq!(r.header("www-authenticate"), Some("Bearer"));
         assert!(r.text().contains(msg));
     }
-    // Other mutating endpoints too, and a token with a right prefix is still wrong.
-    for path in [
-        "/api/rig/stop",
-        "/api/rig/reset",
-        "/api/scans/0123456789abcdef/cancel",
-    ] {
+    // Other mutating endpoints too (but the emergency stop, which needs no token), and a
+    // token with a right prefix is still wrong.
+    for path in ["/api/rig/reset", "/api/scans/0123456789abcdef/cancel"] {
         assert_eq!(post(s, path, None, None).await.status, 401, "{path}");
         assert_eq!(
             post(s, path, None, Some(&TOKEN[..10])).await.status,

@@ -31,15 +31,20 @@ pub struct TestServer {
 
 impl TestServer {
     pub async fn start(speedup: f64) -> TestServer {
-        let dir = tempfile::tempdir().expect("tempdir");
         let config = Config::from_toml_str(&small_config(speedup)).expect("test config");
+        Self::start_with(config, TOKEN).await
+    }
+
+    /// A server with `config` and the API token `token`.
+    pub async fn start_with(config: Config, token: &str) -> TestServer {
+        let dir = tempfile::tempdir().expect("tempdir");
         let listener = btfrig::server::bind(([127, 0, 0, 1], 0).into()).expect("bind");
         let addr = listener.local_addr().expect("addr");
         let (tx, rx) = oneshot::channel::<()>();
         let options = ServeOptions {
             config,
             state_dir: dir.path().join("state"),
-            token: TOKEN.into(),
+            token: token.into(),
             pipeline: btfrig::server::pipeline::default_pipeline(),
         };
         let handle = tokio::spawn(serve(listener, options, async move {
@@ -77,6 +82,21 @@ pub async fn get(server: &Server, path: &str) -> Response {
         &Request {
             method: "GET",
             path,
+            ..Request::default()
+        },
+    )
+    .await
+    .unwrap_or_else(|e| panic!("GET {path}: {e}"))
+}
+
+/// GET with a bearer token.
+pub async fn get_with(server: &Server, path: &str, token: &str) -> Response {
+    client::send(
+        server,
+        &Request {
+            method: "GET",
+            path,
+            token: Some(token),
             ..Request::default()
         },
     )
