@@ -133,3 +133,57 @@ async fn dashboard_renders_in_headless_chromium() {
     println!("dashboard screenshot: {}", shot.display());
     ts.stop().await;
 }
+
+/// The real dashboard page (as `GET /` serves it), run from a file with its base at the service,
+/// `window.prompt` recording any call, and EMERGENCY STOP clicked once loaded. The stop's POST
+/// is a simple request, so the browser sends it whatever the page's origin.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_emergency_stop_button_stops_the_rig_without_asking_anything() {
+    let Some(bin) = chromium() else {
+        eprintln!("SKIPPED the_emergency_stop_button_...: no chromium on PATH (Debian: apt-get install -y chromium)");
+        return;
+    };
+    let ts = TestServer::start(25.0).await;
+    let s = ts.server.clone();
+    let base = format!("http://{}/", s.authority);
+    let page = get(&s, "/").await.text();
+    let probe = "<script>window.prompt = () => { document.title = 'PROMPTED'; return null; };\
+                 window.alert = () => {};\
+                 addEventListener('load', () => document.getElementById('estop').click());</script>";
+    let page = page.replacen("<head>", &format!("<head><base href=\"{base}\">{probe}"), 1);
+    let file = ts.dir.path().join("dashboard.html");
+    std::fs::write(&file, page).expect("page");
+    let profile = ts.dir.path().join("chromium-profile");
+    let url = format!("file://{}", file.display());
+    let dom = tokio::task::spawn_blocking(move || {
+        run_chromium(
+            &bin,
+            &profile,
+            &["--virtual-time-budget=3000".into(), "--dump-dom".into()],
+            &url,
+        )
+    })
+    .await
+    .expect("chromium task");
+    assert!(dom.contains("EMERGENCY STOP"), "{dom}");
+    assert!(
+        !dom.contains("<title>PROMPTED</title>"),
+        "the button asked for something: {dom}"
+    );
+    let start = Instant::now();
+    loop {
+        let rig = get(&s, "/api/rig").await.json().expect("json");
+        if rig["estop"] == true {
+            break;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(10),
+            "the click did not stop the rig: {rig}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let log = btfrig::rig::oplog::read(&ts.state_dir()).expect("operator log");
+    assert_eq!(log.len(), 1, "{log:?}");
+    assert_eq!(log[0].action, "stop");
+    ts.stop().await;
+}
