@@ -25,6 +25,8 @@ fn a_session_of_65536_frames_is_a_validation_error_naming_frames() {
     let frames = session.join("frames");
     std::fs::create_dir_all(&frames).expect("frames dir");
     std::fs::write(session.join("mask.png"), tiny_png(255)).expect("mask");
+    let range = btfrig::session::npy::Array::filled(&[3, 4], 500.0);
+    std::fs::write(session.join("range.npy"), range.to_bytes()).expect("range");
     // Real files for every frame (hard links: a link count per inode stays below ext4's limit).
     let n = 65_536usize;
     let sources: Vec<_> = (0..4u8)
@@ -60,6 +62,7 @@ fn a_session_of_65536_frames_is_a_validation_error_naming_frames() {
         "camera": {"width": 4, "height": 3, "bit_depth": 8,
                    "projection": [[100, 0, 2, 0], [0, 100, 1.5, 0], [0, 0, 1, 500]]},
         "mask": "mask.png",
+        "range": "range.npy",
         "plan": plan,
         "frames": records,
     });
