@@ -137,7 +137,13 @@ async fn send(rig: &Rig, c: &serde_json::Value) -> Result<serde_json::Value, Str
         }
         "STAT" => rig.status().await.map(|v| format!("{v:?}")),
         "HOME" => rig.home().await.map(|v| format!("{v:?}")),
-        "RESET" => rig.reset().await.map(|v| format!("{v:?}")),
+        // Old journals hold the RESETs captures used to send: never replayed, since only an
+        // operator clears a stop or a fault (it shows up as a difference).
+        "RESET" => Err(RigError::Argument {
+            field: "cmd",
+            problem: "RESET is not replayed: only an operator resets a rig (`btfrig rig reset`)"
+                .into(),
+        }),
         other => return Err(format!("unknown command {other}")),
     };
     Ok(match result {
