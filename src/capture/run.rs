@@ -173,7 +173,9 @@ pub async fn capture_with_estop(
     };
     let rig = match (rig, &prepared) {
         (Ok(rig), _) => rig,
-        (Err(e), Prepared::Resumed(store, _)) => return Err(ended_in(store, e, &config.rig.port)),
+        (Err(e), Prepared::Resumed(resumed)) => {
+            return Err(ended_in(&resumed.0, e, &config.rig.port))
+        }
         (Err(e), _) => return Err(e),
     };
     let (store, report) = prepared.into_store(config, dir, &source)?;
@@ -194,7 +196,7 @@ pub async fn capture_with_estop(
 /// A session ready for the rig.
 enum Prepared {
     /// Resumed: frames verified, what is missing pending.
-    Resumed(SessionStore, ResumeReport),
+    Resumed(Box<(SessionStore, ResumeReport)>),
     /// New: created once the rig is open (a rig that cannot be opened leaves no session).
     New(SessionLock),
     /// Resumed, and nothing was missing: marked complete without the rig.
@@ -214,7 +216,7 @@ fn prepare(
     if store.pending().is_empty() {
         return finish_offline(store, report, started).map(Prepared::Finished);
     }
-    Ok(Prepared::Resumed(store, report))
+    Ok(Prepared::Resumed(Box::new((store, report))))
 }
 
 impl Prepared {
@@ -225,7 +227,7 @@ impl Prepared {
         source: &Source,
     ) -> Result<(SessionStore, ResumeReport), CaptureError> {
         match self {
-            Prepared::Resumed(store, report) => Ok((store, report)),
+            Prepared::Resumed(resumed) => Ok(*resumed),
             Prepared::New(lock) => Ok((
                 create_session(config, dir, source, lock)?,
                 ResumeReport::default(),
