@@ -231,6 +231,12 @@ impl Pipeline for RigPipeline {
     }
 }
 
+/// Most outer iterations a scan's fit may ask for.
+pub const MAX_FIT_ITERATIONS: usize = 10_000;
+
+/// Most frames a scan's fit may ask to render as images.
+pub const MAX_FIT_IMAGES: usize = 64;
+
 /// The scan's fit options: the JSON object, strictly (unknown fields refused), every value in
 /// range; errors start with `fit.<field>` so that the 422 names it.
 fn fit_options(options: &Value) -> Result<crate::fit::run::FitOptions, String> {
@@ -245,6 +251,29 @@ fn fit_options(options: &Value) -> Result<crate::fit::run::FitOptions, String> {
         crate::fit::FitError::Options { field, why } => format!("fit.{field}: {why}"),
         other => format!("fit: {other}"),
     })?;
+    // A request's counts are bounded here: one scan must not hold the fit worker for days.
+    if parsed.max_iterations > MAX_FIT_ITERATIONS {
+        return Err(format!(
+            "fit.max_iterations: ({}) must be at most {MAX_FIT_ITERATIONS}",
+            parsed.max_iterations
+        ));
+    }
+    if parsed.frames.len() > MAX_FIT_IMAGES {
+        return Err(format!(
+            "fit.frames: {} frames listed, at most {MAX_FIT_IMAGES} are rendered",
+            parsed.frames.len()
+        ));
+    }
+    if let Some(&i) = parsed
+        .frames
+        .iter()
+        .find(|&&i| i >= crate::session::format::MAX_FRAMES)
+    {
+        return Err(format!(
+            "fit.frames: {i} is not a plan index (at most {})",
+            crate::session::format::MAX_FRAMES - 1
+        ));
+    }
     Ok(parsed)
 }
 

@@ -294,3 +294,34 @@ async fn no_artefact_of_a_scan_holds_the_token_and_reads_need_it_unless_public()
     }
     ts.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_requests_counts_are_bounded_naming_the_field() {
+    let ts = TestServer::start(25.0).await;
+    let s = &ts.server;
+    for (body, field) in [
+        // 2 heights x 40,001 angles: more positions than a session can hold.
+        (
+            r#"{"name": "n", "plan": {"start_deg": -80.0, "stop_deg": 80.0, "step_deg": 0.004}}"#,
+            "plan.step_deg",
+        ),
+        (
+            r#"{"name": "n", "fit": {"max_iterations": 1000000000000}}"#,
+            "fit.max_iterations",
+        ),
+        (r#"{"name": "n", "fit": {"frames": [70000]}}"#, "fit.frames"),
+    ] {
+        let r = post(s, "/api/scans", Some(body), Some(TOKEN)).await;
+        assert_eq!(r.status, 422, "{body}: {}", r.text());
+        let v = r.json().expect("json");
+        assert_eq!(v["field"], field, "{body}: {v}");
+    }
+    assert!(get(s, "/api/scans")
+        .await
+        .json()
+        .expect("json")
+        .as_array()
+        .expect("list")
+        .is_empty());
+    ts.stop().await;
+}
