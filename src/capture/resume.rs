@@ -45,7 +45,8 @@ pub fn resume_config(
 }
 
 /// Refuses a resume of `dir` with a `config` that differs from the recorded one in anything but
-/// [`OVERRIDABLE`] keys. A session without a recorded config (written by hand) accepts any.
+/// the port (`rig.port`), the speed-up (`rig.sim.speedup`) and `[server]`. A session without a
+/// recorded config (written by hand) accepts any.
 pub fn check_resume_config(dir: &Path, config: &Config) -> Result<(), CaptureError> {
     let Some(saved) = saved_config(dir)? else {
         return Ok(());
