@@ -1,5 +1,5 @@
-//! Authoring aid: replaces every `*??` placeholder at the end of a vector line with the real
-//! checksum of the line's wire text, in place.
+//! Authoring aid: replaces every `*??` (CRC-8) or `*????` (CRC-16) placeholder at the end of a
+//! vector line with the real checksum of the line's wire text, in place.
 //!
 //! `cargo run -p firmware-protocol --example seal_vectors -- firmware-protocol/vectors/*.txt`
 //!
@@ -11,8 +11,10 @@ use std::process::ExitCode;
 const TAGS: [&str; 7] = ["> ", "< ", "! ", "~ ", "= ", "raw: ", "reply: "];
 
 fn seal(line: &str) -> String {
-    let Some(body) = line.strip_suffix(" *??") else {
-        return line.to_string();
+    let (body, checksum) = match (line.strip_suffix(" *????"), line.strip_suffix(" *??")) {
+        (Some(body), _) => (body, firmware_protocol::Checksum::Crc16),
+        (None, Some(body)) => (body, firmware_protocol::Checksum::Crc8),
+        (None, None) => return line.to_string(),
     };
     let Some(tag) = TAGS.iter().find(|t| body.starts_with(**t)) else {
         return line.to_string();
@@ -21,9 +23,13 @@ fn seal(line: &str) -> String {
     if content.contains('\\') {
         return line.to_string();
     }
+    let mut buf = vec![0u8; content.len() + 8];
+    let n = firmware_protocol::seal_as(content.as_bytes(), &mut buf, checksum)
+        .expect("the buffer fits the checksum");
     format!(
-        "{body} *{:02X}",
-        firmware_protocol::crc8(content.as_bytes())
+        "{}{}",
+        &body[..tag.len()],
+        String::from_utf8_lossy(&buf[..n - 1])
     )
 }
 

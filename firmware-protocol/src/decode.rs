@@ -2,8 +2,10 @@
 //!
 //! Order of checks: length, printable ASCII, checksum form, checksum value; only then the seq
 //! and the tokens. Errors before the checksum held carry no seq (the device answers seq 0).
+//! `decode` reads protocol-1 lines (CRC-8); `decode_as` takes the session's [`Checksum`];
+//! [`Request::decode_in_session`] adds the rule that a `HELLO` may come in CRC-8 in any session.
 
-use crate::crc::{crc8, parse_hex_upper};
+use crate::crc::Checksum;
 use crate::error::DecodeError;
 use crate::message::{
     Capabilities, Command, Detail, DeviceLine, ErrorCode, ErrorReply, Event, EventKind, FaultCode,
@@ -13,7 +15,7 @@ use crate::message::{
 use crate::number::{parse_dec3, parse_uint, Millideg};
 
 /// Checks length, bytes and checksum; returns the content (everything before ` *CC`).
-fn verify(line: &[u8], max: usize) -> Result<&[u8], DecodeError> {
+fn verify(line: &[u8], max: usize, checksum: Checksum) -> Result<&[u8], DecodeError> {
     let line = line.strip_suffix(b"\r").unwrap_or(line);
     if line.is_empty() {
         return Err(DecodeError::Empty);
@@ -25,16 +27,19 @@ fn verify(line: &[u8], max: usize) -> Result<&[u8], DecodeError> {
         return Err(DecodeError::NotAscii { at });
     }
     let n = line.len();
-    if n < 4 || &line[n - 4..n - 2] != b" *" {
+    let digits = checksum.digits();
+    if n < digits + 2 || &line[n - digits - 2..n - digits] != b" *" {
         return Err(if line.contains(&b'*') {
             DecodeError::MalformedChecksum
         } else {
             DecodeError::MissingChecksum
         });
     }
-    let found = parse_hex_upper(&line[n - 2..]).ok_or(DecodeError::MalformedChecksum)?;
-    let content = &line[..n - 4];
-    let expected = crc8(content);
+    let found = checksum
+        .parse_hex(&line[n - digits..])
+        .ok_or(DecodeError::MalformedChecksum)?;
+    let content = &line[..n - digits - 2];
+    let expected = checksum.compute(content);
     if expected != found {
         return Err(DecodeError::BadChecksum { expected, found });
     }
@@ -186,9 +191,29 @@ fn parse_seq(tok: &[u8]) -> Result<u16, DecodeError> {
 }
 
 impl Request {
-    /// Decodes one host line (without LF; a trailing CR is ignored).
+    /// Decodes one protocol-1 host line (CRC-8; without LF; a trailing CR is ignored).
     pub fn decode(line: &[u8]) -> Result<Request, DecodeError> {
-        let content = verify(line, MAX_REQUEST_LINE)?;
+        Self::decode_as(line, Checksum::Crc8)
+    }
+
+    /// Decodes one device-side line in a session that agreed on `session` (CRC-8 before any
+    /// `HELLO` and in protocol 1). A `HELLO` sealed with CRC-8 is accepted in every session, so
+    /// that a host can always handshake; any other CRC-8 line in a CRC-16 session is refused as
+    /// `MalformedChecksum` (it may be a damaged CRC-16 line).
+    pub fn decode_in_session(line: &[u8], session: Checksum) -> Result<Request, DecodeError> {
+        if session == Checksum::Crc16 && Checksum::of_line(line) == Some(Checksum::Crc8) {
+            return match Self::decode_as(line, Checksum::Crc8) {
+                Ok(r) if matches!(r.command, Command::Hello { .. }) => Ok(r),
+                Ok(_) => Err(DecodeError::MalformedChecksum),
+                Err(e) => Err(e),
+            };
+        }
+        Self::decode_as(line, session)
+    }
+
+    /// Decodes one host line sealed with `checksum` (without LF; a trailing CR is ignored).
+    pub fn decode_as(line: &[u8], checksum: Checksum) -> Result<Request, DecodeError> {
+        let content = verify(line, MAX_REQUEST_LINE, checksum)?;
         let (seq_tok, rest) = split_first(content);
         let seq = parse_seq(seq_tok)?;
         if seq == 0 {
@@ -368,10 +393,23 @@ fn decode_event(seq: u16, mut t: Tokens<'_>) -> Result<EventKind, DecodeError> {
 }
 
 impl DeviceLine {
-    /// Decodes one device line (without LF; a trailing CR is ignored). Unknown keys are
-    /// ignored; known keys may come in any order (the encoder writes the canonical order).
+    /// Decodes one protocol-1 device line (CRC-8; without LF; a trailing CR is ignored).
+    /// Unknown keys are ignored; known keys may come in any order (the encoder writes the
+    /// canonical order).
     pub fn decode(line: &[u8]) -> Result<DeviceLine, DecodeError> {
-        let content = verify(line, MAX_DEVICE_LINE)?;
+        Self::decode_as(line, Checksum::Crc8)
+    }
+
+    /// Decodes a device line with whichever checksum its ending claims: what a host reads while
+    /// its `HELLO` is in flight (a v2 device answers in CRC-16, a v1 device in CRC-8). Never
+    /// use it once a session is agreed: a damaged line could then pass the weaker check.
+    pub fn decode_any(line: &[u8]) -> Result<DeviceLine, DecodeError> {
+        Self::decode_as(line, Checksum::of_line(line).unwrap_or(Checksum::Crc8))
+    }
+
+    /// Decodes one device line sealed with `checksum`.
+    pub fn decode_as(line: &[u8], checksum: Checksum) -> Result<DeviceLine, DecodeError> {
+        let content = verify(line, MAX_DEVICE_LINE, checksum)?;
         let (first, rest) = split_first(content);
         if let Some(evseq) = first.strip_prefix(b"!") {
             let seq = parse_seq(evseq)?;

@@ -1,6 +1,8 @@
-//! Encoding typed messages into canonical wire lines (`… *CC\n`) in a caller's buffer.
+//! Encoding typed messages into canonical wire lines (`… *CC\n` in protocol 1, `… *CCCC\n` in
+//! protocol 2) in a caller's buffer. `encode` seals with CRC-8 (protocol 1), `encode_as` with
+//! the [`Checksum`] of the session.
 
-use crate::crc::{crc8, hex_upper};
+use crate::crc::Checksum;
 use crate::error::EncodeError;
 use crate::message::{
     Capabilities, Command, DeviceLine, ErrorReply, Event, EventKind, Motion, OkBody, Reply,
@@ -54,15 +56,17 @@ impl<'a> Writer<'a> {
         self.bytes(b" ").str(k).bytes(b"=")
     }
 
-    /// Appends ` *CC\n` over everything written so far; returns the total length.
-    fn seal(&mut self, max: usize) -> Result<usize, EncodeError> {
+    /// Appends ` *CC\n` (or ` *CCCC\n`) over everything written so far; returns the total length.
+    fn seal(&mut self, max: usize, checksum: Checksum) -> Result<usize, EncodeError> {
         let content_len = self.len;
         let cc = if self.overflow {
-            [b'0'; 2]
+            [b'0'; 4]
         } else {
-            hex_upper(crc8(&self.buf[..content_len]))
+            checksum.hex(checksum.compute(&self.buf[..content_len]))
         };
-        self.bytes(b" *").bytes(&cc).bytes(b"\n");
+        self.bytes(b" *")
+            .bytes(&cc[..checksum.digits()])
+            .bytes(b"\n");
         let line_len = self.len - 1;
         if line_len > max {
             return Err(EncodeError::TooLong { len: line_len });
@@ -77,20 +81,32 @@ impl<'a> Writer<'a> {
 /// Writes `content`, then ` *CC` and LF, into `buf`; returns the length. This is what
 /// `btfrig rig crc "LINE"` prints (without the LF). No checks on `content`.
 pub fn seal(content: &[u8], buf: &mut [u8]) -> Result<usize, EncodeError> {
+    seal_as(content, buf, Checksum::Crc8)
+}
+
+/// [`seal`] with the given checksum.
+pub fn seal_as(content: &[u8], buf: &mut [u8], checksum: Checksum) -> Result<usize, EncodeError> {
     let mut w = Writer::new(buf);
     w.bytes(content);
-    w.seal(usize::MAX)
+    w.seal(usize::MAX, checksum)
 }
 
 /// `content` followed by ` *CC` (no LF): a line a person can paste into a terminal.
 #[cfg(any(feature = "alloc", test))]
 pub fn seal_line(content: &str) -> alloc::string::String {
-    let cc = hex_upper(crc8(content.as_bytes()));
-    let mut s = alloc::string::String::with_capacity(content.len() + 4);
+    seal_line_as(content, Checksum::Crc8)
+}
+
+/// `content` followed by ` *CC` or ` *CCCC` (no LF).
+#[cfg(any(feature = "alloc", test))]
+pub fn seal_line_as(content: &str, checksum: Checksum) -> alloc::string::String {
+    let cc = checksum.hex(checksum.compute(content.as_bytes()));
+    let mut s = alloc::string::String::with_capacity(content.len() + 6);
     s.push_str(content);
     s.push_str(" *");
-    s.push(char::from(cc[0]));
-    s.push(char::from(cc[1]));
+    for &d in &cc[..checksum.digits()] {
+        s.push(char::from(d));
+    }
     s
 }
 
@@ -115,8 +131,14 @@ fn bit(b: bool) -> u64 {
 }
 
 impl Request {
-    /// Writes the canonical line with checksum and LF into `buf`; returns its length.
+    /// Writes the canonical protocol-1 line (CRC-8) with LF into `buf`; returns its length.
     pub fn encode(&self, buf: &mut [u8]) -> Result<usize, EncodeError> {
+        self.encode_as(buf, Checksum::Crc8)
+    }
+
+    /// Writes the canonical line sealed with `checksum`, and LF, into `buf`; returns its length.
+    /// A host seals `HELLO` with CRC-8 whatever the session (PROTOCOL.md §2).
+    pub fn encode_as(&self, buf: &mut [u8], checksum: Checksum) -> Result<usize, EncodeError> {
         check_seq(self.seq)?;
         let mut w = Writer::new(buf);
         w.uint(u64::from(self.seq))
@@ -146,7 +168,7 @@ impl Request {
             }
             Command::Home | Command::Status | Command::Stop | Command::Reset => {}
         }
-        w.seal(MAX_REQUEST_LINE)
+        w.seal(MAX_REQUEST_LINE, checksum)
     }
 }
 
@@ -204,8 +226,13 @@ fn error_reply(w: &mut Writer<'_>, e: &ErrorReply) {
 }
 
 impl Reply {
-    /// Writes the canonical line with checksum and LF into `buf`; returns its length.
+    /// Writes the canonical protocol-1 line (CRC-8) with LF into `buf`; returns its length.
     pub fn encode(&self, buf: &mut [u8]) -> Result<usize, EncodeError> {
+        self.encode_as(buf, Checksum::Crc8)
+    }
+
+    /// Writes the canonical line sealed with `checksum`, and LF, into `buf`; returns its length.
+    pub fn encode_as(&self, buf: &mut [u8], checksum: Checksum) -> Result<usize, EncodeError> {
         let mut w = Writer::new(buf);
         w.uint(u64::from(self.seq));
         match &self.result {
@@ -223,13 +250,18 @@ impl Reply {
             }
             Err(e) => error_reply(&mut w, e),
         }
-        w.seal(MAX_DEVICE_LINE)
+        w.seal(MAX_DEVICE_LINE, checksum)
     }
 }
 
 impl Event {
-    /// Writes the canonical line with checksum and LF into `buf`; returns its length.
+    /// Writes the canonical protocol-1 line (CRC-8) with LF into `buf`; returns its length.
     pub fn encode(&self, buf: &mut [u8]) -> Result<usize, EncodeError> {
+        self.encode_as(buf, Checksum::Crc8)
+    }
+
+    /// Writes the canonical line sealed with `checksum`, and LF, into `buf`; returns its length.
+    pub fn encode_as(&self, buf: &mut [u8], checksum: Checksum) -> Result<usize, EncodeError> {
         check_seq(self.seq)?;
         let mut w = Writer::new(buf);
         w.bytes(b"!")
@@ -260,16 +292,21 @@ impl Event {
                 w.key("h").uint(u64::from(height));
             }
         }
-        w.seal(MAX_DEVICE_LINE)
+        w.seal(MAX_DEVICE_LINE, checksum)
     }
 }
 
 impl DeviceLine {
-    /// Writes the canonical line with checksum and LF into `buf`; returns its length.
+    /// Writes the canonical protocol-1 line (CRC-8) with LF into `buf`; returns its length.
     pub fn encode(&self, buf: &mut [u8]) -> Result<usize, EncodeError> {
+        self.encode_as(buf, Checksum::Crc8)
+    }
+
+    /// Writes the canonical line sealed with `checksum`, and LF, into `buf`; returns its length.
+    pub fn encode_as(&self, buf: &mut [u8], checksum: Checksum) -> Result<usize, EncodeError> {
         match self {
-            DeviceLine::Reply(r) => r.encode(buf),
-            DeviceLine::Event(e) => e.encode(buf),
+            DeviceLine::Reply(r) => r.encode_as(buf, checksum),
+            DeviceLine::Event(e) => e.encode_as(buf, checksum),
         }
     }
 }
@@ -292,27 +329,43 @@ mod text {
     }
 
     impl Request {
-        /// The encoded line (checksum included, LF excluded).
+        /// The encoded protocol-1 line (checksum included, LF excluded).
         pub fn to_line(&self) -> Result<String, EncodeError> {
             line(|b| self.encode(b))
+        }
+        /// The encoded line sealed with `checksum` (checksum included, LF excluded).
+        pub fn to_line_as(&self, checksum: Checksum) -> Result<String, EncodeError> {
+            line(|b| self.encode_as(b, checksum))
         }
     }
     impl Reply {
-        /// The encoded line (checksum included, LF excluded).
+        /// The encoded protocol-1 line (checksum included, LF excluded).
         pub fn to_line(&self) -> Result<String, EncodeError> {
             line(|b| self.encode(b))
+        }
+        /// The encoded line sealed with `checksum` (checksum included, LF excluded).
+        pub fn to_line_as(&self, checksum: Checksum) -> Result<String, EncodeError> {
+            line(|b| self.encode_as(b, checksum))
         }
     }
     impl Event {
-        /// The encoded line (checksum included, LF excluded).
+        /// The encoded protocol-1 line (checksum included, LF excluded).
         pub fn to_line(&self) -> Result<String, EncodeError> {
             line(|b| self.encode(b))
         }
+        /// The encoded line sealed with `checksum` (checksum included, LF excluded).
+        pub fn to_line_as(&self, checksum: Checksum) -> Result<String, EncodeError> {
+            line(|b| self.encode_as(b, checksum))
+        }
     }
     impl DeviceLine {
-        /// The encoded line (checksum included, LF excluded).
+        /// The encoded protocol-1 line (checksum included, LF excluded).
         pub fn to_line(&self) -> Result<String, EncodeError> {
             line(|b| self.encode(b))
+        }
+        /// The encoded line sealed with `checksum` (checksum included, LF excluded).
+        pub fn to_line_as(&self, checksum: Checksum) -> Result<String, EncodeError> {
+            line(|b| self.encode_as(b, checksum))
         }
     }
 }

@@ -25,10 +25,10 @@ pub enum DecodeError {
     MalformedChecksum,
     /// The checksum does not match the content.
     BadChecksum {
-        /// CRC-8 computed over the content.
-        expected: u8,
+        /// The checksum computed over the content (CRC-8 or CRC-16).
+        expected: u16,
         /// The value written on the line.
-        found: u8,
+        found: u16,
     },
     /// The checksum held, but the seq is missing, not canonical decimal, or out of range.
     BadSeq,

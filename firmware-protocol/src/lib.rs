@@ -58,10 +58,10 @@ pub mod vectors;
 mod tests;
 
 pub use accumulator::{Frame, LineAccumulator};
-pub use crc::crc8;
-pub use encode::seal;
+pub use crc::{crc16, crc8, Checksum};
+pub use encode::{seal, seal_as};
 #[cfg(any(feature = "alloc", test))]
-pub use encode::seal_line;
+pub use encode::{seal_line, seal_line_as};
 pub use error::{DecodeError, EncodeError};
 pub use message::*;
 pub use number::Millideg;

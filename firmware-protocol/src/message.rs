@@ -1,17 +1,20 @@
-//! The typed messages of protocol 1: requests, replies, events, error and fault codes.
+//! The typed messages of protocols 1 and 2 (the same messages; 2 seals lines with CRC-16):
+//! requests, replies, events, error and fault codes.
 //!
 //! Pure data: no encoding here (see `encode`) and no parsing (see `decode`).
 
 use crate::number::Millideg;
 use crate::text::Token;
 
-/// The protocol version this crate speaks (the `HELLO` argument and `proto=` key).
-pub const PROTO_VERSION: u16 = 1;
+/// The newest protocol version this crate speaks (what a host asks for in `HELLO` first).
+pub const PROTO_VERSION: u16 = 2;
+/// The oldest protocol version this crate still speaks (a host falls back to it on `VERSION`).
+pub const PROTO_OLDEST: u16 = 1;
 /// Longest host-to-device line in bytes, checksum included, CR/LF excluded (the device's buffer).
 pub const MAX_REQUEST_LINE: usize = 96;
 /// Longest device-to-host line in bytes, checksum included, CR/LF excluded (`OK HELLO` is long).
 pub const MAX_DEVICE_LINE: usize = 192;
-/// Lamps (and heights) on a protocol-1 rig; lamp/height indices are `0..LAMPS`.
+/// Lamps (and heights) on a protocol-1 or -2 rig; lamp/height indices are `0..LAMPS`.
 pub const LAMPS: u8 = 6;
 /// Longest camera trigger pulse, in ms (`TRIG 1..=1000`).
 pub const TRIGGER_MS_MAX: u16 = 1000;

@@ -6,7 +6,7 @@
 //! [`ReplayCache::store`] it. `HELLO` skips the lookup, is always executed, and calls
 //! [`ReplayCache::clear`] before storing its own reply (a new host session starts clean).
 
-use crate::crc::crc8;
+use crate::crc::crc16;
 use crate::message::{MAX_DEVICE_LINE, REPLAY_DEPTH};
 
 /// What the cache knows about a (seq, line) pair.
@@ -37,8 +37,8 @@ struct Slot {
     used: bool,
     /// The request's seq.
     seq: u16,
-    /// CRC-8 of the whole request line (checksum included), to tell a resend from a reuse.
-    line_crc: u8,
+    /// CRC-16 of the whole request line (checksum included), to tell a resend from a reuse.
+    line_crc: u16,
     /// Length of the request line, a second cheap discriminator.
     line_len: u8,
     /// Bytes of `reply` in use.
@@ -72,9 +72,9 @@ impl Default for ReplayCache {
     }
 }
 
-fn fingerprint(line: &[u8]) -> (u8, u8) {
+fn fingerprint(line: &[u8]) -> (u16, u8) {
     let line = line.strip_suffix(b"\r").unwrap_or(line);
-    (crc8(line), u8::try_from(line.len()).unwrap_or(u8::MAX))
+    (crc16(line), u8::try_from(line.len()).unwrap_or(u8::MAX))
 }
 
 impl ReplayCache {

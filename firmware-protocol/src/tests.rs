@@ -598,23 +598,52 @@ fn text_of(line: &str) -> &[u8] {
 /// The last request of an exchange: decoded, as text, the cache's stored reply, reused?
 type Sent = (Result<Request, DecodeError>, String, Option<Vec<u8>>, bool);
 
-#[test]
-fn exchanges_decode_reencode_and_agree_with_the_replay_cache() {
-    let exchanges = vectors::parse_exchanges(vectors::EXCHANGES).unwrap();
-    assert!(exchanges.len() >= 10, "only {} exchanges", exchanges.len());
+/// The checksum a vector line is sealed with (by its form; malformed lines count as CRC-8).
+fn form(line: &str) -> Checksum {
+    Checksum::of_line(line.as_bytes()).unwrap_or(Checksum::Crc8)
+}
+
+fn is_hello(r: &Result<Request, DecodeError>) -> bool {
+    matches!(
+        r,
+        Ok(Request {
+            command: Command::Hello { .. },
+            ..
+        })
+    )
+}
+
+/// Every exchange of a vector file: each line decodes under the session's rules (a host seals
+/// HELLO with CRC-8; an OK HELLO is sealed with the checksum of the protocol it agrees, an ERR
+/// to a HELLO with CRC-8; everything else with the session's checksum), re-encodes byte for
+/// byte, and resends agree with the device's replay cache. Returns the step counts.
+fn check_exchanges(text: &str) -> [usize; 4] {
+    let exchanges = vectors::parse_exchanges(text).unwrap();
     let mut counts = [0usize; 4];
     for ex in &exchanges {
         let mut cache = ReplayCache::new();
+        let mut session = Checksum::Crc8;
         // The last request sent, and what the cache said about it.
         let mut last: Option<Sent> = None;
         for step in &ex.steps {
             match step {
                 Step::Send(line) => {
                     counts[0] += 1;
-                    let decoded = Request::decode(text_of(line));
+                    let decoded = Request::decode_in_session(text_of(line), session);
                     let (mut repeat, mut reused) = (None, false);
                     if let Ok(r) = &decoded {
-                        assert_eq!(&r.to_line().unwrap(), line, "{}: re-encode", ex.title);
+                        let want = if is_hello(&decoded) {
+                            Checksum::Crc8
+                        } else {
+                            session
+                        };
+                        assert_eq!(form(line), want, "{}: {line} sealed", ex.title);
+                        assert_eq!(
+                            &r.to_line_as(want).unwrap(),
+                            line,
+                            "{}: re-encode",
+                            ex.title
+                        );
                         if matches!(r.command, Command::Hello { .. }) {
                             cache.clear();
                         } else {
@@ -629,15 +658,35 @@ fn exchanges_decode_reencode_and_agree_with_the_replay_cache() {
                 }
                 Step::Reply(line) => {
                     counts[1] += 1;
-                    let d = DeviceLine::decode(text_of(line))
-                        .unwrap_or_else(|e| panic!("{}: {line}: {e}", ex.title));
-                    assert_eq!(&d.to_line().unwrap(), line, "{}: re-encode", ex.title);
+                    let after_hello = last.as_ref().is_some_and(|(r, ..)| is_hello(r));
+                    let d = if after_hello {
+                        DeviceLine::decode_any(text_of(line))
+                    } else {
+                        DeviceLine::decode_as(text_of(line), session)
+                    }
+                    .unwrap_or_else(|e| panic!("{}: {line}: {e}", ex.title));
+                    assert_eq!(
+                        &d.to_line_as(form(line)).unwrap(),
+                        line,
+                        "{}: re-encode",
+                        ex.title
+                    );
                     let DeviceLine::Reply(reply) = d else {
                         panic!("{}: {line} is not a reply", ex.title)
                     };
                     let Some((sent, sent_line, repeat, reused)) = last.take() else {
                         panic!("{}: reply {line} before any request", ex.title)
                     };
+                    match &reply.result {
+                        Ok(OkBody::Hello(c)) => {
+                            session = Checksum::for_proto(c.proto);
+                            assert_eq!(form(line), session, "{}: {line}", ex.title);
+                        }
+                        Err(_) if after_hello => {
+                            assert_eq!(form(line), Checksum::Crc8, "{}: {line}", ex.title)
+                        }
+                        _ => {}
+                    }
                     match sent {
                         Err(e) => assert_eq!(e.reply(), Some(reply), "{}: {sent_line}", ex.title),
                         Ok(r) => {
@@ -668,30 +717,67 @@ fn exchanges_decode_reencode_and_agree_with_the_replay_cache() {
                 }
                 Step::Event(line) => {
                     counts[2] += 1;
-                    let d = DeviceLine::decode(text_of(line))
+                    let d = DeviceLine::decode_as(text_of(line), session)
                         .unwrap_or_else(|e| panic!("{}: {line}: {e}", ex.title));
                     assert!(matches!(d, DeviceLine::Event(_)), "{}: {line}", ex.title);
-                    assert_eq!(&d.to_line().unwrap(), line, "{}: re-encode", ex.title);
+                    assert_eq!(
+                        &d.to_line_as(session).unwrap(),
+                        line,
+                        "{}: re-encode",
+                        ex.title
+                    );
                 }
                 Step::Tolerate { line, canonical } => {
                     counts[3] += 1;
-                    let a = DeviceLine::decode(text_of(line)).unwrap();
+                    let a = DeviceLine::decode_any(text_of(line)).unwrap();
                     if let DeviceLine::Reply(reply) = &a {
                         let Some((Ok(r), ..)) = last.take() else {
                             panic!("{}: reply {line} without its request", ex.title)
                         };
                         assert_eq!(reply.seq, r.seq, "{}: {line}", ex.title);
                     }
-                    let b = DeviceLine::decode(text_of(canonical)).unwrap();
+                    let b = DeviceLine::decode_any(text_of(canonical)).unwrap();
                     assert_eq!(a, b, "{}: {line}", ex.title);
-                    assert_eq!(&b.to_line().unwrap(), canonical);
+                    assert_eq!(&b.to_line_as(form(canonical)).unwrap(), canonical);
                     assert_ne!(line, canonical);
                 }
             }
         }
         assert!(last.is_none(), "{}: last request has no reply", ex.title);
     }
+    counts
+}
+
+#[test]
+fn exchanges_decode_reencode_and_agree_with_the_replay_cache() {
+    let exchanges = vectors::parse_exchanges(vectors::EXCHANGES).unwrap();
+    assert!(exchanges.len() >= 10, "only {} exchanges", exchanges.len());
+    let counts = check_exchanges(vectors::EXCHANGES);
     assert!(counts.iter().all(|&c| c > 0), "{counts:?}");
+    // Protocol 1 is CRC-8 throughout.
+    for l in vectors::EXCHANGES.lines().filter(|l| !l.starts_with('#')) {
+        if let Some((_, line)) = l.split_once(' ') {
+            assert_ne!(
+                Checksum::of_line(line.as_bytes()),
+                Some(Checksum::Crc16),
+                "{l}"
+            );
+        }
+    }
+}
+
+#[test]
+fn protocol_2_exchanges_decode_reencode_and_agree_with_the_replay_cache() {
+    let exchanges = vectors::parse_exchanges(vectors::EXCHANGES_V2).unwrap();
+    assert!(exchanges.len() >= 5, "only {} exchanges", exchanges.len());
+    let counts = check_exchanges(vectors::EXCHANGES_V2);
+    assert!(counts[..3].iter().all(|&c| c > 0), "{counts:?}");
+    let crc16_lines = vectors::EXCHANGES_V2
+        .lines()
+        .filter(|l| l.ends_with(|c: char| c.is_ascii_hexdigit()))
+        .filter(|l| Checksum::of_line(l.as_bytes()) == Some(Checksum::Crc16))
+        .count();
+    assert!(crc16_lines >= 40, "only {crc16_lines} CRC-16 lines");
 }
 
 #[test]
@@ -791,4 +877,255 @@ fn a_seq_older_than_the_newest_acted_on_is_stale_and_wraps_correctly() {
         Lookup::New,
         "HELLO starts afresh"
     );
+}
+
+// ---- corruption: what each checksum lets through ----
+
+/// Corrupted lines tried and accepted (undetected), per kind of corruption.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+struct Census {
+    /// Every single bit flipped, one at a time.
+    bits: (u64, u64),
+    /// Every pair of bits flipped (any two positions of the line).
+    bit_pairs: (u64, u64),
+    /// Every byte replaced by every other value.
+    bytes: (u64, u64),
+    /// Every pair of adjacent bytes replaced by every other pair of line bytes (printable, CR,
+    /// LF): with `bytes`, every 16-bit burst (a pair holding any other byte is refused for
+    /// that byte alone, as `bytes` shows, before any checksum is looked at).
+    byte_pairs: (u64, u64),
+    /// Every two bytes of the line swapped (where they differ).
+    swaps: (u64, u64),
+}
+
+/// Whether the receiver accepts any frame of `bytes` (split at LFs, as the accumulator does).
+fn accepted(bytes: &[u8], device: bool, checksum: Checksum) -> bool {
+    let decode = |l: &[u8]| {
+        if device {
+            DeviceLine::decode_as(l, checksum).is_ok()
+        } else {
+            Request::decode_in_session(l, checksum).is_ok()
+        }
+    };
+    bytes.split(|&b| b == b'\n').any(decode)
+}
+
+/// Tries every corruption of `line` (a `device` line or a request) of each kind.
+fn census(line: &[u8], device: bool, checksum: Checksum, c: &mut Census) {
+    assert!(
+        accepted(line, device, checksum),
+        "{}",
+        String::from_utf8_lossy(line)
+    );
+    let mut buf = line.to_vec();
+    let mut tally = |slot: &mut (u64, u64), buf: &[u8]| {
+        slot.0 += 1;
+        if accepted(buf, device, checksum) {
+            slot.1 += 1;
+        }
+    };
+    let nbits = line.len() * 8;
+    for i in 0..nbits {
+        buf[i / 8] ^= 1 << (i % 8);
+        tally(&mut c.bits, &buf);
+        for j in i + 1..nbits {
+            buf[j / 8] ^= 1 << (j % 8);
+            tally(&mut c.bit_pairs, &buf);
+            buf[j / 8] ^= 1 << (j % 8);
+        }
+        buf[i / 8] ^= 1 << (i % 8);
+    }
+    for i in 0..line.len() {
+        for v in (0..=u8::MAX).filter(|&v| v != line[i]) {
+            buf[i] = v;
+            tally(&mut c.bytes, &buf);
+        }
+        buf[i] = line[i];
+    }
+    let line_bytes: Vec<u8> = (0x20..=0x7E).chain([b'\r', b'\n']).collect();
+    for i in 0..line.len() - 1 {
+        for &a in &line_bytes {
+            for &b in &line_bytes {
+                if [a, b] != [line[i], line[i + 1]] {
+                    [buf[i], buf[i + 1]] = [a, b];
+                    tally(&mut c.byte_pairs, &buf);
+                }
+            }
+        }
+        [buf[i], buf[i + 1]] = [line[i], line[i + 1]];
+    }
+    for i in 0..line.len() {
+        for j in i + 1..line.len() {
+            if line[i] != line[j] {
+                buf.swap(i, j);
+                tally(&mut c.swaps, &buf);
+                buf.swap(i, j);
+            }
+        }
+    }
+}
+
+/// The lines of the protocol-2 vectors sealed with CRC-16, one of each form (lines that differ
+/// only in their seq count once): (line, is a device line).
+fn crc16_vector_lines() -> Vec<(String, bool)> {
+    let form = |l: &str| {
+        l.split_once(' ')
+            .map(|(_, rest)| rest.rsplit_once(" *").map(|(c, _)| c.to_string()))
+    };
+    let mut out: Vec<(String, bool)> = Vec::new();
+    for ex in vectors::parse_exchanges(vectors::EXCHANGES_V2).unwrap() {
+        for step in ex.steps {
+            let (line, device) = match step {
+                Step::Send(l) => (l, false),
+                Step::Reply(l) | Step::Event(l) => (l, true),
+                Step::Tolerate { .. } => continue,
+            };
+            let ok = if device {
+                DeviceLine::decode_as(line.as_bytes(), Checksum::Crc16).is_ok()
+            } else {
+                Request::decode_as(line.as_bytes(), Checksum::Crc16).is_ok()
+            };
+            if ok && !out.iter().any(|(l, _)| form(l) == form(&line)) {
+                out.push((line, device));
+            }
+        }
+    }
+    out
+}
+
+/// The same line sealed with `checksum` instead.
+fn resealed(line: &str, checksum: Checksum) -> String {
+    let (content, _) = line.rsplit_once(" *").unwrap();
+    seal_line_as(content, checksum)
+}
+
+/// Every single-bit flip, every pair of bit flips, every byte replaced by any other value,
+/// every 16-bit burst (two adjacent bytes replaced) and every swap of two bytes of every CRC-16
+/// line of the protocol-2 vectors is detected. The same lines sealed with CRC-8 (protocol 1) let some bursts
+/// and some pairs of flips through: that is why protocol 2 exists. With `BTFRIG_FIGURES` set to
+/// a directory, the counts go to `crc.json` there (for docs/reliability.md).
+#[test]
+fn every_bit_flip_bit_pair_byte_pair_and_swap_is_detected_under_protocol_2() {
+    let lines = crc16_vector_lines();
+    assert!(lines.len() >= 20, "only {} distinct lines", lines.len());
+    let (mut v2, mut v1) = (Census::default(), Census::default());
+    for (line, device) in &lines {
+        census(line.as_bytes(), *device, Checksum::Crc16, &mut v2);
+        let old = resealed(line, Checksum::Crc8);
+        census(old.as_bytes(), *device, Checksum::Crc8, &mut v1);
+    }
+    let passed = |c: &Census| {
+        [
+            c.bits.1,
+            c.bit_pairs.1,
+            c.bytes.1,
+            c.byte_pairs.1,
+            c.swaps.1,
+        ]
+    };
+    assert_eq!(
+        passed(&v2),
+        [0; 5],
+        "protocol 2 let corruptions through: {v2:?}"
+    );
+    assert_eq!(
+        (v1.bits.1, v1.bytes.1),
+        (0, 0),
+        "CRC-8 catches every single-bit flip"
+    );
+    assert!(
+        v1.byte_pairs.1 > 0,
+        "CRC-8 passes some 16-bit bursts: {v1:?}"
+    );
+    assert!(
+        v2.byte_pairs.0 > 5_000_000 && v2.bit_pairs.0 > 1_000_000,
+        "{v2:?}"
+    );
+    if let Ok(dir) = std::env::var("BTFRIG_FIGURES") {
+        let row = |c: &Census| {
+            std::format!(
+                "{{\"bits\": [{}, {}], \"bit_pairs\": [{}, {}], \"bytes\": [{}, {}], \"byte_pairs\": [{}, {}], \"swaps\": [{}, {}]}}",
+                c.bits.0, c.bits.1, c.bit_pairs.0, c.bit_pairs.1, c.bytes.0, c.bytes.1,
+                c.byte_pairs.0, c.byte_pairs.1, c.swaps.0, c.swaps.1
+            )
+        };
+        let json = std::format!(
+            "{{\"lines\": {}, \"crc16\": {}, \"crc8\": {}}}\n",
+            lines.len(),
+            row(&v2),
+            row(&v1)
+        );
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(std::path::Path::new(&dir).join("crc.json"), json).unwrap();
+    }
+}
+
+/// Random damage beyond what CRC-16 is guaranteed to catch (3 to 8 bytes of a line replaced by
+/// random printable bytes): the share whose checksum still verifies is about 2^-16 under
+/// protocol 2 and 2^-8 under protocol 1 (PROTOCOL.md §2); the strict syntax refuses most of
+/// those again. Seeded, so the counts are fixed.
+#[test]
+fn random_heavy_damage_passes_crc16_about_once_in_65536() {
+    const TRIALS: u64 = 300_000;
+    let lines = crc16_vector_lines();
+    // Per checksum: (checksum verified, line accepted).
+    let mut passed = [(0u64, 0u64); 2];
+    for (k, checksum) in [Checksum::Crc16, Checksum::Crc8].into_iter().enumerate() {
+        let mut x: u64 = 0x2545_F491_4F6C_DD1D;
+        let mut next = move || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            x
+        };
+        for t in 0..TRIALS {
+            let (line, device) = &lines[(t as usize) % lines.len()];
+            let original = resealed(line, checksum).into_bytes();
+            let mut buf = original.clone();
+            let n = 3 + (next() % 6) as usize;
+            for _ in 0..n {
+                let i = (next() % buf.len() as u64) as usize;
+                buf[i] = 0x20 + (next() % 95) as u8;
+            }
+            if buf == original {
+                continue;
+            }
+            let result = if *device {
+                DeviceLine::decode_as(&buf, checksum).map(|_| ())
+            } else {
+                Request::decode_in_session(&buf, checksum).map(|_| ())
+            };
+            let verified = match result {
+                Ok(()) => {
+                    passed[k].1 += 1;
+                    true
+                }
+                Err(e) => e.error_code() != Some(ErrorCode::Checksum),
+            };
+            if verified {
+                passed[k].0 += 1;
+            }
+        }
+    }
+    let [v2, v1] = passed;
+    // At most TRIALS / 65536 ≈ 4.6 and TRIALS / 256 ≈ 1170 verified checksums (fewer: damage
+    // that hits the checksum's own digits often leaves no valid hex, which is refused outright).
+    assert!(
+        v2.0 <= 20,
+        "CRC-16 verified {} of {TRIALS} damaged lines",
+        v2.0
+    );
+    assert!(
+        (200..=1500).contains(&v1.0),
+        "CRC-8 verified {} of {TRIALS}",
+        v1.0
+    );
+    if let Ok(dir) = std::env::var("BTFRIG_FIGURES") {
+        let json = std::format!(
+            "{{\"trials\": {TRIALS}, \"crc16\": {{\"verified\": {}, \"accepted\": {}}}, \"crc8\": {{\"verified\": {}, \"accepted\": {}}}}}\n",
+            v2.0, v2.1, v1.0, v1.1
+        );
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(std::path::Path::new(&dir).join("crc-random.json"), json).unwrap();
+    }
 }

@@ -15,8 +15,10 @@ use std::format;
 use std::string::{String, ToString};
 use std::vec::Vec;
 
-/// The golden exchanges, as shipped.
+/// The golden exchanges of protocol 1 (CRC-8), as shipped.
 pub const EXCHANGES: &str = include_str!("../vectors/exchanges.txt");
+/// The golden exchanges of protocol 2 (CRC-16, negotiated at HELLO), as shipped.
+pub const EXCHANGES_V2: &str = include_str!("../vectors/exchanges-v2.txt");
 /// The malformed inputs, as shipped.
 pub const MALFORMED: &str = include_str!("../vectors/malformed.txt");
 

@@ -10,9 +10,7 @@ use serde::Serialize;
 
 use super::run::CaptureError;
 use crate::config::Config;
-use crate::rig::driver::{Rig, RigError, RigOptions};
-use crate::rig::sim::SimOptions;
-use crate::rig::transport::Connector;
+use crate::rig::driver::{Rig, RigError};
 use crate::session::journal::{self, Entry, Kind};
 
 /// A timing counts as different when it is off by more than this many ms plus
@@ -104,12 +102,9 @@ fn pair_commands(entries: &[Entry]) -> Vec<Recorded> {
 }
 
 async fn open(config: &Config, port: &str) -> Result<Rig, RigError> {
-    let options = RigOptions::from_config(&config.rig);
-    if port == "sim" {
-        Rig::open_sim(SimOptions::from_config(&config.rig.sim), options).await
-    } else {
-        Rig::open(Connector::new(port, options.baud), options).await
-    }
+    let mut rig = config.rig.clone();
+    rig.port = port.to_string();
+    crate::rig::open(&rig).await
 }
 
 /// Sends one recorded command; its reply as the capture loop journals it.

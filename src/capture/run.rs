@@ -12,10 +12,8 @@ use tokio::sync::{broadcast, watch};
 use super::source::{Shot, Source};
 use crate::camera::CameraError;
 use crate::config::{CameraBackend, Config};
-use crate::rig::driver::{Rig, RigError, RigEvent, RigOptions};
+use crate::rig::driver::{Rig, RigError, RigEvent};
 use crate::rig::plan::Plan;
-use crate::rig::sim::SimOptions;
-use crate::rig::transport::Connector;
 use crate::session::format::{planned, CameraRecord, PlannedPosition, Response, RigRecord};
 use crate::session::journal::Kind;
 use crate::session::store::{now, ResumeReport, SessionStore, StoreError};
@@ -304,13 +302,7 @@ async fn make_safe(rig: &Rig, store: &mut SessionStore, stop: bool) {
 }
 
 async fn open_rig(config: &Config) -> Result<Rig, CaptureError> {
-    let options = RigOptions::from_config(&config.rig);
-    let rig = if config.rig.port == "sim" {
-        Rig::open_sim(SimOptions::from_config(&config.rig.sim), options).await?
-    } else {
-        Rig::open(Connector::new(&config.rig.port, options.baud), options).await?
-    };
-    Ok(rig)
+    Ok(crate::rig::open(&config.rig).await?)
 }
 
 /// Creates the session: manifest, saved config, mask and range data (and ground truth for the

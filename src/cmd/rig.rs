@@ -6,10 +6,9 @@ use std::time::{Duration, Instant};
 use anyhow::Context as _;
 use clap::{Args, Subcommand};
 
-use btfrig::rig::driver::{Rig, RigOptions};
+use btfrig::rig::driver::Rig;
 use btfrig::rig::sim::faults::Fault;
 use btfrig::rig::sim::{SimOptions, Simulator};
-use btfrig::rig::transport::Connector;
 
 use crate::{load_config, runtime, write_stdout};
 
@@ -110,15 +109,15 @@ pub fn rig_command(cli: RigCli) -> anyhow::Result<()> {
         return write_stdout(&format!("{}\n", firmware_protocol::seal_line(line)));
     }
     let config = load_config(cli.config)?;
-    let port = cli.port.unwrap_or_else(|| config.rig.port.clone());
-    let options = RigOptions::from_config(&config.rig);
+    let mut rig_config = config.rig.clone();
+    if let Some(port) = cli.port {
+        rig_config.port = port;
+    }
+    let port = rig_config.port.clone();
     runtime()?.block_on(async move {
-        let rig = if port == "sim" {
-            Rig::open_sim(SimOptions::from_config(&config.rig.sim), options).await
-        } else {
-            Rig::open(Connector::new(&port, options.baud), options).await
-        }
-        .with_context(|| format!("opening the rig on {port}"))?;
+        let rig = btfrig::rig::open(&rig_config)
+            .await
+            .with_context(|| format!("opening the rig on {port}"))?;
         let text = rig_action(&rig, cli.action).await?;
         let stats = rig.stats();
         tracing::debug!(?stats, "rig link statistics");

@@ -1,216 +1,101 @@
-//! The serial transport: a blocking `serialport` port read and written on its own threads and
-//! bridged to tokio channels, so the async runtime never blocks on the port.
-//!
-//! Reads time out every [`READ_POLL`] so the reader notices shutdown. End of file, EIO, a hang-up
-//! or any other read/write error closes the link: the reader reports [`LinkEvent::Closed`] once
-//! and both threads end. A [`Connector`] remembers path and baud so the driver can reopen the
-//! same port after a disconnect.
+//! The seam between the rig driver and whatever carries its bytes: a [`Link`] is a channel
+//! pair (bytes out, [`LinkEvent`]s in), and a [`Connect`] opens a fresh one (again after a lost
+//! link). Two transports implement it: [`serial`] (a real serial port or the simulator's
+//! pseudo-terminal, through the `serialport` crate on blocking threads) and [`memory`] (an
+//! in-memory cable to the simulated firmware, for tests on a paused clock).
 
-use std::io::{Read, Write};
-use std::path::{Path, PathBuf};
+pub mod memory;
+pub mod serial;
+
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use std::thread::JoinHandle;
-use std::time::Duration;
 
-use serialport::{ClearBuffer, SerialPort, TTYPort};
+use futures_util::future::BoxFuture;
 use thiserror::Error;
 use tokio::sync::mpsc;
 
-/// How often a blocked read wakes up to check for shutdown.
-pub const READ_POLL: Duration = Duration::from_millis(20);
+pub use serial::Connector;
 
-/// Why a port could not be opened.
-#[derive(Debug, Error)]
-#[error("cannot open serial port {}: {reason}", path.display())]
+/// Why a link could not be opened.
+#[derive(Debug, Clone, Error)]
+#[error("cannot open {name}: {reason}")]
 pub struct OpenError {
-    /// The port asked for.
-    pub path: PathBuf,
-    /// What serialport or the OS said.
+    /// The port or cable asked for.
+    pub name: String,
+    /// What the OS (or the cable) said.
     pub reason: String,
 }
 
-/// What the reader thread reports.
+/// What the device side of a link delivers.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum LinkEvent {
     /// Bytes as they arrived (any chunking).
     Data(Vec<u8>),
-    /// The port is gone (EIO, hang-up, end of file, write failure); no more events follow.
+    /// The link is gone (EIO, hang-up, end of file, write failure, unplugged); nothing follows.
     Closed(String),
 }
 
-/// How to (re)open one serial port.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Connector {
-    /// Device path (or a symlink to it).
-    pub path: PathBuf,
-    /// Line speed (115200 for protocol 1; ignored by pseudo-terminals).
-    pub baud: u32,
-    /// Take the port exclusively (TIOCEXCL + flock). Real devices: yes. Pseudo-terminals served
-    /// by the simulator: no, because the simulator itself holds the slave with a shared lock.
-    pub exclusive: bool,
+/// Opens links to one rig: the driver calls it once at start and again after every lost link.
+pub trait Connect: Send + Sync + 'static {
+    /// A fresh link. Never blocks the runtime (blocking opens go to `spawn_blocking`).
+    fn open(&self) -> BoxFuture<'static, Result<Link, OpenError>>;
+    /// The port's name, for messages (a device path, or a name for the in-memory cable).
+    fn name(&self) -> String;
 }
 
-impl Connector {
-    /// A connector for `path`; exclusive unless the path is a pseudo-terminal.
-    pub fn new(path: impl Into<PathBuf>, baud: u32) -> Self {
-        let path = path.into();
-        let exclusive = !crate::rig::pty::is_pty(&path);
-        Connector {
-            path,
-            baud,
-            exclusive,
-        }
-    }
-
-    /// Opens the port and starts its reader and writer threads. Blocking (an `open(2)` and a
-    /// few ioctls); call from `spawn_blocking` or accept a short stall.
-    pub fn open(&self) -> Result<Link, OpenError> {
-        let err = |reason: String| OpenError {
-            path: self.path.clone(),
-            reason,
-        };
-        // A pty chosen before `is_pty` could see it (a symlink re-pointed later) is fine: we
-        // decide per open.
-        let exclusive = self.exclusive && !crate::rig::pty::is_pty(&self.path);
-        let port = serialport::new(self.path.to_string_lossy(), self.baud)
-            .timeout(READ_POLL)
-            .exclusive(exclusive)
-            .open_native()
-            .map_err(|e| err(e.to_string()))?;
-        // Whatever the device sent while nobody listened is stale.
-        let _ = port.clear(ClearBuffer::Input);
-        Link::start(port, self.path.clone()).map_err(|e| err(e.to_string()))
-    }
-}
-
-/// An open port: send bytes with [`Link::send`], receive [`LinkEvent`]s from [`Link::rx`].
-/// Dropping it stops both threads (within [`READ_POLL`]) and closes the port.
-#[derive(Debug)]
+/// An open link: send bytes with [`Link::send`], receive [`LinkEvent`]s from [`Link::rx`].
+/// Dropping it closes the link (a serial port's threads stop within their poll interval).
 pub struct Link {
-    /// Where the bytes go (the writer thread takes them in order).
+    /// Bytes to the device, in order.
     tx: mpsc::UnboundedSender<Vec<u8>>,
-    /// Reader output.
+    /// What the device side delivers.
     pub rx: mpsc::UnboundedReceiver<LinkEvent>,
-    /// Tells both threads to stop.
-    shutdown: Arc<AtomicBool>,
-    /// Reader and writer threads, joined on drop.
-    threads: Vec<JoinHandle<()>>,
+    /// Set when either side closed the link.
+    closed: Arc<AtomicBool>,
+    /// Whatever must live as long as the link (a serial port's threads).
+    _owner: Option<Box<dyn Send>>,
     /// For messages.
-    path: PathBuf,
+    name: String,
+}
+
+impl std::fmt::Debug for Link {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Link").field("name", &self.name).finish()
+    }
 }
 
 impl Link {
-    fn start(port: TTYPort, path: PathBuf) -> Result<Link, serialport::Error> {
-        let mut reader = port.try_clone_native()?;
-        let mut writer = port;
-        let shutdown = Arc::new(AtomicBool::new(false));
-        let (ev_tx, ev_rx) = mpsc::unbounded_channel();
-        let (tx, mut out_rx) = mpsc::unbounded_channel::<Vec<u8>>();
-        let r_stop = shutdown.clone();
-        let r_events = ev_tx.clone();
-        let reader_thread = std::thread::Builder::new()
-            .name("btfrig-serial-rx".into())
-            .spawn(move || {
-                let mut buf = [0u8; 512];
-                let reason = loop {
-                    if r_stop.load(Ordering::Relaxed) {
-                        return;
-                    }
-                    match reader.read(&mut buf) {
-                        Ok(0) => break "end of file".to_string(),
-                        Ok(n) => {
-                            if r_events.send(LinkEvent::Data(buf[..n].to_vec())).is_err() {
-                                return;
-                            }
-                        }
-                        Err(e) if e.kind() == std::io::ErrorKind::TimedOut => {}
-                        Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
-                        Err(e) => break format!("read failed: {e}"),
-                    }
-                };
-                r_stop.store(true, Ordering::Relaxed);
-                let _ = r_events.send(LinkEvent::Closed(reason));
-            })
-            .map_err(|e| {
-                serialport::Error::new(serialport::ErrorKind::Io(e.kind()), e.to_string())
-            })?;
-        let w_stop = shutdown.clone();
-        let writer_thread = std::thread::Builder::new()
-            .name("btfrig-serial-tx".into())
-            .spawn(move || {
-                while let Some(bytes) = out_rx.blocking_recv() {
-                    if w_stop.load(Ordering::Relaxed) {
-                        break;
-                    }
-                    if let Err(e) = write_all(&mut writer, &bytes, &w_stop) {
-                        w_stop.store(true, Ordering::Relaxed);
-                        let _ = ev_tx.send(LinkEvent::Closed(format!("write failed: {e}")));
-                        break;
-                    }
-                }
-                // Leave the tty shareable for the next opener (clears TIOCEXCL).
-                if writer.exclusive() {
-                    let _ = writer.set_exclusive(false);
-                }
-            })
-            .map_err(|e| {
-                serialport::Error::new(serialport::ErrorKind::Io(e.kind()), e.to_string())
-            })?;
-        Ok(Link {
+    /// A link over this channel pair. `closed` is shared with the device side, which sets it
+    /// when it goes away; `owner` is dropped with the link.
+    pub fn new(
+        tx: mpsc::UnboundedSender<Vec<u8>>,
+        rx: mpsc::UnboundedReceiver<LinkEvent>,
+        closed: Arc<AtomicBool>,
+        owner: Option<Box<dyn Send>>,
+        name: String,
+    ) -> Link {
+        Link {
             tx,
-            rx: ev_rx,
-            shutdown,
-            threads: vec![reader_thread, writer_thread],
-            path,
-        })
-    }
-
-    /// Queues bytes for the writer thread; false if the link is closed.
-    pub fn send(&self, bytes: Vec<u8>) -> bool {
-        !self.shutdown.load(Ordering::Relaxed) && self.tx.send(bytes).is_ok()
-    }
-
-    /// The port's path.
-    pub fn path(&self) -> &Path {
-        &self.path
-    }
-}
-
-/// Writes everything, riding out write timeouts (a full pty buffer) until shutdown.
-fn write_all(port: &mut TTYPort, mut bytes: &[u8], stop: &AtomicBool) -> std::io::Result<()> {
-    while !bytes.is_empty() {
-        match port.write(bytes) {
-            Ok(0) => return Err(std::io::Error::other("wrote 0 bytes")),
-            Ok(n) => bytes = &bytes[n..],
-            Err(e)
-                if matches!(
-                    e.kind(),
-                    std::io::ErrorKind::TimedOut | std::io::ErrorKind::Interrupted
-                ) =>
-            {
-                if stop.load(Ordering::Relaxed) {
-                    return Err(e);
-                }
-            }
-            Err(e) => return Err(e),
+            rx,
+            closed,
+            _owner: owner,
+            name,
         }
     }
-    Ok(())
+
+    /// Queues bytes for the device; false if the link is closed.
+    pub fn send(&self, bytes: Vec<u8>) -> bool {
+        !self.closed.load(Ordering::Relaxed) && self.tx.send(bytes).is_ok()
+    }
+
+    /// The port's name.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
 }
 
 impl Drop for Link {
     fn drop(&mut self) {
-        self.shutdown.store(true, Ordering::Relaxed);
-        // Closing our sender ends the writer's blocking_recv; the reader notices the flag within
-        // READ_POLL. Threads still running are detached: they end on their own.
-        let (dead_tx, _) = mpsc::unbounded_channel();
-        drop(std::mem::replace(&mut self.tx, dead_tx));
-        self.rx.close();
-        for t in self.threads.drain(..) {
-            if t.is_finished() {
-                let _ = t.join();
-            }
-        }
+        self.closed.store(true, Ordering::Relaxed);
     }
 }

@@ -5,7 +5,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use firmware_protocol::{
-    Capabilities, Command, DecodeError, DeviceLine, ErrorCode, Event, EventKind, Frame,
+    Capabilities, Checksum, Command, DecodeError, DeviceLine, ErrorCode, Event, EventKind, Frame,
     LineAccumulator, Millideg, OkBody, Reply, Request, MAX_DEVICE_LINE,
 };
 use tokio::sync::{broadcast, mpsc, oneshot};
@@ -14,7 +14,7 @@ use tokio::time::Instant;
 use super::error::{device_error, RigError};
 use super::port::Port;
 use super::{RigEvent, RigOptions, RigStats};
-use crate::rig::transport::{Connector, Link, LinkEvent};
+use crate::rig::transport::{Connect, Link, LinkEvent};
 
 /// A queued command.
 pub(super) struct Job {
@@ -33,7 +33,7 @@ pub(super) struct Shared {
 
 /// Starts the actor task on an open link; returns the command path for the handles.
 pub(super) fn spawn(
-    connector: Connector,
+    connector: Arc<dyn Connect>,
     options: RigOptions,
     link: Link,
     shutdown_rx: oneshot::Receiver<()>,
@@ -55,6 +55,7 @@ pub(super) fn spawn(
         options,
         link: Some(link),
         acc: LineAccumulator::new(),
+        checksum: Checksum::Crc8,
         seq: 0,
         inflight: None,
         stops: Vec::new(),
@@ -121,10 +122,12 @@ struct Down {
 }
 
 struct Actor {
-    connector: Connector,
+    connector: Arc<dyn Connect>,
     options: RigOptions,
     link: Option<Link>,
     acc: LineAccumulator<MAX_DEVICE_LINE>,
+    /// The session's checksum: CRC-8 until an `OK HELLO` agrees on protocol 2.
+    checksum: Checksum,
     /// Last seq used.
     seq: u16,
     /// The one command in flight (not STOP).
@@ -217,8 +220,13 @@ impl Actor {
     fn encode(&mut self, command: Command) -> Result<(u16, Vec<u8>), RigError> {
         let seq = self.next_seq();
         let mut buf = [0u8; MAX_DEVICE_LINE + 1];
+        // HELLO goes out in CRC-8 so that a device of any protocol version can read it.
+        let checksum = match command {
+            Command::Hello { .. } => Checksum::Crc8,
+            _ => self.checksum,
+        };
         let n = Request { seq, command }
-            .encode(&mut buf)
+            .encode_as(&mut buf, checksum)
             .map_err(|e| RigError::Argument {
                 field: command.verb(),
                 problem: e.to_string(),
@@ -304,7 +312,19 @@ impl Actor {
     fn on_line(&mut self, line: &[u8]) {
         tracing::debug!(line = %String::from_utf8_lossy(line), "rig <");
         self.stats().stats.lines_received += 1;
-        match DeviceLine::decode(line) {
+        // While a HELLO is in flight the answer may come in either checksum (a v1 device
+        // answers in CRC-8, a v2 device agreeing on protocol 2 in CRC-16); otherwise only the
+        // session's checksum is accepted.
+        let hello = self
+            .inflight
+            .as_ref()
+            .is_some_and(|f| matches!(f.command, Command::Hello { .. }));
+        let decoded = if hello {
+            DeviceLine::decode_any(line)
+        } else {
+            DeviceLine::decode_as(line, self.checksum)
+        };
+        match decoded {
             Ok(DeviceLine::Reply(r)) => self.on_reply(r, line),
             Ok(DeviceLine::Event(e)) => self.on_event(e),
             Err(e) => self.on_bad_line(e, line),
@@ -356,6 +376,10 @@ impl Actor {
             return;
         };
         let cmd = f.command.verb();
+        if let (Command::Hello { .. }, Ok(OkBody::Hello(caps))) = (&f.command, &r.result) {
+            // Every later line of this session is sealed with the agreed protocol's checksum.
+            self.checksum = Checksum::for_proto(caps.proto);
+        }
         let result = match r.result {
             Ok(body) if body.answers(&f.command) => Ok(body),
             Ok(body) => Err(RigError::Protocol {
@@ -538,20 +562,14 @@ impl Actor {
         let Some(down) = self.down.as_mut() else {
             return;
         };
-        let c = self.connector.clone();
-        let opened = tokio::task::spawn_blocking(move || c.open()).await;
-        match opened {
-            Ok(Ok(link)) => {
-                tracing::info!(path = %self.connector.path.display(), "rig port reopened");
+        match self.connector.open().await {
+            Ok(link) => {
+                tracing::info!(port = %self.connector.name(), "rig port reopened");
                 self.link = Some(link);
                 self.start_recovery();
             }
-            other => {
-                let why = match other {
-                    Ok(Err(e)) => e.to_string(),
-                    Err(e) => e.to_string(),
-                    Ok(Ok(_)) => String::new(),
-                };
+            Err(e) => {
+                let why = e.to_string();
                 let now = Instant::now();
                 if now.duration_since(down.since) > self.options.reconnect_for {
                     let reason = format!(

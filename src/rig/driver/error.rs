@@ -4,8 +4,6 @@
 use firmware_protocol::{ErrorCode, FaultCode, Millideg, Side, Status, PROTO_VERSION};
 use thiserror::Error;
 
-use crate::rig::sim::SimError;
-
 /// Everything that can go wrong talking to the rig.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum RigError {
@@ -112,12 +110,6 @@ pub enum RigError {
     /// The driver has shut down (all handles dropped, or it gave up reconnecting).
     #[error("rig driver has shut down")]
     Closed,
-}
-
-impl From<SimError> for RigError {
-    fn from(e: SimError) -> Self {
-        RigError::Sim(e.to_string())
-    }
 }
 
 pub(super) fn device_error(cmd: &'static str, e: &firmware_protocol::ErrorReply) -> RigError {

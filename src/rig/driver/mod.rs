@@ -1,5 +1,6 @@
-//! The daemon's rig driver: a cloneable async [`Rig`] handle over the serial [`transport`],
-//! speaking protocol 1 as PROTOCOL.md prescribes for a host.
+//! The daemon's rig driver: a cloneable async [`Rig`] handle over a [`transport`] link (any
+//! [`Connect`]: a serial port, or the in-memory cable to the simulator), speaking protocol 2
+//! (CRC-16) or 1 as agreed at HELLO, as PROTOCOL.md prescribes for a host.
 //!
 //! One actor task owns the port. It keeps at most one command in flight (stop-and-wait), resends
 //! the same line on a reply timeout, an unverifiable reply or `0 ERR 1 CHECKSUM` (at most
@@ -16,6 +17,7 @@ mod actor;
 mod error;
 mod port;
 
+use std::any::Any;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -23,8 +25,7 @@ use firmware_protocol::{Capabilities, Command, Event, Millideg, OkBody, Status};
 use tokio::sync::{broadcast, oneshot};
 
 use crate::config::RigConfig;
-use crate::rig::sim::{SimHandle, SimOptions, Simulator};
-use crate::rig::transport::Connector;
+use crate::rig::transport::Connect;
 
 pub use error::RigError;
 use port::Port;
@@ -85,6 +86,9 @@ pub struct RigOptions {
     pub backoff_max: Duration,
     /// Give up reconnecting after this long; the driver then fails every command.
     pub reconnect_for: Duration,
+    /// The newest protocol version to ask for at HELLO (falls back to what the device speaks,
+    /// down to protocol 1).
+    pub protocol: u16,
 }
 
 impl Default for RigOptions {
@@ -98,6 +102,7 @@ impl Default for RigOptions {
             backoff_min: Duration::from_millis(20),
             backoff_max: Duration::from_millis(1000),
             reconnect_for: Duration::from_secs(30),
+            protocol: firmware_protocol::PROTO_VERSION,
         }
     }
 }
@@ -117,8 +122,8 @@ impl RigOptions {
 /// Closes the actor when the last handle goes.
 struct Guard {
     _shutdown: oneshot::Sender<()>,
-    /// Keeps an in-process simulator alive as long as the rig.
-    sim: Option<Simulator>,
+    /// Whatever must live as long as the rig (an in-process simulator); see [`Rig::attached`].
+    attached: Option<Box<dyn Any + Send + Sync>>,
 }
 
 /// A cloneable async handle to the rig.
@@ -135,47 +140,38 @@ impl std::fmt::Debug for Rig {
 }
 
 impl Rig {
-    /// Opens the port, starts the driver and says HELLO (refusing another protocol version).
-    pub async fn open(connector: Connector, options: RigOptions) -> Result<Rig, RigError> {
-        Self::open_inner(connector, options, None).await
+    /// Opens a link with `connector`, starts the driver and says HELLO (negotiating the
+    /// protocol; refusing a device that speaks none of ours).
+    pub async fn open(connector: impl Connect, options: RigOptions) -> Result<Rig, RigError> {
+        Self::open_with(Arc::new(connector), options, None).await
     }
 
-    /// Starts the simulated firmware in-process on a real pty and connects to it through the
-    /// serial port, exactly like a real rig (`--port sim`).
-    pub async fn open_sim(sim: SimOptions, options: RigOptions) -> Result<Rig, RigError> {
-        let sim = tokio::task::spawn_blocking(move || Simulator::start(sim))
-            .await
-            .map_err(|e| RigError::Sim(e.to_string()))??;
-        let connector = Connector::new(sim.path(), options.baud);
-        Self::open_inner(connector, options, Some(sim)).await
-    }
-
-    async fn open_inner(
-        connector: Connector,
+    /// [`Rig::open`], keeping `attached` alive as long as the rig (see [`Rig::attached`]).
+    pub async fn open_with(
+        connector: Arc<dyn Connect>,
         options: RigOptions,
-        sim: Option<Simulator>,
+        attached: Option<Box<dyn Any + Send + Sync>>,
     ) -> Result<Rig, RigError> {
-        let c = connector.clone();
-        let link = tokio::task::spawn_blocking(move || c.open())
+        let link = connector
+            .open()
             .await
-            .map_err(|e| RigError::Open(e.to_string()))?
             .map_err(|e| RigError::Open(e.to_string()))?;
         let (shutdown_tx, shutdown_rx) = oneshot::channel();
-        let port = actor::spawn(connector, options, link, shutdown_rx);
+        let port = actor::spawn(connector, options.clone(), link, shutdown_rx);
         let rig = Rig {
             port,
             guard: Arc::new(Guard {
                 _shutdown: shutdown_tx,
-                sim,
+                attached,
             }),
         };
-        rig.hello().await?;
+        rig.port.negotiate(options.protocol).await?;
         Ok(rig)
     }
 
-    /// The in-process simulator behind `--port sim`, if any.
-    pub fn sim(&self) -> Option<SimHandle> {
-        self.guard.sim.as_ref().map(Simulator::handle)
+    /// What was attached at open, if it is a `T` (the simulator behind `rig::open_sim`).
+    pub fn attached<T: Any>(&self) -> Option<&T> {
+        self.guard.attached.as_ref()?.downcast_ref::<T>()
     }
 
     /// Device events and link news. Subscribe before sending the command you wait on.
@@ -193,7 +189,7 @@ impl Rig {
         self.port.lock().caps
     }
 
-    /// HELLO: handshake; refuses a device of another protocol version.
+    /// HELLO again with the protocol agreed at open; refuses a device that changed version.
     pub async fn hello(&self) -> Result<Capabilities, RigError> {
         self.port.hello().await
     }

@@ -5,7 +5,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use firmware_protocol::{
-    Capabilities, Command, EventKind, Millideg, Motion, OkBody, Status, PROTO_VERSION,
+    Capabilities, Command, EventKind, Millideg, Motion, OkBody, Status, PROTO_OLDEST, PROTO_VERSION,
 };
 use tokio::sync::{broadcast, mpsc, oneshot};
 use tokio::time::Instant;
@@ -37,19 +37,33 @@ impl Port {
         rx.await.map_err(|_| RigError::Closed)?
     }
 
+    /// The first HELLO: asks for `newest` and, when the device answers `VERSION` with an older
+    /// protocol this driver also speaks, asks again for that one (PROTOCOL.md §7).
+    pub(super) async fn negotiate(&self, newest: u16) -> Result<Capabilities, RigError> {
+        let newest = newest.clamp(PROTO_OLDEST, PROTO_VERSION);
+        match self.hello_with(newest).await {
+            Err(RigError::Version { device, .. }) if (PROTO_OLDEST..newest).contains(&device) => {
+                tracing::info!(device, "rig firmware speaks an older protocol; using it");
+                self.hello_with(device).await
+            }
+            other => other,
+        }
+    }
+
+    /// HELLO with the protocol agreed before (after a reconnect: the same firmware).
     pub(super) async fn hello(&self) -> Result<Capabilities, RigError> {
-        match self
-            .request(Command::Hello {
-                proto: PROTO_VERSION,
-            })
-            .await?
-        {
-            OkBody::Hello(caps) if caps.proto == PROTO_VERSION => {
+        let proto = self.lock().caps.map_or(PROTO_VERSION, |c| c.proto);
+        self.hello_with(proto).await
+    }
+
+    async fn hello_with(&self, proto: u16) -> Result<Capabilities, RigError> {
+        match self.request(Command::Hello { proto }).await? {
+            OkBody::Hello(caps) if caps.proto == proto => {
                 self.lock().caps = Some(caps);
                 Ok(caps)
             }
             OkBody::Hello(caps) => Err(RigError::Version {
-                host: PROTO_VERSION,
+                host: proto,
                 device: caps.proto,
             }),
             other => Err(RigError::Protocol {

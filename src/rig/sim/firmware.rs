@@ -1,6 +1,7 @@
 //! The simulated firmware's protocol state machine: decodes host lines with `firmware_protocol`,
-//! answers them per PROTOCOL.md (HELLO first, resend memory of the last 8 seqs, STOP at any time,
-//! numbered errors), drives the [`Mechanics`] and turns what they do into events.
+//! answers them per PROTOCOL.md (HELLO first and negotiating protocol 1 or 2, resend memory of
+//! the last 8 seqs, STOP at any time, numbered errors), drives the [`Mechanics`] and turns what
+//! they do into events, every line sealed with the checksum the session agreed.
 //!
 //! No I/O and no clock of its own: the runtime passes the simulated time to every call and
 //! collects [`Outgoing`] lines with [`Firmware::drain`]. [`ActionCounts`] records what the rig
@@ -10,8 +11,9 @@ use std::collections::VecDeque;
 use std::time::Duration;
 
 use firmware_protocol::{
-    Capabilities, Command, DeviceLine, ErrorCode, ErrorReply, Event, EventKind, FaultCode, Lookup,
-    Motion, OkBody, ReplayCache, Reply, Request, Status, MAX_DEVICE_LINE, PROTO_VERSION,
+    Capabilities, Checksum, Command, DeviceLine, ErrorCode, ErrorReply, Event, EventKind,
+    FaultCode, Lookup, Motion, OkBody, ReplayCache, Reply, Request, Status, MAX_DEVICE_LINE,
+    PROTO_OLDEST,
 };
 
 use super::mechanics::{MechEvent, Mechanics, MotionKind};
@@ -66,12 +68,14 @@ struct PendingTrig {
 /// The firmware.
 #[derive(Debug, Clone)]
 pub struct Firmware {
-    /// What HELLO reports.
+    /// What HELLO reports (`proto` is the newest protocol it speaks).
     caps: Capabilities,
     mech: Mechanics,
     replay: ReplayCache,
-    /// A HELLO of our version since power-on.
+    /// A HELLO of a version we speak since power-on.
     hello: bool,
+    /// The session's checksum: CRC-8 until a HELLO agrees on protocol 2.
+    checksum: Checksum,
     estop: bool,
     fault: Option<FaultCode>,
     /// Next event seq.
@@ -96,6 +100,7 @@ impl Firmware {
             mech,
             replay: ReplayCache::new(),
             hello: false,
+            checksum: Checksum::Crc8,
             estop: false,
             fault: None,
             evseq: 1,
@@ -160,6 +165,7 @@ impl Firmware {
         self.mech.power_cycle(self.now);
         self.replay.clear();
         self.hello = false;
+        self.checksum = Checksum::Crc8;
         self.estop = false;
         self.fault = None;
         self.evseq = 1;
@@ -222,7 +228,7 @@ impl Firmware {
         };
         self.evseq = firmware_protocol::next_seq(self.evseq);
         let mut buf = [0u8; MAX_DEVICE_LINE + 1];
-        if let Ok(n) = DeviceLine::Event(ev).encode(&mut buf) {
+        if let Ok(n) = DeviceLine::Event(ev).encode_as(&mut buf, self.checksum) {
             self.out.push(Outgoing {
                 is_reply: false,
                 bytes: buf[..n].to_vec(),
@@ -230,16 +236,18 @@ impl Firmware {
         }
     }
 
-    fn encode_reply(reply: &Reply) -> Vec<u8> {
+    fn encode_reply(reply: &Reply, checksum: Checksum) -> Vec<u8> {
         let mut buf = [0u8; MAX_DEVICE_LINE + 1];
-        match reply.encode(&mut buf) {
+        match reply.encode_as(&mut buf, checksum) {
             Ok(n) => buf[..n].to_vec(),
             // Cannot happen for replies we build; answer something verifiable rather than panic.
-            Err(_) => firmware_protocol::seal_line(&format!("{} ERR 2 SYNTAX", reply.seq))
-                .into_bytes()
-                .into_iter()
-                .chain(std::iter::once(b'\n'))
-                .collect(),
+            Err(_) => {
+                firmware_protocol::seal_line_as(&format!("{} ERR 2 SYNTAX", reply.seq), checksum)
+                    .into_bytes()
+                    .into_iter()
+                    .chain(std::iter::once(b'\n'))
+                    .collect()
+            }
         }
     }
 
@@ -247,7 +255,7 @@ impl Firmware {
         if reply.result.is_err() {
             self.counts.refused += 1;
         }
-        let bytes = Self::encode_reply(&reply);
+        let bytes = Self::encode_reply(&reply, self.checksum);
         self.out.push(Outgoing {
             is_reply: true,
             bytes,
@@ -258,7 +266,7 @@ impl Firmware {
         if reply.result.is_err() {
             self.counts.refused += 1;
         }
-        let bytes = Self::encode_reply(&reply);
+        let bytes = Self::encode_reply(&reply, self.checksum);
         self.replay.store(seq, line, &bytes);
         self.out.push(Outgoing {
             is_reply: true,
@@ -284,7 +292,7 @@ impl Firmware {
         if self.trig.is_some() {
             // Only STOP interrupts a pulse; everything else waits for its end.
             if matches!(
-                Request::decode(line),
+                Request::decode_in_session(line, self.checksum),
                 Ok(Request {
                     command: Command::Stop,
                     ..
@@ -300,7 +308,7 @@ impl Firmware {
     }
 
     fn handle(&mut self, line: &[u8]) {
-        let req = match Request::decode(line) {
+        let req = match Request::decode_in_session(line, self.checksum) {
             Ok(r) => r,
             Err(e) => {
                 let Some(reply) = e.reply() else {
@@ -321,13 +329,28 @@ impl Firmware {
         if let Command::Hello { proto } = req.command {
             self.counts.hellos += 1;
             self.replay.clear();
-            let result = if proto == PROTO_VERSION {
+            let newest = self.caps.proto;
+            let result = if (PROTO_OLDEST..=newest).contains(&proto) {
+                // The OK is sealed with the agreed protocol's checksum, and so is all that follows.
                 self.hello = true;
+                self.checksum = Checksum::for_proto(proto);
                 let mut caps = self.caps;
                 caps.proto = proto;
                 Ok(OkBody::Hello(caps))
             } else {
-                Err(ErrorReply::version(PROTO_VERSION))
+                // An ERR to a HELLO goes out in CRC-8, so that a host of any version reads it.
+                let reply = Reply {
+                    seq,
+                    result: Err(ErrorReply::version(newest)),
+                };
+                self.counts.refused += 1;
+                let bytes = Self::encode_reply(&reply, Checksum::Crc8);
+                self.replay.store(seq, line, &bytes);
+                self.out.push(Outgoing {
+                    is_reply: true,
+                    bytes,
+                });
+                return;
             };
             return self.reply_remembered(seq, line, Reply { seq, result });
         }
@@ -491,7 +514,7 @@ mod tests {
     use crate::rig::sim::mechanics::StallMode;
     use crate::rig::sim::SimOptions;
     use firmware_protocol::vectors::{
-        parse_exchanges, parse_malformed, Direction, Step, EXCHANGES,
+        parse_exchanges, parse_malformed, Direction, Step, EXCHANGES, EXCHANGES_V2,
     };
 
     /// The faults an exchange's title calls for.
@@ -511,9 +534,16 @@ mod tests {
     }
 
     fn firmware_for(title: &str) -> Firmware {
-        let mut fw = SimOptions::as_vectors_assume()
-            .build_firmware()
-            .expect("vector firmware");
+        firmware_speaking(title, firmware_protocol::PROTO_VERSION)
+    }
+
+    fn firmware_speaking(title: &str, protocol: u16) -> Firmware {
+        let mut fw = SimOptions {
+            protocol,
+            ..SimOptions::as_vectors_assume()
+        }
+        .build_firmware()
+        .expect("vector firmware");
         for f in faults_for(title) {
             let m = fw.mechanics_mut();
             match f {
@@ -526,15 +556,16 @@ mod tests {
         fw
     }
 
-    #[test]
-    fn golden_exchanges_replay_byte_for_byte() {
-        let exchanges = parse_exchanges(EXCHANGES).expect("vectors parse");
+    /// Replays every device-side exchange of `text` against a firmware speaking up to
+    /// `protocol`, skipping the titles `skip` names; returns how many ran.
+    fn replay_vectors(text: &str, protocol: u16, skip: impl Fn(&str) -> bool) -> usize {
+        let exchanges = parse_exchanges(text).expect("vectors parse");
         let mut replayed = 0;
         for ex in &exchanges {
-            if ex.steps.iter().any(|s| matches!(s, Step::Tolerate { .. })) {
+            if ex.steps.iter().any(|s| matches!(s, Step::Tolerate { .. })) || skip(&ex.title) {
                 continue; // a foreign device's lines: host-side only
             }
-            let mut fw = firmware_for(&ex.title);
+            let mut fw = firmware_speaking(&ex.title, protocol);
             let mut now = Duration::ZERO;
             let mut pending: VecDeque<Outgoing> = VecDeque::new();
             for step in &ex.steps {
@@ -573,11 +604,20 @@ mod tests {
             assert!(extra.is_empty(), "{}: unexpected {extra:?}", ex.title);
             replayed += 1;
         }
-        assert_eq!(
-            replayed,
-            exchanges.len() - 1,
-            "all device-side exchanges ran"
-        );
+        replayed
+    }
+
+    #[test]
+    fn golden_exchanges_replay_byte_for_byte() {
+        let all = parse_exchanges(EXCHANGES).expect("parse").len();
+        // A protocol-1 firmware: every device-side exchange (one is host-side only).
+        assert_eq!(replay_vectors(EXCHANGES, 1, |_| false), all - 1);
+        // The protocol-2 firmware still speaks protocol 1 to a host asking for it; only the
+        // version-mismatch exchange (a protocol-1-only device) differs.
+        let mismatch = |t: &str| t.starts_with("protocol version mismatch");
+        assert_eq!(replay_vectors(EXCHANGES, 2, mismatch), all - 2);
+        let v2 = parse_exchanges(EXCHANGES_V2).expect("parse").len();
+        assert_eq!(replay_vectors(EXCHANGES_V2, 2, |_| false), v2);
     }
 
     #[test]

@@ -1,33 +1,36 @@
-//! The simulated rig firmware, served on a real pseudo-terminal: [`mechanics`] (the pure,
-//! clock-driven model), [`firmware`] (the protocol state machine) and [`faults`] (injection),
-//! run by a thread that owns the pty master and a scaled (or manual) clock.
+//! The simulated rig firmware: [`mechanics`] (the pure, clock-driven model), [`firmware`] (the
+//! protocol state machine, protocols 1 and 2) and [`faults`] (injection), wrapped in a transport-
+//! free `device` and served either on a real pseudo-terminal by a thread (`pty_runner`, what
+//! `--port sim` and `btfrig rig-sim` use) or on an in-memory cable by a tokio task
+//! (`memory_runner`, for driver tests on tokio's paused clock).
 //!
-//! Clients open [`SimHandle::path`], a symlink that is re-pointed at a fresh pty after a
+//! Pty clients open [`SimHandle::path`], a symlink that is re-pointed at a fresh pty after a
 //! simulated unplug. With `speedup` K the simulated clock runs K times faster than real time, and
 //! `HELLO` reports speed·K, accel·K², settle/K and warmup/K, so a host's timeouts computed from
 //! HELLO stay right in real time.
 
+mod device;
 pub mod faults;
 pub mod firmware;
 pub mod mechanics;
+mod memory_runner;
+mod pty_runner;
 
-use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{mpsc, Arc, Mutex};
+use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-use firmware_protocol::{
-    Capabilities, Frame, FwText, LineAccumulator, Millideg, Status, LAMPS, MAX_REQUEST_LINE,
-};
-use serialport::SerialPort as _;
+use firmware_protocol::{Capabilities, FwText, Millideg, Status, LAMPS};
 use thiserror::Error;
-use tokio::sync::broadcast;
+use tokio::sync::{broadcast, mpsc};
 
 use crate::config::SimConfig;
-use crate::rig::pty::{self, Pty, PtyError, StableLink};
-use faults::{Fault, LinkFaults, Rng, TxAction};
+use crate::rig::pty::{self, PtyError, StableLink};
+use crate::rig::transport::memory::{self, MemoryConnector};
+use device::{Clock, Device};
+use faults::{Fault, LinkFaults, Rng};
 use firmware::{ActionCounts, Firmware};
 use mechanics::{MechParams, Mechanics};
 
@@ -89,6 +92,8 @@ pub struct SimOptions {
     pub seed: u64,
     /// Scaled real time or a manual clock.
     pub clock: ClockMode,
+    /// The newest protocol version the firmware speaks (1 or 2; it speaks every older one).
+    pub protocol: u16,
 }
 
 impl Default for SimOptions {
@@ -112,6 +117,7 @@ impl SimOptions {
             faults: Vec::new(),
             seed: 1,
             clock: ClockMode::Scaled,
+            protocol: firmware_protocol::PROTO_VERSION,
         }
     }
 
@@ -147,6 +153,11 @@ impl SimOptions {
         if self.res_mdeg == 0 {
             return bad("res_mdeg", "must be > 0");
         }
+        if !(firmware_protocol::PROTO_OLDEST..=firmware_protocol::PROTO_VERSION)
+            .contains(&self.protocol)
+        {
+            return bad("protocol", "must be 1 or 2");
+        }
         Ok(())
     }
 
@@ -179,7 +190,7 @@ impl SimOptions {
         Ok(Capabilities {
             firmware: text(SIM_FIRMWARE)?,
             version: text(SIM_VERSION)?,
-            proto: firmware_protocol::PROTO_VERSION,
+            proto: self.protocol,
             heights: LAMPS,
             lamps: LAMPS,
             res_mdeg: self.res_mdeg,
@@ -246,9 +257,11 @@ pub struct TriggerPulse {
     pub ms: u16,
 }
 
-/// Control messages to the runtime thread.
+/// Control messages to the runner.
 enum Control {
     Inject(Fault),
+    /// The manual clock moved: look at the deadlines again.
+    Wake,
     Shutdown,
 }
 
@@ -265,7 +278,7 @@ struct Published {
 /// A cloneable handle to control and observe a running simulator.
 #[derive(Clone)]
 pub struct SimHandle {
-    ctl: mpsc::Sender<Control>,
+    ctl: mpsc::UnboundedSender<Control>,
     published: Arc<Mutex<Published>>,
     triggers: broadcast::Sender<TriggerPulse>,
     path: PathBuf,
@@ -283,7 +296,8 @@ impl std::fmt::Debug for SimHandle {
 }
 
 impl SimHandle {
-    /// The stable device path to open (a symlink to the current pty slave).
+    /// The stable device path to open (a symlink to the current pty slave); for an in-memory
+    /// simulator, just its name.
     pub fn path(&self) -> &Path {
         &self.path
     }
@@ -327,6 +341,7 @@ impl SimHandle {
     pub fn advance(&self, by: Duration) {
         let ns = u64::try_from(by.as_nanos()).unwrap_or(u64::MAX);
         self.manual.fetch_add(ns, Ordering::SeqCst);
+        let _ = self.ctl.send(Control::Wake);
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, Published> {
@@ -334,10 +349,18 @@ impl SimHandle {
     }
 }
 
-/// A running simulator; dropping it stops the thread and removes the pty.
+/// What runs the device.
+enum Runner {
+    /// The pty thread.
+    Thread(Option<JoinHandle<()>>),
+    /// The in-memory task.
+    Task(tokio::task::JoinHandle<()>),
+}
+
+/// A running simulator; dropping it stops its runner (and removes the pty).
 pub struct Simulator {
     handle: SimHandle,
-    thread: Option<JoinHandle<()>>,
+    runner: Runner,
 }
 
 impl std::fmt::Debug for Simulator {
@@ -346,71 +369,120 @@ impl std::fmt::Debug for Simulator {
     }
 }
 
-impl Simulator {
-    /// Creates the pty and starts the firmware on it.
-    pub fn start(options: SimOptions) -> Result<Simulator, SimError> {
-        let mut fw = options.build_firmware()?;
-        let caps = *fw.capabilities();
-        let mut link_faults = LinkFaults::default();
-        link_faults.arm(Fault::Seed(options.seed));
-        let mut now_disconnect = None;
-        for f in options.faults.iter().cloned() {
-            if let Some(rest) = link_faults.arm(f) {
-                match rest {
-                    Fault::Disconnect { off, .. } => now_disconnect = Some(off),
-                    other => arm_mechanical(&mut fw, other),
-                }
+/// The pieces both runners start from.
+struct Parts {
+    device: Device,
+    handle: SimHandle,
+    ctl: mpsc::UnboundedReceiver<Control>,
+    /// An immediate disconnect armed at start.
+    unplug_at_start: Option<Duration>,
+}
+
+fn parts(options: SimOptions, path: PathBuf) -> Result<Parts, SimError> {
+    let mut fw = options.build_firmware()?;
+    let caps = *fw.capabilities();
+    let mut link_faults = LinkFaults::default();
+    link_faults.arm(Fault::Seed(options.seed));
+    let mut unplug_at_start = None;
+    for f in options.faults.iter().cloned() {
+        if let Some(rest) = link_faults.arm(f) {
+            match rest {
+                Fault::Disconnect { off, .. } => unplug_at_start = Some(off),
+                other => arm_mechanical(&mut fw, other),
             }
         }
+    }
+    let (ctl, ctl_rx) = mpsc::unbounded_channel();
+    let published = Arc::new(Mutex::new(Published {
+        state: sim_state(&fw, true),
+        status: fw.status(),
+        counts: fw.counts(),
+        plug_ins: 1,
+    }));
+    let (triggers, _) = broadcast::channel(256);
+    let manual = Arc::new(AtomicU64::new(0));
+    let handle = SimHandle {
+        ctl,
+        published: published.clone(),
+        triggers: triggers.clone(),
+        path,
+        manual: manual.clone(),
+        caps,
+    };
+    let clock = Clock {
+        mode: options.clock,
+        start: tokio::time::Instant::now(),
+        speedup: options.speedup,
+        manual,
+    };
+    Ok(Parts {
+        device: Device::new(fw, link_faults, clock, published, triggers),
+        handle,
+        ctl: ctl_rx,
+        unplug_at_start,
+    })
+}
+
+impl Simulator {
+    /// Creates the pty and starts the firmware on it, on a thread of its own.
+    pub fn start(options: SimOptions) -> Result<Simulator, SimError> {
+        options.check()?;
         let pty = pty::open_pair()?;
         let link = StableLink::new(&pty.slave_path)?;
-        let path = link.path().to_path_buf();
-        let (ctl, ctl_rx) = mpsc::channel();
-        let published = Arc::new(Mutex::new(Published {
-            state: sim_state(&fw, true),
-            status: fw.status(),
-            counts: fw.counts(),
-            plug_ins: 1,
-        }));
-        let (triggers, _) = broadcast::channel(256);
-        let manual = Arc::new(AtomicU64::new(0));
-        let handle = SimHandle {
-            ctl,
-            published: published.clone(),
-            triggers: triggers.clone(),
-            path,
-            manual: manual.clone(),
-            caps,
-        };
-        let mut rt = Runtime {
-            fw,
-            faults: link_faults,
+        let mut p = parts(options, link.path().to_path_buf())?;
+        let mut runner = pty_runner::PtyRunner {
+            device: p.device,
             pty: Some(pty),
             link,
-            acc: LineAccumulator::new(),
-            delayed: Vec::new(),
-            down_until: None,
-            clock: Clock {
-                mode: options.clock,
-                start: Instant::now(),
-                speedup: options.speedup,
-                manual,
-            },
-            ctl: ctl_rx,
-            published,
-            triggers,
+            ctl: p.ctl,
         };
-        if let Some(off) = now_disconnect {
-            rt.unplug(off);
+        if let Some(off) = p.unplug_at_start.take() {
+            runner.device.inject(Fault::Disconnect {
+                off,
+                on_motion: false,
+            });
+            runner.pty = None;
+            runner.link.remove();
         }
         let thread = std::thread::Builder::new()
             .name("btfrig-rig-sim".into())
-            .spawn(move || rt.run())
+            .spawn(move || runner.run())
             .map_err(SimError::Thread)?;
         Ok(Simulator {
-            handle,
-            thread: Some(thread),
+            handle: p.handle,
+            runner: Runner::Thread(Some(thread)),
         })
+    }
+
+    /// Starts the firmware on an in-memory cable, as a task on the current tokio runtime; the
+    /// connector opens links to it like a serial port. On a paused tokio clock the simulated
+    /// clock (scaled by `speedup`) is paused too.
+    pub fn start_in_memory(options: SimOptions) -> Result<(Simulator, MemoryConnector), SimError> {
+        options.check()?;
+        let (connector, cable) = memory::cable("in-memory simulated rig");
+        let mut p = parts(options, PathBuf::from("in-memory simulated rig"))?;
+        let mut device = p.device;
+        if let Some(off) = p.unplug_at_start.take() {
+            device.inject(Fault::Disconnect {
+                off,
+                on_motion: false,
+            });
+            cable.unplug();
+        }
+        let runner = memory_runner::MemoryRunner {
+            device,
+            cable,
+            end: None,
+            ctl: p.ctl,
+        };
+        let task = tokio::spawn(runner.run());
+        Ok((
+            Simulator {
+                handle: p.handle,
+                runner: Runner::Task(task),
+            },
+            connector,
+        ))
     }
 
     /// A handle for control and observation.
@@ -418,7 +490,7 @@ impl Simulator {
         self.handle.clone()
     }
 
-    /// The device path clients open.
+    /// The device path clients open (a name for an in-memory simulator).
     pub fn path(&self) -> &Path {
         self.handle.path()
     }
@@ -427,8 +499,13 @@ impl Simulator {
 impl Drop for Simulator {
     fn drop(&mut self) {
         let _ = self.handle.ctl.send(Control::Shutdown);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
+        match &mut self.runner {
+            Runner::Thread(t) => {
+                if let Some(t) = t.take() {
+                    let _ = t.join();
+                }
+            }
+            Runner::Task(t) => t.abort(),
         }
     }
 }
@@ -453,247 +530,5 @@ fn sim_state(fw: &Firmware, connected: bool) -> SimState {
         homed: m.homed(),
         moving: m.moving(),
         connected,
-    }
-}
-
-/// The simulated clock.
-struct Clock {
-    mode: ClockMode,
-    start: Instant,
-    speedup: f64,
-    manual: Arc<AtomicU64>,
-}
-
-impl Clock {
-    fn now(&self) -> Duration {
-        match self.mode {
-            ClockMode::Scaled => self.start.elapsed().mul_f64(self.speedup),
-            ClockMode::Manual => Duration::from_nanos(self.manual.load(Ordering::SeqCst)),
-        }
-    }
-
-    /// Real time until simulated time `at` (None for a manual clock: poll).
-    fn real_until(&self, at: Duration) -> Option<Duration> {
-        match self.mode {
-            ClockMode::Scaled => Some(at.saturating_sub(self.now()).div_f64(self.speedup)),
-            ClockMode::Manual => None,
-        }
-    }
-}
-
-/// Longest sleep of the runtime loop (bounds control latency).
-const MAX_POLL: Duration = Duration::from_millis(5);
-
-struct Runtime {
-    fw: Firmware,
-    faults: LinkFaults,
-    /// `None` while unplugged.
-    pty: Option<Pty>,
-    link: StableLink,
-    acc: LineAccumulator<MAX_REQUEST_LINE>,
-    /// Delayed replies: (real send time, bytes), in send order.
-    delayed: Vec<(Instant, Vec<u8>)>,
-    down_until: Option<Instant>,
-    clock: Clock,
-    ctl: mpsc::Receiver<Control>,
-    published: Arc<Mutex<Published>>,
-    triggers: broadcast::Sender<TriggerPulse>,
-}
-
-impl Runtime {
-    fn run(mut self) {
-        let mut buf = [0u8; 512];
-        loop {
-            if !self.poll_control() {
-                return;
-            }
-            let now = self.clock.now();
-            if let Some(until) = self.down_until {
-                if Instant::now() >= until {
-                    self.plug_in();
-                } else {
-                    std::thread::sleep(MAX_POLL.min(until - Instant::now()));
-                    continue;
-                }
-            }
-            self.fw.step(now);
-            self.flush();
-            self.publish();
-            let wait = self.wait_time(now);
-            let Some(pty) = self.pty.as_mut() else {
-                continue;
-            };
-            let _ = pty.master.set_timeout(wait.max(Duration::from_micros(500)));
-            match pty.master.read(&mut buf) {
-                Ok(n) if n > 0 => {
-                    // A fault injected before the host wrote these bytes must apply to them:
-                    // `inject` happened-before the write, so its message is already queued.
-                    if !self.poll_control() {
-                        return;
-                    }
-                    if self.pty.is_none() {
-                        continue; // unplugged by that control message: the bytes are gone
-                    }
-                    let mut bytes = buf[..n].to_vec();
-                    self.faults.filter_rx(&mut bytes);
-                    self.feed(&bytes);
-                }
-                Ok(_) => {}
-                Err(e) if e.kind() == std::io::ErrorKind::TimedOut => {}
-                Err(e) => {
-                    tracing::debug!(error = %e, "sim pty read failed");
-                    std::thread::sleep(MAX_POLL);
-                }
-            }
-        }
-    }
-
-    /// Applies queued control messages; false on shutdown.
-    fn poll_control(&mut self) -> bool {
-        loop {
-            match self.ctl.try_recv() {
-                Ok(Control::Inject(f)) => self.inject(f),
-                Ok(Control::Shutdown) | Err(mpsc::TryRecvError::Disconnected) => return false,
-                Err(mpsc::TryRecvError::Empty) => return true,
-            }
-        }
-    }
-
-    fn wait_time(&self, now: Duration) -> Duration {
-        let mut wait = MAX_POLL;
-        if let Some(at) = self.fw.next_deadline() {
-            if let Some(real) = self.clock.real_until(at) {
-                wait = wait.min(real);
-            }
-        } else if self.clock.mode == ClockMode::Manual {
-            wait = Duration::from_millis(2);
-        }
-        if self.clock.mode == ClockMode::Manual {
-            wait = wait.min(Duration::from_millis(2));
-        }
-        if let Some((at, _)) = self.delayed.first() {
-            wait = wait.min(at.saturating_duration_since(Instant::now()));
-        }
-        let _ = now;
-        wait
-    }
-
-    fn feed(&mut self, bytes: &[u8]) {
-        let mut input = bytes;
-        loop {
-            let now = self.clock.now();
-            let before = self.fw.counts();
-            match self.acc.next_frame(&mut input) {
-                Frame::Incomplete => break,
-                Frame::Line(line) => {
-                    let line = line.to_vec();
-                    tracing::debug!(line = %String::from_utf8_lossy(&line), "sim <");
-                    self.fw.receive(now, &line);
-                }
-                Frame::Overlong => self.fw.receive_overlong(now),
-            }
-            self.after_command(before);
-            self.flush();
-        }
-    }
-
-    /// Trigger notifications and motion-armed disconnects.
-    fn after_command(&mut self, before: ActionCounts) {
-        let after = self.fw.counts();
-        if after.triggers > before.triggers {
-            let state = sim_state(&self.fw, true);
-            let ms = self.fw.mechanics().last_pulse_ms();
-            let _ = self.triggers.send(TriggerPulse { state, ms });
-        }
-        let motions = after.homes + after.moves;
-        if motions > before.homes + before.moves {
-            if let Some(off) = self.faults.disconnect_on_motion.take() {
-                // Let the OK go out first, then pull the plug mid-motion.
-                self.flush();
-                self.unplug(off);
-            }
-        }
-    }
-
-    fn inject(&mut self, f: Fault) {
-        if let Some(rest) = self.faults.arm(f) {
-            match rest {
-                Fault::Disconnect { off, .. } => self.unplug(off),
-                other => arm_mechanical(&mut self.fw, other),
-            }
-        }
-    }
-
-    fn flush(&mut self) {
-        for out in self.fw.drain() {
-            match self.faults.filter_tx(out.bytes, out.is_reply) {
-                TxAction::Lose => {
-                    tracing::debug!("sim: reply lost (fault)");
-                }
-                TxAction::Send(bytes, delay) if delay.is_zero() && self.delayed.is_empty() => {
-                    self.write(&bytes)
-                }
-                TxAction::Send(bytes, delay) => {
-                    let at = Instant::now() + delay;
-                    let at = self.delayed.last().map_or(at, |(t, _)| at.max(*t));
-                    self.delayed.push((at, bytes));
-                }
-            }
-        }
-        let now = Instant::now();
-        while self.delayed.first().is_some_and(|(t, _)| *t <= now) {
-            let (_, bytes) = self.delayed.remove(0);
-            self.write(&bytes);
-        }
-    }
-
-    fn write(&mut self, bytes: &[u8]) {
-        let Some(pty) = self.pty.as_mut() else {
-            return;
-        };
-        tracing::debug!(line = %String::from_utf8_lossy(bytes).trim_end(), "sim >");
-        let _ = pty.master.set_timeout(Duration::from_millis(50));
-        if let Err(e) = pty.master.write_all(bytes) {
-            tracing::debug!(error = %e, "sim pty write failed (no reader?)");
-        }
-    }
-
-    /// Closes the pty (the client sees EIO), removes the link, power-cycles the firmware.
-    fn unplug(&mut self, off: Duration) {
-        tracing::info!(off_ms = off.as_millis() as u64, "sim: unplugged");
-        self.pty = None;
-        self.link.remove();
-        self.delayed.clear();
-        self.acc.clear();
-        let now = self.clock.now();
-        self.fw.power_cycle(now);
-        self.down_until = Some(Instant::now() + off);
-        self.publish();
-    }
-
-    fn plug_in(&mut self) {
-        match pty::open_pair() {
-            Ok(p) => {
-                if let Err(e) = self.link.point_at(&p.slave_path) {
-                    tracing::warn!(error = %e, "sim: cannot re-point the pty link");
-                }
-                tracing::info!(path = %p.slave_path.display(), "sim: plugged in again");
-                self.pty = Some(p);
-                self.down_until = None;
-                let mut p = self.published.lock().unwrap_or_else(|p| p.into_inner());
-                p.plug_ins += 1;
-            }
-            Err(e) => {
-                tracing::warn!(error = %e, "sim: cannot create a new pty; retrying");
-                self.down_until = Some(Instant::now() + Duration::from_millis(50));
-            }
-        }
-    }
-
-    fn publish(&self) {
-        let mut p = self.published.lock().unwrap_or_else(|p| p.into_inner());
-        p.state = sim_state(&self.fw, self.pty.is_some());
-        p.status = self.fw.status();
-        p.counts = self.fw.counts();
     }
 }
