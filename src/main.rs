@@ -88,6 +88,9 @@ enum Command {
         /// Seed of the fault dice and of the arm's power-on angle.
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// The newest protocol the firmware speaks (1 acts as a protocol-1 firmware).
+        #[arg(long, default_value_t = firmware_protocol::PROTO_VERSION)]
+        protocol: u16,
     },
 }
 
@@ -260,7 +263,8 @@ fn main() -> anyhow::Result<()> {
             speedup,
             faults,
             seed,
-        } => rig_sim(config, speedup, faults, seed),
+            protocol,
+        } => rig_sim(config, speedup, faults, seed, protocol),
         Command::Synth(args) => synth(args),
         Command::Serve {
             config,

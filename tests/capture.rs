@@ -10,10 +10,10 @@ use std::time::{Duration, Instant};
 
 use btfrig::capture::run::{capture, capture_on, CaptureError};
 use btfrig::config::{CameraBackend, Config};
-use btfrig::rig::driver::{Rig, RigOptions};
+use btfrig::rig::driver::RigOptions;
 use btfrig::rig::sim::faults::Fault;
 use btfrig::rig::sim::SimOptions;
-use btfrig::session::journal::{self, Kind};
+use btfrig::session::journal::{self, EventRecord, Lifecycle, Record};
 use btfrig::session::store::SessionStore;
 use btfrig::session::Manifest;
 use btfrig::synth::{Scene, Size};
@@ -65,6 +65,17 @@ fn checksums(dir: &Path) -> BTreeMap<usize, String> {
         .collect()
 }
 
+/// The session lifecycle recorded in a journal, in order.
+fn lifecycle(entries: &[journal::Entry]) -> Vec<&'static str> {
+    entries
+        .iter()
+        .filter_map(|e| match &e.record {
+            Record::Session(l) => Some(l.what()),
+            _ => None,
+        })
+        .collect()
+}
+
 /// What `btfrig synth` writes for `config`'s scene.
 fn synth_reference(config: &Config, name: &str) -> BTreeMap<usize, String> {
     let dir = temp_dir(name).join("synth");
@@ -96,38 +107,37 @@ fn capture_through_the_simulated_rig_matches_synth_frame_for_frame() {
     // The journal holds every command with its reply, and the lifecycle.
     let (entries, torn) = journal::read(&session).expect("journal");
     assert_eq!(torn, 0);
-    let commands = entries.iter().filter(|e| e.kind == Kind::Command).count();
-    let replies = entries.iter().filter(|e| e.kind == Kind::Reply).count();
+    let commands = entries
+        .iter()
+        .filter(|e| matches!(e.record, Record::Command(_)))
+        .count();
+    let replies = entries
+        .iter()
+        .filter(|e| matches!(e.record, Record::Reply(_)))
+        .count();
     assert_eq!(commands, replies);
     assert!(commands >= 4 * m.frames.len(), "{commands} commands");
-    let what = |e: &journal::Entry| {
-        e.data
-            .get("what")
-            .and_then(|v| v.as_str())
-            .map(String::from)
-    };
-    let lifecycle: Vec<String> = entries
-        .iter()
-        .filter(|e| e.kind == Kind::Session)
-        .filter_map(what)
-        .collect();
-    assert_eq!(lifecycle, ["created", "completed"]);
+    assert_eq!(lifecycle(&entries), ["created", "completed"]);
+    assert!(entries.iter().all(|e| e.v == journal::JOURNAL_VERSION));
 
-    // Replaying the journal against a fresh simulated rig gives the same replies; a reply
-    // altered in the recording is reported with its line.
+    // Replaying the journal against a fresh simulated rig ten times slower gives the same
+    // replies, and the same timings once scaled by the two rigs' speeds; a reply altered in the
+    // recording is reported with its line.
     let rt = runtime();
+    let mut slower = config.clone();
+    slower.rig.sim.speedup = config.rig.sim.speedup / 10.0;
     let report = rt
         .block_on(btfrig::capture::replay::replay_journal(
-            &session, &config, "sim",
+            &session, &slower, "sim",
         ))
         .expect("replay");
     assert_eq!(report.commands, commands);
-    let replies: Vec<_> = report
-        .differences
-        .iter()
-        .filter(|d| d.what == "reply")
-        .collect();
-    assert!(replies.is_empty(), "{report}");
+    assert!(report.differences.is_empty(), "{report}");
+    assert!((report.time_scale - 10.0).abs() < 0.01, "{report}");
+    assert!(
+        report.unscaled_timing_differences > 0,
+        "unscaled, the slower rig looks late: {report}"
+    );
     let log = session.join("log.jsonl");
     let text = std::fs::read_to_string(&log).expect("log");
     let mut lines: Vec<String> = text.lines().map(String::from).collect();
@@ -137,7 +147,8 @@ fn capture_through_the_simulated_rig_matches_synth_frame_for_frame() {
         .find(|(_, l)| l.contains(r#""kind":"reply""#) && l.contains(r#""cmd":"MOVE""#))
         .map(|(k, l)| (k, l.clone()))
         .expect("a MOVE reply");
-    let ok = line.find(r#""ok":"Millideg("#).expect("ok field") + r#""ok":"Millideg("#.len();
+    let key = r#""ok":{"angle_mdeg":"#;
+    let ok = line.find(key).expect("ok field") + key.len();
     lines[k] = format!(
         "{}{}",
         &line[..ok],
@@ -170,7 +181,7 @@ fn a_serial_disconnect_mid_capture_reconnects_rehomes_and_carries_on() {
     let rt = runtime();
     let injected = AtomicBool::new(false);
     let (summary, rig) = rt.block_on(async {
-        let rig = Rig::open_sim(
+        let rig = btfrig::rig::open_sim(
             SimOptions::from_config(&config.rig.sim),
             RigOptions::from_config(&config.rig),
         )
@@ -198,10 +209,9 @@ fn a_serial_disconnect_mid_capture_reconnects_rehomes_and_carries_on() {
     );
     let (entries, _) = journal::read(&session).expect("journal");
     assert!(
-        entries.iter().any(|e| e.kind == Kind::Event
-            && e.data["event"]
-                .as_str()
-                .is_some_and(|s| s.starts_with("Reconnected"))),
+        entries
+            .iter()
+            .any(|e| matches!(e.record, Record::Event(EventRecord::Reconnected { .. }))),
         "the journal shows the reconnect"
     );
 }
@@ -337,12 +347,10 @@ fn a_flaky_camera_command_is_retried_and_a_broken_one_leaves_a_resumable_session
         "{summary}"
     );
     let (entries, _) = journal::read(&broken).expect("journal");
-    let what: Vec<_> = entries
-        .iter()
-        .filter(|e| e.kind == Kind::Session)
-        .filter_map(|e| e.data.get("what").and_then(|v| v.as_str()))
-        .collect();
-    assert_eq!(what, ["created", "failed", "resumed", "completed"]);
+    assert_eq!(
+        lifecycle(&entries),
+        ["created", "failed", "resumed", "completed"]
+    );
 }
 
 /// Runs `btfrig capture` as a child process; returns it.
@@ -410,7 +418,7 @@ fn kill_9_at_random_points_then_resume_gives_the_uninterrupted_frame_set() {
     let (entries, _) = journal::read(&session).expect("journal");
     let resumed = entries
         .iter()
-        .filter(|e| e.kind == Kind::Session && e.data["what"] == "resumed")
+        .filter(|e| matches!(e.record, Record::Session(Lifecycle::Resumed { .. })))
         .count();
     let pids: std::collections::BTreeSet<u32> = entries.iter().map(|e| e.pid).collect();
     assert!(
@@ -604,15 +612,11 @@ fn sigterm_makes_the_rig_safe_and_leaves_a_resumable_session() {
         "{stderr}"
     );
     let (entries, _) = journal::read(&session).expect("journal");
-    let last_session = entries
-        .iter()
-        .rev()
-        .find(|e| e.kind == Kind::Session)
-        .expect("lifecycle");
-    assert_eq!(last_session.data["what"], "interrupted");
-    assert!(entries.iter().any(|e| e.kind == Kind::Note
-        && e.data["what"] == "safe state"
-        && e.data.contains_key("stop")));
+    assert_eq!(lifecycle(&entries).last(), Some(&"interrupted"));
+    assert!(entries.iter().any(|e| matches!(
+        &e.record,
+        Record::Note(journal::Note::SafeState { action, .. }) if action == "stop"
+    )));
     let m = Manifest::load(&session).expect("manifest");
     assert!(!m.complete && m.frames.len() < m.plan.len());
 

@@ -837,7 +837,8 @@ fn protocol_md_examples_are_golden_lines() {
         if [">", "<", "!"].contains(&tag) && line.contains(" *") {
             n += 1;
             assert!(
-                vectors::EXCHANGES.lines().any(|v| v == l),
+                vectors::EXCHANGES.lines().any(|v| v == l)
+                    || vectors::EXCHANGES_V2.lines().any(|v| v == l),
                 "not in vectors: {l}"
             );
         }
@@ -850,6 +851,9 @@ fn protocol_md_examples_are_golden_lines() {
     // The checksum example of section 2.
     assert!(spec.contains("`btfrig rig crc \"4 HOME\"` prints\n`4 HOME *E1`"));
     assert_eq!(seal_line("4 HOME"), "4 HOME *E1");
+    assert!(spec.contains("`btfrig rig crc --proto 2 \"4 HOME\"` prints `4 HOME *96BB`"));
+    assert!(spec.contains("Example: `4 HOME *96BB`"));
+    assert_eq!(seal_line_as("4 HOME", Checksum::Crc16), "4 HOME *96BB");
 }
 
 #[test]

@@ -6,6 +6,7 @@
 
 pub mod occlusion;
 pub mod occlusion_data;
+mod records;
 pub mod replay;
 pub mod run;
 pub mod source;

@@ -6,16 +6,16 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use serde_json::json;
 use tokio::sync::{broadcast, watch};
 
+use super::records::{self, Outcome};
 use super::source::{Shot, Source};
 use crate::camera::CameraError;
 use crate::config::{CameraBackend, Config};
 use crate::rig::driver::{Rig, RigError, RigEvent};
 use crate::rig::plan::Plan;
 use crate::session::format::{planned, CameraRecord, PlannedPosition, Response, RigRecord};
-use crate::session::journal::Kind;
+use crate::session::journal::{Lifecycle, Note, Record, RigCommand};
 use crate::session::store::{now, ResumeReport, SessionStore, StoreError};
 use crate::session::{FrameRecord, Manifest, FORMAT_VERSION};
 use crate::synth::session::{plan_stats, session_manifest, write_truth};
@@ -249,7 +249,9 @@ pub async fn capture_on(
         }
         Some(Err(e)) => {
             make_safe(rig, &mut store, false).await;
-            let _ = store.note_session("failed", json!({"error": e.to_string()}));
+            let _ = store.note_session(Lifecycle::Failed {
+                error: e.to_string(),
+            });
             Err(e)
         }
     }
@@ -270,7 +272,10 @@ async fn cancelled(cancel: &mut watch::Receiver<bool>) {
 fn interrupted(store: &mut SessionStore, why: &str) -> CaptureError {
     let done = store.manifest().frames.len();
     let total = store.manifest().plan.len();
-    let _ = store.note_session("interrupted", json!({"why": why, "frames": done}));
+    let _ = store.note_session(Lifecycle::Interrupted {
+        why: why.to_string(),
+        frames: done,
+    });
     CaptureError::Interrupted {
         done,
         total,
@@ -284,18 +289,18 @@ async fn make_safe(rig: &Rig, store: &mut SessionStore, stop: bool) {
     let timeout = Duration::from_secs(3);
     if stop {
         let r = tokio::time::timeout(timeout, rig.stop()).await;
-        let _ = store.journal().record(
-            Kind::Note,
-            json!({"what": "safe state", "stop": format!("{r:?}")}),
-        );
+        let _ = store.journal().record(Record::Note(Note::SafeState {
+            action: "stop".into(),
+            result: format!("{r:?}"),
+        }));
     }
     if let Ok(Ok(status)) = tokio::time::timeout(timeout, rig.status()).await {
         if let Some(h) = status.lamp {
             let r = tokio::time::timeout(timeout, rig.lamp(h, false)).await;
-            let _ = store.journal().record(
-                Kind::Note,
-                json!({"what": "safe state", "lamp_off": h, "result": format!("{r:?}")}),
-            );
+            let _ = store.journal().record(Record::Note(Note::SafeState {
+                action: format!("lamp {h} off"),
+                result: format!("{r:?}"),
+            }));
         }
     }
     let _ = store.journal().sync();
@@ -459,20 +464,17 @@ impl Run<'_> {
     ) -> Result<LoopStats, CaptureError> {
         let caps = self.rig.capabilities();
         self.settle = Duration::from_millis(caps.map_or(200, |c| u64::from(c.settle_ms)));
-        self.store.journal().record(
-            Kind::Note,
-            json!({"what": "rig", "port": config.rig.port, "capabilities": format!("{caps:?}")}),
-        )?;
-        let status = self
-            .exchange(json!({"cmd": "STAT"}), self.rig.status())
-            .await?;
+        self.store.journal().record(Record::Note(Note::Rig {
+            port: config.rig.port.clone(),
+            speedup: config.rig.is_simulated().then_some(config.rig.sim.speedup),
+            capabilities: caps.as_ref().map(records::capabilities),
+        }))?;
+        let status = self.exchange(RigCommand::Stat, self.rig.status()).await?;
         if status.estop || status.fault.is_some() {
-            self.exchange(json!({"cmd": "RESET"}), self.rig.reset())
-                .await?;
+            self.exchange(RigCommand::Reset, self.rig.reset()).await?;
         }
         if !status.homed || status.estop || status.fault.is_some() {
-            self.exchange(json!({"cmd": "HOME"}), self.rig.home())
-                .await?;
+            self.exchange(RigCommand::Home, self.rig.home()).await?;
         }
         self.occlusion = super::occlusion_data::OcclusionData::load(self.store, config);
         let pending = self.store.pending();
@@ -487,10 +489,12 @@ impl Run<'_> {
                     Ok(record) if !self.reconnected => break record,
                     Ok(_) => {}
                     Err(e) if attempt < POSITION_ATTEMPTS && retryable(&e) => {
-                        self.store.journal().record(
-                            Kind::Note,
-                            json!({"what": "position retried", "index": position.index, "error": e.to_string()}),
-                        )?;
+                        self.store
+                            .journal()
+                            .record(Record::Note(Note::PositionRetried {
+                                index: position.index,
+                                error: e.to_string(),
+                            }))?;
                         self.settle_rig().await?;
                     }
                     Err(e) => return Err(e),
@@ -540,18 +544,14 @@ impl Run<'_> {
     async fn settle_rig(&mut self) -> Result<(), CaptureError> {
         let deadline = Instant::now() + Duration::from_secs(60);
         loop {
-            let s = self
-                .exchange(json!({"cmd": "STAT"}), self.rig.status())
-                .await?;
+            let s = self.exchange(RigCommand::Stat, self.rig.status()).await?;
             if s.estop || s.fault.is_some() {
-                self.exchange(json!({"cmd": "RESET"}), self.rig.reset())
-                    .await?;
+                self.exchange(RigCommand::Reset, self.rig.reset()).await?;
                 continue;
             }
             if !s.moving {
                 if !s.homed {
-                    self.exchange(json!({"cmd": "HOME"}), self.rig.home())
-                        .await?;
+                    self.exchange(RigCommand::Home, self.rig.home()).await?;
                 }
                 return Ok(());
             }
@@ -572,20 +572,25 @@ impl Run<'_> {
     ) -> Result<(FrameRecord, crate::camera::Frame), CaptureError> {
         let started = now();
         self.exchange(
-            json!({"cmd": "MOVE", "angle_deg": p.angle_deg}),
+            RigCommand::Move {
+                angle_deg: p.angle_deg,
+            },
             self.rig.move_to(p.angle_deg),
         )
         .await?;
         let h = p.height as u8;
         self.exchange(
-            json!({"cmd": "LAMP", "height": h, "on": true}),
+            RigCommand::Lamp {
+                height: h,
+                on: true,
+            },
             self.rig.lamp(h, true),
         )
         .await?;
         tokio::time::sleep(self.settle).await;
         let count = self
             .exchange(
-                json!({"cmd": "TRIG", "ms": TRIGGER_MS}),
+                RigCommand::Trig { ms: TRIGGER_MS },
                 self.rig.trigger(TRIGGER_MS),
             )
             .await?;
@@ -599,7 +604,10 @@ impl Run<'_> {
         // Lamp off even when the camera failed.
         let off = self
             .exchange(
-                json!({"cmd": "LAMP", "height": h, "on": false}),
+                RigCommand::Lamp {
+                    height: h,
+                    on: false,
+                },
                 self.rig.lamp(h, false),
             )
             .await;
@@ -633,22 +641,18 @@ impl Run<'_> {
     }
 
     /// Journals a command, awaits it, journals the reply (or error) and the rig's events.
-    async fn exchange<T: std::fmt::Debug>(
+    async fn exchange<T: Outcome>(
         &mut self,
-        command: serde_json::Value,
+        command: RigCommand,
         call: impl std::future::Future<Output = Result<T, RigError>>,
     ) -> Result<T, CaptureError> {
-        self.store
-            .journal()
-            .record(Kind::Command, command.clone())?;
+        self.store.journal().record(Record::Command(command))?;
         let t = Instant::now();
         let result = call.await;
         let ms = t.elapsed().as_secs_f64() * 1e3;
-        let reply = match &result {
-            Ok(v) => json!({"cmd": command["cmd"], "ok": format!("{v:?}"), "ms": ms}),
-            Err(e) => json!({"cmd": command["cmd"], "error": e.to_string(), "ms": ms}),
-        };
-        self.store.journal().record(Kind::Reply, reply)?;
+        self.store
+            .journal()
+            .record(Record::Reply(records::reply(&command, &result, ms)))?;
         self.drain_events()?;
         Ok(result?)
     }
@@ -662,13 +666,13 @@ impl Run<'_> {
                     }
                     self.store
                         .journal()
-                        .record(Kind::Event, json!({"event": format!("{event:?}")}))?;
+                        .record(Record::Event(records::event(&event)))?;
                 }
                 Err(broadcast::error::TryRecvError::Lagged(n)) => {
                     self.reconnected = true;
                     self.store
                         .journal()
-                        .record(Kind::Note, json!({"what": "events lost", "count": n}))?;
+                        .record(Record::Note(Note::EventsLost { count: n }))?;
                 }
                 Err(_) => return Ok(()),
             }

@@ -13,7 +13,7 @@ use btfrig::rig::sim::{SimOptions, Simulator};
 use crate::{load_config, runtime, write_stdout};
 
 pub const RIG_SIM_HELP: &str = "\
-Run the simulated rig firmware (protocol 1, see firmware-protocol/PROTOCOL.md) on a
+Run the simulated rig firmware (protocols 1 and 2, see firmware-protocol/PROTOCOL.md) on a
 pseudo-terminal. The first line on stdout is the device path to open (a symlink that survives a
 simulated unplug); it runs until Ctrl-C.
 
@@ -21,7 +21,9 @@ Talk to it by hand, e.g.:
     picocom -b 115200 --nolock --echo --omap crlf PATH
 (--nolock: the simulator holds the pty itself). Every line needs its checksum; get it with
     btfrig rig crc \"1 HELLO 1\"      ->  1 HELLO 1 *1E
-then type `1 HELLO 1 *1E` and Enter, `2 HOME *17`, `3 STAT *..`, ... Or point the driver at it:
+then type `1 HELLO 1 *1E` and Enter, `2 HOME *17`, `3 STAT *..`, ... (protocol 1; for
+protocol 2 say `1 HELLO 2 *17` and seal the rest with `btfrig rig crc --proto 2 LINE`).
+Or point the driver at it:
     btfrig rig status --port PATH
 
 Fault specs (--fault SPEC, repeatable) are listed after the options.";
@@ -74,6 +76,9 @@ pub enum RigAction {
     Crc {
         /// The line without checksum, e.g. "1 HELLO 1".
         line: String,
+        /// The protocol whose checksum to use: 1 (CRC-8, also every HELLO) or 2 (CRC-16).
+        #[arg(long, default_value_t = 1)]
+        proto: u16,
     },
 }
 
@@ -86,6 +91,7 @@ pub fn rig_sim(
     speedup: Option<f64>,
     faults: Vec<Fault>,
     seed: u64,
+    protocol: u16,
 ) -> anyhow::Result<()> {
     let config = load_config(config)?;
     let mut options = SimOptions::from_config(&config.rig.sim);
@@ -94,6 +100,7 @@ pub fn rig_sim(
     }
     options.faults = faults;
     options.seed = seed;
+    options.protocol = protocol;
     let sim = Simulator::start(options).context("starting the simulated rig")?;
     write_stdout(&format!("{}\n", sim.path().display()))?;
     tracing::info!(path = %sim.path().display(), caps = ?sim.handle().capabilities(), "simulated rig running; Ctrl-C to stop");
@@ -105,8 +112,16 @@ pub fn rig_sim(
 }
 
 pub fn rig_command(cli: RigCli) -> anyhow::Result<()> {
-    if let RigAction::Crc { line } = &cli.action {
-        return write_stdout(&format!("{}\n", firmware_protocol::seal_line(line)));
+    if let RigAction::Crc { line, proto } = &cli.action {
+        anyhow::ensure!(
+            (1..=firmware_protocol::PROTO_VERSION).contains(proto),
+            "--proto must be 1 or 2"
+        );
+        let checksum = firmware_protocol::Checksum::for_proto(*proto);
+        return write_stdout(&format!(
+            "{}\n",
+            firmware_protocol::seal_line_as(line, checksum)
+        ));
     }
     let config = load_config(cli.config)?;
     let mut rig_config = config.rig.clone();

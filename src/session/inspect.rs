@@ -4,7 +4,7 @@ use std::path::Path;
 
 use serde::Serialize;
 
-use super::journal::{self, Kind};
+use super::journal::{self, Record};
 use super::store::verify_frame;
 use super::{Manifest, SessionError};
 
@@ -88,12 +88,9 @@ pub fn inspect(dir: &Path) -> Result<Inspection, SessionError> {
     let (entries, torn_lines) = journal::read(dir).unwrap_or_default();
     let lifecycle = entries
         .iter()
-        .filter(|e| e.kind == Kind::Session)
-        .filter_map(|e| {
-            e.data
-                .get("what")
-                .and_then(|w| w.as_str())
-                .map(String::from)
+        .filter_map(|e| match &e.record {
+            Record::Session(l) => Some(l.what().to_string()),
+            _ => None,
         })
         .collect();
     Ok(Inspection {

@@ -1,49 +1,20 @@
 //! The session journal `log.jsonl`: one JSON object per line, append-only, every command, reply,
-//! event and capture with a monotonic and a wall-clock timestamp. `sync()` (fsync) is called at
-//! least once per frame, so a power cut loses at most the exchanges of the frame in flight.
+//! event and capture with a monotonic and a wall-clock timestamp, as the typed [`Record`]s of
+//! `record` (journal version 2; `v1` reads the lines written before). `sync()` (fsync) is called
+//! at least once per frame, so a power cut loses at most the exchanges of the frame in flight.
+
+mod record;
+mod v1;
 
 use std::fs::{File, OpenOptions};
 use std::io::{self, Write};
 use std::path::{Path, PathBuf};
 use std::time::{Instant, SystemTime};
 
-use serde::{Deserialize, Serialize};
+pub use record::*;
 
 /// File name of the journal inside a session directory.
 pub const JOURNAL: &str = "log.jsonl";
-
-/// What a journal line records.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Kind {
-    /// Session lifecycle: created, resumed, interrupted, completed, failed.
-    Session,
-    /// A line sent to the rig.
-    Command,
-    /// A reply line from the rig.
-    Reply,
-    /// An asynchronous event line from the rig.
-    Event,
-    /// A frame committed to the session.
-    Capture,
-    /// A problem worth keeping (a retry, a reconnect, a retaken frame).
-    Note,
-}
-
-/// One journal line.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Entry {
-    /// Milliseconds since this process opened the journal (monotonic).
-    pub mono_ms: f64,
-    /// Wall clock, RFC 3339 with milliseconds.
-    pub wall: String,
-    /// Process id of the writer, so that resumed runs can be told apart.
-    pub pid: u32,
-    pub kind: Kind,
-    /// Kind-specific fields.
-    #[serde(flatten)]
-    pub data: serde_json::Map<String, serde_json::Value>,
-}
 
 /// An open journal, appending.
 #[derive(Debug)]
@@ -81,23 +52,14 @@ impl Journal {
         })
     }
 
-    /// Appends one entry (not yet fsynced).
-    pub fn record(&mut self, kind: Kind, data: serde_json::Value) -> io::Result<()> {
-        let data = match data {
-            serde_json::Value::Object(map) => map,
-            serde_json::Value::Null => serde_json::Map::new(),
-            other => {
-                let mut map = serde_json::Map::new();
-                map.insert("value".into(), other);
-                map
-            }
-        };
+    /// Appends one record (not yet fsynced).
+    pub fn record(&mut self, record: Record) -> io::Result<()> {
         let entry = Entry {
+            v: JOURNAL_VERSION,
             mono_ms: self.start.elapsed().as_secs_f64() * 1e3,
             wall: wall_now(),
             pid: std::process::id(),
-            kind,
-            data,
+            record,
         };
         let mut line = serde_json::to_vec(&entry).map_err(io::Error::other)?;
         line.push(b'\n');
@@ -114,15 +76,28 @@ impl Journal {
     }
 }
 
-/// Reads every complete entry of a journal; a torn or garbled line is skipped and counted.
+/// One journal line as typed, or `None` for a torn, garbled or unknown line. Lines without `v`
+/// are version 1 and are read as the records they meant; a line of a newer version than this
+/// build knows is not read.
+pub fn parse_line(line: &str) -> Option<Entry> {
+    let value: serde_json::Value = serde_json::from_str(line).ok()?;
+    match value.get("v").and_then(serde_json::Value::as_u64) {
+        None => v1::upgrade(&value),
+        Some(v) if v <= u64::from(JOURNAL_VERSION) => serde_json::from_value(value).ok(),
+        Some(_) => None,
+    }
+}
+
+/// Reads every complete entry of a journal; a torn, garbled or newer-version line is skipped and
+/// counted.
 pub fn read(dir: &Path) -> io::Result<(Vec<Entry>, usize)> {
     let text = std::fs::read_to_string(dir.join(JOURNAL))?;
     let mut entries = Vec::new();
     let mut bad = 0;
     for line in text.lines().filter(|l| !l.trim().is_empty()) {
-        match serde_json::from_str(line) {
-            Ok(entry) => entries.push(entry),
-            Err(_) => bad += 1,
+        match parse_line(line) {
+            Some(entry) => entries.push(entry),
+            None => bad += 1,
         }
     }
     Ok((entries, bad))
@@ -139,12 +114,12 @@ mod tests {
 
     #[test]
     fn appends_across_reopen_and_survives_a_torn_line() {
-        let dir = std::env::temp_dir().join(format!("btfrig-journal-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let mut j = Journal::open(&dir).unwrap();
-        j.record(Kind::Session, serde_json::json!({"what": "created"}))
+        let dir = tempfile::tempdir().unwrap();
+        let dir = dir.path();
+        let mut j = Journal::open(dir).unwrap();
+        j.record(Record::Session(Lifecycle::Created { name: "t".into() }))
             .unwrap();
-        j.record(Kind::Command, serde_json::json!({"line": "1 HELLO 1 *XX"}))
+        j.record(Record::Command(RigCommand::Move { angle_deg: 35.0 }))
             .unwrap();
         j.sync().unwrap();
         drop(j);
@@ -155,15 +130,61 @@ mod tests {
             .unwrap();
         f.write_all(b"{\"mono_ms\": 3, \"wa").unwrap();
         drop(f);
-        let mut j = Journal::open(&dir).unwrap();
-        j.record(Kind::Session, serde_json::json!({"what": "resumed"}))
+        let mut j = Journal::open(dir).unwrap();
+        j.record(Record::Session(Lifecycle::Completed { frames: 2 }))
             .unwrap();
         drop(j);
-        let (entries, bad) = read(&dir).unwrap();
+        let (entries, bad) = read(dir).unwrap();
         assert_eq!(bad, 1);
-        let kinds: Vec<Kind> = entries.iter().map(|e| e.kind).collect();
-        assert_eq!(kinds, [Kind::Session, Kind::Command, Kind::Session]);
-        assert_eq!(entries[2].data["what"], "resumed");
-        std::fs::remove_dir_all(&dir).unwrap();
+        let kinds: Vec<&str> = entries.iter().map(|e| e.record.kind()).collect();
+        assert_eq!(kinds, ["session", "command", "session"]);
+        assert!(entries.iter().all(|e| e.v == JOURNAL_VERSION));
+        assert_eq!(
+            entries[2].record,
+            Record::Session(Lifecycle::Completed { frames: 2 })
+        );
+    }
+
+    #[test]
+    fn records_round_trip_and_keep_the_documented_shape() {
+        let reply = Record::Reply(RigReply {
+            cmd: "MOVE".into(),
+            ok: Some(OkValue {
+                angle_mdeg: Some(35_000),
+                ..OkValue::default()
+            }),
+            error: None,
+            ms: 12.5,
+        });
+        let mut j = Journal::open(tempfile::tempdir().unwrap().path()).unwrap();
+        j.record(reply.clone()).unwrap();
+        let entry = Entry {
+            v: 2,
+            mono_ms: 1.0,
+            wall: "w".into(),
+            pid: 3,
+            record: reply,
+        };
+        let text = serde_json::to_string(&entry).unwrap();
+        assert_eq!(
+            text,
+            r#"{"v":2,"mono_ms":1.0,"wall":"w","pid":3,"kind":"reply","cmd":"MOVE","ok":{"angle_mdeg":35000},"ms":12.5}"#
+        );
+        assert_eq!(parse_line(&text), Some(entry));
+        let command = r#"{"v":2,"mono_ms":1.0,"wall":"w","pid":3,"kind":"command","cmd":"LAMP","height":2,"on":true}"#;
+        assert_eq!(
+            parse_line(command).map(|e| e.record),
+            Some(Record::Command(RigCommand::Lamp {
+                height: 2,
+                on: true
+            }))
+        );
+        let event = r#"{"v":2,"mono_ms":1.0,"wall":"w","pid":3,"kind":"event","event":"reconnected","homed":true}"#;
+        assert_eq!(
+            parse_line(event).map(|e| e.record),
+            Some(Record::Event(EventRecord::Reconnected { homed: true }))
+        );
+        // A newer journal version is not guessed at.
+        assert_eq!(parse_line(&command.replace("\"v\":2", "\"v\":3")), None);
     }
 }

@@ -12,7 +12,7 @@ use sha2::{Digest, Sha256};
 
 use super::atomic::{self, TMP_SUFFIX};
 use super::format::{FrameRecord, Manifest, PlannedPosition, SessionError, MANIFEST};
-use super::journal::{self, Journal, Kind};
+use super::journal::{self, Journal, Lifecycle, Record};
 
 /// Subdirectory of the frames.
 pub const FRAMES_DIR: &str = "frames";
@@ -90,10 +90,9 @@ impl SessionStore {
         manifest.save(dir)?;
         let mut journal = Journal::open(dir).map_err(io_err(dir))?;
         journal
-            .record(
-                Kind::Session,
-                serde_json::json!({"what": "created", "name": manifest.name}),
-            )
+            .record(Record::Session(Lifecycle::Created {
+                name: manifest.name.clone(),
+            }))
             .and_then(|_| journal.sync())
             .map_err(io_err(journal.path()))?;
         Ok(SessionStore {
@@ -153,16 +152,12 @@ impl SessionStore {
         manifest.save(dir)?;
         let mut journal = Journal::open(dir).map_err(io_err(dir))?;
         journal
-            .record(
-                Kind::Session,
-                serde_json::json!({
-                    "what": "resumed",
-                    "kept": report.kept,
-                    "rejected": report.rejected,
-                    "tmp_removed": report.tmp_removed,
-                    "orphans": report.orphans,
-                }),
-            )
+            .record(Record::Session(Lifecycle::Resumed {
+                kept: report.kept,
+                rejected: report.rejected.clone(),
+                tmp_removed: report.tmp_removed.clone(),
+                orphans: report.orphans.clone(),
+            }))
             .and_then(|_| journal.sync())
             .map_err(io_err(journal.path()))?;
         Ok((
@@ -222,10 +217,7 @@ impl SessionStore {
         record.file = rel;
         record.sha256 = Some(sha256_hex(bytes));
         self.journal
-            .record(
-                Kind::Capture,
-                serde_json::to_value(&record).unwrap_or_default(),
-            )
+            .record(Record::Capture(record.clone()))
             .and_then(|_| self.journal.sync())
             .map_err(io_err(self.journal.path()))?;
         self.manifest.frames.retain(|f| f.index != record.index);
@@ -236,16 +228,9 @@ impl SessionStore {
     }
 
     /// Records a lifecycle event (`interrupted`, `completed`, `failed`) and fsyncs.
-    pub fn note_session(
-        &mut self,
-        what: &str,
-        detail: serde_json::Value,
-    ) -> Result<(), StoreError> {
+    pub fn note_session(&mut self, what: Lifecycle) -> Result<(), StoreError> {
         self.journal
-            .record(
-                Kind::Session,
-                serde_json::json!({"what": what, "detail": detail}),
-            )
+            .record(Record::Session(what))
             .and_then(|_| self.journal.sync())
             .map_err(io_err(self.journal.path()))
     }
@@ -255,10 +240,12 @@ impl SessionStore {
         let complete = self.pending().is_empty();
         self.manifest.complete = complete;
         self.manifest.save(&self.dir)?;
-        self.note_session(
-            if complete { "completed" } else { "incomplete" },
-            serde_json::json!({"frames": self.manifest.frames.len()}),
-        )?;
+        let frames = self.manifest.frames.len();
+        self.note_session(if complete {
+            Lifecycle::Completed { frames }
+        } else {
+            Lifecycle::Incomplete { frames }
+        })?;
         Ok(complete)
     }
 
@@ -422,9 +409,10 @@ mod tests {
         assert!(dir.join("frames/0001.png.corrupt").exists());
         assert!(dir.join("frames/0003.png.orphan").exists());
         let (entries, _) = journal::read(&dir).unwrap();
-        assert!(entries
-            .iter()
-            .any(|e| e.data.get("what").and_then(|w| w.as_str()) == Some("resumed")));
+        assert!(entries.iter().any(|e| matches!(
+            &e.record,
+            Record::Session(Lifecycle::Resumed { kept: 2, .. })
+        )));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
