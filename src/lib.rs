@@ -11,4 +11,5 @@ pub mod model;
 pub mod rig;
 pub mod server;
 pub mod session;
+pub mod soak;
 pub mod synth;

@@ -73,6 +73,9 @@ enum Command {
     },
     /// Talk to a running `btfrig serve`: submit, list, watch or cancel scans.
     Scan(ScanCli),
+    /// Run the scan service on the simulated rig under random faults (link noise, unplugs, a
+    /// failing camera, kill -9, a full disk), then check that nothing was lost.
+    Soak(cmd::soak::SoakArgs),
     /// Run the simulated rig firmware on a pseudo-terminal and print its device path.
     #[command(long_about = RIG_SIM_HELP, after_long_help = FAULT_HELP)]
     RigSim {
@@ -272,6 +275,7 @@ fn main() -> anyhow::Result<()> {
             state_dir,
         } => serve(config, listen, state_dir),
         Command::Scan(cli) => scan(cli),
+        Command::Soak(args) => cmd::soak::soak(args),
         Command::Capture(args) => capture(args),
         Command::Demo(args) => demo(args),
         Command::Replay(args) => replay(args),

@@ -98,6 +98,12 @@ impl Source {
                 let (height, angle_deg) = match pulses {
                     Some(rx) => {
                         let pulse = wait_pulse(rx, shot.trigger_count).await?;
+                        if pulse.camera_fails {
+                            return Err(synth_err(
+                                shot,
+                                "the camera delivered no frame (injected fault)".into(),
+                            ));
+                        }
                         let lamp = pulse.state.lit_lamp.ok_or_else(|| {
                             synth_err(shot, "no lamp was lit at the trigger pulse".into())
                         })?;

@@ -56,6 +56,10 @@ pub struct SimConfig {
     pub warmup_ms: u64,
     /// Lowest and highest rotation the arm can reach, in degrees ([-185, 185]).
     pub travel_limits_deg: [f64; 2],
+    /// Faults injected from the start (`btfrig rig-sim --fault` forms, e.g. `"flip-p:0.001"`);
+    /// empty: a perfect rig. For soak tests and demonstrations.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub faults: Vec<String>,
 }
 
 impl Default for SimConfig {
@@ -67,6 +71,7 @@ impl Default for SimConfig {
             settle_ms: 200,
             warmup_ms: 300,
             travel_limits_deg: [-185.0, 185.0],
+            faults: Vec::new(),
         }
     }
 }

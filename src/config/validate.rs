@@ -46,6 +46,14 @@ impl Config {
                 "must be [lowest, highest] with lowest < highest",
             ));
         }
+        for (i, spec) in sim.faults.iter().enumerate() {
+            if let Err(e) = spec.parse::<crate::rig::sim::faults::Fault>() {
+                return Err(ValidationError::new(
+                    format!("rig.sim.faults[{i}]"),
+                    e.to_string(),
+                ));
+            }
+        }
         let g = &rig.geometry;
         if g.lamp_heights_mm.len() != HEIGHTS {
             return Err(ValidationError::new(

@@ -178,11 +178,21 @@ impl Device {
         if after.triggers > before.triggers {
             let state = super::sim_state(&self.fw, true);
             let ms = self.fw.mechanics().last_pulse_ms();
-            let _ = self.triggers.send(TriggerPulse { state, ms });
+            let camera_fails = self.faults.camera_fails();
+            let _ = self.triggers.send(TriggerPulse {
+                state,
+                ms,
+                camera_fails,
+            });
         }
         let motions = after.homes + after.moves;
         if motions > before.homes + before.moves {
-            if let Some(off) = self.faults.disconnect_on_motion.take() {
+            if let Some(off) = self
+                .faults
+                .disconnect_on_motion
+                .take()
+                .or_else(|| self.faults.random_disconnect())
+            {
                 // The OK went out first (flushed above); now pull the plug mid-motion.
                 self.unplug(off, out);
                 return true;

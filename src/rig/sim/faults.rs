@@ -26,10 +26,13 @@ stall           the next MOVE stalls: FAULT STALL, it never completes
 stall-silent    the next MOVE stops without any event (moving=1 forever)
 disconnect:MS   when the next motion starts, unplug for MS real ms, then come back un-homed
 disconnect-now:MS  unplug at once for MS real ms
+disconnect-p:P:MS  when a motion starts, unplug with probability P for MS real ms
+camera-fail-p:P each trigger pulse's camera fails (no frame) with probability P
 lamp-fail:H     lamp H fails when next switched on (LAMP_FAIL, then ERR 10)
 limit-max:DEG   the max end switch sits at DEG (a move beyond it hits LIMIT)
 limit-min:DEG   the min end switch sits at DEG
-seed:N          seed of the fault RNG (default 1)";
+seed:N          seed of the fault RNG (default 1); seed:auto draws one per simulator start
+                (so that the simulators of successive scans do not repeat one another)";
 
 /// One injectable fault.
 #[derive(Debug, Clone, PartialEq)]
@@ -62,6 +65,15 @@ pub enum Fault {
         /// Wait for the next HOME/MOVE to start (mid-motion unplug).
         on_motion: bool,
     },
+    /// Each motion start unplugs with probability `p` for `off`.
+    DisconnectProb {
+        /// Probability per motion.
+        p: f64,
+        /// How long the port is gone.
+        off: Duration,
+    },
+    /// The camera of each trigger pulse fails with this probability.
+    CameraFailProb(f64),
     /// Lamp h fails when next switched on.
     LampFail(u8),
     /// An end switch at a given true angle.
@@ -116,7 +128,7 @@ impl FromStr for Fault {
         };
         let max_args = match kind {
             "stall" | "stall-silent" => 0,
-            "delay" => 2,
+            "delay" | "disconnect-p" => 2,
             _ => 1,
         };
         if args.len() > max_args {
@@ -143,6 +155,11 @@ impl FromStr for Fault {
                 off: ms(arg(0)?)?,
                 on_motion: false,
             },
+            "disconnect-p" => Fault::DisconnectProb {
+                p: prob(arg(0)?)?,
+                off: ms(arg(1)?)?,
+            },
+            "camera-fail-p" => Fault::CameraFailProb(prob(arg(0)?)?),
             "lamp-fail" => {
                 let h: u8 = arg(0)?.parse().map_err(|_| bad("lamp must be 0..=5"))?;
                 if h >= LAMPS {
@@ -158,14 +175,26 @@ impl FromStr for Fault {
                 side: Side::Min,
                 deg: deg(arg(0)?)?,
             },
+            "seed" if arg(0)? == "auto" => Fault::Seed(auto_seed()),
             "seed" => Fault::Seed(
                 arg(0)?
                     .parse()
-                    .map_err(|_| bad("seed must be an integer"))?,
+                    .map_err(|_| bad("seed must be an integer or auto"))?,
             ),
             _ => return Err(bad("unknown fault")),
         })
     }
+}
+
+/// A seed that differs per call and per process (`seed:auto`).
+fn auto_seed() -> u64 {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static STARTS: AtomicU64 = AtomicU64::new(0);
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64);
+    let n = STARTS.fetch_add(1, Ordering::Relaxed);
+    (nanos ^ (u64::from(std::process::id()) << 32) ^ n.wrapping_mul(0x9E37_79B9_7F4A_7C15)) | 1
 }
 
 /// xorshift64*: small, seeded, good enough for fault dice.
@@ -225,6 +254,9 @@ pub struct LinkFaults {
     lose: u32,
     /// A disconnect waiting for the next motion.
     pub disconnect_on_motion: Option<Duration>,
+    /// Random disconnects at motion starts: (probability, outage).
+    disconnect_p: Option<(f64, Duration)>,
+    camera_fail_p: f64,
 }
 
 impl Default for LinkFaults {
@@ -239,6 +271,8 @@ impl Default for LinkFaults {
             delay: None,
             lose: 0,
             disconnect_on_motion: None,
+            disconnect_p: None,
+            camera_fail_p: 0.0,
         }
     }
 }
@@ -266,9 +300,24 @@ impl LinkFaults {
                 off,
                 on_motion: true,
             } => self.disconnect_on_motion = Some(off),
+            Fault::DisconnectProb { p, off } => {
+                self.disconnect_p = (p > 0.0).then_some((p, off));
+            }
+            Fault::CameraFailProb(p) => self.camera_fail_p = p,
             other => return Some(other),
         }
         None
+    }
+
+    /// A motion started: the outage of a random disconnect, if the dice say so.
+    pub fn random_disconnect(&mut self) -> Option<Duration> {
+        let (p, off) = self.disconnect_p?;
+        (self.rng.unit() < p).then_some(off)
+    }
+
+    /// A trigger pulse fired: whether its camera fails.
+    pub fn camera_fails(&mut self) -> bool {
+        self.camera_fail_p > 0.0 && self.rng.unit() < self.camera_fail_p
     }
 
     /// Removes dropped bytes from what the host sent.
@@ -368,6 +417,17 @@ mod tests {
         assert!(e.to_string().contains("lamp must be 0..=5"), "{e}");
         let e = "drop-p:1.5".parse::<Fault>().expect_err("bad p");
         assert!(e.to_string().contains("probability"), "{e}");
+        assert_eq!(
+            "disconnect-p:0.1:300".parse::<Fault>(),
+            Ok(Fault::DisconnectProb {
+                p: 0.1,
+                off: Duration::from_millis(300)
+            })
+        );
+        assert_eq!(
+            "camera-fail-p:0.5".parse::<Fault>(),
+            Ok(Fault::CameraFailProb(0.5))
+        );
         assert!("teleport".parse::<Fault>().is_err());
         assert!("stall:3".parse::<Fault>().is_err());
     }

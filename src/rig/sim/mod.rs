@@ -114,7 +114,8 @@ impl SimOptions {
             travel_limits_deg: c.travel_limits_deg,
             res_mdeg: 10,
             start_angle_deg: None,
-            faults: Vec::new(),
+            // Validated with the config (`rig.sim.faults[i]`); a bad one cannot get here.
+            faults: c.faults.iter().filter_map(|f| f.parse().ok()).collect(),
             seed: 1,
             clock: ClockMode::Scaled,
             protocol: firmware_protocol::PROTO_VERSION,
@@ -255,6 +256,8 @@ pub struct TriggerPulse {
     pub state: SimState,
     /// Pulse length, simulated ms.
     pub ms: u16,
+    /// An injected camera fault: the camera this pulse triggers delivers no frame.
+    pub camera_fails: bool,
 }
 
 /// Control messages to the runner.
