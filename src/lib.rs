@@ -13,3 +13,6 @@ pub mod server;
 pub mod session;
 pub mod soak;
 pub mod synth;
+
+#[cfg(test)]
+mod fuzz_tests;

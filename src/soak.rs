@@ -100,6 +100,8 @@ pub struct SoakReport {
     pub http_5xx: usize,
     /// Daemon exits the soak did not cause.
     pub daemon_crashes: usize,
+    /// Times the daemon stopped or would not start because the disk was full, saying so.
+    pub refused_full_disk: usize,
     /// Whether every check held.
     pub ok: bool,
 }
@@ -408,8 +410,17 @@ async fn soak_loop(
         tokio::time::sleep(tick).await;
         // The daemon died on its own?
         if let Ok(Some(status)) = daemon.child.try_wait() {
-            report.daemon_crashes += 1;
-            tracing::error!(%status, run, "soak: the daemon exited by itself; restarting it");
+            let log = o.dir.join(format!("serve-{run}.log"));
+            let text = std::fs::read_to_string(&log).unwrap_or_default();
+            if text.contains("disk is full") || text.contains("No space left") {
+                // It refused to run on a full disk, saying so: free the disk and start again.
+                report.refused_full_disk += 1;
+                let _ = std::fs::remove_file(&ballast);
+                ballast_until = None;
+            } else {
+                report.daemon_crashes += 1;
+                tracing::error!(%status, run, "soak: the daemon exited by itself; restarting it");
+            }
             run += 1;
             daemon = start_daemon(o, state, run)?;
         }
@@ -477,8 +488,8 @@ async fn soak_loop(
                     let scan_dir = state.join("scans").join(&id);
                     audit_session(report, &id, &scan_dir.join("session"), want);
                     report.done += 1;
-                    // Room for the next scans on the small tmpfs.
-                    let _ = std::fs::remove_dir_all(scan_dir.join("session").join("frames"));
+                    // Room for the next scans on the small tmpfs (the queue keeps the scan).
+                    let _ = std::fs::remove_dir_all(&scan_dir);
                 }
                 "failed" => {
                     let why = scan["error"].as_str().unwrap_or("").to_string();
@@ -487,7 +498,7 @@ async fn soak_loop(
                         .entry(reason_kind(&why))
                         .or_default() += 1;
                     report.failed.push((id.clone(), why));
-                    let _ = std::fs::remove_dir_all(state.join("scans").join(&id).join("session"));
+                    let _ = std::fs::remove_dir_all(state.join("scans").join(&id));
                 }
                 "cancelled" => report.unfinished.push((id.clone(), st.clone())),
                 _ => continue,

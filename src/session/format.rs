@@ -195,13 +195,19 @@ impl Manifest {
             path: path.clone(),
             source,
         })?;
+        Self::from_json(&text, &path)
+    }
+
+    /// Parses and validates manifest text; `path` names the file in errors.
+    pub fn from_json(text: &str, path: &Path) -> Result<Manifest, SessionError> {
+        let path = path.to_path_buf();
         // Look at the version first so that a newer file gets a version error, not a field error.
         #[derive(Deserialize)]
         struct Version {
             format_version: Option<u32>,
         }
         let version: Version =
-            serde_json::from_str(&text).map_err(|source| SessionError::Json {
+            serde_json::from_str(text).map_err(|source| SessionError::Json {
                 path: path.clone(),
                 source,
             })?;
@@ -223,7 +229,7 @@ impl Manifest {
             }
         }
         // The JSON is well formed (the version parsed): a type error names its field's path.
-        let mut de = serde_json::Deserializer::from_str(&text);
+        let mut de = serde_json::Deserializer::from_str(text);
         let manifest: Manifest =
             serde_path_to_error::deserialize(&mut de).map_err(|e| SessionError::Invalid {
                 path: path.clone(),
