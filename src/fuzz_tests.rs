@@ -61,7 +61,8 @@ fn nasty_value() -> impl Strategy<Value = Value> {
         Just(Value::Null),
         any::<bool>().prop_map(Value::Bool),
         any::<i64>().prop_map(|v| Value::from(v)),
-        any::<f64>().prop_map(|v| serde_json::Number::from_f64(v).map_or(Value::Null, Value::Number)),
+        any::<f64>()
+            .prop_map(|v| serde_json::Number::from_f64(v).map_or(Value::Null, Value::Number)),
         Just(Value::from(u64::MAX)),
         Just(Value::from(-1)),
         Just(Value::from(1e300)),
@@ -116,7 +117,11 @@ fn check_config(text: &str) -> Result<(), TestCaseError> {
         Ok(c) => prop_assert!(c.validate().is_ok()),
         Err(e) => {
             let msg = e.to_string();
-            prop_assert!(msg.contains("<string>"), "the error names its origin: {}", msg);
+            prop_assert!(
+                msg.contains("<string>"),
+                "the error names its origin: {}",
+                msg
+            );
         }
     }
     Ok(())

@@ -477,13 +477,19 @@ fn sealed_soup() -> impl Strategy<Value = Vec<u8>> {
         "[a-z]{1,6}=[-0-9./a-zA-Z]{0,8}",
         "[ -~]{0,6}",
     ];
-    proptest::collection::vec(tok, 0..12).prop_map(|toks| {
+    (proptest::collection::vec(tok, 0..12), any::<bool>()).prop_map(|(toks, v2)| {
         let content = toks.join(" ");
-        seal_line(&content).into_bytes()
+        let checksum = if v2 { Checksum::Crc16 } else { Checksum::Crc8 };
+        seal_line_as(&content, checksum).into_bytes()
     })
 }
 
+/// `cases`, or `BTFRIG_FUZZ_CASES` when set (longer fuzzing runs: `scripts/fuzz`).
 fn cfg(cases: u32, seed: u64) -> ProptestConfig {
+    let cases = std::env::var("BTFRIG_FUZZ_CASES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(cases);
     ProptestConfig {
         cases,
         rng_seed: RngSeed::Fixed(seed),
@@ -585,6 +591,30 @@ fn check_any_input(bytes: &[u8]) -> Result<(), TestCaseError> {
         // decodes to itself.
         let line = d.to_line().unwrap();
         prop_assert_eq!(DeviceLine::decode(line.as_bytes()), Ok(d));
+    }
+    // Protocol 2, and the session rules: the same guarantees with CRC-16.
+    for checksum in [Checksum::Crc8, Checksum::Crc16] {
+        if let Ok(r) = Request::decode_in_session(bytes, checksum) {
+            let sealed = if matches!(r.command, Command::Hello { .. }) {
+                Checksum::of_line(bytes).unwrap_or(Checksum::Crc8)
+            } else {
+                checksum
+            };
+            let line = r.to_line_as(sealed).unwrap();
+            let trimmed = bytes.strip_suffix(b"\r").unwrap_or(bytes);
+            prop_assert_eq!(line.as_bytes(), trimmed);
+        }
+        if let Ok(d) = DeviceLine::decode_as(bytes, checksum) {
+            let line = d.to_line_as(checksum).unwrap();
+            prop_assert_eq!(DeviceLine::decode_as(line.as_bytes(), checksum), Ok(d));
+        }
+    }
+    if let Ok(d) = DeviceLine::decode_any(bytes) {
+        let c = Checksum::of_line(bytes).unwrap_or(Checksum::Crc8);
+        prop_assert_eq!(
+            DeviceLine::decode_as(&d.to_line_as(c).unwrap().into_bytes(), c),
+            Ok(d)
+        );
     }
     Ok(())
 }

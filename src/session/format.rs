@@ -206,11 +206,10 @@ impl Manifest {
         struct Version {
             format_version: Option<u32>,
         }
-        let version: Version =
-            serde_json::from_str(text).map_err(|source| SessionError::Json {
-                path: path.clone(),
-                source,
-            })?;
+        let version: Version = serde_json::from_str(text).map_err(|source| SessionError::Json {
+            path: path.clone(),
+            source,
+        })?;
         match version.format_version {
             Some(FORMAT_VERSION) => {}
             Some(found) => {

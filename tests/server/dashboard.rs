@@ -56,6 +56,11 @@ fn run_chromium(bin: &Path, profile: &Path, args: &[String], url: &str) -> Strin
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn dashboard_renders_in_headless_chromium() {
     let Some(bin) = chromium() else {
+        // CI installs chromium (.ci/run): there, a missing browser is a failure, not a skip.
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI is set but no chromium is on PATH: .ci/run must install Debian's chromium"
+        );
         eprintln!("SKIPPED dashboard_renders_in_headless_chromium: no chromium on PATH (Debian: apt-get install -y chromium)");
         return;
     };
