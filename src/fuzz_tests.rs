@@ -60,7 +60,7 @@ fn nasty_value() -> impl Strategy<Value = Value> {
     prop_oneof![
         Just(Value::Null),
         any::<bool>().prop_map(Value::Bool),
-        any::<i64>().prop_map(|v| Value::from(v)),
+        any::<i64>().prop_map(Value::from),
         any::<f64>()
             .prop_map(|v| serde_json::Number::from_f64(v).map_or(Value::Null, Value::Number)),
         Just(Value::from(u64::MAX)),

@@ -952,7 +952,7 @@ fn census(line: &[u8], device: bool, checksum: Checksum, c: &mut Census) {
         String::from_utf8_lossy(line)
     );
     let mut buf = line.to_vec();
-    let mut tally = |slot: &mut (u64, u64), buf: &[u8]| {
+    let tally = |slot: &mut (u64, u64), buf: &[u8]| {
         slot.0 += 1;
         if accepted(buf, device, checksum) {
             slot.1 += 1;
