@@ -96,8 +96,10 @@ pub struct SoakReport {
     pub link_disconnects: usize,
     pub link_reconnects: usize,
     pub position_retries: usize,
-    /// HTTP answers 500..599 the soak saw.
+    /// HTTP answers 500..599 the soak saw, other than 507.
     pub http_5xx: usize,
+    /// 507 answers (the disk is full, said so) while the soak filled the disk.
+    pub http_507_disk_full: usize,
     /// Daemon exits the soak did not cause.
     pub daemon_crashes: usize,
     /// Times the daemon stopped or would not start because the disk was full, saying so.
@@ -247,7 +249,10 @@ async fn request(
     )
     .await
     .ok()?;
-    if (500..600).contains(&r.status) {
+    if r.status == 507 {
+        // The disk is full and the server says so: expected while the soak fills it.
+        report.http_507_disk_full += 1;
+    } else if (500..600).contains(&r.status) {
         report.http_5xx += 1;
         tracing::warn!(status = r.status, path, body = %r.text(), "soak: server error");
     }

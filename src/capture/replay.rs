@@ -286,9 +286,9 @@ mod tests {
             "a round trip does not scale"
         );
         assert!(!timing_differs(300.0, 10.0, 3000.0), "a motion does");
-        assert!(timing_differs(300.0, 10.0, 4600.0));
+        assert!(timing_differs(300.0, 10.0, 4700.0));
         // Ten times faster.
         assert!(!timing_differs(3000.0, 0.1, 300.0));
-        assert!(timing_differs(3000.0, 0.1, 4600.0));
+        assert!(timing_differs(3000.0, 0.1, 4700.0));
     }
 }

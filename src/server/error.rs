@@ -39,15 +39,24 @@ pub enum ApiError {
     /// Not `application/json`.
     #[error("expected content-type application/json")]
     UnsupportedMediaType,
+    /// The state directory's disk is full: nothing could be written (507, saying so).
+    #[error("the state directory's disk is full; free space there and retry")]
+    DiskFull(String),
     /// A fault on our side; the detail is logged, not sent.
     #[error("internal error")]
     Internal(String),
 }
 
 impl ApiError {
-    /// An internal fault from anything displayable.
+    /// An internal fault from anything displayable; a full disk (SQLite's "database or disk is
+    /// full", ENOSPC) is told apart, because the operator can fix it.
     pub fn internal(e: impl std::fmt::Display) -> ApiError {
-        ApiError::Internal(e.to_string())
+        let detail = e.to_string();
+        if detail.contains("disk is full") || detail.contains("No space left on device") {
+            ApiError::DiskFull(detail)
+        } else {
+            ApiError::Internal(detail)
+        }
     }
 }
 
@@ -63,6 +72,10 @@ impl IntoResponse for ApiError {
             ApiError::Conflict(_) => (StatusCode::CONFLICT, None),
             ApiError::TooLarge(_) => (StatusCode::PAYLOAD_TOO_LARGE, None),
             ApiError::UnsupportedMediaType => (StatusCode::UNSUPPORTED_MEDIA_TYPE, None),
+            ApiError::DiskFull(detail) => {
+                tracing::error!(%detail, "disk full answering a request");
+                (StatusCode::INSUFFICIENT_STORAGE, None)
+            }
             ApiError::Internal(detail) => {
                 tracing::error!(%detail, "internal error answering a request");
                 (StatusCode::INTERNAL_SERVER_ERROR, None)
@@ -77,5 +90,19 @@ impl IntoResponse for ApiError {
             );
         }
         response
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_full_disk_is_told_apart_from_other_internal_faults() {
+        let full = ApiError::internal("scan database: database or disk is full");
+        assert!(matches!(full, ApiError::DiskFull(_)));
+        assert_eq!(full.into_response().status(), StatusCode::INSUFFICIENT_STORAGE);
+        let other = ApiError::internal("scan database: no such table");
+        assert_eq!(other.into_response().status(), StatusCode::INTERNAL_SERVER_ERROR);
     }
 }
