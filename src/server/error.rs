@@ -101,8 +101,14 @@ mod tests {
     fn a_full_disk_is_told_apart_from_other_internal_faults() {
         let full = ApiError::internal("scan database: database or disk is full");
         assert!(matches!(full, ApiError::DiskFull(_)));
-        assert_eq!(full.into_response().status(), StatusCode::INSUFFICIENT_STORAGE);
+        assert_eq!(
+            full.into_response().status(),
+            StatusCode::INSUFFICIENT_STORAGE
+        );
         let other = ApiError::internal("scan database: no such table");
-        assert_eq!(other.into_response().status(), StatusCode::INTERNAL_SERVER_ERROR);
+        assert_eq!(
+            other.into_response().status(),
+            StatusCode::INTERNAL_SERVER_ERROR
+        );
     }
 }
