@@ -12,4 +12,8 @@ pub mod model;
 pub mod rig;
 pub mod server;
 pub mod session;
+pub mod soak;
 pub mod synth;
+
+#[cfg(test)]
+mod fuzz_tests;

@@ -7,6 +7,7 @@
 pub mod error;
 pub mod occlusion;
 pub mod occlusion_data;
+mod records;
 pub mod replay;
 pub mod resume;
 pub mod run;

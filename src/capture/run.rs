@@ -6,21 +6,19 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use serde_json::json;
 use tokio::sync::{broadcast, watch};
 
 use super::error::retryable;
 pub use super::error::CaptureError;
+use super::records::{self, Outcome};
 use super::resume::{already_complete, check_resume_config};
 pub use super::resume::{resume_config, saved_config};
 use super::source::{Shot, Source};
 use crate::config::{CameraBackend, Config};
-use crate::rig::driver::{Rig, RigError, RigEvent, RigOptions};
+use crate::rig::driver::{Rig, RigError, RigEvent};
 use crate::rig::plan::Plan;
-use crate::rig::sim::SimOptions;
-use crate::rig::transport::Connector;
 use crate::session::format::{planned, CameraRecord, PlannedPosition, Response, RigRecord};
-use crate::session::journal::Kind;
+use crate::session::journal::{Lifecycle, Note, Record, RigCommand};
 use crate::session::lock::SessionLock;
 use crate::session::store::{now, ResumeReport, SessionStore};
 use crate::session::{FrameRecord, Manifest, FORMAT_VERSION};
@@ -28,6 +26,10 @@ use crate::synth::session::{plan_stats, session_manifest, write_truth};
 
 /// The config a session was captured with, saved beside its manifest.
 pub const CONFIG_FILE: &str = "capture.toml";
+
+/// The [`Note::SafeState`] action that tells whether the motion in progress ended on the way
+/// out (`none`, `finished` or `still moving`).
+pub const SAFE_STATE_MOTION: &str = "wait for motion";
 
 /// Attempts at one position when the link drops or the rig reconnects mid-way.
 const POSITION_ATTEMPTS: u32 = 3;
@@ -369,14 +371,14 @@ async fn run_on(
         occlusion: None,
     };
     let outcome = tokio::select! {
-        r = run.session(config, started, total, progress) => Outcome::Ran(r),
-        _ = cancelled(&mut cancel) => Outcome::Cancelled,
-        _ = raised(&mut estop) => Outcome::EmergencyStop,
+        r = run.session(config, started, total, progress) => LoopEnd::Ran(r),
+        _ = cancelled(&mut cancel) => LoopEnd::Cancelled,
+        _ = raised(&mut estop) => LoopEnd::EmergencyStop,
     };
     drop(run);
     let port = config.rig.port.as_str();
     match outcome {
-        Outcome::Ran(Ok(stats)) => {
+        LoopEnd::Ran(Ok(stats)) => {
             make_safe(rig, &mut store).await;
             let complete = store.finish()?;
             Ok(CaptureSummary {
@@ -394,37 +396,41 @@ async fn run_on(
                 commit_ms_mean: stats.commit_ms / stats.captured.max(1) as f64,
             })
         }
-        Outcome::Cancelled => {
+        LoopEnd::Cancelled => {
             make_safe(rig, &mut store).await;
             Err(interrupted(&mut store, "cancelled"))
         }
-        Outcome::EmergencyStop => {
+        LoopEnd::EmergencyStop => {
             // STOP first: it halts motion and switches every lamp off on the rig itself.
             let r = tokio::time::timeout(Duration::from_secs(3), rig.stop()).await;
             tracing::warn!(result = ?r, "emergency stop sent to the rig");
-            let _ = store.journal().record(
-                Kind::Note,
-                json!({"what": "emergency stop", "by": "operator", "result": format!("{r:?}")}),
-            );
+            let _ = store.journal().record(Record::Note(Note::EmergencyStop {
+                by: "operator".into(),
+                result: format!("{r:?}"),
+            }));
             let e = CaptureError::RigHalted {
                 state: "was stopped by the operator's emergency stop (estop latched)".into(),
                 port: port.to_string(),
             };
-            let _ = store.note_session("failed", json!({"error": e.to_string()}));
+            let _ = store.note_session(Lifecycle::Failed {
+                error: e.to_string(),
+            });
             Err(ended_in(&store, e, port))
         }
-        Outcome::Ran(Err(e)) => {
+        LoopEnd::Ran(Err(e)) => {
             if !e.halted() {
                 make_safe(rig, &mut store).await;
             }
-            let _ = store.note_session("failed", json!({"error": e.to_string()}));
+            let _ = store.note_session(Lifecycle::Failed {
+                error: e.to_string(),
+            });
             Err(ended_in(&store, e, port))
         }
     }
 }
 
 /// How the loop ended.
-enum Outcome {
+enum LoopEnd {
     Ran(Result<LoopStats, CaptureError>),
     Cancelled,
     EmergencyStop,
@@ -453,7 +459,10 @@ async fn raised(flag: &mut Option<watch::Receiver<bool>>) {
 fn interrupted(store: &mut SessionStore, why: &str) -> CaptureError {
     let done = store.manifest().frames.len();
     let total = store.manifest().plan.len();
-    let _ = store.note_session("interrupted", json!({"why": why, "frames": done}));
+    let _ = store.note_session(Lifecycle::Interrupted {
+        why: why.to_string(),
+        frames: done,
+    });
     CaptureError::Interrupted {
         done,
         total,
@@ -467,17 +476,24 @@ fn interrupted(store: &mut SessionStore, why: &str) -> CaptureError {
 /// `POST /api/rig/stop`, or the rig's own button.)
 async fn make_safe(rig: &Rig, store: &mut SessionStore) {
     let timeout = Duration::from_secs(3);
+    let safe_state = |action: &str, result: String| {
+        Record::Note(Note::SafeState {
+            action: action.to_string(),
+            result,
+        })
+    };
     let Ok(Ok(status)) = tokio::time::timeout(timeout, rig.status()).await else {
-        let _ = store.journal().record(
-            Kind::Note,
-            json!({"what": "safe state", "result": "rig not reachable", "emergency_stop": false}),
-        );
+        let _ = store
+            .journal()
+            .record(safe_state("status", "rig not reachable".into()));
+        let _ = store.journal().sync();
         return;
     };
-    let mut lamp_off = None;
     if let Some(h) = status.lamp {
         let r = tokio::time::timeout(timeout, rig.lamp(h, false)).await;
-        lamp_off = Some(format!("lamp {h}: {r:?}"));
+        let _ = store
+            .journal()
+            .record(safe_state(&format!("lamp {h} off"), format!("{r:?}")));
     }
     let mut motion = "none";
     if status.moving {
@@ -493,30 +509,24 @@ async fn make_safe(rig: &Rig, store: &mut SessionStore) {
             }
         }
     }
-    let _ = store.journal().record(
-        Kind::Note,
-        json!({"what": "safe state", "lamp_off": lamp_off, "motion": motion, "emergency_stop": false}),
-    );
+    let _ = store
+        .journal()
+        .record(safe_state(SAFE_STATE_MOTION, motion.into()));
     let _ = store.journal().sync();
 }
 
-/// Opens the rig `config.rig.port` names. A resumed session whose recorded device is gone
-/// gets [`CaptureError::PortGone`] (and the `--port NEW` to give).
+/// Opens the rig `config.rig.port` names (through [`crate::rig::open`], the one place that
+/// picks the simulator or a port). A resumed session whose recorded device is gone gets
+/// [`CaptureError::PortGone`] (and the `--port NEW` to give).
 async fn open_rig(config: &Config, dir: &Path, resume: bool) -> Result<Rig, CaptureError> {
-    let options = RigOptions::from_config(&config.rig);
     let port = &config.rig.port;
-    if resume && port != "sim" && !Path::new(port).exists() {
+    if resume && !config.rig.is_simulated() && !Path::new(port).exists() {
         return Err(CaptureError::PortGone {
             port: port.clone(),
             dir: dir.to_path_buf(),
         });
     }
-    let rig = if port == "sim" {
-        Rig::open_sim(SimOptions::from_config(&config.rig.sim), options).await?
-    } else {
-        Rig::open(Connector::new(port, options.baud), options).await?
-    };
-    Ok(rig)
+    Ok(crate::rig::open(&config.rig).await?)
 }
 
 /// Creates the session: manifest, saved config, mask and range data (and ground truth for the
@@ -675,10 +685,11 @@ impl Run<'_> {
     ) -> Result<LoopStats, CaptureError> {
         let caps = self.rig.capabilities();
         self.settle = Duration::from_millis(caps.map_or(200, |c| u64::from(c.settle_ms)));
-        self.store.journal().record(
-            Kind::Note,
-            json!({"what": "rig", "port": config.rig.port, "capabilities": format!("{caps:?}")}),
-        )?;
+        self.store.journal().record(Record::Note(Note::Rig {
+            port: config.rig.port.clone(),
+            speedup: config.rig.is_simulated().then_some(config.rig.sim.speedup),
+            capabilities: caps.as_ref().map(records::capabilities),
+        }))?;
         self.ready_rig(&config.rig.port).await?;
         self.occlusion = super::occlusion_data::OcclusionData::load(self.store, config);
         let pending = self.store.pending();
@@ -693,10 +704,12 @@ impl Run<'_> {
                     Ok(record) if !self.reconnected => break record,
                     Ok(_) => {}
                     Err(e) if attempt < POSITION_ATTEMPTS && retryable(&e) => {
-                        self.store.journal().record(
-                            Kind::Note,
-                            json!({"what": "position retried", "index": position.index, "error": e.to_string()}),
-                        )?;
+                        self.store
+                            .journal()
+                            .record(Record::Note(Note::PositionRetried {
+                                index: position.index,
+                                error: e.to_string(),
+                            }))?;
                         self.settle_rig(&config.rig.port).await?;
                     }
                     Err(e) => return Err(e),
@@ -751,13 +764,10 @@ impl Run<'_> {
         loop {
             attempt += 1;
             let ready = async {
-                let s = self
-                    .exchange(json!({"cmd": "STAT"}), self.rig.status())
-                    .await?;
+                let s = self.exchange(RigCommand::Stat, self.rig.status()).await?;
                 halted(&s, port)?;
                 if !s.homed {
-                    self.exchange(json!({"cmd": "HOME"}), self.rig.home())
-                        .await?;
+                    self.exchange(RigCommand::Home, self.rig.home()).await?;
                 }
                 Ok(())
             }
@@ -765,10 +775,11 @@ impl Run<'_> {
             match ready {
                 Err(e) if attempt < POSITION_ATTEMPTS && retryable(&e) => {
                     tracing::warn!(error = %e, "the rig is not ready yet; trying again once the link is back");
-                    self.store.journal().record(
-                        Kind::Note,
-                        json!({"what": "rig not ready; retried", "error": e.to_string()}),
-                    )?;
+                    self.store
+                        .journal()
+                        .record(Record::Note(Note::RigNotReady {
+                            error: e.to_string(),
+                        }))?;
                 }
                 other => return other,
             }
@@ -781,14 +792,11 @@ impl Run<'_> {
     async fn settle_rig(&mut self, port: &str) -> Result<(), CaptureError> {
         let deadline = Instant::now() + Duration::from_secs(60);
         loop {
-            let s = self
-                .exchange(json!({"cmd": "STAT"}), self.rig.status())
-                .await?;
+            let s = self.exchange(RigCommand::Stat, self.rig.status()).await?;
             halted(&s, port)?;
             if !s.moving {
                 if !s.homed {
-                    self.exchange(json!({"cmd": "HOME"}), self.rig.home())
-                        .await?;
+                    self.exchange(RigCommand::Home, self.rig.home()).await?;
                 }
                 return Ok(());
             }
@@ -809,20 +817,25 @@ impl Run<'_> {
     ) -> Result<(FrameRecord, crate::camera::Frame), CaptureError> {
         let started = now();
         self.exchange(
-            json!({"cmd": "MOVE", "angle_deg": p.angle_deg}),
+            RigCommand::Move {
+                angle_deg: p.angle_deg,
+            },
             self.rig.move_to(p.angle_deg),
         )
         .await?;
         let h = p.height as u8;
         self.exchange(
-            json!({"cmd": "LAMP", "height": h, "on": true}),
+            RigCommand::Lamp {
+                height: h,
+                on: true,
+            },
             self.rig.lamp(h, true),
         )
         .await?;
         tokio::time::sleep(self.settle).await;
         let count = self
             .exchange(
-                json!({"cmd": "TRIG", "ms": TRIGGER_MS}),
+                RigCommand::Trig { ms: TRIGGER_MS },
                 self.rig.trigger(TRIGGER_MS),
             )
             .await?;
@@ -836,7 +849,10 @@ impl Run<'_> {
         // Lamp off even when the camera failed.
         let off = self
             .exchange(
-                json!({"cmd": "LAMP", "height": h, "on": false}),
+                RigCommand::Lamp {
+                    height: h,
+                    on: false,
+                },
                 self.rig.lamp(h, false),
             )
             .await;
@@ -870,22 +886,18 @@ impl Run<'_> {
     }
 
     /// Journals a command, awaits it, journals the reply (or error) and the rig's events.
-    async fn exchange<T: std::fmt::Debug>(
+    async fn exchange<T: Outcome>(
         &mut self,
-        command: serde_json::Value,
+        command: RigCommand,
         call: impl std::future::Future<Output = Result<T, RigError>>,
     ) -> Result<T, CaptureError> {
-        self.store
-            .journal()
-            .record(Kind::Command, command.clone())?;
+        self.store.journal().record(Record::Command(command))?;
         let t = Instant::now();
         let result = call.await;
         let ms = t.elapsed().as_secs_f64() * 1e3;
-        let reply = match &result {
-            Ok(v) => json!({"cmd": command["cmd"], "ok": format!("{v:?}"), "ms": ms}),
-            Err(e) => json!({"cmd": command["cmd"], "error": e.to_string(), "ms": ms}),
-        };
-        self.store.journal().record(Kind::Reply, reply)?;
+        self.store
+            .journal()
+            .record(Record::Reply(records::reply(&command, &result, ms)))?;
         self.drain_events()?;
         Ok(result?)
     }
@@ -899,13 +911,13 @@ impl Run<'_> {
                     }
                     self.store
                         .journal()
-                        .record(Kind::Event, json!({"event": format!("{event:?}")}))?;
+                        .record(Record::Event(records::event(&event)))?;
                 }
                 Err(broadcast::error::TryRecvError::Lagged(n)) => {
                     self.reconnected = true;
                     self.store
                         .journal()
-                        .record(Kind::Note, json!({"what": "events lost", "count": n}))?;
+                        .record(Record::Note(Note::EventsLost { count: n }))?;
                 }
                 Err(_) => return Ok(()),
             }

@@ -15,7 +15,7 @@ use serde_json::{json, Value};
 use tokio::sync::watch;
 
 use crate::config::{Config, RigConfig};
-use crate::rig::driver::{Rig, RigError, RigOptions};
+use crate::rig::driver::{Rig, RigError};
 
 /// Where a scan is in its current stage.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -133,18 +133,9 @@ impl RigPipeline {
             tracing::warn!(?alive, "the rig stopped answering; opening it again");
             *slot = None;
         }
-        let options = RigOptions::from_config(config);
-        let rig = if config.is_simulated() {
-            Rig::open_sim(
-                crate::rig::sim::SimOptions::from_config(&config.sim),
-                options,
-            )
+        let rig = crate::rig::open(config)
             .await
-        } else {
-            let connector = crate::rig::transport::Connector::new(&config.port, options.baud);
-            Rig::open(connector, options).await
-        }
-        .map_err(|e| format!("opening the rig on {}: {e}", config.port))?;
+            .map_err(|e| format!("opening the rig on {}: {e}", config.port))?;
         *slot = Some(rig.clone());
         Ok(rig)
     }

@@ -5,7 +5,7 @@ use std::time::Duration;
 
 use btfrig::rig::driver::{Rig, RigOptions};
 use btfrig::rig::transport::Connector;
-use btfrig::session::journal::{self, Kind};
+use btfrig::session::journal::{self, Lifecycle, Record};
 
 use crate::*;
 
@@ -88,7 +88,7 @@ fn a_resume_beside_a_running_capture_is_refused_and_a_killed_holders_lock_is_tak
     assert!(
         !entries
             .iter()
-            .any(|e| e.kind == Kind::Session && e.data["what"] == "resumed"),
+            .any(|e| matches!(e.record, Record::Session(Lifecycle::Resumed { .. }))),
         "nobody resumed beside it"
     );
 
@@ -99,15 +99,20 @@ fn a_resume_beside_a_running_capture_is_refused_and_a_killed_holders_lock_is_tak
     let out = btfrig(&["capture", "--resume", s]);
     assert!(out.status.success(), "{}", stderr(&out));
     let (entries, _) = journal::read(&session).expect("journal");
-    let resumed = entries
+    let stale = entries
         .iter()
-        .find(|e| e.kind == Kind::Session && e.data["what"] == "resumed")
+        .find_map(|e| match &e.record {
+            Record::Session(Lifecycle::Resumed {
+                stale_lock_taken_over,
+                ..
+            }) => Some(stale_lock_taken_over.clone()),
+            _ => None,
+        })
         .expect("resumed");
     assert_eq!(
-        resumed.data["stale_lock_taken_over"]["pid"],
-        serde_json::json!(dead),
-        "{:?}",
-        resumed.data
+        stale.map(|h| h.pid),
+        Some(dead),
+        "the dead holder is journalled"
     );
     assert_eq!(
         checksums(&session),

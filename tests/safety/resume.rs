@@ -9,7 +9,7 @@ use btfrig::capture::run::{capture, capture_on, resume_config};
 use btfrig::rig::driver::{Rig, RigOptions};
 use btfrig::rig::sim::faults::Fault;
 use btfrig::rig::transport::Connector;
-use btfrig::session::journal::{self, Kind};
+use btfrig::session::journal::{self, EventRecord, Record};
 
 use crate::*;
 
@@ -142,10 +142,9 @@ fn a_link_lost_during_the_first_home_reconnects_and_the_capture_completes() {
     assert!(summary.complete, "{summary}");
     assert!(sim.handle().plug_ins() >= 2, "the port really went away");
     let (entries, _) = journal::read(&session).expect("journal");
-    assert!(entries.iter().any(|e| e.kind == Kind::Event
-        && e.data["event"]
-            .as_str()
-            .is_some_and(|s| s.starts_with("Reconnected"))));
+    assert!(entries
+        .iter()
+        .any(|e| matches!(e.record, Record::Event(EventRecord::Reconnected { .. }))));
     assert_eq!(
         checksums(&session),
         synth_reference(&config, &root.join("ref"))

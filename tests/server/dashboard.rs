@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use crate::common::*;
 
-fn chromium() -> Option<PathBuf> {
+fn find_chromium() -> Option<PathBuf> {
     ["chromium", "chromium-browser", "google-chrome"]
         .iter()
         .find_map(|name| {
@@ -17,6 +17,20 @@ fn chromium() -> Option<PathBuf> {
                 .map(|d| Path::new(d).join(name))
                 .find(|p| p.is_file())
         })
+}
+
+/// The browser, or `None` (the test `test` is skipped, saying so) when there is none. CI installs
+/// chromium (.ci/run): there, a missing browser is a failure, not a skip.
+fn chromium(test: &str) -> Option<PathBuf> {
+    let found = find_chromium();
+    if found.is_none() {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI is set but no chromium is on PATH: .ci/run must install Debian's chromium"
+        );
+        eprintln!("SKIPPED {test}: no chromium on PATH (Debian: apt-get install -y chromium)");
+    }
+    found
 }
 
 /// Run chromium headless with `args` and the URL; stdout, killed after 60 s.
@@ -55,8 +69,7 @@ fn run_chromium(bin: &Path, profile: &Path, args: &[String], url: &str) -> Strin
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn dashboard_renders_in_headless_chromium() {
-    let Some(bin) = chromium() else {
-        eprintln!("SKIPPED dashboard_renders_in_headless_chromium: no chromium on PATH (Debian: apt-get install -y chromium)");
+    let Some(bin) = chromium("dashboard_renders_in_headless_chromium") else {
         return;
     };
     let ts = TestServer::start(25.0).await;
@@ -139,8 +152,8 @@ async fn dashboard_renders_in_headless_chromium() {
 /// is a simple request, so the browser sends it whatever the page's origin.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_emergency_stop_button_stops_the_rig_without_asking_anything() {
-    let Some(bin) = chromium() else {
-        eprintln!("SKIPPED the_emergency_stop_button_...: no chromium on PATH (Debian: apt-get install -y chromium)");
+    let Some(bin) = chromium("the_emergency_stop_button_stops_the_rig_without_asking_anything")
+    else {
         return;
     };
     let ts = TestServer::start(25.0).await;
