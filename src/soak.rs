@@ -417,7 +417,7 @@ async fn soak_loop(
         if let Ok(Some(status)) = daemon.child.try_wait() {
             let log = o.dir.join(format!("serve-{run}.log"));
             let text = std::fs::read_to_string(&log).unwrap_or_default();
-            if text.contains("disk is full") || text.contains("No space left") {
+            if crate::session::atomic::says_disk_full(&text) {
                 // It refused to run on a full disk, saying so: free the disk and start again.
                 report.refused_full_disk += 1;
                 let _ = std::fs::remove_file(&ballast);

@@ -55,7 +55,7 @@ impl ApiError {
     /// full", ENOSPC) is told apart, because the operator can fix it.
     pub fn internal(e: impl std::fmt::Display) -> ApiError {
         let detail = e.to_string();
-        if detail.contains("disk is full") || detail.contains("No space left on device") {
+        if crate::session::atomic::says_disk_full(&detail) {
             ApiError::DiskFull(detail)
         } else {
             ApiError::Internal(detail)

@@ -39,6 +39,19 @@ pub fn is_disk_full(e: &io::Error) -> bool {
         || matches!(e.raw_os_error(), Some(libc::ENOSPC | libc::EDQUOT))
 }
 
+/// [`is_disk_full`] for an error that reached us as text: an I/O error's message (ENOSPC,
+/// EDQUOT) or SQLite's "database or disk is full". The server's 507 and the soak's log check
+/// use it, so that every layer agrees on what a full disk looks like.
+pub fn says_disk_full(text: &str) -> bool {
+    [
+        "No space left on device",
+        "Disk quota exceeded",
+        "disk is full",
+    ]
+    .iter()
+    .any(|s| text.contains(s))
+}
+
 /// The temporary path used while `path` is being written.
 pub fn tmp_path(path: &Path) -> PathBuf {
     let mut name = path
@@ -71,5 +84,16 @@ mod tests {
         assert_eq!(fs::read(&path).unwrap(), b"second");
         assert!(!tmp_path(&path).exists());
         fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_full_disk_reads_the_same_as_an_error_and_as_text() {
+        for errno in [libc::ENOSPC, libc::EDQUOT] {
+            let e = io::Error::from_raw_os_error(errno);
+            assert!(is_disk_full(&e) && says_disk_full(&e.to_string()), "{e}");
+        }
+        assert!(says_disk_full("scan database: database or disk is full"));
+        let other = io::Error::from_raw_os_error(libc::EACCES);
+        assert!(!is_disk_full(&other) && !says_disk_full(&other.to_string()));
     }
 }
