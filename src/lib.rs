@@ -7,10 +7,15 @@ pub mod capture;
 pub mod config;
 pub mod doctor;
 pub mod fit;
+pub mod flock;
 pub mod geometry;
 pub mod model;
 pub mod rig;
 pub mod rng;
 pub mod server;
 pub mod session;
+pub mod soak;
 pub mod synth;
+
+#[cfg(test)]
+mod fuzz_tests;

@@ -8,3 +8,4 @@ pub mod logging;
 pub mod progress;
 pub mod rig;
 pub mod server;
+pub mod soak;

@@ -35,6 +35,13 @@ impl Config {
         }
         positive_int("rig.baud", rig.baud as u64)?;
         positive_int("rig.reply_timeout_ms", rig.reply_timeout_ms)?;
+        positive("rig.reconnect_s", rig.reconnect_s)?;
+        if rig.reconnect_s > 86_400.0 {
+            return Err(ValidationError::new(
+                "rig.reconnect_s",
+                format!("({}) must be at most a day (86400)", rig.reconnect_s),
+            ));
+        }
         let sim = &rig.sim;
         positive("rig.sim.speedup", sim.speedup)?;
         positive("rig.sim.rotation_speed_deg_s", sim.rotation_speed_deg_s)?;
@@ -45,6 +52,14 @@ impl Config {
                 "rig.sim.travel_limits_deg",
                 "must be [lowest, highest] with lowest < highest",
             ));
+        }
+        for (i, spec) in sim.faults.iter().enumerate() {
+            if let Err(e) = spec.parse::<crate::rig::sim::faults::Fault>() {
+                return Err(ValidationError::new(
+                    format!("rig.sim.faults[{i}]"),
+                    e.to_string(),
+                ));
+            }
         }
         let g = &rig.geometry;
         if g.lamp_heights_mm.len() != HEIGHTS {
@@ -93,6 +108,19 @@ impl Config {
             return Err(ValidationError::new(
                 "plan.step_deg",
                 format!("gives more than {MAX_ANGLES_PER_HEIGHT} angles per height"),
+            ));
+        }
+        let max = crate::session::format::MAX_FRAMES;
+        let positions = p.heights.len().saturating_mul(p.angles().len());
+        if positions > max {
+            return Err(ValidationError::new(
+                "plan.step_deg",
+                format!(
+                    "gives {positions} positions ({} heights x {} angles); a session holds at \
+                     most {max}",
+                    p.heights.len(),
+                    p.angles().len()
+                ),
             ));
         }
         non_negative("plan.occlusion_margin_mm", p.occlusion_margin_mm)?;
@@ -176,6 +204,8 @@ impl Config {
         positive("camera.exposure_s", c.exposure_s)?;
         positive_int("camera.width", c.width as u64)?;
         positive_int("camera.height", c.height as u64)?;
+        crate::session::format::check_image_size(c.width, c.height)
+            .map_err(|(field, why)| ValidationError::new(field, why))?;
         if let Some(p) = &c.projection {
             for (r, row) in p.iter().enumerate() {
                 finite_all(&format!("camera.projection[{r}]"), row)?;
@@ -269,6 +299,20 @@ impl Config {
                 "server.token",
                 "is empty: omit it to have one generated",
             ));
+        }
+        if let Some(file) = &s.token_file {
+            if file.as_os_str().is_empty() {
+                return Err(ValidationError::new(
+                    "server.token_file",
+                    "must name a file (mode 0600) holding the token",
+                ));
+            }
+            if s.token.is_some() {
+                return Err(ValidationError::new(
+                    "server.token_file",
+                    "and server.token are both set: keep only token_file",
+                ));
+            }
         }
         if s.state_dir.as_os_str().is_empty() {
             return Err(ValidationError::new(

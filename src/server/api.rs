@@ -1,5 +1,8 @@
-//! The routes: `fn app(ctx) -> Router`. Reads are open (the service listens on loopback by
-//! default); every mutating request needs the bearer token.
+//! The routes: `fn app(ctx) -> Router`. Every mutating request needs the bearer token, and so
+//! does every read of scans, frames, reports and archives unless `[server] public_read` (by
+//! default: only on a loopback address). Always open: the emergency stop (`POST /api/rig/stop`,
+//! never refused, logged with the client's address), the rig's state and events, the dashboard
+//! page, health and the OpenAPI document.
 //!
 //! Every route is registered through `utoipa_axum`'s `routes!`, so the OpenAPI document
 //! (`GET /api/openapi.json`, [`openapi_document`]) is generated from the handlers' annotations
@@ -41,8 +44,12 @@ pub const DASHBOARD: &str = include_str!("dashboard.html");
     info(
         title = "btfrig scan service",
         description = "Queue scans on the lighting rig, follow them, download their results. \
-            Reads need no token; every POST needs `Authorization: Bearer TOKEN` (see \
-            docs/server.md). Errors answer `{error, field}` naming the field or parameter.",
+            Every POST needs `Authorization: Bearer TOKEN`, and so does every read of scans, \
+            frames, reports, images, archives, calibrations and events unless [server] \
+            public_read (default: only on a loopback address); a `btfrig_token` cookie counts \
+            for reads. Always open: POST /api/rig/stop (the emergency stop, never refused), \
+            GET /api/rig, /api/rig/events, /api/health, /api/openapi.json and the dashboard \
+            (see docs/server.md). Errors answer `{error, field}` naming the field or parameter.",
         version = env!("CARGO_PKG_VERSION"),
     ),
     modifiers(&BearerScheme),
@@ -117,11 +124,18 @@ pub fn app(ctx: Arc<Ctx>) -> Router {
 const DASHBOARD_PAGE: usize = 20;
 
 /// The dashboard with its first page embedded: the newest scans, how many there are, the scans
-/// still running, the newest finished one and the rig state. `<` is escaped in the JSON so that
-/// no scan name can close the script element.
+/// still running, the newest finished one and the rig state; only the rig state when reads need
+/// the token (the page itself needs none, and then asks for it). `<` is escaped in the JSON so
+/// that no scan name can close the script element.
 #[utoipa::path(get, path = "/", tag = "service",
-    responses((status = 200, description = "The dashboard page (HTML, with its first page of scans embedded)", content_type = "text/html")))]
+    responses((status = 200, description = "The dashboard page (HTML, with its first page of scans embedded when reads are public)", content_type = "text/html")))]
 async fn dashboard(State(ctx): State<Arc<Ctx>>) -> Html<String> {
+    if !ctx.public_read {
+        let initial = json!({"scans": null, "rig": rig_snapshot(&ctx), "reads_need_token": true})
+            .to_string()
+            .replace('<', "\\u003c");
+        return Html(DASHBOARD.replacen("/*INITIAL*/null", &initial, 1));
+    }
     let scans = ctx.store.list();
     let first = ScanQuery {
         limit: Some(DASHBOARD_PAGE),
@@ -151,6 +165,7 @@ async fn dashboard(State(ctx): State<Arc<Ctx>>) -> Html<String> {
         "latest_images": latest_images,
         "latest_curve": latest_curve,
         "rig": rig,
+        "reads_need_token": false,
     })
     .to_string()
     .replace('<', "\\u003c");
@@ -170,17 +185,38 @@ fn curve_of(fit_dir: &std::path::Path) -> Option<Value> {
     }))
 }
 
-/// Mutating requests need `Authorization: Bearer <token>`.
+/// Requests that need no token whatever the config: the emergency stop, the rig's state, the
+/// page, health and the API description.
+fn is_open(method: &Method, path: &str) -> bool {
+    match *method {
+        Method::POST => path == "/api/rig/stop",
+        Method::GET | Method::HEAD => matches!(
+            path,
+            "/" | "/api/health" | "/api/openapi.json" | "/api/rig" | "/api/rig/events"
+        ),
+        _ => false,
+    }
+}
+
+/// Mutating requests need `Authorization: Bearer <token>`; reads too unless they are public
+/// (the dashboard's cookie counts for reads).
 async fn require_token(State(ctx): State<Arc<Ctx>>, req: Request, next: Next) -> Response {
     let reads = [Method::GET, Method::HEAD, Method::OPTIONS];
-    if !reads.contains(req.method()) {
-        match ctx.token.check(req.headers()) {
-            Auth::Ok => {}
-            Auth::Missing => {
-                return ApiError::Unauthorized("missing bearer token").into_response();
-            }
-            Auth::Wrong => return ApiError::Unauthorized("wrong bearer token").into_response(),
+    let auth = if is_open(req.method(), req.uri().path()) {
+        Auth::Ok
+    } else if reads.contains(req.method()) {
+        if ctx.public_read {
+            Auth::Ok
+        } else {
+            ctx.token.check_read(req.headers())
         }
+    } else {
+        ctx.token.check(req.headers())
+    };
+    match auth {
+        Auth::Ok => {}
+        Auth::Missing => return ApiError::Unauthorized("missing bearer token").into_response(),
+        Auth::Wrong => return ApiError::Unauthorized("wrong bearer token").into_response(),
     }
     next.run(req).await
 }
@@ -660,41 +696,108 @@ async fn rig_status(State(ctx): State<Arc<Ctx>>) -> Json<super::RigStatus> {
     Json(rig_snapshot(&ctx))
 }
 
-#[utoipa::path(post, path = "/rig/stop", tag = "rig",
-    security(("bearer" = [])),
-    responses(
-        (status = 200, description = "The rig is made safe, the capture stopped, the latch set", body = StopAnswer),
-        (status = 401, description = "Missing or wrong bearer token", body = ErrorBody),
-    ))]
-async fn rig_stop(State(ctx): State<Arc<Ctx>>) -> Result<Json<StopAnswer>, ApiError> {
-    // Rig safe first, then the capture's cancel, then the latch.
-    let hardware = ctx.pipeline.emergency_stop().await;
-    let stopped = worker::request_stop(&ctx, StopReason::EmergencyStop, None);
-    worker::set_estop(&ctx, true).map_err(ApiError::internal)?;
-    match &stopped {
-        Some(scan) => tracing::warn!(scan = %scan, "emergency stop: capture stopped"),
-        None => tracing::warn!("emergency stop: no capture was running"),
+/// Who sent `req`: the peer address (and a proxy's `X-Forwarded-For`, as given).
+fn client_of(req: &Request) -> String {
+    let peer = req
+        .extensions()
+        .get::<axum::extract::ConnectInfo<std::net::SocketAddr>>()
+        .map_or_else(|| "unknown".to_string(), |c| c.0.to_string());
+    match req
+        .headers()
+        .get("x-forwarded-for")
+        .and_then(|v| v.to_str().ok())
+    {
+        Some(f) => format!(
+            "http {peer} (forwarded for {})",
+            f.chars().take(100).collect::<String>()
+        ),
+        None => format!("http {peer}"),
     }
+}
+
+/// Journals an operator action in `STATE_DIR/operator.jsonl` (a failure to write it is logged,
+/// never a reason to refuse a stop).
+fn journal(ctx: &Ctx, action: &str, by: String, result: &Result<(), String>, scan: Option<String>) {
+    let mut entry = crate::rig::oplog::OperatorEntry::now(action, by, &ctx.config.rig.port, result);
+    entry.scan = scan;
+    if let Err(e) = crate::rig::oplog::append(&ctx.state_dir, &entry) {
+        tracing::error!(error = %e, action, "cannot write the operator log");
+    }
+}
+
+/// The emergency stop: no token, never refused (always 200; what failed is in the body).
+#[utoipa::path(post, path = "/rig/stop", tag = "rig",
+    security(()),
+    responses(
+        (status = 200, description = "Always: STOP was sent to the rig at once, the capture stopped, the latch set; what failed, if anything, is in the body", body = StopAnswer),
+    ))]
+async fn rig_stop(State(ctx): State<Arc<Ctx>>, req: Request) -> Json<StopAnswer> {
+    let client = client_of(&req);
+    // Rig safe first (STOP straight to the rig), then the capture's cancel, then the latch.
+    let hardware = match tokio::time::timeout(
+        std::time::Duration::from_secs(5),
+        ctx.pipeline.emergency_stop(&ctx.config.rig),
+    )
+    .await
+    {
+        Ok(r) => r,
+        Err(_) => Err("the rig did not acknowledge STOP within 5 s".to_string()),
+    };
+    let stopped = worker::request_stop(&ctx, StopReason::EmergencyStop, None);
+    let latched = worker::set_estop(&ctx, true).map_err(|e| e.to_string());
+    tracing::warn!(
+        %client,
+        scan = stopped.as_deref().unwrap_or(""),
+        rig = hardware.as_ref().err().map_or("stopped", String::as_str),
+        "emergency stop"
+    );
     if let Err(e) = &hardware {
         tracing::error!(error = %e, "emergency stop on the rig failed");
     }
-    Ok(Json(StopAnswer {
+    journal(&ctx, "stop", client, &hardware, stopped.clone());
+    Json(StopAnswer {
         rig: rig_snapshot(&ctx),
         stopped_scan: stopped,
         rig_stop_error: hardware.err(),
-    }))
+        latch_error: latched.err(),
+    })
 }
 
+/// RESET: an operator's decision (token checked by the middleware), journalled. Refused while a
+/// capture runs; the service's latch is cleared only once the rig acknowledged.
 #[utoipa::path(post, path = "/rig/reset", tag = "rig",
     security(("bearer" = [])),
     responses(
-        (status = 200, description = "The emergency-stop latch is cleared", body = super::RigStatus),
+        (status = 200, description = "The rig was RESET (it must home again) and the emergency-stop latch cleared", body = super::RigStatus),
         (status = 401, description = "Missing or wrong bearer token", body = ErrorBody),
+        (status = 409, description = "A capture is running on the rig", body = ErrorBody),
+        (status = 503, description = "The rig did not reset; the stop stays latched", body = ErrorBody),
     ))]
-async fn rig_reset(State(ctx): State<Arc<Ctx>>) -> Result<Json<super::RigStatus>, ApiError> {
-    worker::set_estop(&ctx, false).map_err(ApiError::internal)?;
-    tracing::info!("emergency stop cleared");
-    Ok(Json(rig_snapshot(&ctx)))
+async fn rig_reset(
+    State(ctx): State<Arc<Ctx>>,
+    req: Request,
+) -> Result<Json<super::RigStatus>, ApiError> {
+    let client = client_of(&req);
+    if let Some(id) = rig_snapshot(&ctx).scan {
+        return Err(ApiError::Conflict(format!(
+            "scan {id} is capturing on the rig: stop it first (POST /api/rig/stop or cancel it)"
+        )));
+    }
+    let result = ctx.pipeline.reset(&ctx.config.rig).await;
+    journal(&ctx, "reset", client.clone(), &result, None);
+    match result {
+        Ok(()) => {
+            worker::set_estop(&ctx, false).map_err(ApiError::internal)?;
+            tracing::warn!(%client, "rig reset by the operator; emergency stop cleared");
+            Ok(Json(rig_snapshot(&ctx)))
+        }
+        Err(e) => {
+            tracing::error!(%client, error = %e, "rig reset failed; the stop stays latched");
+            Err(ApiError::Unavailable(format!(
+                "the rig did not reset ({e}); the emergency stop stays latched"
+            )))
+        }
+    }
 }
 
 #[utoipa::path(get, path = "/calibration", tag = "calibration",

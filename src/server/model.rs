@@ -330,6 +330,8 @@ pub struct StopAnswer {
     pub stopped_scan: Option<String>,
     /// Why making the rig safe failed, if it did (the latch is set anyway).
     pub rig_stop_error: Option<String>,
+    /// Why the service's latch could not be persisted, if it could not.
+    pub latch_error: Option<String>,
 }
 
 /// Length of a scan id.

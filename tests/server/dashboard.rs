@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 
 use crate::common::*;
 
-fn chromium() -> Option<PathBuf> {
+fn find_chromium() -> Option<PathBuf> {
     ["chromium", "chromium-browser", "google-chrome"]
         .iter()
         .find_map(|name| {
@@ -19,6 +19,20 @@ fn chromium() -> Option<PathBuf> {
                 .map(|d| Path::new(d).join(name))
                 .find(|p| p.is_file())
         })
+}
+
+/// The browser, or `None` (the test `test` is skipped, saying so) when there is none. CI installs
+/// chromium (.ci/run): there, a missing browser is a failure, not a skip.
+fn chromium(test: &str) -> Option<PathBuf> {
+    let found = find_chromium();
+    if found.is_none() {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI is set but no chromium is on PATH: .ci/run must install Debian's chromium"
+        );
+        eprintln!("SKIPPED {test}: no chromium on PATH (Debian: apt-get install -y chromium)");
+    }
+    found
 }
 
 /// Run chromium headless with `args` and the URL; stdout, killed after 60 s.
@@ -143,8 +157,7 @@ async fn screenshot(bin: &Path, profile: &Path, url: &str, name: &str, (w, h): (
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn dashboard_renders_in_headless_chromium() {
-    let Some(bin) = chromium() else {
-        eprintln!("SKIPPED dashboard_renders_in_headless_chromium: no chromium on PATH (Debian: apt-get install -y chromium)");
+    let Some(bin) = chromium("dashboard_renders_in_headless_chromium") else {
         return;
     };
     let ts = TestServer::start(25.0).await;
@@ -282,4 +295,58 @@ async fn dashboard_renders_in_headless_chromium() {
     let r = post(&s, &format!("/api/scans/{id}/cancel"), None, Some(TOKEN)).await;
     assert!(r.status == 200 || r.status == 202, "{}", r.text());
     slow.stop().await;
+}
+
+/// The real dashboard page (as `GET /` serves it), run from a file with its base at the service,
+/// `window.prompt` recording any call, and EMERGENCY STOP clicked once loaded. The stop's POST
+/// is a simple request, so the browser sends it whatever the page's origin.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_emergency_stop_button_stops_the_rig_without_asking_anything() {
+    let Some(bin) = chromium("the_emergency_stop_button_stops_the_rig_without_asking_anything")
+    else {
+        return;
+    };
+    let ts = TestServer::start(25.0).await;
+    let s = ts.server.clone();
+    let base = format!("http://{}/", s.authority);
+    let page = get(&s, "/").await.text();
+    let probe = "<script>window.prompt = () => { document.title = 'PROMPTED'; return null; };\
+                 window.alert = () => {};\
+                 addEventListener('load', () => document.getElementById('estop').click());</script>";
+    let page = page.replacen("<head>", &format!("<head><base href=\"{base}\">{probe}"), 1);
+    let file = ts.dir.path().join("dashboard.html");
+    std::fs::write(&file, page).expect("page");
+    let profile = ts.dir.path().join("chromium-profile");
+    let url = format!("file://{}", file.display());
+    let dom = tokio::task::spawn_blocking(move || {
+        run_chromium(
+            &bin,
+            &profile,
+            &["--virtual-time-budget=3000".into(), "--dump-dom".into()],
+            &url,
+        )
+    })
+    .await
+    .expect("chromium task");
+    assert!(dom.contains("EMERGENCY STOP"), "{dom}");
+    assert!(
+        !dom.contains("<title>PROMPTED</title>"),
+        "the button asked for something: {dom}"
+    );
+    let start = Instant::now();
+    loop {
+        let rig = get(&s, "/api/rig").await.json().expect("json");
+        if rig["estop"] == true {
+            break;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(10),
+            "the click did not stop the rig: {rig}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let log = btfrig::rig::oplog::read(&ts.state_dir()).expect("operator log");
+    assert_eq!(log.len(), 1, "{log:?}");
+    assert_eq!(log[0].action, "stop");
+    ts.stop().await;
 }
