@@ -255,10 +255,27 @@ pub async fn check_document(s: &Server, id: &str) {
     );
 
     // The rig's two mutating operations, last: stop latches, reset clears.
-    let r = post(s, "/api/rig/stop", None, Some(TOKEN)).await;
+    // The stop needs no token, in the document and in fact; the reset needs the bearer token.
+    let security = |path: &str| doc.doc["paths"][path]["post"]["security"].clone();
+    assert_eq!(security("/api/rig/stop"), json!([{}]), "stop: no security");
+    assert_eq!(security("/api/rig/reset"), json!([{"bearer": []}]));
+    let r = post(s, "/api/rig/stop", None, None).await;
     assert_eq!(r.status, 200, "{}", r.text());
     doc.validate_response("post", "/api/rig/stop", 200, &r.json().expect("json"));
-    let r = post(s, "/api/rig/reset", None, Some(TOKEN)).await;
-    assert_eq!(r.status, 200, "{}", r.text());
-    doc.validate_response("post", "/api/rig/reset", 200, &r.json().expect("json"));
+    // A reset is refused (409) while a capture still winds down after the stop.
+    let start = std::time::Instant::now();
+    loop {
+        let r = post(s, "/api/rig/reset", None, Some(TOKEN)).await;
+        doc.validate_response("post", "/api/rig/reset", r.status, &r.json().expect("json"));
+        if r.status == 200 {
+            break;
+        }
+        assert_eq!(r.status, 409, "{}", r.text());
+        assert!(
+            start.elapsed() < std::time::Duration::from_secs(20),
+            "the stopped capture never ended: {}",
+            r.text()
+        );
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
 }
