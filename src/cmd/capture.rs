@@ -10,6 +10,7 @@ use btfrig::capture::run::{capture, CaptureSummary};
 use btfrig::config::Config;
 
 use super::progress::Progress;
+use super::signals::wait_for_signal;
 
 /// Runs the capture of `config` into `dir` (continuing it with `resume`) until done or a signal.
 pub async fn run(config: &Config, dir: &Path, resume: bool) -> anyhow::Result<CaptureSummary> {
@@ -31,26 +32,4 @@ pub async fn run(config: &Config, dir: &Path, resume: bool) -> anyhow::Result<Ca
     bar.finish();
     signals.abort();
     result.with_context(|| format!("capturing into {}", dir.display()))
-}
-
-async fn wait_for_signal() {
-    #[cfg(unix)]
-    {
-        use tokio::signal::unix::{signal, SignalKind};
-        match signal(SignalKind::terminate()) {
-            Ok(mut term) => {
-                tokio::select! {
-                    _ = tokio::signal::ctrl_c() => {}
-                    _ = term.recv() => {}
-                }
-            }
-            Err(_) => {
-                let _ = tokio::signal::ctrl_c().await;
-            }
-        }
-    }
-    #[cfg(not(unix))]
-    {
-        let _ = tokio::signal::ctrl_c().await;
-    }
 }

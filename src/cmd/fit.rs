@@ -8,25 +8,45 @@ use super::progress::Progress;
 
 /// Fits a session with the default options (the demo, `replay --out`); returns the summary.
 pub fn demo_fit(session: &Path, out: &Path) -> anyhow::Result<String> {
-    use btfrig::fit::run::{fit_session, Estimate, FitOptions, FitProgress};
+    use btfrig::fit::run::{Estimate, FitOptions};
     // `auto`: everything the session supports (the joint fit where range data is present).
     let options = FitOptions {
         estimate: Estimate::Auto,
         ..FitOptions::default()
     };
+    let report = run_fit(session, out, &options)?;
+    Ok(summary(&report, out))
+}
+
+/// Run `fit_session` with a progress bar; Ctrl-C stops it cleanly (its report says so).
+fn run_fit(
+    session: &Path,
+    out: &Path,
+    options: &btfrig::fit::FitOptions,
+) -> anyhow::Result<btfrig::fit::report::Report> {
+    use btfrig::fit::run::{fit_session, FitProgress};
     let max = options.max_iterations as u64;
     let bar = Progress::new("fit", max);
     let progress = |p: &FitProgress| {
         let message = format!(
-            "iteration {}, rms {:.4}, {:.1} s",
+            "iteration {}/{max}, rms {:.4}, {:.1} s",
             p.iteration, p.rms, p.seconds
         );
         bar.update((p.iteration as u64).min(max), max, &message, None)
     };
-    let result = fit_session(session, out, &options, &progress);
+    let cancel = super::signals::cancel_on_signal();
+    let result = fit_session(session, out, options, &progress, &cancel);
     bar.finish();
     let report = result.with_context(|| format!("fitting {}", session.display()))?;
-    Ok(summary(&report, out))
+    if report.termination == btfrig::fit::Termination::Cancelled {
+        anyhow::bail!(
+            "fit cancelled after {} iterations (rms {:.3}); {} holds the last accepted iterate",
+            report.iterations,
+            report.rms,
+            out.join("report.json").display()
+        );
+    }
+    Ok(report)
 }
 
 /// The lines `btfrig fit` and `btfrig demo` print about a report.
@@ -113,7 +133,8 @@ pub struct FitArgs {
     /// The minimiser.
     #[arg(long, value_enum, default_value = "varpro")]
     pub solver: SolverArg,
-    /// Outer iterations at most.
+    /// Iterations at most, over all stages of the fit (the reflectance start and every
+    /// selection round share one budget).
     #[arg(long, value_name = "N")]
     pub max_iterations: Option<usize>,
     /// Specular bases besides the three diffuse ones.
@@ -144,7 +165,7 @@ pub enum SolverArg {
 
 /// `btfrig fit`: fit, print a summary, progress on stderr.
 pub fn fit(args: FitArgs) -> anyhow::Result<()> {
-    use btfrig::fit::run::{fit_session, Estimate, FitOptions, FitProgress};
+    use btfrig::fit::run::{Estimate, FitOptions};
     use btfrig::fit::SolverKind;
     let mut options = FitOptions {
         estimate: match args.estimate {
@@ -164,18 +185,7 @@ pub fn fit(args: FitArgs) -> anyhow::Result<()> {
     if let Some(n) = args.max_iterations {
         options.max_iterations = n;
     }
-    let bar = Progress::new("fit", options.max_iterations as u64);
-    let max = options.max_iterations as u64;
-    let progress = |p: &FitProgress| {
-        let message = format!(
-            "iteration {}, rms {:.4}, {:.1} s",
-            p.iteration, p.rms, p.seconds
-        );
-        bar.update((p.iteration as u64).min(max), max, &message, None)
-    };
-    let result = fit_session(&args.session, &args.out, &options, &progress);
-    bar.finish();
-    let report = result.with_context(|| format!("fitting {}", args.session.display()))?;
+    let report = run_fit(&args.session, &args.out, &options)?;
     let mut text = summary(&report, &args.out);
     if let Some(state) = &args.state_dir {
         match super::calibration::record(state, &args.session, &args.out) {

@@ -7,3 +7,4 @@ pub mod fit;
 pub mod progress;
 pub mod rig;
 pub mod server;
+pub mod signals;

@@ -1,44 +1,40 @@
-//! The estimator: observations from a session, eq 7 per pixel, the reflectance fit (reflection
-//! parameters θ and weights with shape, lights and eta fixed) by two minimisers, the joint fit
-//! of reflectance and rig calibration ([`joint`], `estimate full`; shape fixed), and the report
-//! and images of a fit.
+//! The estimator: reflectance (eq 1, 2), shape (eq 11, 12) and rig calibration (eq 17, 18)
+//! fitted to a session's images. Layered as Ceres is (docs/estimator.md has the detail):
 //!
-//! Layout (Ceres-like): [`observations`] (the data, built by pure steps), [`problem`] (parameter
-//! blocks, precomputed shading, the cost kernel and its Jacobian products), [`linear`] (eq 7,
-//! robust), [`solver`] (options, LM-based minimisers, summary, observer, cancellation),
-//! [`joint`] (variable projection over θ and the calibration globals q, t, eta);
-//! [`load`], [`truth`], [`report`], [`images`] and [`run`] are the thin I/O modules around them;
-//! [`fixture`] builds in-memory scenes with known truth for tests and benchmarks.
+//! | layer | module | owns |
+//! |---|---|---|
+//! | data | [`observations`], [`fixture`] | pixels with geometry and their usable samples (CSR); in-memory test scenes |
+//! | problem | [`problem`] | parameter blocks (bases, calibration), the three problems and their evaluation passes, the range prior |
+//! | gauges | [`gauge`] | every invariance of the model and how it is fixed |
+//! | linear | [`linear`] | eq 7 per pixel, dense damped steps, the node system, preconditioners, PCG |
+//! | minimisers | [`minimize`] | the one LM loop and its methods, BDCG, cancellation, summaries |
+//! | strategy | [`strategy`] | the stages of each `--estimate`, selection rounds, the iteration budget |
+//! | options | [`options`] | what a user asks for, validated; method names |
+//! | I/O | [`io`] | loading, truth comparison, report, images, `fit_session`, benchmarks |
 //!
-//! Architecture Invariant: `observations`, `problem`, `linear`, `solver` and `joint` do no I/O
-//! and know no tokio or paths; only `load`, `truth`, `report`, `images` and `run` touch files.
+//! Architecture Invariant: only [`io`] touches files; nothing in `fit` knows tokio; no import
+//! points upwards (options <- problem <- minimize <- strategy <- io).
 
-pub mod bdcg;
-pub mod bench;
-pub mod bench_joint;
 pub mod fixture;
-pub mod full;
-pub mod images;
-pub mod joint;
+pub mod gauge;
+pub mod io;
 pub mod linear;
-pub mod load;
+pub mod minimize;
 pub mod observations;
-pub mod pixel;
+pub mod options;
 pub mod problem;
-pub mod report;
-pub mod run;
-pub mod shape;
-pub mod shape_lm;
-pub mod solver;
-pub mod truth;
+pub mod strategy;
 
 use std::path::PathBuf;
 
-pub use observations::{Counts, FrameInfo, Observations, Pixel, Selection, ShapeMaps};
-pub use problem::{BasisSet, Free, Problem, ShadingTable};
-pub use solver::{
-    solve, IterationRecord, Observer, Options, Silent, Solution, SolverKind, Summary, Termination,
+pub use io::{bench, bench_joint, images, load, report, run, truth};
+pub use minimize::{
+    Cancel, Control, IterationRecord, Observer, Silent, Solution, Summary, Termination,
 };
+pub use observations::{Counts, FrameInfo, Observations, Pixel, Selection, ShapeMaps};
+pub use options::{Estimate, FitOptions, Method, Options, SolverKind};
+pub use problem::{BasisSet, Free, ReflectanceProblem, ShadingTable};
+pub use run::fit_session;
 
 /// Why a fit could not start (invalid options, unreadable or mismatched data). Outcomes of a
 /// solve that did start are in [`Summary`], not here.

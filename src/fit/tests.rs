@@ -2,14 +2,15 @@
 //! shape exact), and of the loader's checks on damaged copies of that session.
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::AtomicBool;
 use std::sync::{Mutex, OnceLock};
 
 use super::fixture::{sphere, SphereSpec};
 use super::load::load_session;
-use super::problem::{BasisSet, Problem, ShadingTable};
-use super::run::{fit_session, Estimate, FitOptions, FitProgress};
-use super::solver::{solve, Options, Silent, SolverKind};
+use super::minimize::reflectance::solve;
+use super::minimize::{Cancel, Control};
+use super::options::{Estimate, FitOptions, Options, SolverKind};
+use super::problem::{BasisSet, ReflectanceProblem, ShadingTable};
+use super::run::{fit_session, FitProgress};
 use super::FitError;
 use crate::config::{CalibrationError, Config, RangeNoiseKind, SceneKind};
 use crate::session::Manifest;
@@ -101,7 +102,7 @@ fn calibration_loop_second_capture_uses_the_refined_calibration() {
         images: false,
         ..FitOptions::default()
     };
-    let report1 = fit_session(first, &scratch("loop-fit-1"), &full, &|_| {}).expect("fit 1");
+    let report1 = fit_session(first, &scratch("loop-fit-1"), &full, &|_| {}, &Cancel::new()).expect("fit 1");
     let store = open_store(&scratch("loop-state")).expect("store");
     let json1 = serde_json::to_value(&report1).expect("json");
     let seq = record_fit(&store, "first", &json1).expect("record");
@@ -130,7 +131,7 @@ fn calibration_loop_second_capture_uses_the_refined_calibration() {
         ..FitOptions::default()
     };
     let report2 =
-        fit_session(&second, &scratch("loop-fit-2"), &reflectance, &|_| {}).expect("fit 2");
+        fit_session(&second, &scratch("loop-fit-2"), &reflectance, &|_| {}, &Cancel::new()).expect("fit 2");
     let truth2 = report2.truth.as_ref().expect("truth");
     let before = report1
         .rms_reflectance_only
@@ -167,7 +168,7 @@ fn small_vase_calibration_fit_recovers_the_rig_calibration() {
     };
     let seen = Mutex::new(Vec::<FitProgress>::new());
     let progress = |p: &FitProgress| seen.lock().expect("lock").push(*p);
-    let report = fit_session(small_vase_miscalibrated(), &out, &options, &progress).expect("fit");
+    let report = fit_session(small_vase_miscalibrated(), &out, &options, &progress, &Cancel::new()).expect("fit");
     let truth = report.truth.as_ref().expect("truth block");
     let before = report.rms_reflectance_only.expect("reflectance-only rms");
     println!(
@@ -200,9 +201,14 @@ fn small_vase_calibration_fit_recovers_the_rig_calibration() {
     );
     let seen = seen.into_inner().expect("lock");
     assert_eq!(seen.len(), report.history.len());
-    assert!(seen
-        .windows(2)
-        .all(|w| w[1].iteration == w[0].iteration + 1 && w[1].seconds >= w[0].seconds));
+    // One clock and one iteration count over every stage: each record is one iteration on,
+    // except a stage's start, which opens the next stage at the same count.
+    assert!(seen.windows(2).all(|w| {
+        let next = w[1].iteration == w[0].iteration + 1 && w[1].stage == w[0].stage;
+        let stage = w[1].iteration == w[0].iteration && w[1].stage == w[0].stage + 1;
+        (next || stage) && w[1].seconds >= w[0].seconds
+    }));
+    assert_eq!(report.iterations, seen.last().expect("records").iteration);
 }
 
 /// Without image noise (8-bit quantisation only) and with the shape exact, the rig calibration
@@ -224,7 +230,7 @@ fn noise_free_calibration_fit_is_unbiased() {
         images: false,
         ..FitOptions::default()
     };
-    let report = fit_session(&dir, &out, &options, &|_| {}).expect("fit");
+    let report = fit_session(&dir, &out, &options, &|_| {}, &Cancel::new()).expect("fit");
     let truth = report.truth.as_ref().expect("truth block");
     println!("rms {:.4}, {truth:?}", report.rms);
     assert!(truth.rms_ratio <= 1.0, "{truth:?}");
@@ -257,7 +263,7 @@ fn small_vase_shape_fit_from_noisy_range_reaches_the_noise_floor() {
         frames: vec![0],
         ..FitOptions::default()
     };
-    let report = fit_session(&dir, &out, &options, &|_| {}).expect("fit");
+    let report = fit_session(&dir, &out, &options, &|_| {}, &Cancel::new()).expect("fit");
     let truth = report.truth.as_ref().expect("truth block");
     let shape = truth.shape.as_ref().expect("shape block");
     let before = report.rms_reflectance_only.expect("reflectance-only rms");
@@ -312,7 +318,7 @@ fn small_tile_shape_fit_keeps_its_edges_straight() {
         estimate: Estimate::Full,
         ..FitOptions::default()
     };
-    let report = fit_session(&dir, &scratch("fit-small-tile"), &options, &|_| {}).expect("fit");
+    let report = fit_session(&dir, &scratch("fit-small-tile"), &options, &|_| {}, &Cancel::new()).expect("fit");
     let truth = report.truth.as_ref().expect("truth block");
     let shape = truth.shape.as_ref().expect("shape block");
     let before = report.rms_reflectance_only.expect("reflectance-only rms");
@@ -361,7 +367,7 @@ fn small_vase_fit_meets_the_accuracy_targets() {
     };
     let seen = Mutex::new(Vec::<FitProgress>::new());
     let progress = |p: &FitProgress| seen.lock().expect("lock").push(*p);
-    let report = fit_session(small_vase(), &out, &options, &progress).expect("fit");
+    let report = fit_session(small_vase(), &out, &options, &progress, &Cancel::new()).expect("fit");
     let truth = report.truth.as_ref().expect("truth block");
     assert!(
         report.rms <= 1.02 * truth.rms_at_truth,
@@ -519,7 +525,7 @@ fn rank_deficient_pixels_stay_finite_and_are_counted() {
         ..SphereSpec::small(7)
     });
     let shading = ShadingTable::new(&s.observations);
-    let problem = Problem {
+    let problem = ReflectanceProblem {
         obs: &s.observations,
         shading: &shading,
     };
@@ -533,8 +539,7 @@ fn rank_deficient_pixels_stay_finite_and_are_counted() {
             &problem,
             &BasisSet::generic(1),
             &options,
-            &mut Silent,
-            &AtomicBool::new(false),
+            &Control::unlimited(),
         )
         .expect("solve");
         assert!(sol.weights.iter().all(|w| w.is_finite()), "{solver:?}");

@@ -214,6 +214,8 @@ async fn cancel_scan(
         })
         .map_err(ApiError::internal)?;
     if let Some(updated) = cancelled {
+        // A running fit stops at its next check (within about one evaluation pass).
+        worker::cancel_fit(&ctx, &id);
         ctx.publish(Event::Scan(Box::new(updated.clone())));
         return Ok((StatusCode::OK, Json(updated)).into_response());
     }
@@ -240,6 +242,7 @@ async fn cancel_scan(
                         "scan {id} finished its capture while being cancelled"
                     ))
                 })?;
+            worker::cancel_fit(&ctx, &id);
             ctx.publish(Event::Scan(Box::new(updated.clone())));
             Ok((StatusCode::OK, Json(updated)).into_response())
         }

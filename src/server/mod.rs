@@ -132,6 +132,8 @@ pub struct Ctx {
     pub wake: Notify,
     /// The capture in progress.
     pub running: Mutex<Option<Running>>,
+    /// The fit in progress: its scan and its cancel handle.
+    pub fitting: Mutex<Option<(String, crate::fit::Cancel)>>,
     /// The rig's state.
     pub rig: Mutex<RigStatus>,
     /// Becomes `true` on shutdown.
@@ -226,6 +228,7 @@ pub async fn serve(
         token: TokenCheck::new(&options.token),
         wake: Notify::new(),
         running: Mutex::new(None),
+        fitting: Mutex::new(None),
         rig: Mutex::new(rig),
         shutdown: shutdown_rx,
         fit_tx,

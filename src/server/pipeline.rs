@@ -79,6 +79,9 @@ pub struct FitJob {
     pub options: Value,
     /// Progress reports.
     pub progress: ProgressSink,
+    /// Raised when the scan is cancelled or the server shuts down: the fit stops at its next
+    /// check (within about one evaluation pass) and writes the report of its last iterate.
+    pub cancel: crate::fit::Cancel,
 }
 
 /// What the server schedules: capture on the one rig, then fit.
@@ -192,8 +195,11 @@ fn run_fit(job: &FitJob) -> Result<Value, PipelineError> {
             ..Progress::default()
         })
     };
-    let report = fit_session(&job.session_dir, &job.out_dir, &options, &progress)
+    let report = fit_session(&job.session_dir, &job.out_dir, &options, &progress, &job.cancel)
         .map_err(|e| PipelineError::Failed(format!("fit: {e}")))?;
+    if job.cancel.is_cancelled() {
+        return Err(PipelineError::Cancelled);
+    }
     (job.progress)(Progress {
         stage: "fit".into(),
         done: report.iterations as u64,

@@ -323,6 +323,18 @@ pub fn request_stop(ctx: &Ctx, reason: StopReason, only: Option<&str>) -> Option
     Some(r.id.clone())
 }
 
+/// Raise the cancel flag of the running fit if it is scan `id`; whether it was.
+pub fn cancel_fit(ctx: &Ctx, id: &str) -> bool {
+    let fitting = ctx.fitting.lock().unwrap_or_else(|p| p.into_inner());
+    match fitting.as_ref() {
+        Some((running, cancel)) if running == id => {
+            cancel.cancel();
+            true
+        }
+        _ => false,
+    }
+}
+
 /// Latch or clear the emergency stop (persisted: it survives a restart).
 pub fn set_estop(ctx: &Ctx, on: bool) -> Result<(), StoreError> {
     ctx.store.set_meta(ESTOP_KEY, if on { "1" } else { "0" })?;
@@ -359,21 +371,36 @@ pub async fn fit_loop(ctx: Arc<Ctx>, mut rx: mpsc::UnboundedReceiver<String>) {
             .get(&id)
             .and_then(|s| s.request.fit)
             .map_or_else(|| serde_json::json!({}), serde_json::Value::Object);
+        let cancel = crate::fit::Cancel::new();
         let job = FitJob {
             session_dir: ctx.session_dir(&id),
             out_dir: ctx.fit_dir(&id),
             options,
             progress: progress_sink(&ctx, &id),
+            cancel: cancel.clone(),
         };
+        *ctx.fitting.lock().unwrap_or_else(|p| p.into_inner()) = Some((id.clone(), cancel.clone()));
+        // A cancel that raced the pick-up.
+        if ctx.store.get(&id).map(|s| s.state) != Some(ScanState::Fitting) {
+            cancel.cancel();
+        }
         let pipeline = ctx.pipeline.clone();
         tracing::info!(scan = %id, "fit starting");
-        let handle = tokio::task::spawn_blocking(move || pipeline.fit(job));
+        let mut handle = tokio::task::spawn_blocking(move || pipeline.fit(job));
         let joined = tokio::select! {
-            r = handle => r,
-            // The fit thread cannot be interrupted; the scan stays `fitting` and is refitted on
-            // the next start.
-            () = stopped(&mut shutdown) => break,
+            r = &mut handle => r,
+            () = stopped(&mut shutdown) => {
+                // Stop the fit and wait for its thread, so nothing is left half-written; the
+                // scan stays `fitting` and is refitted on the next start.
+                cancel.cancel();
+                if tokio::time::timeout(STOP_GRACE, handle).await.is_err() {
+                    tracing::warn!(scan = %id, "fit did not stop within the grace period");
+                }
+                ctx.fitting.lock().unwrap_or_else(|p| p.into_inner()).take();
+                break;
+            }
         };
+        ctx.fitting.lock().unwrap_or_else(|p| p.into_inner()).take();
         if ctx.store.get(&id).map(|s| s.state) != Some(ScanState::Fitting) {
             continue; // cancelled during the fit: the result is discarded
         }

@@ -6,21 +6,20 @@
 //! [`BDCG_TIME_FACTOR`] times the LM's time, the RMS it reached; peak memory of the process.
 
 use std::path::Path;
-use std::sync::atomic::AtomicBool;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
-use super::bdcg::solve_bdcg;
-use super::full::{IMAGE_SIGMA, RANGE_SIGMA_MM};
 use super::load::load_session;
-use super::observations::{retain_usable, smoothed, with_geometry};
-use super::problem::{BasisSet, Problem, ShadingTable};
-use super::run::SMOOTHING_PASSES;
-use super::shape::{interior, ShapeProblem};
-use super::shape_lm::{solve_shape, RangePrior};
-use super::solver::{solve, IterationRecord, Options, Silent, SolverKind};
-use super::FitError;
+use crate::fit::minimize::bdcg::solve_bdcg;
+use crate::fit::minimize::{
+    solve_reflectance, solve_shape, Control, IterationRecord, Recorder, Silent, Summary,
+};
+use crate::fit::observations::{retain_usable, smoothed, with_geometry};
+use crate::fit::options::{Method, Options, SolverKind};
+use crate::fit::problem::{interior, BasisSet, RangePrior, ReflectanceProblem, ShadingTable, ShapeProblem};
+use crate::fit::strategy::{IMAGE_SIGMA, RANGE_SIGMA_MM, SMOOTHING_PASSES};
+use crate::fit::FitError;
 
 /// BDCG runs at most this many times the LM's time to its target.
 pub const BDCG_TIME_FACTOR: f64 = 20.0;
@@ -103,45 +102,50 @@ pub fn bench_joint(session: &Path, max_iterations: usize) -> Result<JointBenchRe
         max_iterations,
         ..Options::default()
     };
-    let cancel = AtomicBool::new(false);
+    let unlimited = Control::unlimited();
     let shading = ShadingTable::new(&obs);
-    let problem = Problem {
+    let problem = ReflectanceProblem {
         obs: &obs,
         shading: &shading,
     };
-    let (refl, _) = solve(
+    let mut silent = Silent;
+    let mut rec = Recorder::new(&mut silent);
+    let start_options = Options {
+        solver: SolverKind::VarPro,
+        ..options.clone()
+    };
+    let (refl, _) = solve_reflectance(
         &problem,
         &BasisSet::generic(1),
-        &Options {
-            solver: SolverKind::VarPro,
-            ..options
-        },
-        &mut Silent,
-        &cancel,
+        &start_options,
+        &mut rec,
+        &unlimited,
     )?;
     let relit = obs;
     let sp = ShapeProblem::new(&relit, &start, &in_force)?;
     let lambda0 = sp.lambda_from(&start)?;
-    let prior = RangePrior {
-        anchor: sp.lambda_from(&loaded.maps)?,
-        weight: (IMAGE_SIGMA / RANGE_SIGMA_MM).powi(2),
-    };
+    let prior = RangePrior::new(sp.lambda_from(&loaded.maps)?, IMAGE_SIGMA, RANGE_SIGMA_MM);
     let setup_seconds = setup.elapsed().as_secs_f64();
 
-    let (lm_sol, lm) = solve_shape(
+    let mut silent = Silent;
+    let mut rec = Recorder::new(&mut silent);
+    let (lm_sol, outcome) = solve_shape(
         &sp,
         &refl.set,
         &in_force,
         &lambda0,
-        None,
         Some(&prior),
         &options,
-        &mut Silent,
-        &cancel,
+        &mut rec,
+        &unlimited,
     )?;
+    let lm = Summary::assemble(Method::LmPcg, outcome, &rec);
     let target = 1.01 * lm.rms;
     let lm_to_target = seconds_to(&lm.history, target);
-    let (_, bd) = solve_bdcg(
+    let limit = BDCG_TIME_FACTOR * lm_to_target.max(lm.wall_seconds.min(1.0));
+    let mut silent = Silent;
+    let mut rec = Recorder::new(&mut silent);
+    let (_, outcome) = solve_bdcg(
         &sp,
         &refl.set,
         &in_force,
@@ -152,12 +156,12 @@ pub fn bench_joint(session: &Path, max_iterations: usize) -> Result<JointBenchRe
             function_tolerance: 0.0,
             ..options
         },
-        BDCG_TIME_FACTOR * lm_to_target.max(lm.wall_seconds.min(1.0)),
-        &mut Silent,
-        &cancel,
+        &mut rec,
+        &Control::unlimited().with_time_limit(Some(Duration::from_secs_f64(limit))),
     )?;
+    let bd = Summary::assemble(Method::Bdcg, outcome, &rec);
     let bd_to_target = seconds_to(&bd.history, target);
-    let run = |name, s: &super::solver::Summary| JointSolverBench {
+    let run = |name, s: &Summary| JointSolverBench {
         solver: name,
         rms_initial: s.rms_initial,
         rms: s.rms,

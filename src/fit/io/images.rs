@@ -12,9 +12,9 @@ use std::path::Path;
 use image::{Rgb, RgbImage};
 use nalgebra::Vector3;
 
-use super::observations::{Encoding, Observations};
-use super::problem::BasisSet;
-use super::FitError;
+use crate::fit::observations::{Encoding, Observations};
+use crate::fit::problem::BasisSet;
+use crate::fit::FitError;
 use crate::model::shading;
 
 /// The reconstruction of one frame and its two parts.
@@ -67,16 +67,16 @@ pub fn render_frame(obs: &Observations, set: &BasisSet, weights: &[f64], f: usiz
 
 /// A decoded frame as a linear 8-bit image (the strip's input panel).
 pub fn input_image(
-    raw: super::observations::RawPixels<'_>,
+    raw: crate::fit::observations::RawPixels<'_>,
     encoding: &Encoding,
     w: u32,
     h: u32,
 ) -> RgbImage {
     let get = |k: usize| -> f64 {
         match raw {
-            super::observations::RawPixels::U8(d) => f64::from(d[k]),
-            super::observations::RawPixels::U16(d) => f64::from(d[k]),
-            super::observations::RawPixels::F32(d) => f64::from(d[k]),
+            crate::fit::observations::RawPixels::U8(d) => f64::from(d[k]),
+            crate::fit::observations::RawPixels::U16(d) => f64::from(d[k]),
+            crate::fit::observations::RawPixels::F32(d) => f64::from(d[k]),
         }
     };
     RgbImage::from_fn(w, h, |u, v| {
@@ -168,7 +168,7 @@ pub fn residual_map(
             let count = r.len().max(1) as f64;
             let e: f64 = r
                 .map(|k| {
-                    let pred = super::problem::predict_fast(
+                    let pred = crate::fit::problem::predict_fast(
                         &set.bases,
                         &weights[p * n..(p + 1) * n],
                         &abq[k],

@@ -29,7 +29,7 @@ fn assembled_gradient_matches_central_differences() {
     let mut calib = Calibration::IDENTITY;
     calib.q = [1.002, 0.004, -0.003, 0.006];
     calib.t = [3.0, -2.0, 4.0];
-    for &h in problem.joint.free_heights() {
+    for &h in problem.block.free_heights() {
         calib.eta[h] = 1.0 + 0.03 * h as f64;
     }
     let (np, n) = (obs.pixel_count(), set.len());
@@ -80,15 +80,15 @@ fn assembled_gradient_matches_central_differences() {
             "dE/dlambda[{a}]: {got} vs {fd}"
         );
     }
-    let x = problem.joint.pack(&set, &calib);
+    let x = problem.block.pack(&set, &calib);
     assert_eq!(x.len(), k);
     for j in 0..k {
         let h = 1e-6 * x[j].abs().max(1.0);
         let (mut plus, mut minus) = (x.clone(), x.clone());
         plus[j] += h;
         minus[j] -= h;
-        let (sp, cp) = problem.joint.unpack(&set, &calib, &plus);
-        let (sm, cm) = problem.joint.unpack(&set, &calib, &minus);
+        let (sp, cp) = problem.block.unpack(&set, &calib, &plus);
+        let (sm, cm) = problem.block.unpack(&set, &calib, &minus);
         let fd = (cost(&sp, &cp, &lambda) - cost(&sm, &cm, &lambda)) / (2.0 * h);
         let got = 2.0 * sys.g[nn + j];
         assert!(
@@ -96,7 +96,7 @@ fn assembled_gradient_matches_central_differences() {
             "dE/dglobal[{j}]: {got} vs {fd}"
         );
     }
-    let (offsets, cols) = problem.pattern();
+    let (offsets, cols) = (&problem.pattern().row_offsets, &problem.pattern().cols);
     for a in 0..nn {
         for pos in offsets[a] as usize..offsets[a + 1] as usize {
             let b = cols[pos] as usize;
@@ -140,7 +140,7 @@ fn scale_gauge_leaves_the_cost_unchanged() {
     };
     let before = cost(&calib, &lambda);
     let mean = lambda.iter().sum::<f64>() / lambda.len() as f64;
-    problem.fix_scale(1.05 * mean, &mut lambda, &mut calib);
+    crate::fit::gauge::scene_scale(problem.centre(), 1.05 * mean, &mut lambda, &mut calib);
     let after = cost(&calib, &lambda);
     let mean_after = lambda.iter().sum::<f64>() / lambda.len() as f64;
     assert!((mean_after / mean - 1.05).abs() < 1e-12);
@@ -148,93 +148,4 @@ fn scale_gauge_leaves_the_cost_unchanged() {
         (after - before).abs() < 1e-9 * before,
         "{before} vs {after}"
     );
-}
-
-/// Both solvers of the joint problem from the same perturbed start (bumpy distances, moved
-/// lights, rho off; 18 frames only): LM + PCG gets near the noise floor (RMS within 3% of the
-/// RMS at the truth: measured 1.739 against 1.803 in 6 iterations); BDCG never increases E and
-/// makes progress, but in 20 iterations still ends far above LM's 6 (the paper's solver is the
-/// slow baseline; measured 2.138 -> 1.973 in 6).
-#[test]
-fn lm_reaches_the_noise_floor_and_bdcg_descends() {
-    use crate::fit::bdcg::solve_bdcg;
-    use crate::fit::shape_lm::solve_shape;
-    use crate::fit::solver::{Options, Silent};
-    use std::sync::atomic::AtomicBool;
-    let s = scene();
-    let obs = interior(&s.observations);
-    let problem = ShapeProblem::new(&obs, &s.maps, &Calibration::IDENTITY).expect("problem");
-    let truth_lambda = problem.lambda_from(&s.maps).expect("range");
-    let mut lambda = truth_lambda.clone();
-    for (i, l) in lambda.iter_mut().enumerate() {
-        *l += 0.1 * ((i as f64) * 0.7).sin();
-    }
-    let mut set = s.truth.clone();
-    set.bases[3].rho = -30.0;
-    let mut calib = Calibration::IDENTITY;
-    calib.t = [4.0, -3.0, 2.0];
-    let (np, n) = (obs.pixel_count(), set.len());
-    let at_truth = {
-        let mut w = vec![0.0; np * n];
-        let mut st = vec![SolveStatus::default(); np];
-        let r = problem.pass(
-            &s.truth,
-            &Calibration::IDENTITY,
-            &truth_lambda,
-            Weights::Projected { jacobian: false },
-            &vec![0.0; np * n],
-            &mut w,
-            &mut st,
-            &mut [],
-        );
-        (r.cost / obs.residuals() as f64).sqrt()
-    };
-    let cancel = AtomicBool::new(false);
-    let options = Options {
-        max_iterations: 100,
-        ..Options::default()
-    };
-    let (_, lm) = solve_shape(
-        &problem,
-        &set,
-        &calib,
-        &lambda,
-        None,
-        None,
-        &options,
-        &mut Silent,
-        &cancel,
-    )
-    .expect("lm");
-    println!(
-        "lm {:?} {} iterations, rms {} (truth {at_truth})",
-        lm.termination, lm.iterations, lm.rms
-    );
-    assert!(
-        lm.rms <= 1.03 * at_truth,
-        "lm {} vs truth {at_truth}",
-        lm.rms
-    );
-    let (_, bd) = solve_bdcg(
-        &problem,
-        &set,
-        &calib,
-        &lambda,
-        None,
-        &Options {
-            max_iterations: 20,
-            ..options
-        },
-        f64::INFINITY,
-        &mut Silent,
-        &cancel,
-    )
-    .expect("bdcg");
-    assert!(bd.history.windows(2).all(|w| w[1].rms <= w[0].rms));
-    assert!(bd.rms < 0.9 * bd.rms_initial, "{:?}", bd.history);
-    println!(
-        "bdcg {:?} {} iterations, rms {}",
-        bd.termination, bd.iterations, bd.rms
-    );
-    assert!(bd.rms > lm.rms, "bdcg {} lm {}", bd.rms, lm.rms);
 }

@@ -6,22 +6,23 @@
 //!    their weight keeps its prior value `w0_j` (a basis that sees no light here says nothing).
 //! 2. The remaining block is scaled to unit diagonal, `Â = D^-1 A D^-1` with `D = sqrt(diag A)`,
 //!    which removes any dynamic range between bases (a dim specular lobe next to a bright albedo).
-//! 3. A small Tikhonov term relative to the largest diagonal, `A + TIKHONOV max_k A_kk I`
-//!    (in the scaled form `Â_jj += TIKHONOV max_k A_kk / A_jj`), then Cholesky. A basis with
-//!    strong signal moves by about `TIKHONOV` times the ratio of the largest diagonal to its
-//!    own (see [`TIKHONOV`] for why that ratio matters); a basis whose column is weak here (a
-//!    lobe the pixel only grazes: amplitude `< sqrt(TIKHONOV)` of the brightest basis, far below
-//!    the noise) is shrunk smoothly towards 0 instead of taking a weight of `1e10` that fits
-//!    noise (which also makes the cost in θ extremely stiff for a fixed-weight step). Nearly
+//! 3. A small ridge `rho = TIKHONOV iᵀi` (the pixel's observed energy, so the same at every
+//!    parameter value), `A + rho I` (in the scaled form `Â_jj += rho / A_jj`), then Cholesky.
+//!    A basis with strong signal moves by about `rho / A_jj` relative (see [`TIKHONOV`] for why
+//!    that must stay small); a basis whose column is weak here (a lobe the pixel only grazes,
+//!    far below the noise) is shrunk smoothly towards 0 instead of taking a weight of `1e10`
+//!    that fits noise (which also makes the cost in θ extremely stiff for a fixed-weight step). Nearly
 //!    collinear columns (a pixel lit by few lights, two bases that look alike there) stay finite
 //!    and split evenly (duplicated columns: the minimum-norm solution). A pixel is counted as
 //!    **regularised** when the term is at least 1% of a column's diagonal (`weak`) or a
 //!    squared Cholesky pivot of the scaled matrix falls below `REGULARISED` (`truncated`).
 //! 4. A symmetric eigen-decomposition as the fallback should Cholesky still fail.
 //!
-//! The result is never NaN: a non-finite outcome holds every weight at `w0`. The objective that
-//! both solvers minimise is therefore eq 3 with this tiny ridge on the weights, which matters
-//! only where the weights are not determined by the data.
+//! The result is never NaN: a non-finite outcome holds every weight at `w0`. The weights are
+//! the minimiser of eq 3 plus `rho |w|²` ([`Pseudo::penalty`]), and a variable-projection
+//! objective includes that term: then the gradient at fixed weights is the exact gradient of
+//! the objective (the weights' own derivative vanishes). That needs `rho` to be the same at
+//! every parameter value, hence its scale is the data's `iᵀi`, not a diagonal of `A`.
 
 // Index loops mirror the formulas of small dense kernels.
 #![allow(clippy::needless_range_loop)]
@@ -32,13 +33,13 @@ use nalgebra::{DMatrix, SymmetricEigen};
 pub const MAX_BASES: usize = 8;
 /// A column whose squared norm is below this fraction of the largest is "no signal".
 pub const NO_SIGNAL: f64 = 1e-24;
-/// The ridge, relative to the largest diagonal entry of the normal matrix. The largest entry
-/// may belong to another basis: after the colour gauge a specular column is up to ~10^4 times
-/// a diffuse one in a highlight pixel, so the albedo there shrinks by ~10^4 `TIKHONOV`. At
-/// 1e-6 that was ~1% and biased the rig calibration the joint fit recovers (exact shape, no
-/// image noise: worst light 0.74 mm and eta 0.25% off, RMS 1.047x the truth's; at 1e-8 and
-/// 1e-10: 0.01 mm, 1e-5, 0.991x).
-pub const TIKHONOV: f64 = 1e-8;
+/// The ridge, relative to the pixel's observed energy `iᵀi`. A diffuse basis has unit colour,
+/// so its weight is the albedo (~100 in 8-bit units) and its column energy is ~`iᵀi / 10^4`:
+/// the albedo shrinks by ~`10^4 TIKHONOV` relative. A shrink of ~1% (the old ridge of 1e-6 of
+/// the largest diagonal) biased the rig calibration the joint fit recovers (exact shape, no
+/// image noise: worst light 0.74 mm, eta 0.25% off); this is ~1e-5. Measured on that test
+/// since: see `fit::tests::noise_free_calibration_fit_is_unbiased`.
+pub const TIKHONOV: f64 = 1e-9;
 /// A pixel whose smallest squared Cholesky pivot is below this is "regularised".
 pub const REGULARISED: f64 = 1e-4;
 /// Smallest acceptable Cholesky pivot² (else: eigen path).
@@ -82,6 +83,8 @@ pub struct Pseudo {
     m: usize,
     kind: Kind,
     status: SolveStatus,
+    /// The ridge added to every active diagonal of `A` (`TIKHONOV` times its largest).
+    ridge: f64,
 }
 
 #[derive(Debug, Clone)]
@@ -98,8 +101,9 @@ enum Kind {
 }
 
 impl Pseudo {
-    /// Factorise the symmetric `n x n` matrix `a` (row-major; only the upper triangle is read).
-    pub fn new(n: usize, a: &[f64]) -> Pseudo {
+    /// Factorise the symmetric `n x n` matrix `a` (row-major; only the upper triangle is read)
+    /// with the ridge `ridge` on every active diagonal.
+    pub fn new(n: usize, a: &[f64], ridge: f64) -> Pseudo {
         assert!(
             n <= MAX_BASES && a.len() >= n * n,
             "at most MAX_BASES bases"
@@ -111,6 +115,7 @@ impl Pseudo {
             m: 0,
             kind: Kind::None,
             status: SolveStatus::default(),
+            ridge: 0.0,
         };
         let at = |i: usize, j: usize| {
             let (i, j) = if i <= j { (i, j) } else { (j, i) };
@@ -131,6 +136,7 @@ impl Pseudo {
             }
         }
         p.status.held = (n - p.m) as u8;
+        p.ridge = if ridge.is_finite() { ridge.max(0.0) } else { 0.0 };
         let m = p.m;
         let mut s = [0.0; MAX_BASES * MAX_BASES];
         for r in 0..m {
@@ -138,7 +144,7 @@ impl Pseudo {
                 let (i, j) = (p.active[r], p.active[c]);
                 s[r * m + c] = at(i, j) * p.inv_scale[i] * p.inv_scale[j];
             }
-            let ridge = TIKHONOV * max_d * p.inv_scale[p.active[r]].powi(2);
+            let ridge = p.ridge * p.inv_scale[p.active[r]].powi(2);
             if ridge >= 0.01 {
                 p.status.weak += 1;
             }
@@ -181,6 +187,19 @@ impl Pseudo {
     /// What the factorisation had to do.
     pub fn status(&self) -> SolveStatus {
         self.status
+    }
+
+    /// The ridge's term of the objective at weights `w`: `ridge * sum of the active w_j²`.
+    /// Eq 7's weights minimise the data term plus this, so a variable-projection objective
+    /// must include it: then its gradient at fixed weights is exact (the weights' own
+    /// derivative vanishes), where without it a weak column's `dw/dx` leaks into the
+    /// gradient (measured: the shape fit's predicted slopes off by up to 7x near the noise
+    /// floor, every late step rejected).
+    pub fn penalty(&self, w: &[f64]) -> f64 {
+        if matches!(self.kind, Kind::None) {
+            return 0.0;
+        }
+        self.ridge * self.active[..self.m].iter().map(|&j| w[j] * w[j]).sum::<f64>()
     }
 
     /// `out = A^+ rhs` (length `n`; held components are 0).
@@ -251,10 +270,18 @@ fn cholesky(m: usize, s: &[f64]) -> Option<[f64; MAX_BASES * MAX_BASES]> {
 }
 
 /// Eq 7 for one pixel with the rules of the module docs. `a` is the `n x n` normal matrix
-/// (row-major, upper triangle read), `b = M'^T i'`, `w0` the prior that held weights keep.
-/// Returns the factorisation (for further right-hand sides) and writes `w`.
-pub fn solve_weights(n: usize, a: &[f64], b: &[f64], w0: &[f64], w: &mut [f64]) -> Pseudo {
-    let pseudo = Pseudo::new(n, a);
+/// (row-major, upper triangle read), `b = M'^T i'`, `ii = i'^T i'` (the ridge's scale), `w0`
+/// the prior that held weights keep. Returns the factorisation (for further right-hand sides)
+/// and writes `w`.
+pub fn solve_weights(
+    n: usize,
+    a: &[f64],
+    b: &[f64],
+    ii: f64,
+    w0: &[f64],
+    w: &mut [f64],
+) -> Pseudo {
+    let pseudo = Pseudo::new(n, a, TIKHONOV * ii);
     let at = |i: usize, j: usize| if i <= j { a[i * n + j] } else { a[j * n + i] };
     // Held columns are zero in A (no signal), so their prior does not move the others.
     let held: [bool; MAX_BASES] = std::array::from_fn(|j| j < n && pseudo.inv_scale[j] == 0.0);
@@ -276,6 +303,7 @@ pub fn solve_weights(n: usize, a: &[f64], b: &[f64], w0: &[f64], w: &mut [f64]) 
     if !ok {
         let mut held = pseudo.clone();
         held.status.held = n as u8;
+        held.kind = Kind::None;
         return held;
     }
     pseudo
@@ -313,7 +341,7 @@ mod tests {
     fn solve(m: &DMatrix<f64>, i: &DVector<f64>, w0: &[f64]) -> (Vec<f64>, SolveStatus) {
         let (a, b) = normal(m, i);
         let mut w = vec![0.0; m.ncols()];
-        let p = solve_weights(m.ncols(), &a, &b, w0, &mut w);
+        let p = solve_weights(m.ncols(), &a, &b, i.norm_squared(), w0, &mut w);
         (w, p.status())
     }
 
@@ -352,11 +380,10 @@ mod tests {
         }
     }
 
-    /// The dense reference of the ridge: `(A + TIKHONOV max_k A_kk I)^-1 b`.
+    /// The dense reference of the ridge: `(A + TIKHONOV iᵀi I)^-1 b`.
     fn ridge(m: &DMatrix<f64>, i: &DVector<f64>) -> DVector<f64> {
         let a = m.transpose() * m;
-        let max_d = (0..a.nrows()).map(|k| a[(k, k)]).fold(0.0, f64::max);
-        let h = &a + DMatrix::identity(a.nrows(), a.nrows()) * (TIKHONOV * max_d);
+        let h = &a + DMatrix::identity(a.nrows(), a.nrows()) * (TIKHONOV * i.norm_squared());
         h.lu().solve(&(m.transpose() * i)).expect("ridge solve")
     }
 
@@ -444,10 +471,10 @@ mod tests {
     fn non_finite_input_holds_everything() {
         let a = [1.0, f64::NAN, f64::NAN, 1.0];
         let mut w = [0.0; 2];
-        let p = solve_weights(2, &a, &[1.0, 1.0], &[3.0, 4.0], &mut w);
+        let p = solve_weights(2, &a, &[1.0, 1.0], 2.0, &[3.0, 4.0], &mut w);
         assert_eq!(p.status().held, 2);
         assert_eq!(w, [3.0, 4.0]);
-        let p = solve_weights(2, &[0.0; 4], &[0.0, 0.0], &[3.0, 4.0], &mut w);
+        let p = solve_weights(2, &[0.0; 4], &[0.0, 0.0], 0.0, &[3.0, 4.0], &mut w);
         assert_eq!(p.status().held, 2);
         assert_eq!(w, [3.0, 4.0]);
     }

@@ -1,5 +1,5 @@
-//! The paper's solver of the joint problem (eq 16), the faithful baseline for
-//! [`super::shape_lm`]: nonlinear conjugate gradients over every parameter of eq 19 — weights,
+//! `bdcg`: the paper's solver of the shape problem (eq 16), the faithful baseline for
+//! [`super::lm_pcg`]: nonlinear conjugate gradients over every parameter of eq 19 — weights,
 //! distances, θ, calibration — preconditioned by the block diagonal of the Gauss-Newton
 //! Hessian, with a line search.
 //!
@@ -15,17 +15,17 @@
 // Index loops mirror the formulas.
 #![allow(clippy::needless_range_loop)]
 
-use std::sync::atomic::{AtomicBool, Ordering};
-
 use nalgebra::{DMatrix, DVector};
 use rayon::prelude::*;
 
-use super::linear::{SolveStatus, MAX_BASES};
-use super::problem::BasisSet;
-use super::shape::{ShapeProblem, Weights};
-use super::shape_lm::{RangePrior, ShapeSolution};
-use super::solver::{check_start, Observer, Options, Recorder, Summary, Termination};
-use super::FitError;
+use super::control::Control;
+use super::lm_pcg::ShapeSolution;
+use super::reflectance::{check_start, Solution};
+use super::summary::{Outcome, Recorder, Snapshot, Termination};
+use crate::fit::linear::{SolveStatus, MAX_BASES};
+use crate::fit::options::Options;
+use crate::fit::problem::{BasisSet, RangePrior, ShapeProblem, Weights};
+use crate::fit::FitError;
 use crate::geometry::Calibration;
 
 /// Cost passes per line search at most.
@@ -35,9 +35,30 @@ pub const LINE_SEARCH_TRIES: usize = 8;
 /// signal).
 const RIDGE: f64 = 1e-9;
 
-/// Solve the joint problem by BDCG from the same start as [`super::shape_lm::solve_shape`]
-/// (weights from eq 7 there); stops at `options.max_iterations`, at a relative decrease below
-/// `options.function_tolerance`, or after `max_seconds`.
+fn snapshot_of(
+    problem: &ShapeProblem<'_>,
+    set: &BasisSet,
+    calib: &Calibration,
+    lambda: &[f64],
+) -> Snapshot {
+    Snapshot {
+        set: Some(set.clone()),
+        calibration: Some(*calib),
+        distances: Some(
+            problem
+                .node_pixels()
+                .iter()
+                .copied()
+                .zip(lambda.iter().copied())
+                .collect(),
+        ),
+    }
+}
+
+/// Solve the shape problem by BDCG from the same start as [`super::lm_pcg::solve_shape`]
+/// (weights from eq 7 there), as one stage of `rec`; stops at `options.max_iterations`, at a
+/// relative decrease below `options.function_tolerance`, or when `control` says (its time
+/// limit gives [`Termination::TimeLimit`]).
 #[allow(clippy::too_many_arguments)]
 pub fn solve_bdcg(
     problem: &ShapeProblem<'_>,
@@ -46,16 +67,18 @@ pub fn solve_bdcg(
     lambda0: &[f64],
     range_prior: Option<&RangePrior>,
     options: &Options,
-    max_seconds: f64,
-    observer: &mut dyn Observer,
-    cancel: &AtomicBool,
-) -> Result<(ShapeSolution, Summary), FitError> {
+    rec: &mut Recorder<'_>,
+    control: &Control,
+) -> Result<(ShapeSolution, Outcome), FitError> {
+    // The colour gauge, held during the solve (see `fit::gauge`).
+    let initial = &initial.anchored();
     let obs = problem.obs();
-    check_start(options, initial, calib0, obs.len())?;
+    check_start(options, initial, obs.len())?;
     if lambda0.len() != problem.nodes() {
         return Err(FitError::Data("not one distance per node".into()));
     }
-    let mut rec = Recorder::new(obs.residuals(), observer);
+    rec.begin_stage(obs.residuals());
+    let snapshot = |s: &BasisSet, c: &Calibration, l: &[f64]| snapshot_of(problem, s, c, l);
     let np = obs.pixel_count();
     let n = initial.len();
     let t = initial.parameter_count();
@@ -116,7 +139,7 @@ pub fn solve_bdcg(
         data_cost = pass.cost;
         let cost = pass.cost + prior_cost(&lambda);
         if iterations == 0 {
-            rec.record(0, data_cost);
+            rec.record_point(data_cost, false, || snapshot(&set, &calib, &lambda));
         }
         if !cost.is_finite() || pass.invalid > 0 {
             break 'outer Termination::NumericalFailure;
@@ -124,8 +147,8 @@ pub fn solve_bdcg(
         if iterations >= options.max_iterations {
             break 'outer Termination::NoConvergence;
         }
-        if cancel.load(Ordering::Relaxed) || rec.seconds() > max_seconds {
-            break 'outer Termination::Cancelled;
+        if let Some(stop) = control.stop() {
+            break 'outer stop.into();
         }
         let mut g = vec![0.0; dim];
         let mut dnode = vec![0.0; nn];
@@ -222,7 +245,7 @@ pub fn solve_bdcg(
             slope = gz;
         }
         // Line search along -d: phi(a) = E(x - a d), phi'(0) = -2 gᵀd.
-        let xg = problem.joint.pack(&set, &calib);
+        let xg = problem.block.pack(&set, &calib);
         let eval =
             |a: f64, w_out: &mut Vec<f64>| -> Option<(f64, f64, BasisSet, Calibration, Vec<f64>)> {
                 let cand: Vec<f64> = xg
@@ -250,7 +273,7 @@ pub fn solve_bdcg(
                     .zip(&d[..nw])
                     .map(|(x, s)| x - a * s)
                     .collect();
-                let (cs, cc) = problem.joint.unpack(&set, &calib, &cand);
+                let (cs, cc) = problem.block.unpack(&set, &calib, &cand);
                 let mut st = vec![SolveStatus::default(); np];
                 let r = problem.pass(
                     &cs,
@@ -289,7 +312,7 @@ pub fn solve_bdcg(
         }
         iterations += 1;
         let Some((step, phi, data, cs, cc, l)) = best else {
-            rec.record(iterations, data_cost);
+            rec.record_point(data_cost, true, || snapshot(&set, &calib, &lambda));
             if restart || beta == 0.0 {
                 break 'outer Termination::Converged;
             }
@@ -304,24 +327,24 @@ pub fn solve_bdcg(
         calib = cc;
         lambda = l;
         data_cost = data;
-        rec.record(iterations, data_cost);
+        rec.record_point(data_cost, true, || snapshot(&set, &calib, &lambda));
         let rel = (phi0 - phi) / phi0.max(f64::MIN_POSITIVE);
         if rel < options.function_tolerance {
             break 'outer Termination::Converged;
         }
     };
-    let (rms_initial, rms) = (rec.rms_initial(), rec.rms(data_cost));
-    let (history, wall_seconds) = rec.finish();
-    let summary = Summary {
-        solver: options.solver,
+    rec.count_passes(passes);
+    let message = match termination {
+        Termination::Converged => "no line search lowered the cost enough".to_string(),
+        Termination::NoConvergence => format!("the iteration budget ({}) ran out", options.max_iterations),
+        Termination::TimeLimit => "the time limit passed".to_string(),
+        Termination::Cancelled => "stopped by request".to_string(),
+        Termination::NumericalFailure => "the cost became non-finite".to_string(),
+    };
+    let outcome = Outcome {
         termination,
-        iterations,
-        passes,
-        rms_initial,
-        rms,
+        message,
         cost: data_cost,
-        history,
-        wall_seconds,
         parameters: dim,
         residuals: obs.residuals(),
         held_pixels: 0,
@@ -330,13 +353,15 @@ pub fn solve_bdcg(
     debug_assert!(n <= MAX_BASES);
     Ok((
         ShapeSolution {
-            set,
-            weights,
-            status,
+            solution: Solution {
+                set,
+                weights,
+                status,
+            },
             calibration: calib,
             lambda,
             cg_iterations: 0,
         },
-        summary,
+        outcome,
     ))
 }

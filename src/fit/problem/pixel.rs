@@ -8,9 +8,9 @@
 use nalgebra::Vector3;
 use rayon::prelude::*;
 
-use super::linear::MAX_BASES;
-use super::observations::Observations;
-use super::problem::BasisSet;
+use super::bases::BasisSet;
+use crate::fit::linear::MAX_BASES;
+use crate::fit::observations::Observations;
 use crate::model::{basis_value, shading, Light, SurfacePoint};
 
 /// Per pixel and basis `sum |M_m|²` over the pixel's observations under `lights`, with pixel

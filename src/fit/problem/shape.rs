@@ -1,6 +1,7 @@
-//! The joint problem with the shape free (eq 19): reflectance, distances along the rays (eq 12,
-//! normals by eq 11) and the rig calibration (eq 17, 18). This module owns the problem's layout
-//! and its evaluation passes; [`super::shape_lm`] and [`super::bdcg`] are the two minimisers.
+//! The shape problem (eq 19): reflectance, distances along the rays (eq 12, normals by eq 11)
+//! and the rig calibration (eq 17, 18), all free. This module owns the problem's layout and its
+//! evaluation passes; `lm-pcg` ([`crate::fit::minimize::lm_pcg`]) and `bdcg`
+//! ([`crate::fit::minimize::bdcg`]) are its minimisers.
 //!
 //! # Layout
 //! - A **node** is one `lambda`: every pixel that is a stencil point of a fitted pixel. Nodes
@@ -13,7 +14,7 @@
 //!   matches the true normal, a lip along the whole boundary. Its interior neighbour's central
 //!   difference `x_rim - x_inner` is second-order accurate, so the rim point lands on the surface.
 //! - Per pixel the residuals depend on its weights, the 5 `lambda`s of its stencil, θ and the
-//!   globals `(q, t, free eta)` — the `K` "global" columns, in `JointProblem::pack`'s order.
+//!   globals `(q, t, free eta)` — the `K` "global" columns, in [`CalibrationBlock::pack`]'s order.
 //!
 //! # Passes
 //! [`ShapeProblem::pass`] evaluates every pixel in parallel. In [`Weights::Projected`] mode
@@ -23,12 +24,10 @@
 //! row, `H_λg` is `nodes x K`). In [`Weights::Fixed`] mode (BDCG) the weights are parameters: the
 //! pass gives the full gradient and the blocks of the block-diagonal Hessian.
 //!
-//! # Gauge (in addition to [`super::joint`]'s)
-//! Scaling the scene about the camera centre `v` — `lambda -> c lambda`, `Q -> c Q`
-//! (`q -> sqrt(c) q`), `t -> c t + (1 - c) v` — moves every point and light along its ray from
-//! `v` and leaves every direction, hence every image, unchanged (eq 2 has no fall-off). The range
-//! finder's metric is trusted: after every accepted step the mean `lambda` over the nodes is put
-//! back to its initial value by that exact transformation ([`ShapeProblem::fix_scale`]).
+//! # Gauge
+//! Besides the calibration problem's, the scene scale about the camera centre (exact, since
+//! eq 2 has no fall-off): fixed after every accepted step by
+//! [`crate::fit::gauge::scene_scale`], which the minimiser calls with [`ShapeProblem::centre`].
 
 // Index loops mirror the formulas of the per-pixel kernel.
 #![allow(clippy::needless_range_loop)]
@@ -36,12 +35,15 @@
 use nalgebra::Vector3;
 use rayon::prelude::*;
 
-use super::joint::{JointProblem, MAX_K};
-use super::linear::{solve_weights, SolveStatus, MAX_BASES};
-use super::observations::{Observations, ShapeMaps};
+use std::sync::Arc;
+
+use super::bases::{BasisSet, Param};
+use super::globals::{CalibrationBlock, MAX_K};
 use super::pixel::{basis_energy, observed, unit, NormalEquations};
-use super::problem::{BasisSet, Param};
-use super::FitError;
+use crate::fit::linear::node_system::Aggregates;
+use crate::fit::linear::{solve_weights, NodeSystem, Pattern, SolveStatus, MAX_BASES};
+use crate::fit::observations::{Observations, ShapeMaps};
+use crate::fit::FitError;
 use crate::geometry::calibration::HEIGHTS;
 use crate::geometry::Calibration;
 use crate::model::{
@@ -51,6 +53,11 @@ use crate::model::{
 
 /// Pixels per parallel task.
 const CHUNK: usize = 64;
+
+/// Aggregates (image tiles) of the two-level preconditioner's coarse space: enough for the
+/// smooth distance modes, few enough that its dense factorisation (`~(count + K)³ / 3`) stays
+/// a few tens of milliseconds.
+pub const COARSE_AGGREGATES: usize = 600;
 
 /// A trial with an observation whose normal faces away from the camera (or a pixel without a
 /// normal) is rejected: such a point cannot be seen. Near-grazing trials are left to the cost
@@ -85,6 +92,8 @@ pub enum Weights {
 pub struct ShapePass {
     /// `E`.
     pub cost: f64,
+    /// The weights' ridge term (projected modes): the objective is `cost + penalty`.
+    pub penalty: f64,
     /// Pixels without a normal or with an observation below [`COS_GAMMA_FLOOR`]: a trial with
     /// any is rejected.
     pub invalid: usize,
@@ -102,6 +111,7 @@ impl ShapePass {
     fn empty(k: usize) -> ShapePass {
         ShapePass {
             cost: 0.0,
+            penalty: 0.0,
             invalid: 0,
             held_pixels: 0,
             regularised_pixels: 0,
@@ -112,6 +122,7 @@ impl ShapePass {
 
     fn add(&mut self, o: &ShapePass) {
         self.cost += o.cost;
+        self.penalty += o.penalty;
         self.invalid += o.invalid;
         self.held_pixels += o.held_pixels;
         self.regularised_pixels += o.regularised_pixels;
@@ -124,10 +135,12 @@ impl ShapePass {
     }
 }
 
-/// The joint problem with the shape free.
+/// The shape problem.
 pub struct ShapeProblem<'a> {
-    /// Observations (interior pixels only), commanded lights, free heights.
-    pub joint: JointProblem<'a>,
+    /// Observations (interior pixels only).
+    obs: &'a Observations,
+    /// Commanded lights, free heights, the globals' layout.
+    pub block: CalibrationBlock,
     centre: Vector3<f64>,
     /// Unit ray of each node.
     node_ray: Vec<Vector3<f64>>,
@@ -140,28 +153,8 @@ pub struct ShapeProblem<'a> {
     /// Per node, the `(pixel, slot)` pairs whose stencil holds it (CSR).
     ref_offsets: Vec<u32>,
     refs: Vec<(u32, u8)>,
-    /// The `H_λλ` pattern (CSR, sorted columns).
-    row_offsets: Vec<u32>,
-    cols: Vec<u32>,
-}
-
-/// The node system of one LM iteration: `H = [[H_λλ, H_λg], [H_gλ, H_gg]]`, gradient half `g`.
-#[derive(Debug, Clone)]
-pub struct NodeSystem {
-    /// Nodes.
-    pub nodes: usize,
-    /// Global columns.
-    pub k: usize,
-    /// `H_λλ` values in the problem's CSR pattern.
-    pub vals: Vec<f64>,
-    /// `H_λg`, `nodes x k` row-major.
-    pub hlg: Vec<f64>,
-    /// `H_gg`, `k x k`.
-    pub hgg: Vec<f64>,
-    /// `Jᵀr` over `[λ (nodes), globals (k)]`.
-    pub g: Vec<f64>,
-    /// Index of each row's diagonal in `vals`.
-    pub diag_pos: Vec<u32>,
+    /// The `H_λλ` pattern.
+    pattern: Arc<Pattern>,
 }
 
 impl<'a> ShapeProblem<'a> {
@@ -178,7 +171,7 @@ impl<'a> ShapeProblem<'a> {
                 px.u, px.v
             )));
         }
-        let joint = JointProblem::new(obs, in_force)?;
+        let block = CalibrationBlock::new(&obs.frames, in_force)?;
         let (w, h) = (obs.width as usize, obs.height as usize);
         // Mark the nodes, then number them row-major.
         let mut index = vec![u32::MAX; w * h];
@@ -237,20 +230,19 @@ impl<'a> ShapeProblem<'a> {
                 cursor[a as usize] += 1;
             }
         }
-        let mut row_offsets = vec![0u32];
-        let mut cols = Vec::new();
-        for a in 0..nn {
-            let mut row: Vec<u32> = refs[ref_offsets[a] as usize..ref_offsets[a + 1] as usize]
-                .iter()
-                .flat_map(|&(p, _)| stencil[p as usize])
-                .collect();
-            row.sort_unstable();
-            row.dedup();
-            cols.extend(row);
-            row_offsets.push(cols.len() as u32);
-        }
+        let rows = (0..nn)
+            .map(|a| {
+                refs[ref_offsets[a] as usize..ref_offsets[a + 1] as usize]
+                    .iter()
+                    .flat_map(|&(p, _)| stencil[p as usize])
+                    .collect()
+            })
+            .collect();
+        let aggregates = Aggregates::tiles(&node_pixel, COARSE_AGGREGATES);
+        let pattern = Arc::new(Pattern::from_rows(rows).with_aggregates(aggregates));
         Ok(ShapeProblem {
-            joint,
+            obs,
+            block,
             centre: camera.centre(),
             node_ray,
             node_pixel,
@@ -258,14 +250,13 @@ impl<'a> ShapeProblem<'a> {
             own,
             ref_offsets,
             refs,
-            row_offsets,
-            cols,
+            pattern,
         })
     }
 
     /// The observations.
     pub fn obs(&self) -> &'a Observations {
-        self.joint.obs
+        self.obs
     }
 
     /// Number of nodes (`lambda`s).
@@ -285,7 +276,7 @@ impl<'a> ShapeProblem<'a> {
 
     /// Global columns for `set`: θ, q, t, free eta.
     pub fn globals(&self, set: &BasisSet) -> usize {
-        set.parameter_count() + self.joint.globals_count()
+        self.block.globals(set)
     }
 
     /// Per-pixel block stride of a pass in `mode` with `n` bases and `k` globals.
@@ -328,31 +319,14 @@ impl<'a> ShapeProblem<'a> {
     /// `calib` (the report, truth comparison and images use them). `None` if a pixel has no
     /// normal there.
     pub fn observations_at(&self, lambda: &[f64], calib: &Calibration) -> Option<Observations> {
-        let mut out = self.joint.relit(calib);
+        let mut out = self.obs.clone();
+        for (f, l) in out.frames.iter_mut().zip(self.block.lights(calib)) {
+            f.light = l;
+        }
         for (p, px) in out.pixels.iter_mut().enumerate() {
             px.point = self.geometry(p, lambda)?.point;
         }
         Some(out)
-    }
-
-    /// The scale gauge: move `(lambda, q, t)` along the exact invariance so that the mean
-    /// `lambda` is `mean0`.
-    pub fn fix_scale(&self, mean0: f64, lambda: &mut [f64], calib: &mut Calibration) {
-        let mean = lambda.iter().sum::<f64>() / lambda.len().max(1) as f64;
-        let c = mean0 / mean;
-        if !(c.is_finite() && c > 0.0) || c == 1.0 {
-            return;
-        }
-        for l in lambda.iter_mut() {
-            *l *= c;
-        }
-        let s = c.sqrt();
-        for q in &mut calib.q {
-            *q *= s;
-        }
-        for (t, v) in calib.t.iter_mut().zip(self.centre.iter()) {
-            *t = c * *t + (1.0 - c) * v;
-        }
     }
 
     /// One pass over every pixel. `w_in` are the given weights (fixed mode) or the prior of
@@ -379,11 +353,8 @@ impl<'a> ShapeProblem<'a> {
         assert_eq!(lambda.len(), self.nodes());
         let stride = Self::stride(mode, n, k);
         assert_eq!(blocks.len(), np * stride);
-        let mut eta_col = [None; HEIGHTS];
-        for (j, &h) in self.joint.free_heights().iter().enumerate() {
-            eta_col[h] = Some(params.len() + 7 + j);
-        }
-        let lights = self.joint.lights(calib);
+        let eta_col = self.block.eta_columns(params.len());
+        let lights = self.block.lights(calib);
         let ctx = Ctx {
             set,
             params: &params,
@@ -445,7 +416,7 @@ impl<'a> ShapeProblem<'a> {
         acc.invalid += usize::from(ne.min_cos_gamma <= COS_GAMMA_FLOOR);
         let projected = matches!(ctx.mode, Weights::Projected { .. });
         let pseudo = if projected {
-            let ps = solve_weights(n, &ne.a, &ne.b, w_in, w_out);
+            let ps = solve_weights(n, &ne.a, &ne.b, ne.ii, w_in, w_out);
             *st = ps.status();
             acc.held_pixels += usize::from(st.is_held());
             acc.regularised_pixels += usize::from(st.is_regularised());
@@ -456,6 +427,9 @@ impl<'a> ShapeProblem<'a> {
         };
         let w = &*w_out;
         acc.cost += ne.cost(w);
+        if let Some(ps) = &pseudo {
+            acc.penalty += ps.penalty(w);
+        }
         let wanted = matches!(
             ctx.mode,
             Weights::Projected { jacobian: true } | Weights::Fixed { gradient: true }
@@ -582,10 +556,11 @@ impl<'a> ShapeProblem<'a> {
     pub fn assemble(&self, k: usize, pass: &ShapePass, blocks: &[f64]) -> NodeSystem {
         let stride = Self::stride(Weights::Projected { jacobian: true }, 0, k);
         let nn = self.nodes();
-        let mut vals = vec![0.0; self.cols.len()];
+        let pattern = &*self.pattern;
+        let mut vals = vec![0.0; pattern.cols.len()];
         let mut hlg = vec![0.0; nn * k];
         let mut g = vec![0.0; nn + k];
-        let offsets = &self.row_offsets;
+        let offsets = &pattern.row_offsets;
         // Split the value array by row so rows fill in parallel.
         let mut rows: Vec<&mut [f64]> = Vec::with_capacity(nn);
         let mut rest: &mut [f64] = &mut vals;
@@ -600,10 +575,8 @@ impl<'a> ShapeProblem<'a> {
             .zip(g[..nn].par_iter_mut())
             .enumerate()
             .for_each(|(a, ((row, hl), ga))| {
-                let cols = &self.cols[offsets[a] as usize..offsets[a + 1] as usize];
-                for &(p, slot) in
-                    &self.refs[self.ref_offsets[a] as usize..self.ref_offsets[a + 1] as usize]
-                {
+                let cols = pattern.row(a);
+                for &(p, slot) in self.node_refs(a) {
                     let (p, x) = (p as usize, slot as usize);
                     let b = &blocks[p * stride..(p + 1) * stride];
                     for (y, &node) in self.stencil[p].iter().enumerate() {
@@ -617,29 +590,24 @@ impl<'a> ShapeProblem<'a> {
                 }
             });
         g[nn..].copy_from_slice(&pass.gg);
-        let diag_pos = (0..nn)
-            .map(|a| {
-                let cols = &self.cols[offsets[a] as usize..offsets[a + 1] as usize];
-                offsets[a]
-                    + cols
-                        .binary_search(&(a as u32))
-                        .unwrap_or_else(|_| unreachable!()) as u32
-            })
-            .collect();
         NodeSystem {
-            nodes: nn,
+            pattern: Arc::clone(&self.pattern),
             k,
             vals,
             hlg,
             hgg: pass.hgg.clone(),
             g,
-            diag_pos,
         }
     }
 
-    /// The `H_λλ` pattern (row offsets, columns).
-    pub fn pattern(&self) -> (&[u32], &[u32]) {
-        (&self.row_offsets, &self.cols)
+    /// The `H_λλ` pattern.
+    pub fn pattern(&self) -> &Pattern {
+        &self.pattern
+    }
+
+    /// The camera centre (the scene-scale gauge's fixed point).
+    pub fn centre(&self) -> &Vector3<f64> {
+        &self.centre
     }
 
     /// The `(pixel, slot)` references of node `a`.
@@ -654,7 +622,7 @@ impl<'a> ShapeProblem<'a> {
 
     /// Per pixel and basis the column energy under `(calib, lambda)` (for the colour gauge).
     pub fn basis_energy(&self, set: &BasisSet, calib: &Calibration, lambda: &[f64]) -> Vec<f64> {
-        basis_energy(self.obs(), set, &self.joint.lights(calib), |p| {
+        basis_energy(self.obs(), set, &self.block.lights(calib), |p| {
             self.geometry(p, lambda).map(|g| g.point)
         })
     }

@@ -5,16 +5,16 @@
 //! the worse of the two finals) with the ratios alternation / varpro.
 
 use std::path::Path;
-use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
 use serde::Serialize;
 
-use super::linear::SolveStatus;
 use super::load::load_session;
-use super::problem::{BasisSet, Mode, Problem, ShadingTable};
-use super::solver::{solve, Options, Silent, SolverKind, Summary};
-use super::FitError;
+use crate::fit::linear::SolveStatus;
+use crate::fit::minimize::{solve_reflectance, Control, Recorder, Silent, Summary};
+use crate::fit::options::{Options, SolverKind};
+use crate::fit::problem::{BasisSet, Mode, ReflectanceProblem, ShadingTable};
+use crate::fit::FitError;
 
 /// One solver's figures.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -110,7 +110,7 @@ pub fn bench_session(
     let t = Instant::now();
     let shading = ShadingTable::new(obs);
     let shading_seconds = t.elapsed().as_secs_f64();
-    let problem = Problem {
+    let problem = ReflectanceProblem {
         obs,
         shading: &shading,
     };
@@ -126,7 +126,6 @@ pub fn bench_session(
     let varpro_pass_seconds = median_time(|| {
         problem.pass(&set, Mode::Projected, &w_in, &mut w_out, &mut status);
     });
-    let cancel = AtomicBool::new(false);
     let kinds = [SolverKind::VarPro, SolverKind::Alternation];
     let mut runs: [Vec<Summary>; 2] = [Vec::new(), Vec::new()];
     for _ in 0..repeat.max(1) {
@@ -136,7 +135,11 @@ pub fn bench_session(
                 max_iterations,
                 ..Options::default()
             };
-            let (_, summary) = solve(&problem, &set, &options, &mut Silent, &cancel)?;
+            let mut silent = Silent;
+            let mut rec = Recorder::new(&mut silent);
+            let (_, outcome) =
+                solve_reflectance(&problem, &set, &options, &mut rec, &Control::unlimited())?;
+            let summary = Summary::assemble(solver.method(), outcome, &rec);
             runs[k].push(summary);
         }
     }
@@ -149,7 +152,7 @@ pub fn bench_session(
             let s = &r[0];
             let at = |rms: f64| median(r.iter().map(|s| first_at(s, rms)).collect());
             SolverBench {
-                solver: s.solver.name(),
+                solver: s.method.name(),
                 rms: s.rms,
                 seconds: median(r.iter().map(|s| s.wall_seconds).collect()),
                 iterations: s.iterations,

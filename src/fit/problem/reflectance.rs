@@ -1,6 +1,5 @@
-//! The reflectance problem (shape, lights and eta fixed): the parameter blocks (reflection
-//! parameters θ of the bases, per-pixel weights), the per-observation shading precomputed once,
-//! and the cost kernel — one pass over all observations that, per pixel, accumulates a small
+//! The reflectance problem (shape, lights and eta fixed; θ and the per-pixel weights free):
+//! the per-observation shading precomputed once, and the cost kernel — one pass over all observations that, per pixel, accumulates a small
 //! Gram matrix and turns it into the cost, eq 7's weights and the θ-Jacobian products.
 //!
 //! # Model and derivatives (eq 2 with eq 18)
@@ -22,156 +21,11 @@
 
 use nalgebra::Vector3;
 use rayon::prelude::*;
-use serde::Serialize;
 
-use super::linear::{solve_weights, SolveStatus, MAX_BASES};
-use super::observations::Observations;
+use super::bases::{BasisSet, Param, MAX_COLUMNS};
+use crate::fit::linear::{solve_weights, SolveStatus, MAX_BASES};
+use crate::fit::observations::Observations;
 use crate::model::{shading, Basis};
-
-/// Largest number of Gram columns (`N + T + 1`).
-pub const MAX_COLUMNS: usize = 32;
-
-/// Which reflection parameters of a basis the fit may change.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
-pub struct Free {
-    /// `d_m` (RGB).
-    pub diffuse: bool,
-    /// `s_m` (RGB).
-    pub specular: bool,
-    /// `rho_m`.
-    pub rho: bool,
-}
-
-/// The bases of eq 1 and which of their parameters are free.
-#[derive(Debug, Clone, PartialEq)]
-pub struct BasisSet {
-    /// Current reflection parameters.
-    pub bases: Vec<Basis>,
-    /// What the fit may change, per basis.
-    pub free: Vec<Free>,
-}
-
-/// One free θ entry.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(crate) enum Param {
-    Diffuse(usize, usize),
-    Specular(usize, usize),
-    Rho(usize),
-}
-
-impl BasisSet {
-    /// The paper's generic setup (section 2.2.1): three diffuse bases fixed at unit R, G, B, then
-    /// `specular` bases with `s = (1, 1, 1)` free and `rho` free, starting at `-10` (the paper's
-    /// value) for the first and `-10 * 4^k` for the k-th further one (distinct lobes, so two
-    /// specular bases do not start as duplicated columns).
-    pub fn generic(specular: usize) -> BasisSet {
-        let mut bases = vec![
-            Basis::diffuse(Vector3::x()),
-            Basis::diffuse(Vector3::y()),
-            Basis::diffuse(Vector3::z()),
-        ];
-        let mut free = vec![Free::default(); 3];
-        for k in 0..specular {
-            bases.push(Basis::specular(
-                Vector3::repeat(1.0),
-                -10.0 * 4f64.powi(k as i32),
-            ));
-            free.push(Free {
-                diffuse: false,
-                specular: true,
-                rho: true,
-            });
-        }
-        BasisSet { bases, free }
-    }
-
-    /// Number of bases `N`.
-    pub fn len(&self) -> usize {
-        self.bases.len()
-    }
-
-    /// Whether there is no basis.
-    pub fn is_empty(&self) -> bool {
-        self.bases.is_empty()
-    }
-
-    /// The free θ entries in layout order.
-    pub(crate) fn params(&self) -> Vec<Param> {
-        let mut out = Vec::new();
-        for (m, f) in self.free.iter().enumerate() {
-            if f.diffuse {
-                out.extend((0..3).map(|c| Param::Diffuse(m, c)));
-            }
-            if f.specular {
-                out.extend((0..3).map(|c| Param::Specular(m, c)));
-            }
-            if f.rho {
-                out.push(Param::Rho(m));
-            }
-        }
-        out
-    }
-
-    /// Number of free θ entries `T`.
-    pub fn parameter_count(&self) -> usize {
-        self.params().len()
-    }
-
-    /// θ in layout order (per basis: `d` if free, `s` if free, `rho` if free).
-    pub fn theta(&self) -> Vec<f64> {
-        self.params()
-            .iter()
-            .map(|p| match *p {
-                Param::Diffuse(m, c) => self.bases[m].diffuse[c],
-                Param::Specular(m, c) => self.bases[m].specular[c],
-                Param::Rho(m) => self.bases[m].rho,
-            })
-            .collect()
-    }
-
-    /// The same set with θ replaced.
-    pub fn with_theta(&self, theta: &[f64]) -> BasisSet {
-        let mut out = self.clone();
-        for (p, &v) in self.params().iter().zip(theta) {
-            match *p {
-                Param::Diffuse(m, c) => out.bases[m].diffuse[c] = v,
-                Param::Specular(m, c) => out.bases[m].specular[c] = v,
-                Param::Rho(m) => out.bases[m].rho = v,
-            }
-        }
-        out
-    }
-
-    /// Indices of θ entries that are `rho`s (kept negative by the solvers).
-    pub fn rho_indices(&self) -> Vec<usize> {
-        self.params()
-            .iter()
-            .enumerate()
-            .filter_map(|(j, p)| matches!(p, Param::Rho(_)).then_some(j))
-            .collect()
-    }
-
-    /// Sizes within the kernel's limits, lengths agree, every basis valid.
-    pub fn validate(&self) -> Result<(), String> {
-        if self.bases.is_empty() || self.bases.len() > MAX_BASES {
-            return Err(format!("bases: need 1..={MAX_BASES} bases"));
-        }
-        if self.free.len() != self.bases.len() {
-            return Err("bases: one free-flag set per basis".into());
-        }
-        if self.len() + self.parameter_count() + 1 > MAX_COLUMNS {
-            return Err(format!(
-                "bases: {} bases with {} free parameters exceed {MAX_COLUMNS} kernel columns",
-                self.len(),
-                self.parameter_count()
-            ));
-        }
-        for (m, b) in self.bases.iter().enumerate() {
-            b.validate().map_err(|e| format!("bases[{m}]: {e}"))?;
-        }
-        Ok(())
-    }
-}
 
 /// Per observation `(eta cos beta, eta / cos gamma, alpha^2)`, computed once for fixed shape and
 /// lights.
@@ -240,6 +94,9 @@ impl Mode {
 pub struct PassResult {
     /// `E = sum r^T r`.
     pub cost: f64,
+    /// The weights' ridge term (solving modes; see [`crate::fit::linear::Pseudo::penalty`]):
+    /// a variable-projection objective is `cost + penalty`.
+    pub penalty: f64,
     /// `JᵀJ` (`T x T`, row-major, full) when the mode computes it.
     pub jtj: Vec<f64>,
     /// `Jᵀr`.
@@ -251,9 +108,22 @@ pub struct PassResult {
 }
 
 impl PassResult {
+    /// Zero sums for a `t`-parameter Jacobian (`t = 0`: a cost-only pass).
+    pub fn empty(t: usize) -> PassResult {
+        PassResult {
+            cost: 0.0,
+            penalty: 0.0,
+            jtj: vec![0.0; t * t],
+            jtr: vec![0.0; t],
+            held_pixels: 0,
+            regularised_pixels: 0,
+        }
+    }
+
     /// Adds another chunk's sums (same mode, so the same lengths).
     pub fn add(&mut self, part: &PassResult) {
         self.cost += part.cost;
+        self.penalty += part.penalty;
         self.held_pixels += part.held_pixels;
         self.regularised_pixels += part.regularised_pixels;
         for (a, b) in self.jtj.iter_mut().zip(&part.jtj) {
@@ -266,7 +136,7 @@ impl PassResult {
 }
 
 /// The problem: observations, their shading, and the evaluation pass.
-pub struct Problem<'a> {
+pub struct ReflectanceProblem<'a> {
     /// The observations (geometry and samples).
     pub obs: &'a Observations,
     /// Their precomputed shading.
@@ -276,7 +146,7 @@ pub struct Problem<'a> {
 /// Pixels per parallel task.
 const CHUNK: usize = 64;
 
-impl Problem<'_> {
+impl ReflectanceProblem<'_> {
     /// One pass over all observations with `set`'s parameters. `w_in` (`P x N`) are the current
     /// weights (used as is, or as eq 7's prior for held directions); solving modes write the new
     /// weights into `w_out` and per-pixel statuses into `status`.
@@ -299,13 +169,7 @@ impl Problem<'_> {
             .zip(status.par_chunks_mut(CHUNK))
             .enumerate()
             .map(|(chunk, (w_chunk, st_chunk))| {
-                let mut acc = PassResult {
-                    cost: 0.0,
-                    jtj: vec![0.0; if mode.jacobian() { t * t } else { 0 }],
-                    jtr: vec![0.0; if mode.jacobian() { t } else { 0 }],
-                    held_pixels: 0,
-                    regularised_pixels: 0,
-                };
+                let mut acc = PassResult::empty(if mode.jacobian() { t } else { 0 });
                 let mut gram = [0.0; MAX_COLUMNS * MAX_COLUMNS];
                 for (k, (w_px, st)) in w_chunk.chunks_mut(n).zip(st_chunk.iter_mut()).enumerate() {
                     let p = chunk * CHUNK + k;
@@ -316,13 +180,7 @@ impl Problem<'_> {
                 acc
             })
             .collect();
-        let mut total = PassResult {
-            cost: 0.0,
-            jtj: vec![0.0; if mode.jacobian() { t * t } else { 0 }],
-            jtr: vec![0.0; if mode.jacobian() { t } else { 0 }],
-            held_pixels: 0,
-            regularised_pixels: 0,
-        };
+        let mut total = PassResult::empty(if mode.jacobian() { t } else { 0 });
         for part in &partials {
             total.add(part);
         }
@@ -405,7 +263,7 @@ impl Problem<'_> {
             bv[r] = g(r, ic);
         }
         let pseudo = if mode.solves() {
-            let ps = solve_weights(n, &a_mat, &bv, w0, w_out);
+            let ps = solve_weights(n, &a_mat, &bv, g(ic, ic), w0, w_out);
             *status = ps.status();
             acc.held_pixels += usize::from(status.is_held());
             acc.regularised_pixels += usize::from(status.is_regularised());
@@ -423,6 +281,9 @@ impl Problem<'_> {
             }
         }
         acc.cost += cost.max(0.0);
+        if let Some(ps) = &pseudo {
+            acc.penalty += ps.penalty(w);
+        }
         if t == 0 {
             return;
         }
@@ -466,7 +327,7 @@ impl Problem<'_> {
     }
 }
 
-impl Problem<'_> {
+impl ReflectanceProblem<'_> {
     /// Per pixel and basis the column energy `A_mm = sum_o |M_m|^2` (`P x N`): how much signal
     /// basis `m` has at the pixel (the gauge's notion of "active").
     pub fn basis_energy(&self, set: &BasisSet) -> Vec<f64> {
@@ -581,7 +442,7 @@ mod tests {
         (s, shading, set)
     }
 
-    fn run(problem: &Problem<'_>, set: &BasisSet, mode: Mode, w: &[f64]) -> (PassResult, Vec<f64>) {
+    fn run(problem: &ReflectanceProblem<'_>, set: &BasisSet, mode: Mode, w: &[f64]) -> (PassResult, Vec<f64>) {
         let np = problem.obs.pixel_count();
         let mut out = vec![0.0; w.len()];
         let mut st = vec![SolveStatus::default(); np];
@@ -590,7 +451,7 @@ mod tests {
     }
 
     /// Residuals with fixed weights, straight from the model (the slow reference).
-    fn residuals(problem: &Problem<'_>, set: &BasisSet, w: &[f64]) -> Vec<f64> {
+    fn residuals(problem: &ReflectanceProblem<'_>, set: &BasisSet, w: &[f64]) -> Vec<f64> {
         let n = set.len();
         let obs = problem.obs;
         let mut out = Vec::with_capacity(obs.residuals());
@@ -609,7 +470,7 @@ mod tests {
     #[test]
     fn fixed_weight_pass_matches_the_dense_reference() {
         let (s, shading, set) = scene();
-        let problem = Problem {
+        let problem = ReflectanceProblem {
             obs: &s.observations,
             shading: &shading,
         };
@@ -664,7 +525,7 @@ mod tests {
         // (Eq 7's ridge scales with the largest diagonal, which moves with θ, so Jᵀr is the
         // gradient of E at fixed weights, not exactly of the eliminated cost; see linear.rs.)
         let (s, shading, set) = scene();
-        let problem = Problem {
+        let problem = ReflectanceProblem {
             obs: &s.observations,
             shading: &shading,
         };

@@ -12,10 +12,10 @@ use std::path::{Path, PathBuf};
 use nalgebra::{Matrix3x4, Vector3};
 use rayon::prelude::*;
 
-use super::observations::{
+use crate::fit::observations::{
     sample_frame, Encoding, FrameInfo, Observations, RawPixels, Selection, ShapeMaps,
 };
-use super::FitError;
+use crate::fit::FitError;
 use crate::geometry::{Calibration, Camera};
 use crate::model::Light;
 use crate::session::format::{FrameRecord, Manifest};

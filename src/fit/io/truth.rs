@@ -2,7 +2,7 @@
 //! the RMS the model reaches at the truth (true shape, lights, bases and weights over the fit's
 //! own observations), and the errors of the estimate.
 //!
-//! Bases are compared in the solver's gauge ([`super::solver::gauge`]): the truth is rescaled by
+//! Bases are compared in the solver's gauge ([`crate::fit::gauge::colour`]): the truth is rescaled by
 //! the same rule before `s` and the weights are compared. Specular bases are matched in order.
 
 use std::path::Path;
@@ -10,12 +10,11 @@ use std::path::Path;
 use nalgebra::Vector3;
 use serde::Serialize;
 
-use super::joint::reference_height;
-use super::linear::SolveStatus;
-use super::observations::Observations;
-use super::problem::{BasisSet, Free, Mode, Problem, ShadingTable};
-use super::solver::gauge;
-use super::FitError;
+use crate::fit::gauge;
+use crate::fit::linear::SolveStatus;
+use crate::fit::observations::Observations;
+use crate::fit::problem::{BasisSet, Free, Mode, ReflectanceProblem, ShadingTable};
+use crate::fit::FitError;
 use crate::geometry::Camera;
 use crate::model::{Basis, SurfacePoint};
 use crate::session::npy::Array;
@@ -199,6 +198,7 @@ impl Truth {
                 diffuse: false,
                 specular: b.specular != Vector3::zeros(),
                 rho: b.specular != Vector3::zeros(),
+                anchor: None,
             })
             .collect();
         BasisSet { bases, free }
@@ -272,7 +272,7 @@ pub fn compare(
 ) -> TruthReport {
     let true_obs = truth.true_observations(obs, camera);
     let shading = ShadingTable::new(&true_obs);
-    let problem = Problem {
+    let problem = ReflectanceProblem {
         obs: &true_obs,
         shading: &shading,
     };
@@ -287,12 +287,13 @@ pub fn compare(
         .cost;
     let rms_at_truth = (cost / obs.residuals().max(1) as f64).sqrt();
     let energy = problem.basis_energy(&tset);
-    gauge(&mut tset, &mut tw, &energy);
+    gauge::colour(&mut tset, &mut tw, &energy);
 
-    // The intensity gauge (see `fit::joint`): only eta ratios are measured, so the estimate is
+    // The intensity gauge (see `fit::gauge`): only eta ratios are measured, so the estimate is
     // put in the truth's scale at the reference height (eta times k, weights divided by k).
-    let k = reference_height(obs)
-        .and_then(|h| {
+    let heights: Vec<usize> = obs.frames.iter().map(|f| f.height).collect();
+    let k = gauge::intensity_reference(&heights)
+        .and_then(|(h, _)| {
             let f = obs.frames.iter().position(|f| f.height == h)?;
             Some(true_obs.frames[f].light.eta / obs.frames[f].light.eta)
         })

@@ -5,12 +5,12 @@ use std::path::Path;
 
 use serde::Serialize;
 
-use super::observations::Counts;
-use super::problem::BasisSet;
-use super::run::Estimate;
-use super::solver::{IterationRecord, Summary, Termination};
 use super::truth::TruthReport;
-use super::FitError;
+use crate::fit::minimize::{IterationRecord, Termination};
+use crate::fit::observations::Counts;
+use crate::fit::options::Estimate;
+use crate::fit::problem::BasisSet;
+use crate::fit::FitError;
 use crate::geometry::Calibration;
 
 /// One basis as reported.
@@ -29,7 +29,8 @@ pub struct BasisReport {
 pub struct Report {
     /// The session directory fitted.
     pub session: String,
-    /// The minimiser (`varpro` or `alternation`).
+    /// The method of the fit's last stage: `varpro` or `alternation` (reflectance),
+    /// `calibration-lm` (calibration), `lm-pcg` (full).
     pub solver: &'static str,
     /// The parameter groups that were free.
     pub estimate: Vec<&'static str>,
@@ -37,8 +38,10 @@ pub struct Report {
     pub estimate_requested: Estimate,
     /// Anything the user should know (fallbacks, skipped frames).
     pub warnings: Vec<String>,
-    /// Why the solver stopped.
+    /// Why the fit stopped (`Cancelled`: the last accepted iterate, written on request).
     pub termination: Termination,
+    /// The cause of the termination in words.
+    pub termination_message: String,
     /// Free parameters: θ plus one weight per basis and pixel.
     pub parameters: usize,
     /// Residuals: 3 per observation.
@@ -98,11 +101,6 @@ pub fn bases_of(set: &BasisSet) -> Vec<BasisReport> {
             rho: b.rho,
         })
         .collect()
-}
-
-/// The history with the summary's figures (shared by the report and the benchmark).
-pub fn history(summary: &Summary) -> Vec<IterationRecord> {
-    summary.history.clone()
 }
 
 /// Write `report` as `dir/report.json` (atomically).

@@ -1,0 +1,214 @@
+//! The fit's options: what a user asks for ([`FitOptions`], from the CLI or as JSON from the
+//! HTTP server, with [`Estimate`]), the minimisers' settings ([`Options`]) and the names of
+//! the methods that run ([`Method`]). Plain data; `validate` names the bad field.
+
+use serde::{Deserialize, Serialize};
+
+use super::linear::MAX_BASES;
+use super::FitError;
+
+/// A method that ran, as report.json's `solver` names it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    /// Reflectance: variable projection (weights eliminated by eq 7, LM on θ).
+    Varpro,
+    /// Reflectance: the paper's alternation (LM on θ with the weights fixed, then eq 7).
+    Alternation,
+    /// Reflectance and rig calibration with the shape held: variable projection + LM on
+    /// `(θ, q, t, eta)`.
+    CalibrationLm,
+    /// Reflectance, shape and rig calibration: variable projection + LM whose step is solved
+    /// by preconditioned conjugate gradients on the sparse node system.
+    LmPcg,
+    /// The paper's block-diagonal preconditioned nonlinear CG over every parameter (eq 16).
+    Bdcg,
+}
+
+impl Method {
+    /// Its name in the CLI and report.
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Varpro => "varpro",
+            Method::Alternation => "alternation",
+            Method::CalibrationLm => "calibration-lm",
+            Method::LmPcg => "lm-pcg",
+            Method::Bdcg => "bdcg",
+        }
+    }
+}
+
+/// The reflectance fit's minimiser (the user's choice; the later stages of a fit have one
+/// method each).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SolverKind {
+    /// Variable projection (weights eliminated, LM on θ).
+    #[default]
+    VarPro,
+    /// The paper's alternation (LM on θ, then eq 7).
+    Alternation,
+}
+
+impl SolverKind {
+    /// The method it runs.
+    pub fn method(self) -> Method {
+        match self {
+            SolverKind::VarPro => Method::Varpro,
+            SolverKind::Alternation => Method::Alternation,
+        }
+    }
+
+    /// Its name in the CLI and report.
+    pub fn name(self) -> &'static str {
+        self.method().name()
+    }
+}
+
+/// A minimiser's settings; check with [`Options::validate`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Options {
+    /// The reflectance minimiser.
+    pub solver: SolverKind,
+    /// Iterations at most (for a whole fit: one budget over all its stages).
+    pub max_iterations: usize,
+    /// Stop when an iteration lowers E (or is predicted to) by less than this fraction.
+    pub function_tolerance: f64,
+    /// Alternation: LM steps on θ per outer iteration.
+    pub inner_iterations: usize,
+    /// Initial LM damping (relative to the floored diagonal of `JᵀJ`).
+    pub initial_damping: f64,
+}
+
+impl Default for Options {
+    fn default() -> Self {
+        Options {
+            solver: SolverKind::VarPro,
+            max_iterations: 100,
+            function_tolerance: 1e-6,
+            inner_iterations: 3,
+            initial_damping: 1e-3,
+        }
+    }
+}
+
+impl Options {
+    /// Every field in range; the bad field named otherwise.
+    pub fn validate(&self) -> Result<(), FitError> {
+        if self.max_iterations == 0 {
+            return bad("max_iterations", "must be > 0");
+        }
+        if !(self.function_tolerance.is_finite() && self.function_tolerance >= 0.0) {
+            return bad("function_tolerance", "must be finite and >= 0");
+        }
+        if self.inner_iterations == 0 {
+            return bad("inner_iterations", "must be > 0");
+        }
+        if !(self.initial_damping.is_finite() && self.initial_damping > 0.0) {
+            return bad("initial_damping", "must be finite and > 0");
+        }
+        Ok(())
+    }
+
+    /// The same settings with at most `n` iterations.
+    pub fn with_max_iterations(&self, n: usize) -> Options {
+        Options {
+            max_iterations: n,
+            ..self.clone()
+        }
+    }
+
+    /// The shared LM loop's settings.
+    pub fn lm(&self) -> super::minimize::lm::Settings {
+        super::minimize::lm::Settings {
+            max_iterations: self.max_iterations,
+            function_tolerance: self.function_tolerance,
+            initial_damping: self.initial_damping,
+        }
+    }
+}
+
+fn bad(field: &str, why: &str) -> Result<(), FitError> {
+    Err(FitError::Options {
+        field: field.into(),
+        why: why.into(),
+    })
+}
+
+/// Which parameter groups to estimate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Estimate {
+    /// Reflection parameters and weights (shape, lights, eta as recorded).
+    Reflectance,
+    /// Also the shape (distances along rays, from the range map) and the rig calibration:
+    /// light positions (eq 17) and intensities per height (eq 18); see `fit::strategy`.
+    Full,
+    /// Choose by the data: `full` where a range map is present, which every session that loads
+    /// has. The default for the CLI and for a scan's fit over HTTP, so that every session's
+    /// refined calibration becomes the rig's for the next one.
+    #[default]
+    Auto,
+    /// The rig calibration with the shape held as recorded (an object of exactly known shape,
+    /// e.g. a calibration target); on a noisy range map the lights absorb the shape's errors.
+    Calibration,
+}
+
+/// Options of a fit, as the CLI and the HTTP server (JSON) give them.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FitOptions {
+    /// Parameter groups.
+    pub estimate: Estimate,
+    /// The reflectance minimiser.
+    pub solver: SolverKind,
+    /// Iterations at most, over all stages of the fit.
+    pub max_iterations: usize,
+    /// Stop a stage when an iteration lowers E (or is predicted to) by less than this fraction.
+    pub function_tolerance: f64,
+    /// Specular bases besides the three diffuse ones (the paper's 4.2 uses 1).
+    pub specular_bases: usize,
+    /// Plan indices of the frames to reconstruct in images (empty: three spread over the session).
+    pub frames: Vec<usize>,
+    /// Write the images (report.json and weights.npy are always written).
+    pub images: bool,
+}
+
+impl Default for FitOptions {
+    fn default() -> Self {
+        let solver = Options::default();
+        FitOptions {
+            estimate: Estimate::default(),
+            solver: solver.solver,
+            max_iterations: solver.max_iterations,
+            function_tolerance: solver.function_tolerance,
+            specular_bases: 1,
+            frames: Vec::new(),
+            images: true,
+        }
+    }
+}
+
+impl FitOptions {
+    /// The minimisers' settings.
+    pub fn solver_options(&self) -> Options {
+        Options {
+            solver: self.solver,
+            max_iterations: self.max_iterations,
+            function_tolerance: self.function_tolerance,
+            ..Options::default()
+        }
+    }
+
+    /// Every field in range; the bad field named otherwise.
+    pub fn validate(&self) -> Result<(), FitError> {
+        self.solver_options().validate()?;
+        if !(1..=MAX_BASES - 3).contains(&self.specular_bases) {
+            return Err(FitError::Options {
+                field: "specular_bases".into(),
+                why: format!("must be 1..={}", MAX_BASES - 3),
+            });
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,23 @@
+//! The problems the estimator solves, as parameter blocks and evaluation passes (Ceres'
+//! "problem" and "evaluator" layers): the reflectance bases and θ layout ([`bases`]), the rig
+//! calibration block ([`globals`]), the three problems — [`reflectance`] (shape and lights
+//! fixed), [`calibration`] (shape fixed), [`shape`] (everything free) — the per-pixel sums they
+//! share ([`pixel`]) and the range prior ([`prior`]).
+//!
+//! Architecture Invariant: pure numerics over [`crate::fit::observations`]; no I/O, no paths,
+//! no tokio; a pass never changes the observation selection.
+
+pub mod bases;
+pub mod calibration;
+pub mod globals;
+pub mod pixel;
+pub mod prior;
+pub mod reflectance;
+pub mod shape;
+
+pub use bases::{BasisSet, Free, MAX_COLUMNS};
+pub use calibration::CalibrationProblem;
+pub use globals::{CalibrationBlock, MAX_K};
+pub use prior::RangePrior;
+pub use reflectance::{predict_fast, Mode, PassResult, ReflectanceProblem, ShadingTable};
+pub use shape::{interior, ShapePass, ShapeProblem, Weights};

@@ -1,0 +1,360 @@
+//! What a fit does, stage by stage, for each [`Estimate`]: which observations each stage
+//! fits, where it starts, which minimiser runs it, and when the observations are re-selected.
+//! One iteration budget (`max_iterations`) and one [`Recorder`] span all stages. Pure: no I/O.
+//!
+//! - `reflectance`: the reflectance fit (`varpro` or `alternation`) on every loaded
+//!   observation, shape and lights as recorded.
+//! - `calibration`: the reflectance fit as the start, then `calibration-lm` (shape held), then
+//!   once more on the observations still usable under the fitted lights if some are not.
+//! - `full` (= `auto`): on the interior pixels ([`interior`]) with the range map smoothed
+//!   inside the mask as the start ([`SMOOTHING_PASSES`]) and the observations still usable under
+//!   it; the reflectance fit with the lights as commanded (its RMS is the report's
+//!   `rms_reflectance_only`, the paper's 18.2 beside its 7.7), then `lm-pcg` on shape,
+//!   calibration and reflectance together, in up to [`ROUNDS`] selection rounds: an
+//!   observation selected under the noisy range normals may be past the terminator or grazing
+//!   under the fitted ones, where the renderer or camera clamped it and the smooth model would
+//!   be biased, so each round drops those and fits again. The raw range map enters every round
+//!   as a weak measurement ([`RangePrior`], [`RANGE_SIGMA_MM`] against [`IMAGE_SIGMA`]).
+//!
+//! The measurements behind each choice are in docs/estimator.md.
+
+use super::gauge::intensity_reference;
+use super::minimize::lm_pcg::solve_shape;
+use super::minimize::reflectance::solve_reflectance;
+use super::minimize::{solve_calibration, Control, Outcome, Recorder, Solution, Summary, Termination};
+use super::observations::{retain_usable, smoothed, with_geometry, Observations, ShapeMaps};
+use super::options::{Estimate, FitOptions, Method, Options};
+use super::problem::{
+    interior, BasisSet, CalibrationProblem, RangePrior, ReflectanceProblem, ShadingTable,
+    ShapeProblem,
+};
+use super::FitError;
+use crate::geometry::Calibration;
+
+/// Selection rounds of the shape fit at most (measured at paper size: round 1 drops ~100,000
+/// of 6.8 M observations, round 2 ~30,000, round 3 ~1,000).
+pub const ROUNDS: usize = 3;
+/// Selection rounds of the calibration fit at most.
+pub const CALIBRATION_ROUNDS: usize = 2;
+/// Noise of one image channel the range prior is weighed against (8-bit units).
+pub const IMAGE_SIGMA: f64 = 2.0;
+/// The range map's error scale for the prior (mm): its smooth component (~1 mm) is what the
+/// images must correct, so the prior is weak against them and only ties the weak directions.
+pub const RANGE_SIGMA_MM: f64 = 1.0;
+/// Passes of [`smoothed`] over the range map before a shape fit starts from it.
+pub const SMOOTHING_PASSES: usize = 3;
+/// The relative decrease at which the reflectance fit that starts a calibration or shape fit
+/// stops: its θ is refined with everything else next, so its tail is wasted work.
+pub const START_TOLERANCE: f64 = 1e-4;
+
+/// What a fit starts from: the loaded observations (commanded lights, geometry from the
+/// range map), the shape as recorded and the calibration in force.
+pub struct Input<'a> {
+    /// Every usable unsaturated observation of the session.
+    pub observations: &'a Observations,
+    /// Mask and range map as recorded.
+    pub maps: &'a ShapeMaps,
+    /// The calibration in force at capture.
+    pub in_force: Calibration,
+}
+
+/// What a shape fit adds to the outputs.
+pub struct ShapeFit {
+    /// The fitted pixels with the range map's normals (the "before" of figure 9).
+    pub before: Observations,
+    /// Pixels whose distance was fitted (the last round's nodes).
+    pub nodes: Vec<(u32, u32)>,
+    /// Mask and range as recorded.
+    pub initial: ShapeMaps,
+    /// The same with the fitted distances.
+    pub fitted: ShapeMaps,
+}
+
+/// The result of a fit.
+pub struct Fitted {
+    /// Bases, weights, eq 7 statuses over [`Fitted::observations`].
+    pub solution: Solution,
+    /// Every stage's records; termination and method of the last.
+    pub summary: Summary,
+    /// The fitted calibration (the one in force when the fit holds it).
+    pub calibration: Calibration,
+    /// The parameter groups that were free.
+    pub groups: Vec<&'static str>,
+    /// `calibration` and `full`: the RMS of the reflectance fit with the lights as commanded.
+    pub rms_reflectance_only: Option<f64>,
+    /// `calibration` and `full`: the height whose `eta` is held (the intensity gauge).
+    pub eta_reference_height: Option<usize>,
+    /// The final observations, with the fitted geometry and lights.
+    pub observations: Observations,
+    /// `full`: the shape's before and after.
+    pub shape: Option<ShapeFit>,
+}
+
+/// Whether a stage's end stops the whole fit (cancel, time limit, budget, failure).
+fn stops(outcome: &Outcome) -> bool {
+    outcome.termination != Termination::Converged
+}
+
+/// Whether a stage was stopped from outside or failed (not merely out of budget).
+fn interrupted(outcome: &Outcome) -> bool {
+    matches!(
+        outcome.termination,
+        Termination::Cancelled | Termination::TimeLimit | Termination::NumericalFailure
+    )
+}
+
+/// The options of the next stage: what is left of the iteration budget (`None`: none left).
+fn stage_options(options: &Options, rec: &Recorder<'_>, tolerance: f64) -> Option<Options> {
+    let left = options.max_iterations.checked_sub(rec.iterations())?;
+    (left > 0).then(|| Options {
+        max_iterations: left,
+        function_tolerance: tolerance,
+        ..options.clone()
+    })
+}
+
+/// The outcome of a stage that could not run because the budget was spent.
+fn budget_spent(options: &Options, cost: f64, like: &Outcome) -> Outcome {
+    Outcome {
+        termination: Termination::NoConvergence,
+        message: format!("the iteration budget ({}) ran out", options.max_iterations),
+        cost,
+        ..like.clone()
+    }
+}
+
+/// Fit `input` as `options` say (see the module docs).
+pub fn fit(
+    input: &Input<'_>,
+    options: &FitOptions,
+    rec: &mut Recorder<'_>,
+    control: &Control,
+) -> Result<Fitted, FitError> {
+    options.validate()?;
+    let solver = options.solver_options();
+    match options.estimate {
+        Estimate::Reflectance => {
+            let obs = input.observations;
+            let (solution, outcome) = reflectance(obs, options, &solver, rec, control)?;
+            Ok(Fitted {
+                solution,
+                summary: Summary::assemble(solver.solver.method(), outcome, rec),
+                calibration: input.in_force,
+                groups: vec!["reflection", "weights"],
+                rms_reflectance_only: None,
+                eta_reference_height: None,
+                observations: obs.clone(),
+                shape: None,
+            })
+        }
+        Estimate::Calibration => calibration(input, options, &solver, rec, control),
+        Estimate::Full | Estimate::Auto => full(input, options, &solver, rec, control),
+    }
+}
+
+/// The reflectance fit over `obs` with its lights and geometry.
+fn reflectance(
+    obs: &Observations,
+    options: &FitOptions,
+    solver: &Options,
+    rec: &mut Recorder<'_>,
+    control: &Control,
+) -> Result<(Solution, Outcome), FitError> {
+    let shading = ShadingTable::new(obs);
+    let problem = ReflectanceProblem {
+        obs,
+        shading: &shading,
+    };
+    solve_reflectance(
+        &problem,
+        &BasisSet::generic(options.specular_bases),
+        solver,
+        rec,
+        control,
+    )
+}
+
+/// The reflectance start of a calibration or shape fit (tolerance [`START_TOLERANCE`]).
+fn start(
+    obs: &Observations,
+    options: &FitOptions,
+    solver: &Options,
+    rec: &mut Recorder<'_>,
+    control: &Control,
+) -> Result<(Solution, Outcome), FitError> {
+    let tolerance = solver.function_tolerance.max(START_TOLERANCE);
+    let start = Options {
+        function_tolerance: tolerance,
+        ..solver.clone()
+    };
+    reflectance(obs, options, &start, rec, control)
+}
+
+/// `estimate calibration` (see the module docs).
+fn calibration(
+    input: &Input<'_>,
+    options: &FitOptions,
+    solver: &Options,
+    rec: &mut Recorder<'_>,
+    control: &Control,
+) -> Result<Fitted, FitError> {
+    let obs = input.observations;
+    let in_force = input.in_force;
+    let (mut solution, mut outcome) = start(obs, options, solver, rec, control)?;
+    let rms_reflectance_only = Some((outcome.cost / outcome.residuals as f64).sqrt());
+    let mut method = solver.solver.method();
+    let mut calibration = in_force;
+    let mut current = obs.clone();
+    let reference = intensity_reference(&obs.frames.iter().map(|f| f.height).collect::<Vec<_>>())
+        .map(|(r, _)| r);
+    let start_stopped = interrupted(&outcome);
+    for round in 1..=CALIBRATION_ROUNDS {
+        if start_stopped {
+            break;
+        }
+        let Some(stage) = stage_options(solver, rec, solver.function_tolerance) else {
+            outcome = budget_spent(solver, outcome.cost, &outcome);
+            break;
+        };
+        let problem = CalibrationProblem::new(&current, &in_force)?;
+        let (fitted, o) =
+            solve_calibration(&problem, &solution.set, &calibration, &stage, rec, control)?;
+        method = Method::CalibrationLm;
+        outcome = o;
+        solution = fitted.solution;
+        calibration = fitted.calibration;
+        let (next, dropped) = problem.reselect(&calibration);
+        tracing::info!(round, dropped, "observations re-selected under the fitted lights");
+        let relit = problem.relit(&calibration);
+        if stops(&outcome) || dropped == 0 || round == CALIBRATION_ROUNDS {
+            current = relit;
+            break;
+        }
+        current = next;
+    }
+    Ok(Fitted {
+        solution,
+        summary: Summary::assemble(method, outcome, rec),
+        calibration,
+        groups: vec!["reflection", "weights", "light_position", "light_intensity"],
+        rms_reflectance_only,
+        eta_reference_height: reference,
+        observations: current,
+        shape: None,
+    })
+}
+
+/// `estimate full` (see the module docs).
+fn full(
+    input: &Input<'_>,
+    options: &FitOptions,
+    solver: &Options,
+    rec: &mut Recorder<'_>,
+    control: &Control,
+) -> Result<Fitted, FitError> {
+    let in_force = input.in_force;
+    let recorded = input.maps;
+    let start_maps = smoothed(recorded, SMOOTHING_PASSES);
+    let before = interior(input.observations);
+    // The selection was made under the raw range normals (10-20 degrees off); the
+    // observations unusable under the smoothed ones (mostly clamped past the terminator)
+    // would pull the first round away.
+    let first = retain_usable(&with_geometry(&before, &start_maps)).0;
+    let (mut solution, mut outcome) = start(&first, options, solver, rec, control)?;
+    let rms_reflectance_only = Some((outcome.cost / outcome.residuals as f64).sqrt());
+    let mut method = solver.solver.method();
+    let mut calibration = in_force;
+    let mut current = first;
+    let mut lights_of_current = in_force;
+    let mut shape = start_maps.clone();
+    let mut nodes = Vec::new();
+    let mut reference = None;
+    let mut fitted_obs = None;
+    let start_stopped = interrupted(&outcome);
+    for round in 1..=ROUNDS {
+        if start_stopped {
+            break;
+        }
+        let Some(stage) = stage_options(solver, rec, solver.function_tolerance) else {
+            outcome = budget_spent(solver, outcome.cost, &outcome);
+            break;
+        };
+        let sp = ShapeProblem::new(&current, &shape, &lights_of_current)?;
+        reference = Some(sp.block.reference());
+        let lambda0 = sp.lambda_from(&shape)?;
+        let prior = RangePrior::new(sp.lambda_from(recorded)?, IMAGE_SIGMA, RANGE_SIGMA_MM);
+        let (ss, o) = solve_shape(
+            &sp,
+            &solution.set,
+            &calibration,
+            &lambda0,
+            Some(&prior),
+            &stage,
+            rec,
+            control,
+        )?;
+        tracing::info!(
+            round,
+            iterations = rec.iterations(),
+            cg = ss.cg_iterations,
+            rms = (o.cost / o.residuals as f64).sqrt(),
+            termination = ?o.termination,
+            "shape fit"
+        );
+        method = Method::LmPcg;
+        outcome = o;
+        calibration = ss.calibration;
+        let w = shape.camera.width() as usize;
+        for (&(u, v), &l) in sp.node_pixels().iter().zip(&ss.lambda) {
+            shape.range[v as usize * w + u as usize] = l as f32;
+        }
+        nodes = sp.node_pixels().to_vec();
+        let at = sp.observations_at(&ss.lambda, &calibration).ok_or_else(|| {
+            FitError::Data("the fitted shape has a pixel without a normal".into())
+        })?;
+        solution = ss.solution;
+        let (next, dropped) = retain_usable(&at);
+        tracing::info!(round, dropped, "observations re-selected under the fitted shape");
+        fitted_obs = Some(at);
+        if stops(&outcome) || dropped == 0 || round == ROUNDS {
+            break;
+        }
+        current = next;
+        lights_of_current = calibration;
+    }
+    let Some(observations) = fitted_obs else {
+        // Stopped before a shape round: the reflectance start is the result.
+        let groups = vec!["reflection", "weights"];
+        return Ok(Fitted {
+            solution,
+            summary: Summary::assemble(method, outcome, rec),
+            calibration,
+            groups,
+            rms_reflectance_only,
+            eta_reference_height: None,
+            observations: current,
+            shape: None,
+        });
+    };
+    Ok(Fitted {
+        solution,
+        summary: Summary::assemble(method, outcome, rec),
+        calibration,
+        groups: vec![
+            "reflection",
+            "weights",
+            "shape",
+            "light_position",
+            "light_intensity",
+        ],
+        rms_reflectance_only,
+        eta_reference_height: reference,
+        observations,
+        shape: Some(ShapeFit {
+            before,
+            nodes,
+            initial: recorded.clone(),
+            fitted: shape,
+        }),
+    })
+}
