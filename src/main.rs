@@ -155,7 +155,7 @@ struct DemoArgs {
     /// Default: ./btfrig-demo (or btfrig-demo-N if that is taken).
     #[arg(long, value_name = "DIR")]
     out: Option<PathBuf>,
-    /// Scene size: paper (640x480, ~35,000 object pixels) or small (256x192).
+    /// Scene size.
     #[arg(long, value_enum, default_value = "paper")]
     size: SizeArg,
     /// Simulated rig's time compression.
@@ -172,10 +172,10 @@ struct SynthArgs {
     /// Session directory to create (must not exist or be empty).
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
-    /// Image size: the config's camera (paper, 640x480 by default) or 0.4 times it (small).
+    /// Image size and object fill.
     #[arg(long, value_enum, default_value = "paper")]
     size: SizeArg,
-    /// True calibration: the one in force (none) or a paper-like offset from it.
+    /// True calibration: the one in force (none) or an offset from it.
     #[arg(long, value_enum)]
     calibration_error: Option<LevelArg>,
     /// Range finder error of range.npy.
@@ -235,14 +235,24 @@ enum SceneArg {
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
 enum SizeArg {
+    /// 0.4 times the config's camera (256x192 by default; the vase on ~5,600 pixels).
     Small,
+    /// The config's camera (640x480 by default; the vase on ~35,000 pixels).
     Paper,
+    /// The config's image size, focal length x1.7: the object fills more of the frame (the
+    /// vase on ~100,000 pixels).
+    Large,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
 enum LevelArg {
+    /// Exact.
     None,
+    /// The paper's: lamps ~24 mm off; range error ~1 mm smooth + 0.3 mm white (initial
+    /// normals ~10 deg off).
     Paper,
+    /// A harder start: lamps ~34 mm off; twice the paper's range error (normals ~20 deg off).
+    Hard,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -376,12 +386,14 @@ fn synth(args: SynthArgs) -> anyhow::Result<()> {
         spec.calibration_error = match level {
             LevelArg::None => CalibrationError::None,
             LevelArg::Paper => CalibrationError::Paper,
+            LevelArg::Hard => CalibrationError::Hard,
         };
     }
     if let Some(level) = args.range_noise {
         spec.range_noise = match level {
             LevelArg::None => RangeNoiseKind::None,
             LevelArg::Paper => RangeNoiseKind::Paper,
+            LevelArg::Hard => RangeNoiseKind::Hard,
         };
     }
     if let Some(seed) = args.seed {
@@ -393,6 +405,7 @@ fn synth(args: SynthArgs) -> anyhow::Result<()> {
     match args.size {
         SizeArg::Small => Size::Small.apply(&mut config.camera),
         SizeArg::Paper => Size::Paper.apply(&mut config.camera),
+        SizeArg::Large => Size::Large.apply(&mut config.camera),
     }
     let scene = Scene::from_config(&config);
     let summary = btfrig::synth::write_session(&scene, &config, &args.out)
@@ -450,8 +463,10 @@ fn demo(args: DemoArgs) -> anyhow::Result<()> {
     let mut config = Config::embedded_default()?;
     config.rig.port = "sim".into();
     config.rig.sim.speedup = args.speedup;
-    if let SizeArg::Small = args.size {
-        Size::Small.apply(&mut config.camera);
+    match args.size {
+        SizeArg::Small => Size::Small.apply(&mut config.camera),
+        SizeArg::Paper => Size::Paper.apply(&mut config.camera),
+        SizeArg::Large => Size::Large.apply(&mut config.camera),
     }
     let session = out.join("session");
     let summary = runtime()?.block_on(cmd::capture::run(&config, &session, false))?;

@@ -137,6 +137,11 @@ pub struct FitArgs {
     /// selection round share one budget).
     #[arg(long, value_name = "N")]
     pub max_iterations: Option<usize>,
+    /// Stop when an iteration lowers the objective by less than this fraction (predicted or
+    /// achieved). Smaller is more exact and slower; 1e-6 reaches the noise floor on the
+    /// scenes in docs/estimator.md.
+    #[arg(long, value_name = "F")]
+    pub function_tolerance: Option<f64>,
     /// Specular bases besides the three diffuse ones.
     #[arg(long, default_value_t = 1)]
     pub specular_bases: usize,
@@ -184,6 +189,9 @@ pub fn fit(args: FitArgs) -> anyhow::Result<()> {
     };
     if let Some(n) = args.max_iterations {
         options.max_iterations = n;
+    }
+    if let Some(f) = args.function_tolerance {
+        options.function_tolerance = f;
     }
     let report = run_fit(&args.session, &args.out, &options)?;
     let mut text = summary(&report, &args.out);

@@ -93,6 +93,8 @@ pub enum CalibrationError {
     None,
     /// A seeded paper-like offset: ~1% scale, ~1.5 deg rotation, ~20 mm, eta +-10%.
     Paper,
+    /// A harder start: ~1.5% scale, ~2.5 deg rotation, ~28 mm, eta +-15% (lamps ~34 mm off).
+    Hard,
 }
 
 /// How the synthetic range finder's initial distance map departs from the truth.
@@ -103,6 +105,8 @@ pub enum RangeNoiseKind {
     None,
     /// A smooth ~1 mm low-frequency error plus 0.3 mm white noise.
     Paper,
+    /// Twice the paper's error: ~2 mm smooth plus 0.6 mm white (initial normals ~20 deg off).
+    Hard,
 }
 
 /// `[camera.synthetic]`: the scene of the `synthetic` backend. The same values give

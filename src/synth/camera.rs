@@ -20,6 +20,10 @@ use crate::rig::plan::lamp_position;
 /// Linear image scale of [`Size::Small`] relative to the config's camera.
 pub const SMALL_SCALE: f64 = 0.4;
 
+/// Focal-length factor of [`Size::Large`]: the same 640x480 image with the object filling
+/// ~2.9 times as many pixels (the vase on ~100,000).
+pub const LARGE_ZOOM: f64 = 1.7;
+
 /// Image size of a synthetic session.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Size {
@@ -28,14 +32,19 @@ pub enum Size {
     /// The config's camera scaled by [`SMALL_SCALE`] (default 256x192, ~5,600 vase pixels),
     /// same pose, same plan.
     Small,
+    /// The config's image size with the focal length times [`LARGE_ZOOM`] about the
+    /// principal point: the object fills more of the frame (the vase on ~100,000 pixels).
+    Large,
 }
 
 impl Size {
     /// Scale `camera`'s image and intrinsics for this size (pixel centres stay at integers:
     /// `u' + 0.5 = s (u + 0.5)`).
     pub fn apply(self, camera: &mut CameraConfig) {
-        if self == Size::Paper {
-            return;
+        match self {
+            Size::Paper => return,
+            Size::Large => return zoom(camera, LARGE_ZOOM),
+            Size::Small => {}
         }
         let s = SMALL_SCALE;
         let shift = 0.5 * (s - 1.0);
@@ -54,6 +63,37 @@ impl Size {
                 camera.cx = camera.cx * s + shift;
                 camera.cy = camera.cy * s + shift;
             }
+        }
+    }
+}
+
+/// Multiply `camera`'s focal length by `s` about its principal point (the image centre for a
+/// projection matrix), keeping the image size.
+fn zoom(camera: &mut CameraConfig, s: f64) {
+    match &mut camera.projection {
+        Some(p) => {
+            let (cx, cy) = (
+                0.5 * f64::from(camera.width) - 0.5,
+                0.5 * f64::from(camera.height) - 0.5,
+            );
+            let z = Matrix3::new(
+                s,
+                0.0,
+                (1.0 - s) * cx,
+                0.0,
+                s,
+                (1.0 - s) * cy,
+                0.0,
+                0.0,
+                1.0,
+            );
+            let m = nalgebra::Matrix3x4::from_fn(|r, c| p[r][c]);
+            let zoomed = z * m;
+            *p = std::array::from_fn(|r| std::array::from_fn(|c| zoomed[(r, c)]));
+        }
+        None => {
+            camera.fx *= s;
+            camera.fy *= s;
         }
     }
 }

@@ -28,6 +28,8 @@ use crate::model::COS_GAMMA_MIN;
 pub const SMOOTH_RMS_MM: f64 = 0.7;
 /// Standard deviation of the white range noise (mm).
 pub const WHITE_SIGMA_MM: f64 = 0.3;
+/// `RangeNoiseKind::Hard` scales both parts of the paper's error by this.
+pub const HARD_FACTOR: f64 = 2.0;
 /// Number of plane waves in the smooth field.
 const WAVES: usize = 6;
 /// Number of NaN holes when holes are on.
@@ -41,9 +43,14 @@ pub fn range_map(scene: &Scene, truth: &GroundTruth) -> Vec<f64> {
     let rn = scene.range_noise;
     let (w, h) = (truth.width, truth.height);
     let base = key(&[scene.seed, domain::RANGE]);
-    if rn.kind == RangeNoiseKind::Paper {
+    if rn.kind != RangeNoiseKind::None {
+        let factor = if rn.kind == RangeNoiseKind::Hard {
+            HARD_FACTOR
+        } else {
+            1.0
+        };
         let mut s = Stream::new(key(&[base, 1]));
-        let amplitude = SMOOTH_RMS_MM * (2.0 / WAVES as f64).sqrt();
+        let amplitude = factor * SMOOTH_RMS_MM * (2.0 / WAVES as f64).sqrt();
         let waves: Vec<(f64, f64, f64)> = (0..WAVES)
             .map(|_| {
                 let dir = s.uniform(0.0, std::f64::consts::TAU);
@@ -65,7 +72,7 @@ pub fn range_map(scene: &Scene, truth: &GroundTruth) -> Vec<f64> {
                     .sum::<f64>()
                     * amplitude;
                 let z = Stream::new(key(&[white, i as u64])).gaussian();
-                *l += smooth + WHITE_SIGMA_MM * z;
+                *l += smooth + factor * WHITE_SIGMA_MM * z;
             }
         });
     }

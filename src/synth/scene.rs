@@ -83,6 +83,7 @@ impl Scene {
         let calibration = match spec.calibration_error {
             CalibrationError::None => *rig,
             CalibrationError::Paper => paper_calibration(spec.seed, rig),
+            CalibrationError::Hard => offset_calibration(spec.seed, rig, &HARD_OFFSET),
         };
         Scene {
             kind: spec.scene,
@@ -158,17 +159,51 @@ pub fn quaternion_product(a: [f64; 4], b: [f64; 4]) -> [f64; 4] {
 /// with `|q_e|^2 = 1.01`, a 1.5 degree rotation about a random axis, `|t_e| = 20 mm` in a random
 /// direction; `eta_h = eta_f,h (1 + u_h)`, `u_h` uniform in `[-0.1, 0.1]`.
 pub fn paper_calibration(seed: u64, in_force: &Calibration) -> Calibration {
+    offset_calibration(seed, in_force, &PAPER_OFFSET)
+}
+
+/// The size of a seeded calibration offset.
+#[derive(Debug, Clone, Copy)]
+pub struct OffsetSize {
+    /// `|q|^2` of the offset.
+    pub scale: f64,
+    /// Rotation angle (degrees) about a seeded axis.
+    pub rotation_deg: f64,
+    /// Translation (mm) along a seeded direction.
+    pub translation_mm: f64,
+    /// Each height's eta is multiplied by `1 + U(-spread, spread)`.
+    pub eta_spread: f64,
+}
+
+/// `CalibrationError::Paper`.
+pub const PAPER_OFFSET: OffsetSize = OffsetSize {
+    scale: PAPER_SCALE,
+    rotation_deg: PAPER_ROTATION_DEG,
+    translation_mm: PAPER_TRANSLATION_MM,
+    eta_spread: PAPER_ETA_SPREAD,
+};
+
+/// `CalibrationError::Hard`: lamps ~34 mm off on the default rig.
+pub const HARD_OFFSET: OffsetSize = OffsetSize {
+    scale: 1.015,
+    rotation_deg: 2.5,
+    translation_mm: 28.0,
+    eta_spread: 0.15,
+};
+
+/// A seeded offset of the given size composed after `in_force`.
+pub fn offset_calibration(seed: u64, in_force: &Calibration, size: &OffsetSize) -> Calibration {
     let mut s = Stream::new(key(&[seed, domain::CALIBRATION]));
     let axis = s.unit_vector();
-    let half = PAPER_ROTATION_DEG.to_radians() / 2.0;
-    let norm = PAPER_SCALE.sqrt();
+    let half = size.rotation_deg.to_radians() / 2.0;
+    let norm = size.scale.sqrt();
     let qe = [
         norm * half.cos(),
         norm * half.sin() * axis.x,
         norm * half.sin() * axis.y,
         norm * half.sin() * axis.z,
     ];
-    let te = s.unit_vector() * PAPER_TRANSLATION_MM;
+    let te = s.unit_vector() * size.translation_mm;
     let offset = Calibration {
         q: qe,
         t: te.into(),
@@ -176,7 +211,7 @@ pub fn paper_calibration(seed: u64, in_force: &Calibration) -> Calibration {
     };
     let mut eta = in_force.eta;
     for e in &mut eta {
-        *e *= 1.0 + s.uniform(-PAPER_ETA_SPREAD, PAPER_ETA_SPREAD);
+        *e *= 1.0 + s.uniform(-size.eta_spread, size.eta_spread);
     }
     Calibration {
         q: quaternion_product(qe, in_force.q),

@@ -337,7 +337,7 @@ pub fn write_truth(
             })
         })
         .collect::<Result<Vec<_>, SynthError>>()?;
-    let white = scene.range_noise.kind == crate::config::RangeNoiseKind::Paper;
+    let white = scene.range_noise.kind != crate::config::RangeNoiseKind::None;
     let truth_manifest = TruthManifest {
         format_version: TRUTH_VERSION,
         scene: scene.kind,

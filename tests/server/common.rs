@@ -31,8 +31,13 @@ pub struct TestServer {
 
 impl TestServer {
     pub async fn start(speedup: f64) -> TestServer {
+        TestServer::start_with(&small_config(speedup)).await
+    }
+
+    /// A server on the config `toml`.
+    pub async fn start_with(toml: &str) -> TestServer {
         let dir = tempfile::tempdir().expect("tempdir");
-        let config = Config::from_toml_str(&small_config(speedup)).expect("test config");
+        let config = Config::from_toml_str(toml).expect("test config");
         let listener = btfrig::server::bind(([127, 0, 0, 1], 0).into()).expect("bind");
         let addr = listener.local_addr().expect("addr");
         let (tx, rx) = oneshot::channel::<()>();

@@ -8,6 +8,7 @@
 mod api;
 mod common;
 mod dashboard;
+mod fit_cancel;
 mod load;
 mod restart;
 mod scheduling;

@@ -29,8 +29,12 @@ pub struct SolverBench {
     pub iterations: usize,
     /// Passes over all observations.
     pub passes: usize,
+    /// `seconds` in units of one evaluation pass (`eval_pass_seconds`): the same on any machine.
+    pub seconds_in_passes: f64,
     /// Seconds until the RMS is within 1% of its own final value.
     pub seconds_to_1pct: f64,
+    /// `seconds_to_1pct` in evaluation passes.
+    pub to_1pct_in_passes: f64,
     /// Seconds until the RMS reaches the common target (NaN if never).
     pub seconds_to_target: f64,
     /// Seconds until the RMS reaches the tight common target (NaN if never).
@@ -151,13 +155,17 @@ pub fn bench_session(
         .map(|r| {
             let s = &r[0];
             let at = |rms: f64| median(r.iter().map(|s| first_at(s, rms)).collect());
+            let seconds = median(r.iter().map(|s| s.wall_seconds).collect());
+            let to_1pct = at(1.01 * s.rms);
             SolverBench {
                 solver: s.method.name(),
                 rms: s.rms,
-                seconds: median(r.iter().map(|s| s.wall_seconds).collect()),
+                seconds,
+                seconds_in_passes: seconds / eval_pass_seconds,
                 iterations: s.iterations,
                 passes: s.passes,
-                seconds_to_1pct: at(1.01 * s.rms),
+                seconds_to_1pct: to_1pct,
+                to_1pct_in_passes: to_1pct / eval_pass_seconds,
                 seconds_to_target: at(target_rms),
                 seconds_to_tight_target: at(tight_target_rms),
                 runs_to_target: r.iter().map(|s| first_at(s, target_rms)).collect(),

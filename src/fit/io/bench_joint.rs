@@ -11,13 +11,16 @@ use std::time::{Duration, Instant};
 use serde::Serialize;
 
 use super::load::load_session;
+use crate::fit::linear::SolveStatus;
 use crate::fit::minimize::bdcg::solve_bdcg;
 use crate::fit::minimize::{
     solve_reflectance, solve_shape, Control, IterationRecord, Recorder, Silent, Summary,
 };
 use crate::fit::observations::{retain_usable, smoothed, with_geometry};
 use crate::fit::options::{Method, Options, SolverKind};
-use crate::fit::problem::{interior, BasisSet, RangePrior, ReflectanceProblem, ShadingTable, ShapeProblem};
+use crate::fit::problem::{
+    interior, BasisSet, RangePrior, ReflectanceProblem, ShadingTable, ShapeProblem, Weights,
+};
 use crate::fit::strategy::{IMAGE_SIGMA, RANGE_SIGMA_MM, SMOOTHING_PASSES};
 use crate::fit::FitError;
 
@@ -36,8 +39,14 @@ pub struct JointSolverBench {
     pub seconds: f64,
     /// Iterations.
     pub iterations: usize,
+    /// Passes over the data (value and Jacobian passes alike).
+    pub passes: usize,
+    /// `seconds` in units of one value pass of the shape problem (`eval_pass_seconds`).
+    pub seconds_in_passes: f64,
     /// Seconds until the RMS is within 1% above the LM's final RMS (NaN: never).
     pub seconds_to_target: f64,
+    /// `seconds_to_target` in value passes.
+    pub to_target_in_passes: f64,
     /// (iteration, seconds, RMS).
     pub history: Vec<IterationRecord>,
 }
@@ -57,6 +66,9 @@ pub struct JointBenchReport {
     pub parameters: usize,
     /// Load and reflectance fit (the common start).
     pub setup_seconds: f64,
+    /// One value pass of the shape problem (eq 7 per pixel and the cost, no Jacobian) at the
+    /// start; the fastest of 3. The unit of the `*_in_passes` figures.
+    pub eval_pass_seconds: f64,
     /// The target: 1% above the LM's final RMS.
     pub target_rms: f64,
     /// The two runs.
@@ -126,6 +138,28 @@ pub fn bench_joint(session: &Path, max_iterations: usize) -> Result<JointBenchRe
     let lambda0 = sp.lambda_from(&start)?;
     let prior = RangePrior::new(sp.lambda_from(&loaded.maps)?, IMAGE_SIGMA, RANGE_SIGMA_MM);
     let setup_seconds = setup.elapsed().as_secs_f64();
+    let eval_pass_seconds = {
+        let (np, n) = (relit.pixel_count(), refl.set.len());
+        let anchored = refl.set.anchored();
+        let (mut w, mut st) = (vec![0.0; np * n], vec![SolveStatus::default(); np]);
+        (0..3)
+            .map(|_| {
+                let t = Instant::now();
+                let value = Weights::Projected { jacobian: false };
+                sp.pass(
+                    &anchored,
+                    &in_force,
+                    &lambda0,
+                    value,
+                    &refl.weights,
+                    &mut w,
+                    &mut st,
+                    &mut [],
+                );
+                t.elapsed().as_secs_f64()
+            })
+            .fold(f64::INFINITY, f64::min)
+    };
 
     let mut silent = Silent;
     let mut rec = Recorder::new(&mut silent);
@@ -166,8 +200,11 @@ pub fn bench_joint(session: &Path, max_iterations: usize) -> Result<JointBenchRe
         rms_initial: s.rms_initial,
         rms: s.rms,
         seconds: s.wall_seconds,
+        seconds_in_passes: s.wall_seconds / eval_pass_seconds,
         iterations: s.iterations,
+        passes: s.passes,
         seconds_to_target: seconds_to(&s.history, target),
+        to_target_in_passes: seconds_to(&s.history, target) / eval_pass_seconds,
         history: s.history.clone(),
     };
     Ok(JointBenchReport {
@@ -179,6 +216,7 @@ pub fn bench_joint(session: &Path, max_iterations: usize) -> Result<JointBenchRe
         residuals: relit.residuals(),
         parameters: lm.parameters,
         setup_seconds,
+        eval_pass_seconds,
         target_rms: target,
         speedup: bd_to_target / lm_to_target,
         lm: run("lm-pcg", &lm),

@@ -310,7 +310,7 @@ mod tests {
         };
         assert!((pass.cost - cost_at(&x)).abs() < 1e-9 * pass.cost);
         let k = x.len();
-        assert_eq!(k, 4 + problem.block.count());
+        assert_eq!(k, set.parameter_count() + problem.block.count());
         assert_eq!(problem.block.free_heights().len(), 2, "eta columns tested");
         assert_eq!(pass.jtr.len(), k);
         for j in 0..k {
