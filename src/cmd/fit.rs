@@ -207,12 +207,12 @@ pub fn fit(args: FitArgs) -> anyhow::Result<()> {
     crate::write_stdout(&format!("{text}\n"))
 }
 
-/// Whether `e` is the calibration loop refusing a fit that did not improve on the lights as
-/// commanded (a warning, not a failure of the fit).
+/// Whether `e` is the calibration loop refusing a fit's calibration (not better than the
+/// lights as commanded, or implausible): a warning, not a failure of the fit.
 fn not_improved(e: &anyhow::Error) -> bool {
     use btfrig::server::calibration::CalibrationLoopError;
     matches!(
         e.downcast_ref::<CalibrationLoopError>(),
-        Some(CalibrationLoopError::NotImproved { .. })
+        Some(CalibrationLoopError::NotImproved { .. } | CalibrationLoopError::Implausible { .. })
     )
 }

@@ -389,6 +389,64 @@ fn edit_manifest(dir: &Path, edit: impl FnOnce(&mut Manifest)) {
     m.save(dir).expect("save manifest");
 }
 
+/// A session with no usable observation says why: each cause in its own words.
+#[test]
+fn no_usable_observation_names_its_cause() {
+    use crate::fit::load::no_observation_cause;
+    use crate::fit::observations::Counts;
+    let c = |f: &dyn Fn(&mut Counts)| {
+        let mut c = Counts {
+            mask_pixels: 100,
+            ..Counts::default()
+        };
+        f(&mut c);
+        no_observation_cause(&c)
+    };
+    assert!(c(&|c| c.mask_pixels = 0).contains("mask has no object pixel"));
+    assert!(c(&|c| c.excluded_no_range = 100).contains("range.npy has no finite"));
+    assert!(c(&|c| {
+        c.excluded_no_range = 60;
+        c.excluded_no_normal = 40;
+    })
+    .contains("no mask pixel has a normal"));
+    assert!(c(&|c| {
+        c.saturated_observations = 500;
+        c.unusable_observations = 20;
+    })
+    .contains("every lit observation is saturated (500 saturated; 20 more"));
+    assert!(c(&|c| c.unusable_observations = 700).contains("unlit or grazing"));
+    // Through the loader: an all-zero mask.
+    let dir = copy_of_small_vase("empty-mask");
+    let mask = image::open(dir.join("mask.png")).expect("mask").to_luma8();
+    image::GrayImage::new(mask.width(), mask.height())
+        .save(dir.join("mask.png"))
+        .expect("save mask");
+    let e = load_session(&dir, &|| {}).expect_err("nothing to fit");
+    assert!(
+        e.to_string()
+            .contains("no usable observation: the mask has no object pixel"),
+        "{e}"
+    );
+}
+
+/// Every occlusion flag the session format documents (and capture writes) keeps its frame out
+/// of the fit; other flags do not.
+#[test]
+fn every_documented_occlusion_flag_skips_its_frame() {
+    let dir = copy_of_small_vase("occlusion-flags");
+    let flags = ["occluded", "occluded:bulb", "occluded:arm", "note:retaken"];
+    edit_manifest(&dir, |m| {
+        for (f, flag) in m.frames.iter_mut().zip(flags) {
+            f.flags = vec![flag.to_string()];
+        }
+    });
+    let m = Manifest::load(&dir).expect("manifest");
+    let loaded = load_session(&dir, &|| {}).expect("load");
+    let expected: Vec<String> = m.frames[..3].iter().map(|f| f.file.clone()).collect();
+    assert_eq!(loaded.skipped_frames, expected);
+    assert_eq!(loaded.observations.frames.len(), m.frames.len() - 3);
+}
+
 #[test]
 fn small_vase_fit_meets_the_accuracy_targets() {
     let out = scratch("fit-small");

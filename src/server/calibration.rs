@@ -45,6 +45,13 @@ pub enum CalibrationLoopError {
         /// The reflectance-only RMS with the calibration in force.
         as_commanded: f64,
     },
+    /// The refined calibration moves the rig further than a drift would, or the data cannot
+    /// support it (see [`super::plausibility`]).
+    #[error("the fit's calibration is implausible, not kept: {}", reasons.join("; "))]
+    Implausible {
+        /// Each bound it breaks.
+        reasons: Vec<String>,
+    },
     /// The state directory could not be created.
     #[error("{path}: {source}")]
     Io {
@@ -176,6 +183,27 @@ pub fn record_fit(
         .calibration()
         .validate()
         .map_err(|why| CalibrationLoopError::Entry { seq: 0, why })?;
+    if let Some(in_force) = report.get("calibration_in_force") {
+        let in_force: CalibrationConfig =
+            serde_json::from_value(in_force.clone()).map_err(|e| CalibrationLoopError::Entry {
+                seq: 0,
+                why: format!("report.json calibration_in_force: {e}"),
+            })?;
+        // Reports from before `frames_per_height` count as spread over heights.
+        let per_height: Vec<usize> = match report["frames_per_height"].as_array() {
+            Some(a) => a.iter().map(|n| n.as_u64().unwrap_or(0) as usize).collect(),
+            None => vec![usize::MAX / 8; 2],
+        };
+        let reasons = super::plausibility::check(
+            &parsed.calibration(),
+            &in_force.calibration(),
+            &per_height,
+            &super::plausibility::Bounds::default(),
+        );
+        if !reasons.is_empty() {
+            return Err(CalibrationLoopError::Implausible { reasons });
+        }
+    }
     let rms = report["rms"].as_f64();
     if let Some(as_commanded) = report["rms_reflectance_only"].as_f64() {
         let r = rms.unwrap_or(f64::NAN);
@@ -259,6 +287,21 @@ mod tests {
             let e = record_fit(&store, "s4", &worse).expect_err("not improved");
             assert!(matches!(e, CalibrationLoopError::NotImproved { .. }), "{e}");
             assert!(e.to_string().contains("not kept"), "{e}");
+            // A fit from two frames at one height, 117 mm off, is not kept either.
+            let mut few = report(&full, &cal(117.0), 1.0);
+            few["calibration_in_force"] = json!(cal(0.0));
+            few["frames_per_height"] = json!([0, 2, 0, 0, 0, 0]);
+            let e = record_fit(&store, "s5", &few).expect_err("implausible");
+            let text = e.to_string();
+            assert!(matches!(e, CalibrationLoopError::Implausible { .. }), "{e}");
+            for part in [
+                "1 lamp height",
+                "2 frames",
+                "translates by 117.0 mm",
+                "not kept",
+            ] {
+                assert!(text.contains(part), "{text}");
+            }
         }
         // Reopened: the history persists, with the previous values and RMS.
         let store = open_store(&dir).expect("reopen");

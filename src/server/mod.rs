@@ -20,6 +20,7 @@ pub mod files;
 pub mod json;
 pub mod model;
 pub mod pipeline;
+pub mod plausibility;
 pub mod store;
 pub mod tar;
 pub mod worker;

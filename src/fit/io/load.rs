@@ -5,7 +5,8 @@
 //! The light of each frame is its COMMANDED position in the object frame (`light_object`, or
 //! `light_rig` through the calibration in force) with the `eta` of its height from that
 //! calibration: the reflectance fit takes the rig as recorded; refining it is the joint fit's job.
-//! Frames flagged `occluded` are skipped (the bulb or the arm is in the object region).
+//! Frames with an occlusion flag are skipped (the bulb or the arm is in the object region):
+//! see [`is_occlusion_flag`].
 
 use std::path::{Path, PathBuf};
 
@@ -101,7 +102,7 @@ pub fn load_session(dir: &Path, frame_done: &(dyn Fn() + Sync)) -> Result<Loaded
     let mut records: Vec<&FrameRecord> = Vec::new();
     let mut skipped_frames = Vec::new();
     for f in &manifest.frames {
-        if f.flags.iter().any(|x| x == "occluded") {
+        if f.flags.iter().any(|x| is_occlusion_flag(x)) {
             skipped_frames.push(f.file.clone());
         } else {
             records.push(f);
@@ -160,6 +161,13 @@ pub fn load_session(dir: &Path, frame_done: &(dyn Fn() + Sync)) -> Result<Loaded
     let encoding = encoding_for(&manifest, depth);
     let samples = decoded.into_iter().map(|(_, _, s)| s).collect();
     let observations = selection.assemble(samples);
+    if observations.is_empty() {
+        return Err(FitError::Data(format!(
+            "{}: no usable observation: {}",
+            dir.display(),
+            no_observation_cause(&observations.counts)
+        )));
+    }
     Ok(Loaded {
         dir: dir.to_path_buf(),
         manifest,
@@ -310,4 +318,45 @@ pub fn read_range(path: &Path, width: u32, height: u32) -> Result<Vec<f32>, FitE
         });
     }
     Ok(array.data)
+}
+
+/// Whether a frame flag says the frame must not be fitted: `occluded` (a hand-made session) or
+/// `occluded:<what>` (capture writes `occluded:bulb` and `occluded:arm`; docs/session-format.md).
+pub fn is_occlusion_flag(flag: &str) -> bool {
+    flag == "occluded" || flag.starts_with("occluded:")
+}
+
+/// Why a session gave no usable observation, from its counts (the first cause that explains
+/// it all).
+pub fn no_observation_cause(c: &crate::fit::observations::Counts) -> String {
+    let excluded = c.excluded_no_range + c.excluded_no_normal + c.excluded_no_observations;
+    if c.mask_pixels == 0 {
+        "the mask has no object pixel (mask.png is all zero)".into()
+    } else if c.excluded_no_range == c.mask_pixels {
+        format!(
+            "range.npy has no finite positive distance at any of the {} mask pixels",
+            c.mask_pixels
+        )
+    } else if c.excluded_no_range + c.excluded_no_normal == c.mask_pixels {
+        format!(
+            "no mask pixel has a normal from range.npy ({} without a distance, {} whose \
+             neighbours have none)",
+            c.excluded_no_range, c.excluded_no_normal
+        )
+    } else if c.saturated_observations > 0 {
+        format!(
+            "every lit observation is saturated ({} saturated; {} more unlit or grazing under \
+             the range normals)",
+            c.saturated_observations, c.unusable_observations
+        )
+    } else if c.unusable_observations > 0 {
+        format!(
+            "every observation of the {} pixels with a normal is unlit or grazing under the \
+             range normals ({} observations)",
+            c.mask_pixels - excluded.min(c.mask_pixels),
+            c.unusable_observations
+        )
+    } else {
+        format!("the {} mask pixels have no observation", c.mask_pixels)
+    }
 }

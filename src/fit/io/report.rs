@@ -73,11 +73,13 @@ pub struct Report {
     pub calibration: Calibration,
     /// The calibration in force at capture (the start of the fit).
     pub calibration_in_force: Calibration,
-    /// `estimate full`: the height whose `eta` is held (intensity gauge, see `fit::joint`).
+    /// `estimate full`: the height whose `eta` is held (intensity gauge, see `fit::gauge`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub eta_reference_height: Option<usize>,
     /// Frames used.
     pub frames: usize,
+    /// Frames used per lamp height (the calibration loop needs at least two heights).
+    pub frames_per_height: [usize; crate::geometry::calibration::HEIGHTS],
     /// Pixels and observations kept and excluded.
     pub counts: Counts,
     /// Pixels where eq 7 held a weight (a basis with no signal there).

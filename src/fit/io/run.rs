@@ -134,6 +134,9 @@ pub fn fit_session(
         calibration_in_force: loaded.manifest.calibration,
         eta_reference_height: fitted.eta_reference_height,
         frames: obs.frames.len(),
+        frames_per_height: std::array::from_fn(|h| {
+            obs.frames.iter().filter(|f| f.height == h).count()
+        }),
         counts: obs.counts,
         held_pixels: summary.held_pixels,
         regularised_pixels: summary.regularised_pixels,

@@ -60,9 +60,12 @@ struct LmPcg<'p> {
     sys: Option<NodeSystem>,
     scale: Vec<f64>,
     step: Vec<f64>,
-    /// Data cost and objective at the current point, and the trial's.
+    /// Data cost at the current point, and the trial's.
     data: f64,
     trial_data: f64,
+    /// Held and regularised pixels at the current point, and the trial's.
+    counts: (usize, usize),
+    trial_counts: (usize, usize),
     passes: usize,
     cg_iterations: usize,
 }
@@ -120,6 +123,7 @@ impl LeastSquares for LmPcg<'_> {
             .collect();
         self.sys = Some(sys);
         self.data = pass.cost;
+        self.counts = (pass.held_pixels, pass.regularised_pixels);
         pass.cost + pass.penalty + self.prior_cost(&current.lambda)
     }
 
@@ -178,6 +182,7 @@ impl LeastSquares for LmPcg<'_> {
         tracing::debug!(cost = r.cost, total, "shape LM trial");
         self.trial = Some(trial);
         self.trial_data = r.cost;
+        self.trial_counts = (r.held_pixels, r.regularised_pixels);
         Some(total)
     }
 
@@ -194,8 +199,11 @@ impl LeastSquares for LmPcg<'_> {
                 );
             }
             self.current = t;
+            // The trial's pass left its weights and statuses in the scratch buffers.
             std::mem::swap(&mut self.weights, &mut self.scratch);
+            std::mem::swap(&mut self.status, &mut self.scratch_status);
             self.data = self.trial_data;
+            self.counts = self.trial_counts;
             self.sys = None;
         }
     }
@@ -282,18 +290,18 @@ pub fn solve_shape(
         step: Vec::new(),
         data: f64::NAN,
         trial_data: f64::NAN,
+        counts: (0, 0),
+        trial_counts: (0, 0),
         passes: 0,
         cg_iterations: 0,
     };
     let r = minimize(&mut m, &options.lm(), control, &mut |c, it, m| {
         rec.record_point(c, it, || m.snapshot())
     });
-    // The final weights and statuses at the final point (a trial leaves no statuses).
-    let current = m.current.clone();
-    let fin = m.eval(&current, Weights::Projected { jacobian: false }, false);
-    std::mem::swap(&mut m.weights, &mut m.scratch);
-    std::mem::swap(&mut m.status, &mut m.scratch_status);
+    // `weights`, `status`, `data` and `counts` always belong to the current point: no final
+    // pass is needed.
     rec.count_passes(m.passes);
+    let (held_pixels, regularised_pixels) = m.counts;
     let Point {
         mut set,
         calib,
@@ -305,11 +313,11 @@ pub fn solve_shape(
     let outcome = Outcome {
         termination: r.termination,
         message: r.message,
-        cost: fin.cost,
+        cost: m.data,
         parameters: k + n * np + nn,
         residuals: obs.residuals(),
-        held_pixels: fin.held_pixels,
-        regularised_pixels: fin.regularised_pixels,
+        held_pixels,
+        regularised_pixels,
     };
     let solution = ShapeSolution {
         solution: Solution {
