@@ -7,4 +7,5 @@ pub mod fit;
 pub mod progress;
 pub mod rig;
 pub mod server;
+pub mod signals;
 pub mod soak;

@@ -20,6 +20,7 @@ pub mod files;
 pub mod json;
 pub mod model;
 pub mod pipeline;
+pub mod plausibility;
 pub mod store;
 pub mod tar;
 pub mod worker;
@@ -134,6 +135,8 @@ pub struct Ctx {
     pub wake: Notify,
     /// The capture in progress.
     pub running: Mutex<Option<Running>>,
+    /// The fit in progress: its scan and its cancel handle.
+    pub fitting: Mutex<Option<(String, crate::fit::Cancel)>>,
     /// The rig's state.
     pub rig: Mutex<RigStatus>,
     /// Becomes `true` on shutdown.
@@ -234,6 +237,7 @@ pub async fn serve(
         public_read,
         wake: Notify::new(),
         running: Mutex::new(None),
+        fitting: Mutex::new(None),
         rig: Mutex::new(rig),
         shutdown: shutdown_rx,
         fit_tx,

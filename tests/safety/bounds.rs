@@ -72,7 +72,13 @@ fn a_session_of_65536_frames_is_a_validation_error_naming_frames() {
     )
     .expect("manifest");
     let result = std::panic::catch_unwind(|| {
-        fit_session(&session, &root.join("fit"), &FitOptions::default(), &|_| {})
+        fit_session(
+            &session,
+            &root.join("fit"),
+            &FitOptions::default(),
+            &|_| {},
+            &btfrig::fit::Cancel::new(),
+        )
     });
     let err = match result {
         Ok(Ok(_)) => panic!("a 65,536-frame session was fitted"),

@@ -5,16 +5,16 @@
 //! the worse of the two finals) with the ratios alternation / varpro.
 
 use std::path::Path;
-use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
 use serde::Serialize;
 
-use super::linear::SolveStatus;
 use super::load::load_session;
-use super::problem::{BasisSet, Mode, Problem, ShadingTable};
-use super::solver::{solve, Options, Silent, SolverKind, Summary};
-use super::FitError;
+use crate::fit::linear::SolveStatus;
+use crate::fit::minimize::{solve_reflectance, Control, Recorder, Silent, Summary};
+use crate::fit::options::{Options, SolverKind};
+use crate::fit::problem::{BasisSet, Mode, ReflectanceProblem, ShadingTable};
+use crate::fit::FitError;
 
 /// One solver's figures.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -29,8 +29,12 @@ pub struct SolverBench {
     pub iterations: usize,
     /// Passes over all observations.
     pub passes: usize,
+    /// `seconds` in units of one evaluation pass (`eval_pass_seconds`): the same on any machine.
+    pub seconds_in_passes: f64,
     /// Seconds until the RMS is within 1% of its own final value.
     pub seconds_to_1pct: f64,
+    /// `seconds_to_1pct` in evaluation passes.
+    pub to_1pct_in_passes: f64,
     /// Seconds until the RMS reaches the common target (NaN if never).
     pub seconds_to_target: f64,
     /// Seconds until the RMS reaches the tight common target (NaN if never).
@@ -110,7 +114,7 @@ pub fn bench_session(
     let t = Instant::now();
     let shading = ShadingTable::new(obs);
     let shading_seconds = t.elapsed().as_secs_f64();
-    let problem = Problem {
+    let problem = ReflectanceProblem {
         obs,
         shading: &shading,
     };
@@ -126,7 +130,6 @@ pub fn bench_session(
     let varpro_pass_seconds = median_time(|| {
         problem.pass(&set, Mode::Projected, &w_in, &mut w_out, &mut status);
     });
-    let cancel = AtomicBool::new(false);
     let kinds = [SolverKind::VarPro, SolverKind::Alternation];
     let mut runs: [Vec<Summary>; 2] = [Vec::new(), Vec::new()];
     for _ in 0..repeat.max(1) {
@@ -136,7 +139,11 @@ pub fn bench_session(
                 max_iterations,
                 ..Options::default()
             };
-            let (_, summary) = solve(&problem, &set, &options, &mut Silent, &cancel)?;
+            let mut silent = Silent;
+            let mut rec = Recorder::new(&mut silent);
+            let (_, outcome) =
+                solve_reflectance(&problem, &set, &options, &mut rec, &Control::unlimited())?;
+            let summary = Summary::assemble(solver.method(), outcome, &rec);
             runs[k].push(summary);
         }
     }
@@ -148,13 +155,17 @@ pub fn bench_session(
         .map(|r| {
             let s = &r[0];
             let at = |rms: f64| median(r.iter().map(|s| first_at(s, rms)).collect());
+            let seconds = median(r.iter().map(|s| s.wall_seconds).collect());
+            let to_1pct = at(1.01 * s.rms);
             SolverBench {
-                solver: s.solver.name(),
+                solver: s.method.name(),
                 rms: s.rms,
-                seconds: median(r.iter().map(|s| s.wall_seconds).collect()),
+                seconds,
+                seconds_in_passes: seconds / eval_pass_seconds,
                 iterations: s.iterations,
                 passes: s.passes,
-                seconds_to_1pct: at(1.01 * s.rms),
+                seconds_to_1pct: to_1pct,
+                to_1pct_in_passes: to_1pct / eval_pass_seconds,
                 seconds_to_target: at(target_rms),
                 seconds_to_tight_target: at(tight_target_rms),
                 runs_to_target: r.iter().map(|s| first_at(s, target_rms)).collect(),

@@ -6,21 +6,23 @@
 //! [`BDCG_TIME_FACTOR`] times the LM's time, the RMS it reached; peak memory of the process.
 
 use std::path::Path;
-use std::sync::atomic::AtomicBool;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
-use super::bdcg::solve_bdcg;
-use super::full::{IMAGE_SIGMA, RANGE_SIGMA_MM};
 use super::load::load_session;
-use super::observations::{retain_usable, smoothed, with_geometry};
-use super::problem::{BasisSet, Problem, ShadingTable};
-use super::run::SMOOTHING_PASSES;
-use super::shape::{interior, ShapeProblem};
-use super::shape_lm::{solve_shape, RangePrior};
-use super::solver::{solve, IterationRecord, Options, Silent, SolverKind};
-use super::FitError;
+use crate::fit::linear::SolveStatus;
+use crate::fit::minimize::bdcg::solve_bdcg;
+use crate::fit::minimize::{
+    solve_reflectance, solve_shape, Control, IterationRecord, Recorder, Silent, Summary,
+};
+use crate::fit::observations::{retain_usable, smoothed, with_geometry};
+use crate::fit::options::{Method, Options, SolverKind};
+use crate::fit::problem::{
+    interior, BasisSet, RangePrior, ReflectanceProblem, ShadingTable, ShapeProblem, Weights,
+};
+use crate::fit::strategy::{IMAGE_SIGMA, RANGE_SIGMA_MM, SMOOTHING_PASSES};
+use crate::fit::FitError;
 
 /// BDCG runs at most this many times the LM's time to its target.
 pub const BDCG_TIME_FACTOR: f64 = 20.0;
@@ -37,8 +39,14 @@ pub struct JointSolverBench {
     pub seconds: f64,
     /// Iterations.
     pub iterations: usize,
+    /// Passes over the data (value and Jacobian passes alike).
+    pub passes: usize,
+    /// `seconds` in units of one value pass of the shape problem (`eval_pass_seconds`).
+    pub seconds_in_passes: f64,
     /// Seconds until the RMS is within 1% above the LM's final RMS (NaN: never).
     pub seconds_to_target: f64,
+    /// `seconds_to_target` in value passes.
+    pub to_target_in_passes: f64,
     /// (iteration, seconds, RMS).
     pub history: Vec<IterationRecord>,
 }
@@ -58,6 +66,9 @@ pub struct JointBenchReport {
     pub parameters: usize,
     /// Load and reflectance fit (the common start).
     pub setup_seconds: f64,
+    /// One value pass of the shape problem (eq 7 per pixel and the cost, no Jacobian) at the
+    /// start; the fastest of 3. The unit of the `*_in_passes` figures.
+    pub eval_pass_seconds: f64,
     /// The target: 1% above the LM's final RMS.
     pub target_rms: f64,
     /// The two runs.
@@ -103,45 +114,72 @@ pub fn bench_joint(session: &Path, max_iterations: usize) -> Result<JointBenchRe
         max_iterations,
         ..Options::default()
     };
-    let cancel = AtomicBool::new(false);
+    let unlimited = Control::unlimited();
     let shading = ShadingTable::new(&obs);
-    let problem = Problem {
+    let problem = ReflectanceProblem {
         obs: &obs,
         shading: &shading,
     };
-    let (refl, _) = solve(
+    let mut silent = Silent;
+    let mut rec = Recorder::new(&mut silent);
+    let start_options = Options {
+        solver: SolverKind::VarPro,
+        ..options.clone()
+    };
+    let (refl, _) = solve_reflectance(
         &problem,
         &BasisSet::generic(1),
-        &Options {
-            solver: SolverKind::VarPro,
-            ..options
-        },
-        &mut Silent,
-        &cancel,
+        &start_options,
+        &mut rec,
+        &unlimited,
     )?;
     let relit = obs;
     let sp = ShapeProblem::new(&relit, &start, &in_force)?;
     let lambda0 = sp.lambda_from(&start)?;
-    let prior = RangePrior {
-        anchor: sp.lambda_from(&loaded.maps)?,
-        weight: (IMAGE_SIGMA / RANGE_SIGMA_MM).powi(2),
-    };
+    let prior = RangePrior::new(sp.lambda_from(&loaded.maps)?, IMAGE_SIGMA, RANGE_SIGMA_MM);
     let setup_seconds = setup.elapsed().as_secs_f64();
+    let eval_pass_seconds = {
+        let (np, n) = (relit.pixel_count(), refl.set.len());
+        let anchored = refl.set.anchored();
+        let (mut w, mut st) = (vec![0.0; np * n], vec![SolveStatus::default(); np]);
+        (0..3)
+            .map(|_| {
+                let t = Instant::now();
+                let value = Weights::Projected { jacobian: false };
+                sp.pass(
+                    &anchored,
+                    &in_force,
+                    &lambda0,
+                    value,
+                    &refl.weights,
+                    &mut w,
+                    &mut st,
+                    &mut [],
+                );
+                t.elapsed().as_secs_f64()
+            })
+            .fold(f64::INFINITY, f64::min)
+    };
 
-    let (lm_sol, lm) = solve_shape(
+    let mut silent = Silent;
+    let mut rec = Recorder::new(&mut silent);
+    let (lm_sol, outcome) = solve_shape(
         &sp,
         &refl.set,
         &in_force,
         &lambda0,
-        None,
         Some(&prior),
         &options,
-        &mut Silent,
-        &cancel,
+        &mut rec,
+        &unlimited,
     )?;
+    let lm = Summary::assemble(Method::LmPcg, outcome, &rec);
     let target = 1.01 * lm.rms;
     let lm_to_target = seconds_to(&lm.history, target);
-    let (_, bd) = solve_bdcg(
+    let limit = BDCG_TIME_FACTOR * lm_to_target.max(lm.wall_seconds.min(1.0));
+    let mut silent = Silent;
+    let mut rec = Recorder::new(&mut silent);
+    let (_, outcome) = solve_bdcg(
         &sp,
         &refl.set,
         &in_force,
@@ -152,18 +190,21 @@ pub fn bench_joint(session: &Path, max_iterations: usize) -> Result<JointBenchRe
             function_tolerance: 0.0,
             ..options
         },
-        BDCG_TIME_FACTOR * lm_to_target.max(lm.wall_seconds.min(1.0)),
-        &mut Silent,
-        &cancel,
+        &mut rec,
+        &Control::unlimited().with_time_limit(Some(Duration::from_secs_f64(limit))),
     )?;
+    let bd = Summary::assemble(Method::Bdcg, outcome, &rec);
     let bd_to_target = seconds_to(&bd.history, target);
-    let run = |name, s: &super::solver::Summary| JointSolverBench {
+    let run = |name, s: &Summary| JointSolverBench {
         solver: name,
         rms_initial: s.rms_initial,
         rms: s.rms,
         seconds: s.wall_seconds,
+        seconds_in_passes: s.wall_seconds / eval_pass_seconds,
         iterations: s.iterations,
+        passes: s.passes,
         seconds_to_target: seconds_to(&s.history, target),
+        to_target_in_passes: seconds_to(&s.history, target) / eval_pass_seconds,
         history: s.history.clone(),
     };
     Ok(JointBenchReport {
@@ -175,6 +216,7 @@ pub fn bench_joint(session: &Path, max_iterations: usize) -> Result<JointBenchRe
         residuals: relit.residuals(),
         parameters: lm.parameters,
         setup_seconds,
+        eval_pass_seconds,
         target_rms: target,
         speedup: bd_to_target / lm_to_target,
         lm: run("lm-pcg", &lm),
