@@ -266,10 +266,10 @@ enum SizeArg {
 enum LevelArg {
     /// Exact.
     None,
-    /// The paper's: lamps ~24 mm off; range error ~1 mm smooth + 0.3 mm white (initial
+    /// The paper's: lamps ~25 mm off; range error ~1 mm smooth + 0.3 mm white (initial
     /// normals ~10 deg off).
     Paper,
-    /// A harder start: lamps ~34 mm off; twice the paper's range error (normals ~20 deg off).
+    /// A harder start: lamps ~37 mm off; twice the paper's range error (normals ~20 deg off).
     Hard,
 }
 

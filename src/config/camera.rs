@@ -93,7 +93,7 @@ pub enum CalibrationError {
     None,
     /// A seeded paper-like offset: ~1% scale, ~1.5 deg rotation, ~20 mm, eta +-10%.
     Paper,
-    /// A harder start: ~1.5% scale, ~2.5 deg rotation, ~28 mm, eta +-15% (lamps ~34 mm off).
+    /// A harder start: ~1.5% scale, ~2.5 deg rotation, ~28 mm, eta +-15% (lamps ~37 mm off, median over the plan).
     Hard,
 }
 

@@ -183,7 +183,7 @@ pub const PAPER_OFFSET: OffsetSize = OffsetSize {
     eta_spread: PAPER_ETA_SPREAD,
 };
 
-/// `CalibrationError::Hard`: lamps ~34 mm off on the default rig.
+/// `CalibrationError::Hard`: lamps ~37 mm off on the default rig.
 pub const HARD_OFFSET: OffsetSize = OffsetSize {
     scale: 1.015,
     rotation_deg: 2.5,
