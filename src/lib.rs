@@ -5,9 +5,12 @@
 pub mod camera;
 pub mod capture;
 pub mod config;
+pub mod export;
 pub mod fit;
+pub mod fitted;
 pub mod geometry;
 pub mod model;
+pub mod relight;
 pub mod rig;
 pub mod server;
 pub mod session;

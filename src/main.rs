@@ -53,6 +53,10 @@ enum Command {
     /// The rig calibration in force and its history in a state directory (show, history,
     /// revert); `fit --estimate full --state-dir` appends to it, `capture --state-dir` uses it.
     Calibration(cmd::calibration::CalibrationArgs),
+    /// Render a fit under new lamps, on the object or another shape (texture transfer).
+    Render(cmd::render::RenderArgs),
+    /// Export a fit: glTF 2.0 (mesh and PBR textures), PLY points, or PNG maps.
+    Export(cmd::render::ExportArgs),
     /// Benchmark both reflectance solvers on a synthetic scene (or a given session).
     #[command(hide = true)]
     FitBench(FitBenchArgs),
@@ -273,6 +277,8 @@ fn main() -> anyhow::Result<()> {
         Command::Replay(args) => replay(args),
         Command::Fit(args) => cmd::fit::fit(args),
         Command::Calibration(args) => write_stdout(&cmd::calibration::run(args)?),
+        Command::Render(args) => cmd::render::render(args),
+        Command::Export(args) => cmd::render::export(args),
         Command::FitBench(args) => fit_bench(args),
     }
 }

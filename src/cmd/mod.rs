@@ -5,6 +5,7 @@ pub mod calibration;
 pub mod capture;
 pub mod fit;
 pub mod progress;
+pub mod render;
 pub mod rig;
 pub mod server;
 pub mod signals;

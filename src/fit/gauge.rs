@@ -128,11 +128,15 @@ mod tests {
         let mut set = BasisSet::generic(1);
         let mut w = vec![1.0, 1.0, 1.0, 4.0, 1.0, 1.0, 1.0, 6.0, 1.0, 1.0, 1.0, 0.0];
         let energy = vec![1.0, 1.0, 1.0, 5.0, 1.0, 1.0, 1.0, 5.0, 1.0, 1.0, 1.0, 0.0];
-        let before: Vec<f64> = (0..3).map(|p| w[4 * p + 3] * set.bases[3].specular.x).collect();
+        let before: Vec<f64> = (0..3)
+            .map(|p| w[4 * p + 3] * set.bases[3].specular.x)
+            .collect();
         colour(&mut set, &mut w, &energy);
         // Active pixels 0 and 1 (weights 4 and 6): upper median 6.
         assert!((set.bases[3].specular.x - 6.0).abs() < 1e-12);
-        let after: Vec<f64> = (0..3).map(|p| w[4 * p + 3] * set.bases[3].specular.x).collect();
+        let after: Vec<f64> = (0..3)
+            .map(|p| w[4 * p + 3] * set.bases[3].specular.x)
+            .collect();
         assert_eq!(before, after);
         assert_eq!(w[0], 1.0, "diffuse bases have no free colour");
     }

@@ -21,7 +21,9 @@
 use super::gauge::intensity_reference;
 use super::minimize::lm_pcg::solve_shape;
 use super::minimize::reflectance::solve_reflectance;
-use super::minimize::{solve_calibration, Control, Outcome, Recorder, Solution, Summary, Termination};
+use super::minimize::{
+    solve_calibration, Control, Outcome, Recorder, Solution, Summary, Termination,
+};
 use super::observations::{retain_usable, smoothed, with_geometry, Observations, ShapeMaps};
 use super::options::{Estimate, FitOptions, Method, Options};
 use super::problem::{
@@ -224,7 +226,11 @@ fn calibration(
         solution = fitted.solution;
         calibration = fitted.calibration;
         let (next, dropped) = problem.reselect(&calibration);
-        tracing::info!(round, dropped, "observations re-selected under the fitted lights");
+        tracing::info!(
+            round,
+            dropped,
+            "observations re-selected under the fitted lights"
+        );
         let relit = problem.relit(&calibration);
         if stops(&outcome) || dropped == 0 || round == CALIBRATION_ROUNDS {
             current = relit;
@@ -309,12 +315,18 @@ fn full(
             shape.range[v as usize * w + u as usize] = l as f32;
         }
         nodes = sp.node_pixels().to_vec();
-        let at = sp.observations_at(&ss.lambda, &calibration).ok_or_else(|| {
-            FitError::Data("the fitted shape has a pixel without a normal".into())
-        })?;
+        let at = sp
+            .observations_at(&ss.lambda, &calibration)
+            .ok_or_else(|| {
+                FitError::Data("the fitted shape has a pixel without a normal".into())
+            })?;
         solution = ss.solution;
         let (next, dropped) = retain_usable(&at);
-        tracing::info!(round, dropped, "observations re-selected under the fitted shape");
+        tracing::info!(
+            round,
+            dropped,
+            "observations re-selected under the fitted shape"
+        );
         fitted_obs = Some(at);
         if stops(&outcome) || dropped == 0 || round == ROUNDS {
             break;

@@ -102,7 +102,14 @@ fn calibration_loop_second_capture_uses_the_refined_calibration() {
         images: false,
         ..FitOptions::default()
     };
-    let report1 = fit_session(first, &scratch("loop-fit-1"), &full, &|_| {}, &Cancel::new()).expect("fit 1");
+    let report1 = fit_session(
+        first,
+        &scratch("loop-fit-1"),
+        &full,
+        &|_| {},
+        &Cancel::new(),
+    )
+    .expect("fit 1");
     let store = open_store(&scratch("loop-state")).expect("store");
     let json1 = serde_json::to_value(&report1).expect("json");
     let seq = record_fit(&store, "first", &json1).expect("record");
@@ -130,8 +137,14 @@ fn calibration_loop_second_capture_uses_the_refined_calibration() {
         images: false,
         ..FitOptions::default()
     };
-    let report2 =
-        fit_session(&second, &scratch("loop-fit-2"), &reflectance, &|_| {}, &Cancel::new()).expect("fit 2");
+    let report2 = fit_session(
+        &second,
+        &scratch("loop-fit-2"),
+        &reflectance,
+        &|_| {},
+        &Cancel::new(),
+    )
+    .expect("fit 2");
     let truth2 = report2.truth.as_ref().expect("truth");
     let before = report1
         .rms_reflectance_only
@@ -168,7 +181,14 @@ fn small_vase_calibration_fit_recovers_the_rig_calibration() {
     };
     let seen = Mutex::new(Vec::<FitProgress>::new());
     let progress = |p: &FitProgress| seen.lock().expect("lock").push(*p);
-    let report = fit_session(small_vase_miscalibrated(), &out, &options, &progress, &Cancel::new()).expect("fit");
+    let report = fit_session(
+        small_vase_miscalibrated(),
+        &out,
+        &options,
+        &progress,
+        &Cancel::new(),
+    )
+    .expect("fit");
     let truth = report.truth.as_ref().expect("truth block");
     let before = report.rms_reflectance_only.expect("reflectance-only rms");
     println!(
@@ -318,7 +338,14 @@ fn small_tile_shape_fit_keeps_its_edges_straight() {
         estimate: Estimate::Full,
         ..FitOptions::default()
     };
-    let report = fit_session(&dir, &scratch("fit-small-tile"), &options, &|_| {}, &Cancel::new()).expect("fit");
+    let report = fit_session(
+        &dir,
+        &scratch("fit-small-tile"),
+        &options,
+        &|_| {},
+        &Cancel::new(),
+    )
+    .expect("fit");
     let truth = report.truth.as_ref().expect("truth block");
     let shape = truth.shape.as_ref().expect("shape block");
     let before = report.rms_reflectance_only.expect("reflectance-only rms");

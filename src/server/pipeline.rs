@@ -195,8 +195,14 @@ fn run_fit(job: &FitJob) -> Result<Value, PipelineError> {
             ..Progress::default()
         })
     };
-    let report = fit_session(&job.session_dir, &job.out_dir, &options, &progress, &job.cancel)
-        .map_err(|e| PipelineError::Failed(format!("fit: {e}")))?;
+    let report = fit_session(
+        &job.session_dir,
+        &job.out_dir,
+        &options,
+        &progress,
+        &job.cancel,
+    )
+    .map_err(|e| PipelineError::Failed(format!("fit: {e}")))?;
     if job.cancel.is_cancelled() {
         return Err(PipelineError::Cancelled);
     }

@@ -17,7 +17,9 @@ use crate::fit::minimize::{
 };
 use crate::fit::observations::{retain_usable, smoothed, with_geometry};
 use crate::fit::options::{Method, Options, SolverKind};
-use crate::fit::problem::{interior, BasisSet, RangePrior, ReflectanceProblem, ShadingTable, ShapeProblem};
+use crate::fit::problem::{
+    interior, BasisSet, RangePrior, ReflectanceProblem, ShadingTable, ShapeProblem,
+};
 use crate::fit::strategy::{IMAGE_SIGMA, RANGE_SIGMA_MM, SMOOTHING_PASSES};
 use crate::fit::FitError;
 

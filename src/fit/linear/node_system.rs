@@ -114,7 +114,11 @@ impl Pattern {
 
     /// The same pattern with a coarse space.
     pub fn with_aggregates(mut self, aggregates: Aggregates) -> Pattern {
-        assert_eq!(aggregates.of_node.len(), self.rows(), "one aggregate per node");
+        assert_eq!(
+            aggregates.of_node.len(),
+            self.rows(),
+            "one aggregate per node"
+        );
         self.aggregates = Some(aggregates);
         self
     }

@@ -155,7 +155,9 @@ mod tests {
             }
         }
         let hlg = (0..nn * k).map(|i| dense[(i / k, nn + i % k)]).collect();
-        let hgg = (0..k * k).map(|i| dense[(nn + i / k, nn + i % k)]).collect();
+        let hgg = (0..k * k)
+            .map(|i| dense[(nn + i / k, nn + i % k)])
+            .collect();
         let g = (0..dim).map(|_| rng.uniform(-1.0, 1.0)).collect();
         NodeSystem {
             pattern,
@@ -209,7 +211,10 @@ mod tests {
                     );
                     counts.push(got.iterations);
                 }
-                assert!(counts[2] <= counts[1] && counts[2] <= counts[0], "{counts:?}");
+                assert!(
+                    counts[2] <= counts[1] && counts[2] <= counts[0],
+                    "{counts:?}"
+                );
                 assert!(counts[3] <= counts[2], "{counts:?}");
             }
         }

@@ -136,7 +136,11 @@ impl Pseudo {
             }
         }
         p.status.held = (n - p.m) as u8;
-        p.ridge = if ridge.is_finite() { ridge.max(0.0) } else { 0.0 };
+        p.ridge = if ridge.is_finite() {
+            ridge.max(0.0)
+        } else {
+            0.0
+        };
         let m = p.m;
         let mut s = [0.0; MAX_BASES * MAX_BASES];
         for r in 0..m {
@@ -199,7 +203,11 @@ impl Pseudo {
         if matches!(self.kind, Kind::None) {
             return 0.0;
         }
-        self.ridge * self.active[..self.m].iter().map(|&j| w[j] * w[j]).sum::<f64>()
+        self.ridge
+            * self.active[..self.m]
+                .iter()
+                .map(|&j| w[j] * w[j])
+                .sum::<f64>()
     }
 
     /// `out = A^+ rhs` (length `n`; held components are 0).
@@ -273,14 +281,7 @@ fn cholesky(m: usize, s: &[f64]) -> Option<[f64; MAX_BASES * MAX_BASES]> {
 /// (row-major, upper triangle read), `b = M'^T i'`, `ii = i'^T i'` (the ridge's scale), `w0`
 /// the prior that held weights keep. Returns the factorisation (for further right-hand sides)
 /// and writes `w`.
-pub fn solve_weights(
-    n: usize,
-    a: &[f64],
-    b: &[f64],
-    ii: f64,
-    w0: &[f64],
-    w: &mut [f64],
-) -> Pseudo {
+pub fn solve_weights(n: usize, a: &[f64], b: &[f64], ii: f64, w0: &[f64], w: &mut [f64]) -> Pseudo {
     let pseudo = Pseudo::new(n, a, TIKHONOV * ii);
     let at = |i: usize, j: usize| if i <= j { a[i * n + j] } else { a[j * n + i] };
     // Held columns are zero in A (no signal), so their prior does not move the others.

@@ -336,7 +336,9 @@ pub fn solve_bdcg(
     rec.count_passes(passes);
     let message = match termination {
         Termination::Converged => "no line search lowered the cost enough".to_string(),
-        Termination::NoConvergence => format!("the iteration budget ({}) ran out", options.max_iterations),
+        Termination::NoConvergence => {
+            format!("the iteration budget ({}) ran out", options.max_iterations)
+        }
         Termination::TimeLimit => "the time limit passed".to_string(),
         Termination::Cancelled => "stopped by request".to_string(),
         Termination::NumericalFailure => "the cost became non-finite".to_string(),

@@ -80,9 +80,14 @@ impl LeastSquares for CalibrationLm<'_> {
         let (set, calib) = block.unpack(&c.set, &c.calib, &x);
         self.passes += 1;
         let t = &mut self.trial;
-        let r = self
-            .problem
-            .pass(&set, &calib, false, &c.weights, &mut t.weights, &mut t.status);
+        let r = self.problem.pass(
+            &set,
+            &calib,
+            false,
+            &c.weights,
+            &mut t.weights,
+            &mut t.status,
+        );
         (t.set, t.calib) = (set, calib);
         let objective = r.cost + r.penalty;
         self.trial_pass = Some(r);
@@ -151,7 +156,9 @@ pub fn solve_calibration(
         step: Vec::new(),
         passes: 0,
     };
-    let r = minimize(&mut m, &options.lm(), control, &mut |c, it, m| rec.record_point(c, it, || m.snapshot()));
+    let r = minimize(&mut m, &options.lm(), control, &mut |c, it, m| {
+        rec.record_point(c, it, || m.snapshot())
+    });
     rec.count_passes(m.passes);
     let mut p = m.current;
     let energy = problem.basis_energy(&p.set, &p.calib);

@@ -137,7 +137,8 @@ pub fn minimize(
             match method.try_step(control) {
                 Some(trial) if trial.is_finite() && trial < cost => {
                     let rho = (cost - trial) / predicted;
-                    mu = (mu * (1.0f64 / 3.0).max(1.0 - (2.0 * rho - 1.0).powi(3))).max(MIN_DAMPING);
+                    mu =
+                        (mu * (1.0f64 / 3.0).max(1.0 - (2.0 * rho - 1.0).powi(3))).max(MIN_DAMPING);
                     nu = 2.0;
                     method.accept();
                     decrease = Some((cost - trial) / cost);
@@ -281,11 +282,18 @@ pub(crate) mod tests {
             vec![-1.2, 1.0],
         );
         let mut costs = Vec::new();
-        let r = minimize(&mut m, &settings(200), &Control::unlimited(), &mut |c, _, _| {
-            costs.push(c)
-        });
+        let r = minimize(
+            &mut m,
+            &settings(200),
+            &Control::unlimited(),
+            &mut |c, _, _| costs.push(c),
+        );
         assert_eq!(r.termination, Termination::Converged, "{r:?}");
-        assert!((m.x[0] - 1.0).abs() < 1e-6 && (m.x[1] - 1.0).abs() < 1e-6, "{:?}", m.x);
+        assert!(
+            (m.x[0] - 1.0).abs() < 1e-6 && (m.x[1] - 1.0).abs() < 1e-6,
+            "{:?}",
+            m.x
+        );
         assert!(costs.windows(2).all(|w| w[1] < w[0]), "monotone: {costs:?}");
         assert_eq!(costs.len(), r.iterations + 1);
     }
@@ -307,28 +315,50 @@ pub(crate) mod tests {
                 .collect()
         };
         let mut m = Dense::new(res, vec![1.0, 0.0]);
-        let r = minimize(&mut m, &settings(100), &Control::unlimited(), &mut |_, _, _| {});
+        let r = minimize(
+            &mut m,
+            &settings(100),
+            &Control::unlimited(),
+            &mut |_, _, _| {},
+        );
         assert_eq!(r.termination, Termination::Converged, "{r:?}");
         let cost = m.data_cost();
         assert!(cost > 1e-3, "the data has a residual: {cost}");
         // The gradient at the end is zero (relative to the cost's scale).
         m.linearize(&Control::unlimited());
         assert!(m.jtr.amax() < 1e-6, "gradient {:?}", m.jtr);
-        assert!((m.x[0] - 2.0).abs() < 0.05 && (m.x[1] + 0.7).abs() < 0.05, "{:?}", m.x);
+        assert!(
+            (m.x[0] - 2.0).abs() < 0.05 && (m.x[1] + 0.7).abs() < 0.05,
+            "{:?}",
+            m.x
+        );
     }
 
     #[test]
     fn budget_cancel_and_non_finite_start_are_reported() {
         let rosen = |x: &[f64]| vec![10.0 * (x[1] - x[0] * x[0]), 1.0 - x[0]];
         let mut m = Dense::new(rosen, vec![-1.2, 1.0]);
-        let r = minimize(&mut m, &settings(2), &Control::unlimited(), &mut |_, _, _| {});
-        assert_eq!((r.termination, r.iterations), (Termination::NoConvergence, 2));
+        let r = minimize(
+            &mut m,
+            &settings(2),
+            &Control::unlimited(),
+            &mut |_, _, _| {},
+        );
+        assert_eq!(
+            (r.termination, r.iterations),
+            (Termination::NoConvergence, 2)
+        );
         let control = Control::unlimited();
         control.cancel().cancel();
         let r = minimize(&mut m, &settings(100), &control, &mut |_, _, _| {});
         assert_eq!((r.termination, r.iterations), (Termination::Cancelled, 0));
         let mut bad = Dense::new(|_: &[f64]| vec![f64::NAN], vec![0.0]);
-        let r = minimize(&mut bad, &settings(100), &Control::unlimited(), &mut |_, _, _| {});
+        let r = minimize(
+            &mut bad,
+            &settings(100),
+            &Control::unlimited(),
+            &mut |_, _, _| {},
+        );
         assert_eq!(r.termination, Termination::NumericalFailure);
         assert!(r.message.contains("not finite"), "{}", r.message);
     }

@@ -74,7 +74,11 @@ impl LmPcg<'_> {
 
     fn eval(&mut self, point: &Point, mode: Weights, blocks: bool) -> ShapePass {
         self.passes += 1;
-        let out = if blocks { &mut self.blocks[..] } else { &mut [] };
+        let out = if blocks {
+            &mut self.blocks[..]
+        } else {
+            &mut []
+        };
         self.problem.pass(
             &point.set,
             &point.calib,
@@ -149,7 +153,12 @@ impl LeastSquares for LmPcg<'_> {
         let nn = self.problem.nodes();
         let block = &self.problem.block;
         let c = &self.current;
-        let lambda: Vec<f64> = c.lambda.iter().zip(&self.step[..nn]).map(|(l, d)| l + d).collect();
+        let lambda: Vec<f64> = c
+            .lambda
+            .iter()
+            .zip(&self.step[..nn])
+            .map(|(l, d)| l + d)
+            .collect();
         let x: Vec<f64> = block
             .pack(&c.set, &c.calib)
             .iter()
@@ -177,7 +186,12 @@ impl LeastSquares for LmPcg<'_> {
             // With a range prior the range data fixes the scale; without one the mean
             // distance is held (see `fit::gauge::scene_scale`).
             if self.prior.is_none() {
-                gauge::scene_scale(self.problem.centre(), self.mean0, &mut t.lambda, &mut t.calib);
+                gauge::scene_scale(
+                    self.problem.centre(),
+                    self.mean0,
+                    &mut t.lambda,
+                    &mut t.calib,
+                );
             }
             self.current = t;
             std::mem::swap(&mut self.weights, &mut self.scratch);
@@ -195,7 +209,13 @@ impl LeastSquares for LmPcg<'_> {
         Snapshot {
             set: Some(self.current.set.clone()),
             calibration: Some(self.current.calib),
-            distances: Some(pixels.iter().copied().zip(self.current.lambda.iter().copied()).collect()),
+            distances: Some(
+                pixels
+                    .iter()
+                    .copied()
+                    .zip(self.current.lambda.iter().copied())
+                    .collect(),
+            ),
         }
     }
 }
@@ -265,7 +285,9 @@ pub fn solve_shape(
         passes: 0,
         cg_iterations: 0,
     };
-    let r = minimize(&mut m, &options.lm(), control, &mut |c, it, m| rec.record_point(c, it, || m.snapshot()));
+    let r = minimize(&mut m, &options.lm(), control, &mut |c, it, m| {
+        rec.record_point(c, it, || m.snapshot())
+    });
     // The final weights and statuses at the final point (a trial leaves no statuses).
     let current = m.current.clone();
     let fin = m.eval(&current, Weights::Projected { jacobian: false }, false);
@@ -359,8 +381,10 @@ mod tests {
         };
         let mut silent = Silent;
         let mut rec = Recorder::new(&mut silent);
-        let (_, out) = solve_shape(&problem, &set, &calib, &lambda, None, &options, &mut rec, &control)
-            .expect("lm");
+        let (_, out) = solve_shape(
+            &problem, &set, &calib, &lambda, None, &options, &mut rec, &control,
+        )
+        .expect("lm");
         let lm = Summary::assemble(Method::LmPcg, out, &rec);
         println!(
             "lm {:?} {} iterations, rms {} (truth {at_truth})",

@@ -93,7 +93,13 @@ impl<'p> State<'p> {
 
     /// The pass at θ + step in `mode` (the trial's weights into the scratch).
     fn try_step(&mut self, mode: Mode) -> Option<PassResult> {
-        let theta: Vec<f64> = self.set.theta().iter().zip(&self.step).map(|(a, d)| a + d).collect();
+        let theta: Vec<f64> = self
+            .set
+            .theta()
+            .iter()
+            .zip(&self.step)
+            .map(|(a, d)| a + d)
+            .collect();
         let valid = theta.iter().all(|v| v.is_finite())
             && self.set.rho_indices().iter().all(|&j| theta[j] < 0.0);
         if !valid {
@@ -195,7 +201,11 @@ impl LeastSquares for FixedWeights<'_, '_> {
 
 /// The start checks of every solve: options in range, the bases valid (the bad field named),
 /// observations present.
-pub(crate) fn check_start(options: &Options, initial: &BasisSet, observations: usize) -> Result<(), FitError> {
+pub(crate) fn check_start(
+    options: &Options,
+    initial: &BasisSet,
+    observations: usize,
+) -> Result<(), FitError> {
     options.validate()?;
     initial.validate().map_err(|why| FitError::Options {
         field: "bases".into(),
@@ -229,7 +239,9 @@ pub fn solve_reflectance(
     let (termination, message) = match options.solver {
         SolverKind::VarPro => {
             let mut m = VarPro(state, None);
-            let r = minimize(&mut m, &options.lm(), control, &mut |c, it, m| rec.record_point(c, it, || m.snapshot()));
+            let r = minimize(&mut m, &options.lm(), control, &mut |c, it, m| {
+                rec.record_point(c, it, || m.snapshot())
+            });
             state = m.0;
             (r.termination, r.message)
         }
@@ -278,7 +290,10 @@ fn alternation(
     control: &Control,
 ) -> (Termination, String) {
     if !state.refresh(Mode::JacobianSolve).is_finite() {
-        return (Termination::NumericalFailure, "the cost at the start is not finite".into());
+        return (
+            Termination::NumericalFailure,
+            "the cost at the start is not finite".into(),
+        );
     }
     let point = |s: &State<'_>| Snapshot {
         set: Some(s.set.clone()),
@@ -300,7 +315,10 @@ fn alternation(
         };
         minimize(&mut step, &inner, control, &mut |_, _, _| {});
         if !state.refresh(Mode::JacobianSolve).is_finite() {
-            return (Termination::NumericalFailure, "the cost became non-finite".into());
+            return (
+                Termination::NumericalFailure,
+                "the cost became non-finite".into(),
+            );
         }
         rec.record_point(state.last.cost, true, || point(state));
         let rel = (before - state.last.cost) / before.max(f64::MIN_POSITIVE);

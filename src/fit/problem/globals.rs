@@ -111,7 +111,12 @@ impl CalibrationBlock {
 
     /// The inverse of [`CalibrationBlock::pack`] (`x` may be longer: only its first entries
     /// are read).
-    pub fn unpack(&self, set: &BasisSet, calib: &Calibration, x: &[f64]) -> (BasisSet, Calibration) {
+    pub fn unpack(
+        &self,
+        set: &BasisSet,
+        calib: &Calibration,
+        x: &[f64],
+    ) -> (BasisSet, Calibration) {
         let t = set.parameter_count();
         let mut c = *calib;
         c.q.copy_from_slice(&x[t..t + 4]);

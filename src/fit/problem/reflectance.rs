@@ -442,7 +442,12 @@ mod tests {
         (s, shading, set)
     }
 
-    fn run(problem: &ReflectanceProblem<'_>, set: &BasisSet, mode: Mode, w: &[f64]) -> (PassResult, Vec<f64>) {
+    fn run(
+        problem: &ReflectanceProblem<'_>,
+        set: &BasisSet,
+        mode: Mode,
+        w: &[f64],
+    ) -> (PassResult, Vec<f64>) {
         let np = problem.obs.pixel_count();
         let mut out = vec![0.0; w.len()];
         let mut st = vec![SolveStatus::default(); np];
