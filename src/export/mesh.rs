@@ -180,7 +180,7 @@ mod tests {
         let m = mesh(&surface, &maps);
         assert_eq!(m.positions.len(), surface.len());
         let mut detailed = 0;
-        for k in 0..m.positions.len() {
+        for (k, px) in surface.iter().enumerate() {
             let (n, t4, d) = (m.normals[k], m.tangents[k], m.detail[k]);
             let t = Vector3::new(t4.x, t4.y, t4.z);
             assert!((n.norm() - 1.0).abs() < 1e-9 && (t.norm() - 1.0).abs() < 1e-9);
@@ -188,7 +188,7 @@ mod tests {
             // glTF: B = cross(N, T) w; n = T x + B y + N z.
             let b = n.cross(&t) * t4.w;
             let back = t * d.x + b * d.y + n * d.z;
-            assert!((back - surface[k].point.n).norm() < 1e-9);
+            assert!((back - px.point.n).norm() < 1e-9);
             // T follows image u (world +x here), B image "up" (world +y).
             assert!(t.x > 0.5 && b.y > 0.5, "{t:?} {b:?}");
             if d.z < 0.9999 {
