@@ -74,6 +74,7 @@ pub fn compare(
     } = *frame;
     let n = bases.len();
     assert!(n <= MAX_BASES, "at most {MAX_BASES} bases");
+    assert_eq!(texture.bases(), n, "one weight per basis");
     let measured = crate::fit::images::input_image(raw, encoding, width, height);
     let mut rendered = RgbImage::new(width, height);
     let mut difference = RgbImage::new(width, height);

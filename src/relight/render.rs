@@ -79,6 +79,7 @@ pub fn render(
 ) -> Radiance {
     let n = bases.len();
     assert!(n <= MAX_BASES, "at most {MAX_BASES} bases");
+    assert_eq!(texture.bases(), n, "one weight per basis");
     let values: Vec<(usize, Option<Vector3<f64>>)> = pixels
         .par_iter()
         .map(|px| {
@@ -95,4 +96,142 @@ pub fn render(
         rgb[k] = v;
     }
     Radiance { width, height, rgb }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fit::observations::{pixel_geometry, ShapeMaps};
+    use crate::fitted::WeightGrid;
+    use crate::geometry::Camera;
+    use crate::relight::shapes::{target_maps, Placement, Shape};
+    use crate::relight::texture::{Patch, Region};
+
+    fn bases() -> Vec<Basis> {
+        vec![
+            Basis::diffuse(Vector3::x()),
+            Basis::diffuse(Vector3::y()),
+            Basis::diffuse(Vector3::z()),
+            Basis::specular(Vector3::new(90.0, 88.0, 92.0), -30.0),
+        ]
+    }
+
+    /// A 64 x 48 image of a plane facing a camera on +x, with a checkerboard of two
+    /// materials (4-pixel squares) as its weights.
+    fn scene() -> (ShapeMaps, WeightGrid) {
+        let cam = Camera::look_at(
+            120.0,
+            120.0,
+            31.5,
+            23.5,
+            64,
+            48,
+            Vector3::new(400.0, 0.0, 0.0),
+            Vector3::zeros(),
+            Vector3::z(),
+        )
+        .expect("camera");
+        let c = cam.centre();
+        let (mut range, mut data) = (Vec::new(), Vec::new());
+        for v in 0..48 {
+            for u in 0..64 {
+                let ray = cam.ray(f64::from(u), f64::from(v));
+                range.push((-c.x / ray.x) as f32);
+                data.extend_from_slice(if (u / 4 + v / 4) % 2 == 0 {
+                    &[120.0f32, 40.0, 20.0, 0.5]
+                } else {
+                    &[20.0, 60.0, 140.0, 0.1]
+                });
+            }
+        }
+        let maps = ShapeMaps {
+            camera: cam,
+            mask: vec![true; 64 * 48],
+            range,
+        };
+        let grid = WeightGrid {
+            width: 64,
+            height: 48,
+            n: 4,
+            data,
+        };
+        (maps, grid)
+    }
+
+    #[test]
+    fn lamps_add_up_and_each_is_the_models_prediction_where_usable() {
+        let (maps, grid) = scene();
+        let (pixels, _) = pixel_geometry(&maps);
+        let lamps = [
+            Light::fixed(Vector3::new(300.0, 200.0, 150.0), 1.0),
+            Light::fixed(Vector3::new(200.0, -300.0, -50.0), 0.6),
+            // Behind the plane: never usable, adds nothing.
+            Light::fixed(Vector3::new(-300.0, 0.0, 0.0), 5.0),
+        ];
+        let img = render(&bases(), &pixels, &Texture::Own(&grid), &lamps, 64, 48);
+        for px in &pixels {
+            let w: Vec<f64> = grid
+                .at(px.u, px.v)
+                .expect("weights")
+                .iter()
+                .map(|&x| f64::from(x))
+                .collect();
+            let mut want = Vector3::zeros();
+            for lamp in &lamps {
+                let p = crate::model::predict(&px.point, lamp, &bases(), &w);
+                if p.shading.usable() {
+                    want += p.rgb;
+                }
+            }
+            let got = img.at(px.u, px.v).expect("lit");
+            assert!(
+                (got - want).amax() < 1e-9 * want.amax().max(1.0),
+                "{got:?} {want:?}"
+            );
+        }
+        let dark = render(&bases(), &pixels, &Texture::Own(&grid), &lamps[2..], 64, 48);
+        assert!(dark.rgb.iter().all(Option::is_none));
+    }
+
+    #[test]
+    fn a_tiled_patch_keeps_each_texels_colour_on_a_sphere() {
+        let (maps, grid) = scene();
+        let (surface, _) = pixel_geometry(&maps);
+        let placement = Placement::of(&maps.camera, &surface[..]).expect("placement");
+        let sphere = target_maps(&Shape::Sphere, &maps, &placement);
+        let (pixels, _) = pixel_geometry(&sphere);
+        // One square of each material: the patch is 8 x 4 at (10, 10).
+        let patch =
+            Patch::cut(&grid, Region::parse("10,10,18,14").expect("region")).expect("patch");
+        // Diffuse only (the specular basis has no colour).
+        let mut diffuse = bases();
+        diffuse[3].specular = Vector3::zeros();
+        let diffuse = &diffuse[..];
+        let lamp = [Light::fixed(Vector3::new(600.0, 300.0, 300.0), 1.0)];
+        let img = render(diffuse, &pixels, &Texture::Tiled(&patch), &lamp, 64, 48);
+        let mut lit = 0;
+        for px in &pixels {
+            let Some(rgb) = img.at(px.u, px.v) else {
+                continue;
+            };
+            lit += 1;
+            // Diffuse only: the colour is the texel's weights times one shading factor.
+            let w = patch.tile(px.u, px.v);
+            let texel = Vector3::new(w[0], w[1], w[2]);
+            let k = rgb.sum() / texel.sum();
+            assert!(k > 0.0 && k <= 1.0);
+            assert!((rgb - texel * k).amax() < 1e-9, "{rgb:?} vs {texel:?}");
+            let i = (i64::from(px.u) - 10).rem_euclid(8) as u32;
+            let j = (i64::from(px.v) - 10).rem_euclid(4) as u32;
+            assert_eq!(
+                w,
+                grid.at(10 + i, 10 + j)
+                    .expect("texel")
+                    .iter()
+                    .map(|&x| f64::from(x))
+                    .collect::<Vec<_>>()
+            );
+        }
+        assert!(lit > 300, "{lit}");
+    }
 }

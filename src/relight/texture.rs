@@ -206,6 +206,14 @@ pub enum Texture<'a> {
 }
 
 impl Texture<'_> {
+    /// Weights per texel.
+    pub fn bases(&self) -> usize {
+        match self {
+            Texture::Own(grid) => grid.n,
+            Texture::Tiled(patch) => patch.n,
+        }
+    }
+
     /// Write pixel `(u, v)`'s weights into `out` (length `n`); `false` where it has none.
     pub fn weights(&self, u: u32, v: u32, out: &mut [f64]) -> bool {
         match self {
