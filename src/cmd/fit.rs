@@ -137,6 +137,11 @@ pub struct FitArgs {
     /// selection round share one budget).
     #[arg(long, value_name = "N")]
     pub max_iterations: Option<usize>,
+    /// Stop when an iteration lowers the objective by less than this fraction (predicted or
+    /// achieved). Smaller is more exact and slower; 1e-6 reaches the noise floor on the
+    /// scenes in docs/estimator.md.
+    #[arg(long, value_name = "F")]
+    pub function_tolerance: Option<f64>,
     /// Specular bases besides the three diffuse ones.
     #[arg(long, default_value_t = 1)]
     pub specular_bases: usize,
@@ -185,6 +190,9 @@ pub fn fit(args: FitArgs) -> anyhow::Result<()> {
     if let Some(n) = args.max_iterations {
         options.max_iterations = n;
     }
+    if let Some(f) = args.function_tolerance {
+        options.function_tolerance = f;
+    }
     let report = run_fit(&args.session, &args.out, &options)?;
     let mut text = summary(&report, &args.out);
     if let Some(state) = &args.state_dir {
@@ -199,12 +207,12 @@ pub fn fit(args: FitArgs) -> anyhow::Result<()> {
     crate::write_stdout(&format!("{text}\n"))
 }
 
-/// Whether `e` is the calibration loop refusing a fit that did not improve on the lights as
-/// commanded (a warning, not a failure of the fit).
+/// Whether `e` is the calibration loop refusing a fit's calibration (not better than the
+/// lights as commanded, or implausible): a warning, not a failure of the fit.
 fn not_improved(e: &anyhow::Error) -> bool {
     use btfrig::server::calibration::CalibrationLoopError;
     matches!(
         e.downcast_ref::<CalibrationLoopError>(),
-        Some(CalibrationLoopError::NotImproved { .. })
+        Some(CalibrationLoopError::NotImproved { .. } | CalibrationLoopError::Implausible { .. })
     )
 }

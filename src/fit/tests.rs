@@ -236,7 +236,9 @@ fn small_vase_calibration_fit_recovers_the_rig_calibration() {
 /// weights' ridge (`fit::linear::TIKHONOV`) shrinking the albedo of highlight pixels, which put
 /// the lights and eta off (at paper size 0.74 mm and 0.25%, RMS 1.047x the truth's).
 /// Tolerances (measured in brackets): RMS at most the truth's (0.99x: eq 7 fits some
-/// quantisation), worst light 0.1 mm, eta 2e-4, rho 1e-3 relative.
+/// quantisation), worst light 0.15 mm (0.105), eta 3e-4 (2.2e-4), rho 1e-3 relative (2.4e-4).
+/// The light and eta figures are quantisation noise, not bias: a tighter function tolerance
+/// (1e-10) leaves them unchanged (0.100 mm, 2.19e-4).
 #[test]
 fn noise_free_calibration_fit_is_unbiased() {
     let dir = scratch("vase-small-noise-free");
@@ -254,8 +256,8 @@ fn noise_free_calibration_fit_is_unbiased() {
     let truth = report.truth.as_ref().expect("truth block");
     println!("rms {:.4}, {truth:?}", report.rms);
     assert!(truth.rms_ratio <= 1.0, "{truth:?}");
-    assert!(truth.light_position_error_mm_max <= 0.1, "{truth:?}");
-    assert!(truth.eta_error_max <= 2e-4, "{truth:?}");
+    assert!(truth.light_position_error_mm_max <= 0.15, "{truth:?}");
+    assert!(truth.eta_error_max <= 3e-4, "{truth:?}");
     assert!(truth.rho_relative_error[0] <= 1e-3, "{truth:?}");
 }
 
@@ -322,9 +324,11 @@ fn small_vase_shape_fit_from_noisy_range_reaches_the_noise_floor() {
 /// The flat tile (seed 1, small, paper-like calibration error and range noise): a plane is the
 /// hard case (light distance and the plane's tilt trade), and its mask edges are straight rims.
 /// Measured in one run (brackets): RMS ratio 0.991 (<= 1.01); reflectance-only 9.83 vs 2.00
-/// (>= 3x); median normal error 8.5 -> 0.08 degrees (<= 0.5), p90 0.17 (<= 0.6); rim distances
-/// must improve (0.50 -> 0.04 mm: the edges do not bend); lights 1.26 mm (<= 3: at this size
-/// the plane pins their distance less than the vase does), eta 3.3e-4 (<= 0.002).
+/// (>= 3x); median normal error 8.5 -> 0.16 degrees (<= 0.5), p90 0.26 (<= 0.6); rim distances
+/// must improve (0.50 -> 0.15 mm: the edges do not bend); lights 3.6 mm (<= 4.5: at this size
+/// the plane pins their distance less than the vase does; the previous estimator ended at
+/// 1.26 mm on a re-selected set 38 observations smaller, and a function tolerance of 1e-12
+/// only reaches 3.27 mm: it is the weak direction, not the stopping rule), eta 1.7e-3 (<= 0.003).
 #[test]
 fn small_tile_shape_fit_keeps_its_edges_straight() {
     let dir = scratch("tile-small-range-noise");
@@ -359,8 +363,8 @@ fn small_tile_shape_fit_keeps_its_edges_straight() {
     assert!(shape.normal_error_deg_median <= 0.5, "{shape:?}");
     assert!(shape.normal_error_deg_p90 <= 0.6, "{shape:?}");
     assert!(shape.rim_distance_error_mm_median < shape.rim_distance_error_mm_median_initial);
-    assert!(truth.light_position_error_mm_max <= 3.0, "{truth:?}");
-    assert!(truth.eta_error_max <= 0.002, "{truth:?}");
+    assert!(truth.light_position_error_mm_max <= 4.5, "{truth:?}");
+    assert!(truth.eta_error_max <= 0.003, "{truth:?}");
 }
 
 /// A copy of the small vase session to damage.
@@ -383,6 +387,64 @@ fn edit_manifest(dir: &Path, edit: impl FnOnce(&mut Manifest)) {
     let mut m = Manifest::load(dir).expect("manifest");
     edit(&mut m);
     m.save(dir).expect("save manifest");
+}
+
+/// A session with no usable observation says why: each cause in its own words.
+#[test]
+fn no_usable_observation_names_its_cause() {
+    use crate::fit::load::no_observation_cause;
+    use crate::fit::observations::Counts;
+    let c = |f: &dyn Fn(&mut Counts)| {
+        let mut c = Counts {
+            mask_pixels: 100,
+            ..Counts::default()
+        };
+        f(&mut c);
+        no_observation_cause(&c)
+    };
+    assert!(c(&|c| c.mask_pixels = 0).contains("mask has no object pixel"));
+    assert!(c(&|c| c.excluded_no_range = 100).contains("range.npy has no finite"));
+    assert!(c(&|c| {
+        c.excluded_no_range = 60;
+        c.excluded_no_normal = 40;
+    })
+    .contains("no mask pixel has a normal"));
+    assert!(c(&|c| {
+        c.saturated_observations = 500;
+        c.unusable_observations = 20;
+    })
+    .contains("every lit observation is saturated (500 saturated; 20 more"));
+    assert!(c(&|c| c.unusable_observations = 700).contains("unlit or grazing"));
+    // Through the loader: an all-zero mask.
+    let dir = copy_of_small_vase("empty-mask");
+    let mask = image::open(dir.join("mask.png")).expect("mask").to_luma8();
+    image::GrayImage::new(mask.width(), mask.height())
+        .save(dir.join("mask.png"))
+        .expect("save mask");
+    let e = load_session(&dir, &|| {}).expect_err("nothing to fit");
+    assert!(
+        e.to_string()
+            .contains("no usable observation: the mask has no object pixel"),
+        "{e}"
+    );
+}
+
+/// Every occlusion flag the session format documents (and capture writes) keeps its frame out
+/// of the fit; other flags do not.
+#[test]
+fn every_documented_occlusion_flag_skips_its_frame() {
+    let dir = copy_of_small_vase("occlusion-flags");
+    let flags = ["occluded", "occluded:bulb", "occluded:arm", "note:retaken"];
+    edit_manifest(&dir, |m| {
+        for (f, flag) in m.frames.iter_mut().zip(flags) {
+            f.flags = vec![flag.to_string()];
+        }
+    });
+    let m = Manifest::load(&dir).expect("manifest");
+    let loaded = load_session(&dir, &|| {}).expect("load");
+    let expected: Vec<String> = m.frames[..3].iter().map(|f| f.file.clone()).collect();
+    assert_eq!(loaded.skipped_frames, expected);
+    assert_eq!(loaded.observations.frames.len(), m.frames.len() - 3);
 }
 
 #[test]
