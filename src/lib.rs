@@ -5,10 +5,13 @@
 pub mod camera;
 pub mod capture;
 pub mod config;
+pub mod export;
 pub mod fit;
 pub mod flock;
+pub mod fitted;
 pub mod geometry;
 pub mod model;
+pub mod relight;
 pub mod rig;
 pub mod server;
 pub mod session;
