@@ -62,7 +62,11 @@ fn every_render_loads_and_its_truth_is_consistent() {
         for (f, p) in manifest.frames.iter().zip(&plan.positions) {
             assert_eq!((f.index, f.height), (p.index, p.height), "{name}");
             assert_eq!(f.angle_deg, Some(p.angle_deg), "{name}");
-            assert!(f.sha256.is_some(), "{name}: frame {} has no checksum", f.index);
+            assert!(
+                f.sha256.is_some(),
+                "{name}: frame {} has no checksum",
+                f.index
+            );
         }
 
         // The loader checks every frame (present, size, bit depth, checksum).
@@ -80,19 +84,32 @@ fn every_render_loads_and_its_truth_is_consistent() {
         // The true calibration is `synth --calibration-error paper`'s for the same seed.
         let paper = paper_calibration(t.seed, &manifest.calibration);
         let close = |a: &[f64], b: &[f64]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-12);
-        assert!(close(&paper.q, &t.calibration.q), "{name}: {paper:?} vs {:?}", t.calibration);
+        assert!(
+            close(&paper.q, &t.calibration.q),
+            "{name}: {paper:?} vs {:?}",
+            t.calibration
+        );
         assert!(close(&paper.t, &t.calibration.t), "{name}");
         assert!(close(&paper.eta, &t.calibration.eta), "{name}");
+        let mut worst_commanded: f64 = 0.0;
         for (f, l) in manifest.frames.iter().zip(&t.lights) {
             assert_eq!((l.index, l.height), (f.index, f.height), "{name}");
             let rig = Vector3::from(f.light_rig.expect("light_rig"));
             let commanded = Vector3::from(f.light_object.expect("light_object"));
             assert!((manifest.calibration.apply(rig) - commanded).norm() < 1e-9);
             let true_light = Vector3::from(l.light_object);
-            assert!((t.calibration.apply(rig) - true_light).norm() < 1e-6, "{name}");
+            assert!(
+                (t.calibration.apply(rig) - true_light).norm() < 1e-6,
+                "{name}"
+            );
             // The paper-like offset: ~1% scale, 1.5 deg, 20 mm at a 500-700 mm lamp.
             let off = (true_light - commanded).norm();
-            assert!((5.0..=45.0).contains(&off), "{name}: lamp {} off by {off} mm", f.index);
+            assert!(
+                (5.0..=45.0).contains(&off),
+                "{name}: lamp {} off by {off} mm",
+                f.index
+            );
+            worst_commanded = worst_commanded.max(off);
             let ratio = l.eta / manifest.calibration.eta[l.height];
             assert!((0.9..=1.1).contains(&ratio), "{name}: eta ratio {ratio}");
             assert_eq!(l.eta, t.calibration.eta[l.height]);
@@ -116,7 +133,10 @@ fn every_render_loads_and_its_truth_is_consistent() {
         }
         assert_eq!(count, t.object_pixels, "{name}");
         let range_rms = (sq / count as f64).sqrt();
-        assert!((0.3..=2.0).contains(&range_rms), "{name}: range RMS {range_rms}");
+        assert!(
+            (0.3..=2.0).contains(&range_rms),
+            "{name}: range RMS {range_rms}"
+        );
 
         // The truth's normals are the eq 11 normals of the true distances by btfrig's own code.
         let cam = camera(&manifest);
@@ -127,9 +147,15 @@ fn every_render_loads_and_its_truth_is_consistent() {
                 .expect("every mask pixel has a normal");
             let nt = Vector3::from_fn(|c, _| f64::from(truth.normals.data[3 * i + c]));
             worst = worst.max(p.n.dot(&nt).clamp(-1.0, 1.0).acos().to_degrees());
-            assert!(p.n.dot(&(p.camera - p.x)) > 0.0, "{name}: normal faces away");
+            assert!(
+                p.n.dot(&(p.camera - p.x)) > 0.0,
+                "{name}: normal faces away"
+            );
         }
-        assert!(worst < 0.05, "{name}: truth normals off eq 11 by {worst} deg");
+        assert!(
+            worst < 0.05,
+            "{name}: truth normals off eq 11 by {worst} deg"
+        );
 
         // The renders' own noise level is recorded and plausible for sigma = 2 plus sampling.
         let x = extras(&dir);
@@ -138,7 +164,8 @@ fn every_render_loads_and_its_truth_is_consistent() {
         assert_eq!(x["renderer"]["name"], "mitsuba");
         println!(
             "{name}: {} frames, {pixels} pixels fitted of {count}, noise RMS {noise:.3} \
-             (lit {:.3}, Monte Carlo {:.3}), range RMS {range_rms:.2} mm",
+             (lit {:.3}, Monte Carlo {:.3}), range RMS {range_rms:.2} mm, lamps as commanded up \
+             to {worst_commanded:.1} mm off",
             manifest.frames.len(),
             x["noise_rms_lit"].as_f64().unwrap_or(f64::NAN),
             x["noise_rms_monte_carlo"].as_f64().unwrap_or(f64::NAN),
@@ -150,47 +177,69 @@ fn every_render_loads_and_its_truth_is_consistent() {
 /// figures are printed for docs/renders.md (run with `--nocapture`).
 #[test]
 fn full_fit_on_a_render_finishes_and_prints_its_figures() {
-    let dir = session("mitsuba-vase");
-    let out = std::env::temp_dir().join(format!("btfrig-renders-fit-{}", std::process::id()));
+    fit_and_print("mitsuba-vase", 1);
+}
+
+/// The same on every render (slow in a debug build): `cargo test --release --test renders --
+/// --ignored --nocapture` prints the figures of docs/renders.md.
+#[test]
+#[ignore = "minutes: fits all three renders; run for the figures of docs/renders.md"]
+fn full_fit_on_every_render_prints_its_figures() {
+    for (name, specular_bases) in [("mitsuba-vase", 1), ("mitsuba-tile", 1), ("mitsuba-jar", 2)] {
+        fit_and_print(name, specular_bases);
+    }
+}
+
+fn fit_and_print(name: &str, specular_bases: usize) {
+    let dir = session(name);
+    let out = std::env::temp_dir().join(format!("btfrig-renders-{name}-{}", std::process::id()));
     let options = FitOptions {
         estimate: Estimate::Full,
+        specular_bases,
         images: false,
         ..FitOptions::default()
     };
     let report = fit_session(&dir, &out, &options, &|_| {}, &Cancel::new()).expect("fit");
-    assert!(report.rms.is_finite() && report.rms > 0.0, "rms {}", report.rms);
+    assert!(
+        report.rms.is_finite() && report.rms > 0.0,
+        "rms {}",
+        report.rms
+    );
     assert!(out.join("report.json").is_file());
     let truth = report.truth.as_ref().expect("truth block");
-    let x = extras(&dir);
-    let noise = x["noise_rms"].as_f64().expect("noise_rms");
+    let noise = extras(&dir)["noise_rms"].as_f64().expect("noise_rms");
     let t = read_truth(&dir, "truth/truth.json", 256, 192).expect("truth");
     // Eta ratios to the reference height, fitted against true.
-    let heights: Vec<usize> = {
-        let mut h: Vec<usize> = t.manifest.lights.iter().map(|l| l.height).collect();
-        h.sort_unstable();
-        h.dedup();
-        h
-    };
+    let mut heights: Vec<usize> = t.manifest.lights.iter().map(|l| l.height).collect();
+    heights.sort_unstable();
+    heights.dedup();
     let reference = report.eta_reference_height.unwrap_or(heights[0]);
-    let ratio_errors: Vec<String> = heights
+    let ratio = |c: &btfrig::geometry::Calibration, h: usize| c.eta[h] / c.eta[reference];
+    let ratios: Vec<String> = heights
         .iter()
-        .map(|&hh| {
-            let fitted = report.calibration.eta[hh] / report.calibration.eta[reference];
-            let want = t.manifest.calibration.eta[hh] / t.manifest.calibration.eta[reference];
-            format!("h{hh} {fitted:.3} (true {want:.3})")
+        .map(|&h| {
+            let (fitted, want) = (
+                ratio(&report.calibration, h),
+                ratio(&t.manifest.calibration, h),
+            );
+            format!(
+                "h{h} {fitted:.3} (true {want:.3}, error {:+.1}%)",
+                100.0 * (fitted / want - 1.0)
+            )
         })
         .collect();
     println!(
-        "mitsuba-vase full fit: rms {:.3} (initial {:.3}) vs noise {noise:.3} (ratio {:.2}); \
-         median normal error {:.2} deg; worst light {:.1} mm; eta error max {:.3}; eta ratios {}; \
-         {} iterations, {:.0} s; termination {:?}",
+        "{name} full fit: rms {:.3} (initial {:.3}) vs noise {noise:.3} (ratio {:.2}); rms at the \
+         stand-in truth {:.3}; median normal error {:.2} deg; worst light {:.1} mm; eta error max \
+         {:.3}; eta ratios to h{reference}: {}; {} iterations, {:.0} s, {:?}",
         report.rms,
         report.rms_initial,
         report.rms / noise,
+        truth.rms_at_truth,
         truth.normal_error_deg_median,
         truth.light_position_error_mm_max,
         truth.eta_error_max,
-        ratio_errors.join(", "),
+        ratios.join(", "),
         report.iterations,
         report.wall_seconds,
         report.termination,

@@ -419,15 +419,26 @@ def tile_mesh(half=75.0, thickness=10.0, n=480):
         back = np.stack([np.full(m, -thickness), ey, ez], -1)
         v = np.vstack([front, back])
         k = np.arange(m - 1)
-        f = np.concatenate([np.stack([k, k + 1, m + k + 1], -1), np.stack([k, m + k + 1, m + k], -1)])
+        f = np.concatenate(
+            [np.stack([k, k + 1, m + k + 1], -1), np.stack([k, m + k + 1, m + k], -1)]
+        )
         # Orient outwards.
         e1 = v[f[0, 1]] - v[f[0, 0]]
         e2 = v[f[0, 2]] - v[f[0, 0]]
         if np.cross(e1, e2) @ np.array(out) < 0:
             f = f[:, [0, 2, 1]]
         parts.append((v, f, np.tile(out, (2 * m, 1)), np.zeros((2 * m, 2))))
-    back = np.array([[-thickness, -half, -half], [-thickness, half, -half], [-thickness, half, half], [-thickness, -half, half]])
-    parts.append((back, np.array([[0, 2, 1], [0, 3, 2]]), np.tile([-1.0, 0, 0], (4, 1)), np.zeros((4, 2))))
+    back = np.array(
+        [
+            [-thickness, -half, -half],
+            [-thickness, half, -half],
+            [-thickness, half, half],
+            [-thickness, -half, half],
+        ]
+    )
+    parts.append(
+        (back, np.array([[0, 2, 1], [0, 3, 2]]), np.tile([-1.0, 0, 0], (4, 1)), np.zeros((4, 2)))
+    )
     return merge(parts)
 
 
@@ -463,7 +474,10 @@ def cell_albedo(points: np.ndarray, seed: int, cells=120, extent=110.0) -> np.nd
     sites, colours = np.array(sites), np.array(colours)
     flat = points.reshape(-1, 3)
     best = np.concatenate(
-        [np.argmin(((c[:, None, :] - sites[None]) ** 2).sum(-1), axis=1) for c in np.array_split(flat, max(1, len(flat) // 8192))]
+        [
+            np.argmin(((c[:, None, :] - sites[None]) ** 2).sum(-1), axis=1)
+            for c in np.array_split(flat, max(1, len(flat) // 8192))
+        ]
     )
     return colours[best].reshape(points.shape)
 
@@ -527,21 +541,40 @@ def object_spec(name: str, seed: int) -> dict:
         albedo = cell_albedo(revolution_points(uv, vase_profile, -90.0, 90.0), seed)
         bsdf = plastic(0.12, "ggx", bitmap(albedo))
         materials = [{"bsdf": "roughplastic", "distribution": "ggx", "alpha": 0.12, "int_ior": 1.5}]
-        return {"mesh": mesh, "bsdf": bsdf, "albedo": albedo, "blend": None, "materials": materials,
-                "scene": "vase", "radius": 126.0}
+        return {
+            "mesh": mesh,
+            "bsdf": bsdf,
+            "albedo": albedo,
+            "blend": None,
+            "materials": materials,
+            "scene": "vase",
+            "radius": 126.0,
+        }
     if name == "tile":
         mesh = tile_mesh()
         uv = uv_grid(512, 512)
         half = 75.0
-        pts = np.stack([np.zeros(uv.shape[:2]), -half + 2 * half * uv[..., 0], -half + 2 * half * uv[..., 1]], -1)
+        pts = np.stack(
+            [np.zeros(uv.shape[:2]), -half + 2 * half * uv[..., 0], -half + 2 * half * uv[..., 1]],
+            -1,
+        )
         albedo = cell_albedo(pts, seed, cells=60, extent=90.0)
         # A fine speckle on top of the cells (texture the fit must carry per pixel).
         speck = waves_field(pts, seed, 7, [6.0, 9.0, 13.0])
         albedo = np.clip(albedo * (1.0 + 0.25 * speck[..., None]), 0.05, 0.85)
         bsdf = plastic(0.2, "beckmann", bitmap(albedo))
-        materials = [{"bsdf": "roughplastic", "distribution": "beckmann", "alpha": 0.2, "int_ior": 1.5}]
-        return {"mesh": mesh, "bsdf": bsdf, "albedo": albedo, "blend": None, "materials": materials,
-                "scene": "tile", "radius": 107.0}
+        materials = [
+            {"bsdf": "roughplastic", "distribution": "beckmann", "alpha": 0.2, "int_ior": 1.5}
+        ]
+        return {
+            "mesh": mesh,
+            "bsdf": bsdf,
+            "albedo": albedo,
+            "blend": None,
+            "materials": materials,
+            "scene": "tile",
+            "radius": 107.0,
+        }
     if name == "jar":
         mesh = revolution_mesh(jar_profile, -75.0, 75.0)
         uv = uv_grid(1024, 256)
@@ -552,14 +585,25 @@ def object_spec(name: str, seed: int) -> dict:
         blend = np.clip(0.5 + 4.0 * field, 0.0, 1.0)
         glaze = plastic(0.1, "ggx", bitmap(albedo))
         metal = {"type": "roughconductor", "material": "Cu", "distribution": "ggx", "alpha": 0.25}
-        bsdf = {"type": "blendbsdf", "weight": bitmap(blend[..., None].repeat(3, -1)),
-                "bsdf_0": glaze, "bsdf_1": metal}
+        bsdf = {
+            "type": "blendbsdf",
+            "weight": bitmap(blend[..., None].repeat(3, -1)),
+            "bsdf_0": glaze,
+            "bsdf_1": metal,
+        }
         materials = [
             {"bsdf": "roughplastic", "distribution": "ggx", "alpha": 0.1, "int_ior": 1.5},
             {"bsdf": "roughconductor", "material": "Cu", "distribution": "ggx", "alpha": 0.25},
         ]
-        return {"mesh": mesh, "bsdf": bsdf, "albedo": albedo, "blend": blend, "materials": materials,
-                "scene": "two-glaze", "radius": 110.0}
+        return {
+            "mesh": mesh,
+            "bsdf": bsdf,
+            "albedo": albedo,
+            "blend": blend,
+            "materials": materials,
+            "scene": "two-glaze",
+            "radius": 110.0,
+        }
     raise SystemExit(f"render_mitsuba: unknown object {name!r} (vase, tile, jar)")
 
 
@@ -609,7 +653,11 @@ def build_scene(mi, cam: Camera, spec: dict):
                 "sampler": {"type": SAMPLER, "sample_count": SPP},
             },
             "object": mitsuba_mesh(mi, spec["mesh"], spec["bsdf"]),
-            "lamp": {"type": "point", "position": [500.0, 0.0, 0.0], "intensity": {"type": "rgb", "value": 1.0}},
+            "lamp": {
+                "type": "point",
+                "position": [500.0, 0.0, 0.0],
+                "intensity": {"type": "rgb", "value": 1.0},
+            },
         }
     )
 
@@ -623,10 +671,15 @@ def render_frame(mi, scene, params, light, eta, seed):
     return img * FULL_SCALE * EXPOSURE_S
 
 
-def quantise(clean: np.ndarray, noise_key: int) -> np.ndarray:
+def quantise(clean: np.ndarray, noise_key: int, void: np.ndarray) -> np.ndarray:
+    """`round(clean + sigma z)` clipped to 0..=255, except on `void` pixels (off the mask and
+    the renderer's value exactly 0: no lit object in the pixel's footprint), which stay 0. The
+    fit never reads them, and noise there would double the size of the PNGs."""
     z = pixel_gaussians(noise_key, WIDTH * HEIGHT).reshape(HEIGHT, WIDTH, 3)
     # Rust's f64::round (half away from zero) on the non-negative side that survives the clip.
-    return np.clip(np.floor(clean + NOISE_SIGMA * z + 0.5), 0, 255).astype(np.uint8)
+    out = np.clip(np.floor(clean + NOISE_SIGMA * z + 0.5), 0, 255)
+    out[void & (clean == 0.0).all(-1)] = 0
+    return out.astype(np.uint8)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -641,7 +694,9 @@ def stencil_normals(cam: Camera, lam: np.ndarray, mask: np.ndarray):
     h, w = mask.shape
     rays = cam.all_rays()
     x = cam.eye + lam[..., None] * rays
-    pad = lambda a, fill: np.pad(a, [(1, 1), (1, 1)] + [(0, 0)] * (a.ndim - 2), constant_values=fill)  # noqa: E731
+    pad = lambda a, fill: np.pad(
+        a, [(1, 1), (1, 1)] + [(0, 0)] * (a.ndim - 2), constant_values=fill
+    )  # noqa: E731
     mp, xp = pad(mask, False), pad(x, np.nan)
     sh = lambda a, du, dv: a[1 + dv : 1 + dv + h, 1 + du : 1 + du + w]  # noqa: E731
     left, right, up, down = (sh(mp, *o) for o in OFFSETS[1:])
@@ -653,7 +708,11 @@ def stencil_normals(cam: Camera, lam: np.ndarray, mask: np.ndarray):
     tv = np.where((~up & ~down)[..., None], np.nan, tv)
     m = np.cross(tu, tv)
     ln = np.linalg.norm(m, axis=-1)
-    ok = mask & np.isfinite(ln) & (ln > 1e-12 * np.linalg.norm(tu, axis=-1) * np.linalg.norm(tv, axis=-1))
+    ok = (
+        mask
+        & np.isfinite(ln)
+        & (ln > 1e-12 * np.linalg.norm(tu, axis=-1) * np.linalg.norm(tv, axis=-1))
+    )
     n = np.where(ok[..., None], m / np.where(ln > 0, ln, 1.0)[..., None], np.nan)
     return n, ok
 
@@ -708,7 +767,9 @@ def range_map(truth_lam: np.ndarray, mask: np.ndarray, seed: int) -> np.ndarray:
     for i in np.flatnonzero(mask.ravel()):
         u, v = i % w + 0.5, i // w + 0.5
         smooth = sum(math.sin(ku * u + kv * v + ph) for ku, kv, ph in waves) * amplitude
-        out.flat[i] = truth_lam.flat[i] + smooth + WHITE_SIGMA_MM * Stream(key([white, int(i)])).gaussian()
+        out.flat[i] = (
+            truth_lam.flat[i] + smooth + WHITE_SIGMA_MM * Stream(key([white, int(i)])).gaussian()
+        )
     return out
 
 
@@ -751,7 +812,16 @@ def equivalent_lobe(mi, bsdf_dict, incidence_deg=20.0):
     A = np.stack([np.ones(keep.sum()), alphas[keep] ** 2], 1)
     sol = np.linalg.lstsq(A * wts[:, None], np.log(lum[keep]) * wts, rcond=None)[0]
     rho = float(sol[1])
-    s = [float(np.exp(np.linalg.lstsq(A * wts[:, None], np.log(np.maximum(vals[keep, c], 1e-12)) * wts, rcond=None)[0][0])) for c in range(3)]
+    s = [
+        float(
+            np.exp(
+                np.linalg.lstsq(
+                    A * wts[:, None], np.log(np.maximum(vals[keep, c], 1e-12)) * wts, rcond=None
+                )[0][0]
+            )
+        )
+        for c in range(3)
+    ]
     return s, rho
 
 
@@ -769,7 +839,9 @@ def diffuse_factor(mi, bsdf_dict):
         si.wi = mi.Vector3f(0.0, 0.0, 1.0)
         b = math.radians(30.0)
         wo = mi.Vector3f(math.sin(b), 0.0, math.cos(b))
-        res.append(np.array(bsdf.eval(mi.BSDFContext(), si, wo), float).mean() * math.pi / math.cos(b))
+        res.append(
+            np.array(bsdf.eval(mi.BSDFContext(), si, wo), float).mean() * math.pi / math.cos(b)
+        )
     return res[0] - res[1]
 
 
@@ -785,10 +857,20 @@ def png_rgb8(img: np.ndarray) -> bytes:
     raw = b"".join(b"\x00" + a[r].tobytes() for r in range(h))
 
     def chunk(tag, data):
-        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+        return (
+            struct.pack(">I", len(data))
+            + tag
+            + data
+            + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+        )
 
     ihdr = struct.pack(">IIBBBBB", w, h, 8, colour, 0, 0, 0)
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(raw, 9)) + chunk(b"IEND", b"")
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", ihdr)
+        + chunk(b"IDAT", zlib.compress(raw, 9))
+        + chunk(b"IEND", b"")
+    )
 
 
 def npy_f32(a: np.ndarray) -> bytes:
@@ -834,7 +916,11 @@ def render_session(mi, name: str, out: Path, config: dict, log, max_frames=0):
     blend = np.zeros((h, w))
     sis = {}
     tex_albedo = mi.load_dict(bitmap(spec["albedo"]))
-    tex_blend = mi.load_dict(bitmap(spec["blend"][..., None].repeat(3, -1))) if spec["blend"] is not None else None
+    tex_blend = (
+        mi.load_dict(bitmap(spec["blend"][..., None].repeat(3, -1)))
+        if spec["blend"] is not None
+        else None
+    )
     origin = mi.Point3f(*map(float, cam.eye))
     for v in range(h):
         for u in range(w):
@@ -849,7 +935,9 @@ def render_session(mi, name: str, out: Path, config: dict, log, max_frames=0):
                 sis[v * w + u] = si
     hit = np.isfinite(lam)
     mask, normals = fixed_point_mask(cam, lam, hit)
-    log(f"{name}: {int(hit.sum())} pixels hit, {int(mask.sum())} in the mask ({time.time() - t0:.1f} s)")
+    log(
+        f"{name}: {int(hit.sum())} pixels hit, {int(mask.sum())} in the mask ({time.time() - t0:.1f} s)"
+    )
 
     # Equivalent eq 2 bases and the per-pixel true weights.
     mats = spec["materials"]
@@ -895,13 +983,13 @@ def render_session(mi, name: str, out: Path, config: dict, log, max_frames=0):
         mseed = key([seed, DOMAIN_MITSUBA, fi]) & 0x7FFF_FFFF
         clean = render_frame(mi, scene, params, l_true, eta, mseed)
         nkey = key([seed, DOMAIN_FRAME, p["height"], millidegrees(p["angle_deg"]) & M64])
-        img = quantise(clean, nkey)
+        img = quantise(clean, nkey, ~mask)
         png = png_rgb8(img)
         rel = f"frames/{fi:04d}.png"
         write(out / rel, png)
         if fi % NOISE_EVERY == 0:
             clean2 = render_frame(mi, scene, params, l_true, eta, (mseed ^ 0x5A5A5A5) & 0x7FFF_FFFF)
-            img2 = quantise(clean2, key([nkey, 2]))
+            img2 = quantise(clean2, key([nkey, 2]), ~mask)
             noise_pairs.append((img, img2, clean, clean2))
         # Counts at the truth.
         to_l = l_true - x
@@ -1075,7 +1163,11 @@ def load_config() -> dict:
 
 
 def files_of(d: Path) -> dict:
-    return {str(p.relative_to(d)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(d.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(d)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(d.rglob("*"))
+        if p.is_file()
+    }
 
 
 def main():
@@ -1091,8 +1183,10 @@ def main():
     import mitsuba as mi
 
     if mi.__version__ != MITSUBA_VERSION:
-        sys.exit(f"render_mitsuba: Mitsuba {MITSUBA_VERSION} is pinned, found {mi.__version__} "
-                 f"(pip install mitsuba=={MITSUBA_VERSION})")
+        sys.exit(
+            f"render_mitsuba: Mitsuba {MITSUBA_VERSION} is pinned, found {mi.__version__} "
+            f"(pip install mitsuba=={MITSUBA_VERSION})"
+        )
     mi.set_variant(VARIANT)
     config = load_config()
     names = [n for n in args.objects.split(",") if n]
@@ -1106,7 +1200,10 @@ def main():
                 got = files_of(Path(tmp) / f"mitsuba-{n}")
                 diff = sorted(k for k in set(want) | set(got) if want.get(k) != got.get(k))
                 bad += len(diff)
-                print(f"mitsuba-{n}: {len(got)} files, {len(diff)} differ" + (f": {diff[:5]}" if diff else ""))
+                print(
+                    f"mitsuba-{n}: {len(got)} files, {len(diff)} differ"
+                    + (f": {diff[:5]}" if diff else "")
+                )
         sys.exit(1 if bad else 0)
     for n in names:
         d = args.out / f"mitsuba-{n}"
