@@ -6,9 +6,14 @@ pub mod camera;
 pub mod capture;
 pub mod config;
 pub mod fit;
+pub mod flock;
 pub mod geometry;
 pub mod model;
 pub mod rig;
 pub mod server;
 pub mod session;
+pub mod soak;
 pub mod synth;
+
+#[cfg(test)]
+mod fuzz_tests;

@@ -73,6 +73,9 @@ enum Command {
     },
     /// Talk to a running `btfrig serve`: submit, list, watch or cancel scans.
     Scan(ScanCli),
+    /// Run the scan service on the simulated rig under random faults (link noise, unplugs, a
+    /// failing camera, kill -9, a full disk), then check that nothing was lost.
+    Soak(cmd::soak::SoakArgs),
     /// Run the simulated rig firmware on a pseudo-terminal and print its device path.
     #[command(long_about = RIG_SIM_HELP, after_long_help = FAULT_HELP)]
     RigSim {
@@ -88,6 +91,9 @@ enum Command {
         /// Seed of the fault dice and of the arm's power-on angle.
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// The newest protocol the firmware speaks (1 acts as a protocol-1 firmware).
+        #[arg(long, default_value_t = firmware_protocol::PROTO_VERSION)]
+        protocol: u16,
     },
 }
 
@@ -99,15 +105,27 @@ Each frame is written atomically and journalled (log.jsonl, fsynced) before the 
 so an interrupted capture (Ctrl-C, SIGTERM, a crash, a power cut) continues with --resume DIR,
 which verifies every frame's checksum and retakes what is missing or damaged.
 
+A resume uses the session's own capture.toml: only the port (--port, when the rig's device name
+changed or a simulator was restarted) and the simulator's speed-up (--speedup) may be overridden;
+a --config that differs in anything else is refused with the differing keys. Resuming a complete
+session does nothing (no rig, no write). One capture at a time per session (capture.lock) and
+per port: a second one is refused with the holder's pid.
+
+A capture never clears an emergency stop or a motor fault: it refuses and says so; an operator
+runs `btfrig rig reset --port PORT` after checking the rig. Ctrl-C: lamps off, the current
+motion finished, session resumable; Ctrl-C again (or SIGUSR1, which `btfrig rig stop --port`
+sends) is an emergency stop.
+
 Examples:
     btfrig capture --config config/default.toml --out sessions/pot1
     btfrig capture --resume sessions/pot1
+    btfrig capture --resume sessions/pot1 --port /dev/ttyUSB1
     btfrig capture --config lab.toml --port /dev/ttyUSB0 --out sessions/pot2";
 
 #[derive(Debug, Args)]
 struct CaptureArgs {
-    /// Config file (TOML); the embedded default when omitted (with --resume: the config saved
-    /// in the session).
+    /// Config file (TOML); the embedded default when omitted. With --resume the session's own
+    /// capture.toml is used: a --config must not differ from it (but for port and speed-up).
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
     /// New session directory (must not exist or be empty).
@@ -121,7 +139,7 @@ struct CaptureArgs {
     /// Continue the interrupted session in DIR.
     #[arg(long, value_name = "DIR")]
     resume: Option<PathBuf>,
-    /// Serial device or `sim` (overrides rig.port).
+    /// Serial device or `sim` (overrides rig.port; with --resume: the rig's port now).
     #[arg(long, value_name = "PATH|sim")]
     port: Option<String>,
     /// Simulated rig's time compression (overrides rig.sim.speedup).
@@ -270,7 +288,8 @@ fn main() -> anyhow::Result<()> {
             speedup,
             faults,
             seed,
-        } => rig_sim(config, speedup, faults, seed),
+            protocol,
+        } => rig_sim(config, speedup, faults, seed, protocol),
         Command::Synth(args) => synth(args),
         Command::Serve {
             config,
@@ -278,6 +297,7 @@ fn main() -> anyhow::Result<()> {
             state_dir,
         } => serve(config, listen, state_dir),
         Command::Scan(cli) => scan(cli),
+        Command::Soak(args) => cmd::soak::soak(args),
         Command::Capture(args) => capture(args),
         Command::Demo(args) => demo(args),
         Command::Replay(args) => replay(args),

@@ -8,3 +8,4 @@ pub mod progress;
 pub mod rig;
 pub mod server;
 pub mod signals;
+pub mod soak;

@@ -14,6 +14,8 @@ pub struct RigConfig {
     pub reply_timeout_ms: u64,
     /// How many times a command is resent before the link counts as lost (protocol default 3).
     pub retries: u32,
+    /// How long the driver keeps reconnecting a lost link before the capture gives up (30 s).
+    pub reconnect_s: f64,
     /// Behaviour of the simulated firmware (used only when `port = "sim"`).
     pub sim: SimConfig,
     /// Where the lamps are.
@@ -27,6 +29,7 @@ impl Default for RigConfig {
             baud: 115_200,
             reply_timeout_ms: 250,
             retries: 3,
+            reconnect_s: 30.0,
             sim: SimConfig::default(),
             geometry: GeometryConfig::default(),
         }
@@ -56,6 +59,10 @@ pub struct SimConfig {
     pub warmup_ms: u64,
     /// Lowest and highest rotation the arm can reach, in degrees ([-185, 185]).
     pub travel_limits_deg: [f64; 2],
+    /// Faults injected from the start (`btfrig rig-sim --fault` forms, e.g. `"flip-p:0.001"`);
+    /// empty: a perfect rig. For soak tests and demonstrations.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub faults: Vec<String>,
 }
 
 impl Default for SimConfig {
@@ -67,6 +74,7 @@ impl Default for SimConfig {
             settle_ms: 200,
             warmup_ms: 300,
             travel_limits_deg: [-185.0, 185.0],
+            faults: Vec::new(),
         }
     }
 }
