@@ -3,6 +3,8 @@
 
 use std::time::{Duration, Instant};
 
+use btfrig::config::Config;
+
 use crate::common::*;
 
 /// A scene large enough that its fit runs for many seconds even in release: 240x180 pixels,
@@ -24,7 +26,7 @@ fn fit_iteration(v: &serde_json::Value) -> u64 {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn cancelling_a_fitting_scan_stops_its_fit_within_two_seconds() {
-    let config = btfrig::config::Config::from_toml_str(&larger_config()).expect("config");
+    let config = Config::from_toml_str(&larger_config()).expect("test config");
     let ts = TestServer::start_with(config, TOKEN).await;
     let s = &ts.server;
     let long = submit(
