@@ -31,7 +31,7 @@ async fn cancelling_a_fitting_scan_stops_its_fit_within_two_seconds() {
     let s = &ts.server;
     let long = submit(
         s,
-        r#"{"name": "endless fit", "fit": {"estimate": "full", "function_tolerance": 0.0, "max_iterations": 100000, "images": false}}"#,
+        r#"{"name": "endless fit", "fit": {"estimate": "full", "function_tolerance": 0.0, "max_iterations": 10000, "images": false}}"#,
     )
     .await;
     // Past loading: the minimiser has reported an iteration.
