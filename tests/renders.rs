@@ -118,14 +118,14 @@ fn every_render_loads_and_its_truth_is_consistent() {
         // Mask, truth distances and range map agree; the range map is noisy but close.
         let mask = &loaded.maps.mask;
         let range = Array::read(&dir.join("range.npy")).expect("range.npy");
-        let n = (w * h) as usize;
+        assert_eq!(mask.len(), (w * h) as usize, "{name}: mask size");
         let mut sq = 0.0;
         let mut count = 0usize;
-        for i in 0..n {
+        for (i, &inside) in mask.iter().enumerate() {
             let (d, r) = (truth.distance.data[i], range.data[i]);
-            assert_eq!(d.is_finite(), mask[i], "{name}: distance vs mask at {i}");
-            assert_eq!(r.is_finite(), mask[i], "{name}: range vs mask at {i}");
-            if mask[i] {
+            assert_eq!(d.is_finite(), inside, "{name}: distance vs mask at {i}");
+            assert_eq!(r.is_finite(), inside, "{name}: range vs mask at {i}");
+            if inside {
                 assert!((800.0..1100.0).contains(&d), "{name}: distance {d} at {i}");
                 sq += f64::from(r - d).powi(2);
                 count += 1;
@@ -142,7 +142,7 @@ fn every_render_loads_and_its_truth_is_consistent() {
         let cam = camera(&manifest);
         let lambda: Vec<f64> = truth.distance.data.iter().map(|&v| f64::from(v)).collect();
         let mut worst: f64 = 0.0;
-        for i in (0..n).filter(|&i| mask[i]) {
+        for i in (0..mask.len()).filter(|&i| mask[i]) {
             let (_, p) = pixel_point(&cam, &lambda, mask, w as usize, h as usize, i)
                 .expect("every mask pixel has a normal");
             let nt = Vector3::from_fn(|c, _| f64::from(truth.normals.data[3 * i + c]));
