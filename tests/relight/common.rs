@@ -109,6 +109,20 @@ fn make() -> Fixture {
     }
 }
 
+/// `btfrig export` of the fixture's fit as `format` into scratch directory `name`.
+pub fn export(f: &Fixture, format: &str, name: &str) -> PathBuf {
+    let dir = f.scratch.join(name);
+    btfrig(&[
+        "export",
+        path(&f.fit),
+        "--format",
+        format,
+        "--out",
+        path(&dir),
+    ]);
+    dir
+}
+
 /// `report.json` as JSON.
 pub fn report(f: &Fixture) -> serde_json::Value {
     let text = std::fs::read_to_string(f.fit.join("report.json")).expect("report.json");

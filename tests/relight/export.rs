@@ -24,15 +24,7 @@ fn gltf_opens_with_the_gltf_crate_and_matches_the_fit() {
     let f = fixture();
     let files = fit_files(f);
     let report = report(f);
-    let dir = f.scratch.join("gltf");
-    btfrig(&[
-        "export",
-        path(&f.fit),
-        "--format",
-        "gltf",
-        "--out",
-        path(&dir),
-    ]);
+    let dir = export(f, "gltf", "gltf");
     let bytes = std::fs::read(dir.join("model.gltf")).expect("model.gltf");
     let doc = gltf::Gltf::from_slice(&bytes).unwrap_or_else(|e| panic!("invalid glTF: {e}"));
     let bin = std::fs::read(dir.join("model.bin")).expect("model.bin");
@@ -219,15 +211,7 @@ fn gltf_opens_with_the_gltf_crate_and_matches_the_fit() {
 fn ply_has_every_fitted_point_with_its_normal_and_colour() {
     let f = fixture();
     let files = fit_files(f);
-    let dir = f.scratch.join("ply");
-    btfrig(&[
-        "export",
-        path(&f.fit),
-        "--format",
-        "ply",
-        "--out",
-        path(&dir),
-    ]);
+    let dir = export(f, "ply", "ply");
     let bytes = std::fs::read(dir.join("model.ply")).expect("model.ply");
     let end = b"end_header\n";
     let at = bytes
@@ -298,15 +282,7 @@ fn ply_has_every_fitted_point_with_its_normal_and_colour() {
 fn png_maps_line_up_with_the_fit_image() {
     let f = fixture();
     let files = fit_files(f);
-    let dir = f.scratch.join("maps");
-    btfrig(&[
-        "export",
-        path(&f.fit),
-        "--format",
-        "png-maps",
-        "--out",
-        path(&dir),
-    ]);
+    let dir = export(f, "png-maps", "maps");
     let about: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("maps.json")).expect("maps.json"))
             .expect("json");

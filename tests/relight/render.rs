@@ -243,59 +243,20 @@ fn bad_input_is_refused_naming_the_field() {
     let fit = path(&f.fit);
     let out = f.scratch.join("never.png");
     let o = path(&out);
-    let cases: [(&[&str], &str); 7] = [
-        (&["render", fit, "--light", "1,2", "--out", o], "X,Y,Z"),
-        (
-            &["render", fit, "--light", "1,2,3,-1", "--out", o],
-            "intensity",
-        ),
-        (&["render", fit, "--out", o], "--light"),
-        (
-            &[
-                "render",
-                fit,
-                "--light",
-                "0,0,900",
-                "--region",
-                "10,10,10,20",
-                "--out",
-                o,
-            ],
-            "region",
-        ),
-        (
-            &[
-                "render",
-                fit,
-                "--light",
-                "0,0,900",
-                "--region",
-                "0,0,900,20",
-                "--out",
-                o,
-            ],
-            "region",
-        ),
-        (
-            &[
-                "render",
-                fit,
-                "--light",
-                "0,0,900",
-                "--compare",
-                o,
-                "--out",
-                o,
-            ],
-            "compare",
-        ),
-        (
-            &["render", fit, "--frame", "99999", "--out", o],
-            "frame 99999",
-        ),
+    // OUT stands for a PNG that must not appear.
+    let cases = [
+        ("--light 1,2 --out OUT", "X,Y,Z"),
+        ("--light 1,2,3,-1 --out OUT", "intensity"),
+        ("--out OUT", "--light"),
+        ("--light 0,0,900 --region 10,10,10,20 --out OUT", "region"),
+        ("--light 0,0,900 --region 0,0,900,20 --out OUT", "region"),
+        ("--light 0,0,900 --compare OUT --out OUT", "compare"),
+        ("--frame 99999 --out OUT", "frame 99999"),
     ];
-    for (args, want) in cases {
-        let err = btfrig_fails(args);
+    for (line, want) in cases {
+        let mut args = vec!["render", fit];
+        args.extend(line.split(' ').map(|a| if a == "OUT" { o } else { a }));
+        let err = btfrig_fails(&args);
         assert!(err.contains(want), "btfrig {}: {err}", args.join(" "));
     }
     assert!(!out.exists(), "nothing is written for refused input");

@@ -87,15 +87,7 @@ fn exported_gltf_renders_in_headless_chromium_with_three_js() {
     }
     let f = fixture();
     let files = fit_files(f);
-    let dir = f.scratch.join("viewer");
-    btfrig(&[
-        "export",
-        path(&f.fit),
-        "--format",
-        "gltf",
-        "--out",
-        path(&dir),
-    ]);
+    let dir = export(f, "gltf", "viewer");
     let page = concat!(env!("CARGO_MANIFEST_DIR"), "/docs/viewer/index.html");
     std::fs::copy(page, dir.join("index.html")).expect("copy the viewer page");
     let _ = std::fs::remove_file(dir.join("three"));
