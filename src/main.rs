@@ -56,6 +56,10 @@ enum Command {
     /// The rig calibration in force and its history in a state directory (show, history,
     /// revert); `fit --estimate full --state-dir` appends to it, `capture --state-dir` uses it.
     Calibration(cmd::calibration::CalibrationArgs),
+    /// Render a fit under new lamps, on the object or another shape (texture transfer).
+    Render(cmd::render::RenderArgs),
+    /// Export a fit: glTF 2.0 (mesh and PBR textures), PLY points, or PNG maps.
+    Export(cmd::render::ExportArgs),
     /// Benchmark both reflectance solvers on a synthetic scene (or a given session).
     #[command(hide = true)]
     FitBench(FitBenchArgs),
@@ -186,7 +190,7 @@ struct DemoArgs {
     /// Default: ./btfrig-demo (or btfrig-demo-N if that is taken).
     #[arg(long, value_name = "DIR")]
     out: Option<PathBuf>,
-    /// Scene size: paper (640x480, ~35,000 object pixels) or small (256x192).
+    /// Scene size.
     #[arg(long, value_enum, default_value = "paper")]
     size: SizeArg,
     /// Simulated rig's time compression.
@@ -203,10 +207,10 @@ struct SynthArgs {
     /// Session directory to create (must not exist or be empty).
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
-    /// Image size: the config's camera (paper, 640x480 by default) or 0.4 times it (small).
+    /// Image size and object fill.
     #[arg(long, value_enum, default_value = "paper")]
     size: SizeArg,
-    /// True calibration: the one in force (none) or a paper-like offset from it.
+    /// True calibration: the one in force (none) or an offset from it.
     #[arg(long, value_enum)]
     calibration_error: Option<LevelArg>,
     /// Range finder error of range.npy.
@@ -266,14 +270,24 @@ enum SceneArg {
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
 enum SizeArg {
+    /// 0.4 times the config's camera (256x192 by default; the vase on ~5,600 pixels).
     Small,
+    /// The config's camera (640x480 by default; the vase on ~35,000 pixels).
     Paper,
+    /// The config's image size, focal length x1.7: the object fills more of the frame (the
+    /// vase on ~100,000 pixels).
+    Large,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
 enum LevelArg {
+    /// Exact.
     None,
+    /// The paper's: lamps ~25 mm off; range error ~1 mm smooth + 0.3 mm white (initial
+    /// normals ~10 deg off).
     Paper,
+    /// A harder start: lamps ~37 mm off; twice the paper's range error (normals ~20 deg off).
+    Hard,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -302,6 +316,8 @@ fn main() -> anyhow::Result<()> {
         Command::Replay(args) => replay(args),
         Command::Fit(args) => cmd::fit::fit(args),
         Command::Calibration(args) => write_stdout(&cmd::calibration::run(args)?),
+        Command::Render(args) => cmd::render::render(args),
+        Command::Export(args) => cmd::render::export(args),
         Command::FitBench(args) => fit_bench(args),
         Command::Doctor { config } => doctor(config),
     }
@@ -430,12 +446,14 @@ fn synth(args: SynthArgs) -> anyhow::Result<()> {
         spec.calibration_error = match level {
             LevelArg::None => CalibrationError::None,
             LevelArg::Paper => CalibrationError::Paper,
+            LevelArg::Hard => CalibrationError::Hard,
         };
     }
     if let Some(level) = args.range_noise {
         spec.range_noise = match level {
             LevelArg::None => RangeNoiseKind::None,
             LevelArg::Paper => RangeNoiseKind::Paper,
+            LevelArg::Hard => RangeNoiseKind::Hard,
         };
     }
     if let Some(seed) = args.seed {
@@ -447,6 +465,7 @@ fn synth(args: SynthArgs) -> anyhow::Result<()> {
     match args.size {
         SizeArg::Small => Size::Small.apply(&mut config.camera),
         SizeArg::Paper => Size::Paper.apply(&mut config.camera),
+        SizeArg::Large => Size::Large.apply(&mut config.camera),
     }
     let scene = Scene::from_config(&config);
     let summary = btfrig::synth::write_session(&scene, &config, &args.out)
@@ -504,8 +523,10 @@ fn demo(args: DemoArgs) -> anyhow::Result<()> {
     let mut config = Config::embedded_default()?;
     config.rig.port = "sim".into();
     config.rig.sim.speedup = args.speedup;
-    if let SizeArg::Small = args.size {
-        Size::Small.apply(&mut config.camera);
+    match args.size {
+        SizeArg::Small => Size::Small.apply(&mut config.camera),
+        SizeArg::Paper => Size::Paper.apply(&mut config.camera),
+        SizeArg::Large => Size::Large.apply(&mut config.camera),
     }
     let session = out.join("session");
     let summary = runtime()?.block_on(cmd::capture::run(&config, &session, false))?;

@@ -108,20 +108,6 @@ pub struct SoakReport {
     pub ok: bool,
 }
 
-/// xorshift64*, like the simulator's fault dice.
-struct Dice(u64);
-
-impl Dice {
-    fn unit(&mut self) -> f64 {
-        let mut x = self.0;
-        x ^= x >> 12;
-        x ^= x << 25;
-        x ^= x >> 27;
-        self.0 = x;
-        (x.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64
-    }
-}
-
 const TOKEN: &str = "soak-token-0123456789abcdef";
 
 fn rates(tmpfs: bool) -> Rates {
@@ -393,7 +379,8 @@ async fn soak_loop(
     want: &BTreeMap<usize, String>,
     report: &mut SoakReport,
 ) -> Result<(), SoakError> {
-    let mut dice = Dice(o.seed.max(1) ^ 0x9E37_79B9_7F4A_7C15);
+    // The crate's one seeded generator, as the simulator's fault dice.
+    let mut dice = crate::rng::SplitMix64::new(o.seed);
     let started = Instant::now();
     let faults_until = started + Duration::from_secs_f64(o.minutes * 60.0);
     // After the faults: let every scan finish (each takes seconds; a resumed one a bit more).

@@ -6,6 +6,8 @@ pub mod capture;
 pub mod fit;
 pub mod logging;
 pub mod progress;
+pub mod render;
 pub mod rig;
 pub mod server;
+pub mod signals;
 pub mod soak;

@@ -1,6 +1,7 @@
 //! Messages people read, pinned: `replay`'s checksum and completeness lines say what was
 //! checked, `replay --out` takes `fit`'s options, and `calibration` on a directory without a
-//! history says so and creates nothing; the README counts the plan it describes.
+//! history says so and creates nothing; `fit --max-iterations` keeps to its budget and says so;
+//! the README counts the plan it describes.
 
 use std::path::Path;
 
@@ -181,5 +182,36 @@ fn the_readme_counts_the_plan_it_describes() {
     assert!(
         readme.contains(&format!("{} lamp heights x 35 angles", per_height.len())),
         "README.md names the heights"
+    );
+}
+
+/// `fit --max-iterations N` spends at most N iterations over all its stages, and says so.
+#[test]
+fn fit_says_how_many_iterations_it_spent_within_the_budget() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let s = synth(dir.path());
+    let fit = dir.path().join("fit");
+    let out = btfrig(
+        &[
+            "fit",
+            &s,
+            "--out",
+            fit.to_str().expect("utf-8"),
+            "--max-iterations",
+            "2",
+            "--no-images",
+        ],
+        &[],
+    );
+    let stdout = text(&out.stdout);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(fit.join("report.json")).expect("report"))
+            .expect("json");
+    let spent = report["iterations"].as_u64().expect("iterations");
+    assert!(spent <= 2, "budget of 2, spent {spent}: {report}");
+    assert!(
+        stdout.contains(&format!(" in {spent} iterations")),
+        "{stdout}"
     );
 }

@@ -9,6 +9,7 @@
 mod api;
 mod common;
 mod dashboard;
+mod fit_cancel;
 mod listing;
 mod load;
 mod openapi;
