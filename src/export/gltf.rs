@@ -59,7 +59,7 @@ pub fn document(mesh: &Mesh, info: &DocumentInfo<'_>) -> (String, Vec<u8>) {
     let mut bin = Vec::new();
     let mut views = Vec::new();
     let mut view = |bin: &mut Vec<u8>, bytes: Vec<u8>, target: u32| -> usize {
-        while bin.len() % 4 != 0 {
+        while !bin.len().is_multiple_of(4) {
             bin.push(0);
         }
         let offset = bin.len();

@@ -98,7 +98,7 @@ fn gltf_opens_with_the_gltf_crate_and_matches_the_fit() {
     }
 
     // Triangles: valid indices, facing the camera (the camera node sits at the fit's camera).
-    assert!(indices.len() % 3 == 0 && indices.len() >= 3 * files.pixels.len());
+    assert!(indices.len().is_multiple_of(3) && indices.len() >= 3 * files.pixels.len());
     assert!(indices.iter().all(|&i| (i as usize) < positions.len()));
     let cam_node = doc
         .nodes()
