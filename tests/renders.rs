@@ -121,11 +121,12 @@ fn every_render_loads_and_its_truth_is_consistent() {
         let n = (w * h) as usize;
         let mut sq = 0.0;
         let mut count = 0usize;
-        for i in 0..n {
+        assert_eq!((mask.len(), range.data.len()), (n, n), "{name}");
+        for (i, &inside) in mask.iter().enumerate() {
             let (d, r) = (truth.distance.data[i], range.data[i]);
-            assert_eq!(d.is_finite(), mask[i], "{name}: distance vs mask at {i}");
-            assert_eq!(r.is_finite(), mask[i], "{name}: range vs mask at {i}");
-            if mask[i] {
+            assert_eq!(d.is_finite(), inside, "{name}: distance vs mask at {i}");
+            assert_eq!(r.is_finite(), inside, "{name}: range vs mask at {i}");
+            if inside {
                 assert!((800.0..1100.0).contains(&d), "{name}: distance {d} at {i}");
                 sq += f64::from(r - d).powi(2);
                 count += 1;

@@ -2,6 +2,7 @@
 //! the fit can number is a validation error naming the field, not an assertion.
 
 use btfrig::fit::run::{fit_session, FitOptions};
+use btfrig::fit::Cancel;
 use serde_json::json;
 
 use crate::*;
@@ -72,7 +73,13 @@ fn a_session_of_65536_frames_is_a_validation_error_naming_frames() {
     )
     .expect("manifest");
     let result = std::panic::catch_unwind(|| {
-        fit_session(&session, &root.join("fit"), &FitOptions::default(), &|_| {})
+        fit_session(
+            &session,
+            &root.join("fit"),
+            &FitOptions::default(),
+            &|_| {},
+            &Cancel::new(),
+        )
     });
     let err = match result {
         Ok(Ok(_)) => panic!("a 65,536-frame session was fitted"),
