@@ -2,7 +2,6 @@
 //! the fit can number is a validation error naming the field, not an assertion.
 
 use btfrig::fit::run::{fit_session, FitOptions};
-use btfrig::fit::Cancel;
 use serde_json::json;
 
 use crate::*;
@@ -78,7 +77,7 @@ fn a_session_of_65536_frames_is_a_validation_error_naming_frames() {
             &root.join("fit"),
             &FitOptions::default(),
             &|_| {},
-            &Cancel::new(),
+            &btfrig::fit::Cancel::new(),
         )
     });
     let err = match result {

@@ -127,7 +127,9 @@ pub fn minimize(
                 (mu, nu) = (mu * nu, nu * 2.0);
                 continue;
             };
-            if !(predicted > tol * cost) {
+            // NaN counts as no decrease.
+            let decreases = predicted > tol * cost;
+            if !decreases {
                 let why = format!(
                     "the model predicts a relative decrease of {:.1e} (< {tol:.0e})",
                     predicted / cost
