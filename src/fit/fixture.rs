@@ -10,6 +10,7 @@ use super::observations::{FrameInfo, Observations, Selection, ShapeMaps};
 use super::problem::BasisSet;
 use crate::geometry::Camera;
 use crate::model::{predict, Basis, Light};
+use crate::rng::{SplitMix64, GOLDEN};
 
 /// How to build the scene.
 #[derive(Debug, Clone, PartialEq)]
@@ -83,36 +84,6 @@ pub struct Synthetic {
     pub truth_weights: Vec<f64>,
     /// Noise sigma.
     pub sigma: f64,
-}
-
-/// A splitmix64 generator with Box-Muller normals (deterministic per seed).
-pub struct Rng(u64);
-
-impl Rng {
-    /// Seeded.
-    pub fn new(seed: u64) -> Rng {
-        Rng(seed ^ 0x9e37_79b9_7f4a_7c15)
-    }
-
-    /// Next 64 random bits.
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in `(0, 1)`.
-    pub fn uniform(&mut self) -> f64 {
-        ((self.next_u64() >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-    }
-
-    /// Standard normal.
-    pub fn normal(&mut self) -> f64 {
-        let (a, b) = (self.uniform(), self.uniform());
-        (-2.0 * a.ln()).sqrt() * (std::f64::consts::TAU * b).cos()
-    }
 }
 
 /// True bases of the fixture: generic diffuse plus one or two glazes.
@@ -210,7 +181,8 @@ pub fn sphere(spec: &SphereSpec) -> Synthetic {
     let samples: Vec<Vec<Option<[f32; 3]>>> = (0..selection.frames().len())
         .into_par_iter()
         .map(|f| {
-            let mut rng = Rng::new(spec.seed.wrapping_mul(1_000_003).wrapping_add(f as u64));
+            let mut rng =
+                SplitMix64::new(spec.seed.wrapping_mul(1_000_003).wrapping_add(f as u64) ^ GOLDEN);
             let light = selection.frames()[f].light;
             selection
                 .frame_pixels(f)
@@ -219,7 +191,7 @@ pub fn sphere(spec: &SphereSpec) -> Synthetic {
                     let px = &selection.pixels()[p as usize];
                     let wt = weights_of(px.u, px.v);
                     let rgb = predict(&px.point, &light, &truth.bases, &wt).rgb;
-                    let noisy = rgb.map(|x| x + spec.sigma * rng.normal());
+                    let noisy = rgb.map(|x| x + spec.sigma * rng.gaussian());
                     if noisy.iter().any(|&x| x >= 255.0) {
                         None
                     } else {

@@ -48,6 +48,11 @@ pub const SMOOTHING_PASSES: usize = 3;
 /// The relative decrease at which the reflectance fit that starts a calibration or shape fit
 /// stops: its θ is refined with everything else next, so its tail is wasted work.
 pub const START_TOLERANCE: f64 = 1e-4;
+/// The relative decrease at which a shape round that is not the last stops: the next round
+/// re-selects the observations and fits again from its end, so its tail is wasted work. The
+/// last round runs to the fit's own tolerance; a loose round that drops nothing is followed by
+/// a tight one on the same observations (docs/estimator.md, "Selection rounds").
+pub const ROUND_TOLERANCE: f64 = 1e-4;
 
 /// What a fit starts from: the loaded observations (commanded lights, geometry from the
 /// range map), the shape as recorded and the calibration in force.
@@ -277,14 +282,26 @@ fn full(
     let mut reference = None;
     let mut fitted_obs = None;
     let start_stopped = interrupted(&outcome);
-    for round in 1..=ROUNDS {
-        if start_stopped {
-            break;
-        }
-        let Some(stage) = stage_options(solver, rec, solver.function_tolerance) else {
+    let tight = solver.function_tolerance;
+    let loose = tight.max(ROUND_TOLERANCE);
+    let mut round = 0;
+    let mut damping: Option<f64> = None;
+    // Whether the current round is the last: a round that drops nothing is final only once it
+    // has run at the tight tolerance.
+    let mut last = ROUNDS == 1;
+    while !start_stopped {
+        round += 1;
+        let tolerance = if last { tight } else { loose };
+        let Some(mut stage) = stage_options(solver, rec, tolerance) else {
             outcome = budget_spent(solver, outcome.cost, &outcome);
             break;
         };
+        // A later round's problem is the last one's less a few observations: its damping
+        // carries over (restarting at the initial damping cost ~6 over-damped iterations in
+        // the last round of the paper vase).
+        if let Some(mu) = damping {
+            stage.initial_damping = mu.min(solver.initial_damping);
+        }
         let sp = ShapeProblem::new(&current, &shape, &lights_of_current)?;
         reference = Some(sp.block.reference());
         let lambda0 = sp.lambda_from(&shape)?;
@@ -309,6 +326,7 @@ fn full(
         );
         method = Method::LmPcg;
         outcome = o;
+        damping = Some(ss.damping);
         calibration = ss.calibration;
         let w = shape.camera.width() as usize;
         for (&(u, v), &l) in sp.node_pixels().iter().zip(&ss.lambda) {
@@ -328,9 +346,11 @@ fn full(
             "observations re-selected under the fitted shape"
         );
         fitted_obs = Some(at);
-        if stops(&outcome) || dropped == 0 || round == ROUNDS {
+        if stops(&outcome) || last || (dropped == 0 && tolerance <= tight) {
             break;
         }
+        // Nothing dropped: the same observations once more, to the tight tolerance.
+        last = dropped == 0 || round + 1 >= ROUNDS;
         current = next;
         lights_of_current = calibration;
     }

@@ -19,8 +19,8 @@ use nalgebra::{DMatrix, DVector};
 use rayon::prelude::*;
 
 use super::control::Control;
-use super::lm_pcg::ShapeSolution;
-use super::reflectance::{check_start, Solution};
+use super::lm_pcg::{check_shape_start, ShapeSolution};
+use super::reflectance::Solution;
 use super::summary::{Outcome, Recorder, Snapshot, Termination};
 use crate::fit::linear::{SolveStatus, MAX_BASES};
 use crate::fit::options::Options;
@@ -72,11 +72,8 @@ pub fn solve_bdcg(
 ) -> Result<(ShapeSolution, Outcome), FitError> {
     // The colour gauge, held during the solve (see `fit::gauge`).
     let initial = &initial.anchored();
+    check_shape_start(problem, initial, calib0, lambda0, options)?;
     let obs = problem.obs();
-    check_start(options, initial, obs.len())?;
-    if lambda0.len() != problem.nodes() {
-        return Err(FitError::Data("not one distance per node".into()));
-    }
     rec.begin_stage(obs.residuals());
     let snapshot = |s: &BasisSet, c: &Calibration, l: &[f64]| snapshot_of(problem, s, c, l);
     let np = obs.pixel_count();
@@ -363,6 +360,7 @@ pub fn solve_bdcg(
             calibration: calib,
             lambda,
             cg_iterations: 0,
+            damping: options.initial_damping,
         },
         outcome,
     ))

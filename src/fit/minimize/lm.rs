@@ -76,6 +76,8 @@ pub struct LmResult {
     pub iterations: usize,
     /// The objective at the final (current) point.
     pub cost: f64,
+    /// The damping at the end (a next stage on a similar problem may start from it).
+    pub damping: f64,
 }
 
 /// Run the loop on `method` from its current point. `record(data_cost, iterated, method)` is
@@ -86,16 +88,23 @@ pub fn minimize(
     control: &Control,
     record: &mut dyn FnMut(f64, bool, &dyn LeastSquares),
 ) -> LmResult {
-    let end = |termination, message: String, iterations, cost| LmResult {
+    let end = |termination, message: String, iterations, cost, damping| LmResult {
         termination,
         message,
         iterations,
         cost,
+        damping,
     };
     // The start is always evaluated, so even a fit cancelled at once reports a finite point.
     let mut cost = method.linearize(control);
     if let Some(stop) = control.stop() {
-        return end(stop.into(), "stopped at the start".into(), 0, cost);
+        return end(
+            stop.into(),
+            "stopped at the start".into(),
+            0,
+            cost,
+            settings.initial_damping,
+        );
     }
     if !cost.is_finite() {
         return end(
@@ -103,6 +112,7 @@ pub fn minimize(
             "the cost at the start is not finite".into(),
             0,
             cost,
+            settings.initial_damping,
         );
     }
     record(method.data_cost(), false, &*method);
@@ -113,14 +123,20 @@ pub fn minimize(
     loop {
         if iterations >= settings.max_iterations {
             let why = format!("the iteration budget ({}) ran out", settings.max_iterations);
-            return end(Termination::NoConvergence, why, iterations, cost);
+            return end(Termination::NoConvergence, why, iterations, cost, mu);
         }
         // One iteration: damp until a step lowers the objective.
         let mut decrease = None;
         let mut why_none = String::new();
         for _ in 0..MAX_REJECTIONS {
             if let Some(stop) = control.stop() {
-                return end(stop.into(), "stopped by request".into(), iterations, cost);
+                return end(
+                    stop.into(),
+                    "stopped by request".into(),
+                    iterations,
+                    cost,
+                    mu,
+                );
             }
             let Some(predicted) = method.solve(mu, control) else {
                 why_none = "no damped step could be solved".into();
@@ -134,7 +150,7 @@ pub fn minimize(
                     "the model predicts a relative decrease of {:.1e} (< {tol:.0e})",
                     predicted / cost
                 );
-                return end(Termination::Converged, why, iterations, cost);
+                return end(Termination::Converged, why, iterations, cost, mu);
             }
             match method.try_step(control) {
                 Some(trial) if trial.is_finite() && trial < cost => {
@@ -157,26 +173,44 @@ pub fn minimize(
         }
         let Some(rel) = decrease else {
             if let Some(stop) = control.stop() {
-                return end(stop.into(), "stopped by request".into(), iterations, cost);
+                return end(
+                    stop.into(),
+                    "stopped by request".into(),
+                    iterations,
+                    cost,
+                    mu,
+                );
             }
-            return end(Termination::Converged, why_none, iterations, cost);
+            return end(Termination::Converged, why_none, iterations, cost, mu);
         };
         iterations += 1;
         record(method.data_cost(), true, &*method);
         if rel < tol {
             let why = format!("the last step lowered the cost by {rel:.1e} (< {tol:.0e})");
-            return end(Termination::Converged, why, iterations, cost);
+            return end(Termination::Converged, why, iterations, cost, mu);
         }
         if let Some(stop) = control.stop() {
-            return end(stop.into(), "stopped by request".into(), iterations, cost);
+            return end(
+                stop.into(),
+                "stopped by request".into(),
+                iterations,
+                cost,
+                mu,
+            );
         }
         cost = method.linearize(control);
         if let Some(stop) = control.stop() {
-            return end(stop.into(), "stopped by request".into(), iterations, cost);
+            return end(
+                stop.into(),
+                "stopped by request".into(),
+                iterations,
+                cost,
+                mu,
+            );
         }
         if !cost.is_finite() {
             let why = "the cost became non-finite at an accepted point".into();
-            return end(Termination::NumericalFailure, why, iterations, cost);
+            return end(Termination::NumericalFailure, why, iterations, cost, mu);
         }
     }
 }

@@ -33,6 +33,8 @@ pub struct ShapeSolution {
     pub lambda: Vec<f64>,
     /// CG iterations over all LM steps.
     pub cg_iterations: usize,
+    /// The LM damping at the end (the next selection round starts from it).
+    pub damping: f64,
 }
 
 /// What a step changes.
@@ -228,6 +230,35 @@ impl LeastSquares for LmPcg<'_> {
     }
 }
 
+/// The checks every shape minimiser makes of its start: options, bases, observations, the
+/// calibration, one finite positive distance per node, and at most [`MAX_K`] globals.
+pub(crate) fn check_shape_start(
+    problem: &ShapeProblem<'_>,
+    initial: &BasisSet,
+    calib0: &Calibration,
+    lambda0: &[f64],
+    options: &Options,
+) -> Result<(), FitError> {
+    check_start(options, initial, problem.obs().len())?;
+    calib0.validate().map_err(|why| FitError::Options {
+        field: "calibration".into(),
+        why,
+    })?;
+    if lambda0.len() != problem.nodes() || lambda0.iter().any(|l| !(l.is_finite() && *l > 0.0)) {
+        return Err(FitError::Data(
+            "initial distances: one finite positive value per node".into(),
+        ));
+    }
+    let k = problem.globals(initial);
+    if k > MAX_K {
+        return Err(FitError::Options {
+            field: "bases".into(),
+            why: format!("{k} global parameters exceed {MAX_K}"),
+        });
+    }
+    Ok(())
+}
+
 /// Solve the shape problem from `initial` bases, calibration `calib0` and node distances
 /// `lambda0` (their mean fixes the scale gauge), as one stage of `rec`.
 #[allow(clippy::too_many_arguments)]
@@ -243,25 +274,10 @@ pub fn solve_shape(
 ) -> Result<(ShapeSolution, Outcome), FitError> {
     // The colour gauge, held during the solve (see `fit::gauge`).
     let initial = &initial.anchored();
+    check_shape_start(problem, initial, calib0, lambda0, options)?;
     let obs = problem.obs();
-    check_start(options, initial, obs.len())?;
-    calib0.validate().map_err(|why| FitError::Options {
-        field: "calibration".into(),
-        why,
-    })?;
     let nn = problem.nodes();
-    if lambda0.len() != nn || lambda0.iter().any(|l| !(l.is_finite() && *l > 0.0)) {
-        return Err(FitError::Data(
-            "initial distances: one finite positive value per node".into(),
-        ));
-    }
     let k = problem.globals(initial);
-    if k > MAX_K {
-        return Err(FitError::Options {
-            field: "bases".into(),
-            why: format!("{k} global parameters exceed {MAX_K}"),
-        });
-    }
     rec.begin_stage(obs.residuals());
     let (np, n) = (obs.pixel_count(), initial.len());
     let stride = ShapeProblem::stride(Weights::Projected { jacobian: true }, n, k);
@@ -328,6 +344,7 @@ pub fn solve_shape(
         calibration: calib,
         lambda,
         cg_iterations: m.cg_iterations,
+        damping: r.damping,
     };
     Ok((solution, outcome))
 }

@@ -24,7 +24,7 @@ use rayon::prelude::*;
 
 use super::bases::{BasisSet, Param};
 use super::globals::{CalibrationBlock, MAX_K};
-use super::pixel::{basis_energy, observed, unit, NormalEquations};
+use super::pixel::{basis_energy, observed, Columns, Gram, NormalEquations};
 use super::reflectance::PassResult;
 use crate::fit::linear::{solve_weights, SolveStatus, MAX_BASES};
 use crate::fit::observations::Observations;
@@ -166,7 +166,6 @@ impl<'a> CalibrationProblem<'a> {
         if kt == 0 {
             return;
         }
-        let t = ctx.params.len();
         let geom = PixelGeometry {
             point: *pt,
             ray: Vector3::zeros(),
@@ -174,42 +173,18 @@ impl<'a> CalibrationProblem<'a> {
             stencil: px.stencil,
         };
         let mut blocks = [BasisBlock::default(); MAX_BASES];
-        let mut gtg = [0.0; MAX_K * MAX_K];
-        let mut mtg = [0.0; MAX_BASES * MAX_K];
-        let mut gtr = [0.0; MAX_K];
+        let mut gram = Gram::new(kt, n);
+        let mut g = Columns::new();
         for k in obs.range(p) {
             let f = obs.frame_of[k] as usize;
             let light = &ctx.lights[f];
             let i = observed(obs, k);
             let oj = observation_jacobian(&geom, light, &set.bases, w, &i, &mut blocks[..n]);
-            let mut g = [Vector3::zeros(); MAX_K];
-            for (j, prm) in ctx.params.iter().enumerate() {
-                g[j] = match *prm {
-                    Param::Diffuse(m, c) => unit(c, blocks[m].d_diffuse),
-                    Param::Specular(m, c) => unit(c, blocks[m].d_specular),
-                    Param::Rho(m) => blocks[m].d_rho,
-                };
-            }
-            for j in 0..4 {
-                g[t + j] = oj.d_q.column(j).into_owned();
-            }
-            for j in 0..3 {
-                g[t + 4 + j] = oj.d_t.column(j).into_owned();
-            }
-            if let Some(c) = ctx.eta_col[obs.frames[f].height] {
-                g[c] = oj.d_eta;
-            }
-            let r = oj.residual;
-            for x in 0..kt {
-                gtr[x] += g[x].dot(&r);
-                for y in x..kt {
-                    gtg[x * kt + y] += g[x].dot(&g[y]);
-                }
-                for m in 0..n {
-                    mtg[m * kt + x] += blocks[m].d_weight.dot(&g[x]);
-                }
-            }
+            let eta_col = ctx.eta_col[obs.frames[f].height];
+            g.set_globals(0, kt, ctx.params, &blocks[..n], &oj, eta_col);
+            gram.add(&g, &blocks[..n], &oj.residual);
         }
+        let Gram { gtr, gtg, mtg, .. } = gram;
         // JᵀJ = GᵀG − Cᵀ A⁺ C with C = MᵀG (n x K).
         let mut ac = [[0.0; MAX_BASES]; MAX_K];
         let mut cc = [[0.0; MAX_BASES]; MAX_K];

@@ -1,5 +1,6 @@
 //! Per-pixel sums every variable-projection pass shares: eq 7's normal equations and cost of
-//! one pixel (`NormalEquations`), the column energies of the colour gauge (`basis_energy`),
+//! one pixel (`NormalEquations`), one observation's Jacobian columns and their Gram sums
+//! (`Columns`, `Gram`), the column energies of the colour gauge (`basis_energy`),
 //! and the small vector helpers of the kernels. Pure numerics, no I/O.
 
 // Index loops mirror the formulas of the per-pixel kernel.
@@ -8,10 +9,11 @@
 use nalgebra::Vector3;
 use rayon::prelude::*;
 
-use super::bases::BasisSet;
+use super::bases::{BasisSet, Param};
+use super::globals::MAX_K;
 use crate::fit::linear::MAX_BASES;
 use crate::fit::observations::Observations;
-use crate::model::{basis_value, shading, Light, SurfacePoint};
+use crate::model::{basis_value, shading, BasisBlock, Light, ObservationJacobian, SurfacePoint};
 
 /// Per pixel and basis `sum |M_m|²` over the pixel's observations under `lights`, with pixel
 /// `p`'s point from `point` (zero where it has none): the colour gauge's input.
@@ -117,15 +119,143 @@ impl NormalEquations {
     }
 }
 
+/// The Jacobian columns of one observation, channel by channel (structure of arrays, so the
+/// Gram sums below run along contiguous rows and vectorise): `x[j]`, `y[j]`, `z[j]` are the R,
+/// G, B rows of column `j`.
+pub(crate) struct Columns {
+    pub x: [f64; 5 + MAX_K],
+    pub y: [f64; 5 + MAX_K],
+    pub z: [f64; 5 + MAX_K],
+}
+
+impl Columns {
+    pub(crate) fn new() -> Columns {
+        Columns {
+            x: [0.0; 5 + MAX_K],
+            y: [0.0; 5 + MAX_K],
+            z: [0.0; 5 + MAX_K],
+        }
+    }
+
+    /// Column `j` := `v`.
+    #[inline]
+    pub(crate) fn set(&mut self, j: usize, v: &Vector3<f64>) {
+        self.x[j] = v.x;
+        self.y[j] = v.y;
+        self.z[j] = v.z;
+    }
+
+    /// Column `j` := `v` in channel `ch`, zero in the others.
+    #[inline]
+    fn set_unit(&mut self, j: usize, ch: usize, v: f64) {
+        self.x[j] = if ch == 0 { v } else { 0.0 };
+        self.y[j] = if ch == 1 { v } else { 0.0 };
+        self.z[j] = if ch == 2 { v } else { 0.0 };
+    }
+
+    /// One observation's global columns `∂r/∂(θ, q, t, free eta)` into columns `offset..offset
+    /// + k` ([`super::CalibrationBlock::pack`]'s order): θ from the basis blocks, `q` and `t`
+    /// from `oj`, and `oj.d_eta` in `eta_col` (this frame's height, relative to `offset`; the
+    /// other heights' columns are zero, and so are all of them when its `eta` is held).
+    #[inline]
+    pub(crate) fn set_globals(
+        &mut self,
+        offset: usize,
+        k: usize,
+        params: &[Param],
+        blocks: &[BasisBlock],
+        oj: &ObservationJacobian,
+        eta_col: Option<usize>,
+    ) {
+        let t = params.len();
+        for (j, prm) in params.iter().enumerate() {
+            match *prm {
+                Param::Diffuse(m, c) => self.set_unit(offset + j, c, blocks[m].d_diffuse),
+                Param::Specular(m, c) => self.set_unit(offset + j, c, blocks[m].d_specular),
+                Param::Rho(m) => self.set(offset + j, &blocks[m].d_rho),
+            }
+        }
+        for j in 0..4 {
+            self.set(offset + t + j, &oj.d_q.column(j).into_owned());
+        }
+        for j in 0..3 {
+            self.set(offset + t + 4 + j, &oj.d_t.column(j).into_owned());
+        }
+        for c in offset + t + 7..offset + k {
+            self.set(c, &Vector3::zeros());
+        }
+        if let Some(c) = eta_col {
+            self.set(offset + c, &oj.d_eta);
+        }
+    }
+}
+
+/// The Gram sums of a pixel's columns `G` (`l` of them) against themselves, the basis columns
+/// `M` (`n`) and the residual, over its observations: `Gᵀr`, the upper triangle of `GᵀG`
+/// (row-major `l x l`) and `MᵀG` (row-major `n x l`).
+pub(crate) struct Gram {
+    pub gtr: Vec<f64>,
+    pub gtg: Vec<f64>,
+    pub mtg: Vec<f64>,
+    l: usize,
+}
+
+impl Gram {
+    pub(crate) fn new(l: usize, n: usize) -> Gram {
+        Gram {
+            gtr: vec![0.0; l],
+            gtg: vec![0.0; l * l],
+            mtg: vec![0.0; n * l],
+            l,
+        }
+    }
+
+    /// Add one observation: its first `l` columns `g`, its basis blocks (their `d_weight` is
+    /// `M`) and its residual `r`.
+    #[inline]
+    pub(crate) fn add(&mut self, g: &Columns, blocks: &[BasisBlock], r: &Vector3<f64>) {
+        let l = self.l;
+        let (gx, gy, gz) = (&g.x[..l], &g.y[..l], &g.z[..l]);
+        // Row `x` of the triangle, `M_m`'s row and `r`'s: `row += a gx + b gy + c gz`.
+        let axpy3 = |row: &mut [f64], a: f64, b: f64, c: f64, from: usize| {
+            for (((v, &p), &q), &s) in row
+                .iter_mut()
+                .zip(&gx[from..])
+                .zip(&gy[from..])
+                .zip(&gz[from..])
+            {
+                *v += a * p + b * q + c * s;
+            }
+        };
+        axpy3(&mut self.gtr, r.x, r.y, r.z, 0);
+        for x in 0..l {
+            axpy3(
+                &mut self.gtg[x * l + x..(x + 1) * l],
+                gx[x],
+                gy[x],
+                gz[x],
+                x,
+            );
+        }
+        for (m, b) in blocks.iter().enumerate() {
+            let w = &b.d_weight;
+            axpy3(&mut self.mtg[m * l..(m + 1) * l], w.x, w.y, w.z, 0);
+        }
+    }
+
+    /// Fill the lower triangle of `GᵀG` from the upper.
+    pub(crate) fn symmetrize(&mut self) {
+        let l = self.l;
+        for x in 0..l {
+            for y in 0..x {
+                self.gtg[x * l + y] = self.gtg[y * l + x];
+            }
+        }
+    }
+}
+
 #[inline]
 pub(crate) fn observed(obs: &Observations, k: usize) -> Vector3<f64> {
     let i = obs.rgb[k];
     Vector3::new(f64::from(i[0]), f64::from(i[1]), f64::from(i[2]))
-}
-
-#[inline]
-pub(crate) fn unit(ch: usize, v: f64) -> Vector3<f64> {
-    let mut out = Vector3::zeros();
-    out[ch] = v;
-    out
 }

@@ -39,7 +39,7 @@ use std::sync::Arc;
 
 use super::bases::{BasisSet, Param};
 use super::globals::{CalibrationBlock, MAX_K};
-use super::pixel::{basis_energy, observed, unit, NormalEquations};
+use super::pixel::{basis_energy, observed, Columns, Gram, NormalEquations};
 use crate::fit::linear::node_system::Aggregates;
 use crate::fit::linear::{solve_weights, NodeSystem, Pattern, SolveStatus, MAX_BASES};
 use crate::fit::observations::{Observations, ShapeMaps};
@@ -440,57 +440,27 @@ impl<'a> ShapeProblem<'a> {
         // Loop 2: G = d(Mw)/d(λ slots, globals), L = 5 + K columns.
         let kg = ctx.k;
         let l = 5 + kg;
-        let t = ctx.params.len();
         let mut blocks = [BasisBlock::default(); MAX_BASES];
-        let mut gtg = vec![0.0; l * l];
-        let mut mtg = vec![0.0; n * l];
-        let mut gtr = vec![0.0; l];
+        let mut gram = Gram::new(l, n);
         let mut mtr = [0.0; MAX_BASES];
-        let mut g = [Vector3::zeros(); 5 + MAX_K];
+        let mut g = Columns::new();
         for k in obs.range(p) {
             let f = obs.frame_of[k] as usize;
             let light: &Light = &ctx.lights[f];
             let i = observed(obs, k);
             let oj = observation_jacobian(&geom, light, &set.bases, w, &i, &mut blocks[..n]);
-            g[..5].copy_from_slice(&oj.d_lambda);
-            for (j, prm) in ctx.params.iter().enumerate() {
-                g[5 + j] = match *prm {
-                    Param::Diffuse(m, c) => unit(c, blocks[m].d_diffuse),
-                    Param::Specular(m, c) => unit(c, blocks[m].d_specular),
-                    Param::Rho(m) => blocks[m].d_rho,
-                };
+            for (j, d) in oj.d_lambda.iter().enumerate() {
+                g.set(j, d);
             }
-            for j in 0..4 {
-                g[5 + t + j] = oj.d_q.column(j).into_owned();
-            }
-            for j in 0..3 {
-                g[5 + t + 4 + j] = oj.d_t.column(j).into_owned();
-            }
-            for c in 5 + t + 7..l {
-                g[c] = Vector3::zeros();
-            }
-            if let Some(c) = ctx.eta_col[obs.frames[f].height] {
-                g[5 + c] = oj.d_eta;
-            }
-            let r = oj.residual;
-            for x in 0..l {
-                gtr[x] += g[x].dot(&r);
-                for y in x..l {
-                    gtg[x * l + y] += g[x].dot(&g[y]);
-                }
-                for m in 0..n {
-                    mtg[m * l + x] += blocks[m].d_weight.dot(&g[x]);
-                }
-            }
+            let eta_col = ctx.eta_col[obs.frames[f].height];
+            g.set_globals(5, kg, ctx.params, &blocks[..n], &oj, eta_col);
+            gram.add(&g, &blocks[..n], &oj.residual);
             for m in 0..n {
-                mtr[m] += blocks[m].d_weight.dot(&r);
+                mtr[m] += blocks[m].d_weight.dot(&oj.residual);
             }
         }
-        for x in 0..l {
-            for y in 0..x {
-                gtg[x * l + y] = gtg[y * l + x];
-            }
-        }
+        gram.symmetrize();
+        let Gram { gtr, gtg, mtg, .. } = gram;
         match pseudo {
             Some(ps) => {
                 // Kaufman: H = GᵀG − Cᵀ A⁺ C with C = MᵀG; gradient Gᵀr (Mᵀr = 0 at eq 7).
