@@ -83,17 +83,51 @@ fn log_store(result: Result<Option<Scan>, StoreError>, ctx: &Ctx) {
     }
 }
 
+/// How often a state change the scan database refused (a full disk) is tried again.
+const RECORD_RETRY: Duration = Duration::from_secs(1);
+
+/// Record a change of scan `id` (if its state is one of `from`), retrying while the database
+/// refuses it (a full disk): an end that is not recorded would leave the scan `capturing` or
+/// `fitting` until the next start. Gives up only at shutdown; the next start recovers the
+/// scan from the state it has on disk.
+async fn record(ctx: &Ctx, id: &str, from: &[ScanState], change: impl Fn(&mut Scan)) {
+    let mut shutdown = ctx.shutdown.clone();
+    let mut failures = 0u32;
+    loop {
+        match ctx.store.transition(id, from, &change) {
+            Ok(Some(scan)) => {
+                if failures > 0 {
+                    tracing::info!(scan = %id, failures, "scan state recorded after retrying");
+                }
+                ctx.publish(Event::Scan(Box::new(scan)));
+                return;
+            }
+            Ok(None) => return,
+            Err(e) => {
+                // Once, then every half minute.
+                if failures.is_multiple_of(30) {
+                    tracing::error!(scan = %id, error = %e, "cannot record a scan's state; retrying");
+                }
+                failures += 1;
+            }
+        }
+        tokio::select! {
+            () = tokio::time::sleep(RECORD_RETRY) => {}
+            () = stopped(&mut shutdown) => return,
+        }
+    }
+}
+
 /// Move a scan to a terminal state, unless it already left the non-terminal states (a cancel won).
-fn finish(ctx: &Ctx, id: &str, state: ScanState, error: Option<String>) {
+async fn finish(ctx: &Ctx, id: &str, state: ScanState, error: Option<String>) {
     let live = [ScanState::Queued, ScanState::Capturing, ScanState::Fitting];
-    log_store(
-        ctx.store.transition(id, &live, |s| {
-            s.state = state;
-            s.error = error;
-            s.finished = Some(now_rfc3339());
-        }),
-        ctx,
-    );
+    let finished = now_rfc3339();
+    record(ctx, id, &live, |s| {
+        s.state = state;
+        s.error.clone_from(&error);
+        s.finished = Some(finished.clone());
+    })
+    .await;
 }
 
 /// The next runnable scan: queued, its not-before time passed, lowest submission order. Also the
@@ -204,7 +238,7 @@ async fn run_capture(ctx: &Arc<Ctx>, scan: Scan) {
     let id = scan.id.clone();
     if scan.attempts >= MAX_ATTEMPTS {
         let reason = format!("capture interrupted {} times; giving up", scan.attempts);
-        finish(ctx, &id, ScanState::Failed, Some(reason));
+        finish(ctx, &id, ScanState::Failed, Some(reason)).await;
         return;
     }
     let config = match scan_config(ctx, &scan) {
@@ -215,7 +249,8 @@ async fn run_capture(ctx: &Arc<Ctx>, scan: Scan) {
                 &id,
                 ScanState::Failed,
                 Some(format!("configuration: {e}")),
-            );
+            )
+            .await;
             return;
         }
     };
@@ -238,7 +273,8 @@ async fn run_capture(ctx: &Arc<Ctx>, scan: Scan) {
                     &id,
                     ScanState::Failed,
                     Some(format!("configuration: {e}")),
-                );
+                )
+                .await;
                 return;
             }
         }
@@ -247,7 +283,7 @@ async fn run_capture(ctx: &Arc<Ctx>, scan: Scan) {
     };
     if !resume && session_dir.exists() {
         if let Err(e) = set_aside(&session_dir) {
-            finish(ctx, &id, ScanState::Failed, Some(e));
+            finish(ctx, &id, ScanState::Failed, Some(e)).await;
             return;
         }
     }
@@ -257,7 +293,8 @@ async fn run_capture(ctx: &Arc<Ctx>, scan: Scan) {
             &id,
             ScanState::Failed,
             Some(format!("scan directory: {e}")),
-        );
+        )
+        .await;
         return;
     }
     let (cancel_tx, cancel_rx) = watch::channel(false);
@@ -332,44 +369,48 @@ async fn run_capture(ctx: &Arc<Ctx>, scan: Scan) {
         }
     }
     match (result, reason) {
-        (_, Some(StopReason::Cancel)) => finish(ctx, &id, ScanState::Cancelled, None),
-        (_, Some(StopReason::Shutdown)) => log_store(
-            ctx.store.transition(&id, &[ScanState::Capturing], |s| {
+        (_, Some(StopReason::Cancel)) => finish(ctx, &id, ScanState::Cancelled, None).await,
+        (_, Some(StopReason::Shutdown)) => {
+            record(ctx, &id, &[ScanState::Capturing], |s| {
                 s.state = ScanState::Queued;
                 s.note = Some(
                     "capture interrupted by daemon shutdown; resumes on the next start".into(),
                 );
-            }),
-            ctx,
-        ),
+            })
+            .await
+        }
         (Ok(()), _) => {
-            log_store(
-                ctx.store.transition(&id, &[ScanState::Capturing], |s| {
-                    s.state = ScanState::Fitting;
-                    s.progress = Some(Progress {
-                        stage: "fit".into(),
-                        message: Some("waiting for the fit worker".into()),
-                        ..Progress::default()
-                    });
-                }),
-                ctx,
-            );
+            record(ctx, &id, &[ScanState::Capturing], |s| {
+                s.state = ScanState::Fitting;
+                s.progress = Some(Progress {
+                    stage: "fit".into(),
+                    message: Some("waiting for the fit worker".into()),
+                    ..Progress::default()
+                });
+            })
+            .await;
             let _ = ctx.fit_tx.send(id.clone());
         }
-        (Err(_), Some(StopReason::EmergencyStop)) => finish(
-            ctx,
-            &id,
-            ScanState::Failed,
-            Some("emergency stop during capture".into()),
-        ),
-        (Err(PipelineError::Cancelled), None) => finish(
-            ctx,
-            &id,
-            ScanState::Failed,
-            Some("capture stopped without a request".into()),
-        ),
+        (Err(_), Some(StopReason::EmergencyStop)) => {
+            finish(
+                ctx,
+                &id,
+                ScanState::Failed,
+                Some("emergency stop during capture".into()),
+            )
+            .await
+        }
+        (Err(PipelineError::Cancelled), None) => {
+            finish(
+                ctx,
+                &id,
+                ScanState::Failed,
+                Some("capture stopped without a request".into()),
+            )
+            .await
+        }
         (Err(PipelineError::Failed(m)), None) => {
-            finish(ctx, &id, ScanState::Failed, Some(format!("capture: {m}")))
+            finish(ctx, &id, ScanState::Failed, Some(format!("capture: {m}"))).await
         }
         (Err(PipelineError::Halted(m)), None) => {
             // Found stopped or faulted: latch the service's stop too, so that the queue waits
@@ -377,7 +418,7 @@ async fn run_capture(ctx: &Arc<Ctx>, scan: Scan) {
             if let Err(e) = set_estop(ctx, true) {
                 tracing::error!(error = %e, "cannot latch the emergency stop");
             }
-            finish(ctx, &id, ScanState::Failed, Some(format!("capture: {m}")))
+            finish(ctx, &id, ScanState::Failed, Some(format!("capture: {m}"))).await
         }
     }
     // The capture's end (complete, cancelled, stopped or failed) made the rig safe: lamps off,
@@ -489,16 +530,19 @@ pub async fn fit_loop(ctx: Arc<Ctx>, mut rx: mpsc::UnboundedReceiver<String>) {
         }
         match joined {
             Ok(Ok(report)) => match store_report(&ctx, &id, &report) {
-                Ok(()) => finish(&ctx, &id, ScanState::Done, None),
-                Err(e) => finish(&ctx, &id, ScanState::Failed, Some(e)),
+                Ok(()) => finish(&ctx, &id, ScanState::Done, None).await,
+                Err(e) => finish(&ctx, &id, ScanState::Failed, Some(e)).await,
             },
-            Ok(Err(e)) => finish(&ctx, &id, ScanState::Failed, Some(format!("fit: {e}"))),
-            Err(e) => finish(
-                &ctx,
-                &id,
-                ScanState::Failed,
-                Some(format!("fit panicked: {e}")),
-            ),
+            Ok(Err(e)) => finish(&ctx, &id, ScanState::Failed, Some(format!("fit: {e}"))).await,
+            Err(e) => {
+                finish(
+                    &ctx,
+                    &id,
+                    ScanState::Failed,
+                    Some(format!("fit panicked: {e}")),
+                )
+                .await
+            }
         }
         match ctx.store.get(&id) {
             Some(s) if s.state == ScanState::Done => tracing::info!(

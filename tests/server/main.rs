@@ -16,3 +16,4 @@ mod openapi;
 mod restart;
 mod safety;
 mod scheduling;
+mod store_outage;
