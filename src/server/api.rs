@@ -286,13 +286,17 @@ fn validate_request(ctx: &Ctx, req: &ScanRequest) -> Result<(), ApiError> {
         ctx.pipeline
             .check_fit_options(&Value::Object(fit.clone()))
             .map_err(|message| {
-                let field = message
-                    .split_once(':')
-                    .map(|(f, _)| f.trim())
-                    .filter(|f| f.starts_with("fit"))
-                    .unwrap_or("fit")
-                    .to_string();
-                ApiError::Unprocessable { field, message }
+                // "fit.<field>: why" names its field; the error repeats it in front.
+                match message.split_once(':') {
+                    Some((f, why)) if f.trim().starts_with("fit") => ApiError::Unprocessable {
+                        field: f.trim().to_string(),
+                        message: why.trim().to_string(),
+                    },
+                    _ => ApiError::Unprocessable {
+                        field: "fit".into(),
+                        message,
+                    },
+                }
             })?;
     }
     Ok(())

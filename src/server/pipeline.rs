@@ -293,7 +293,7 @@ fn fit_options(options: &Value) -> Result<crate::fit::run::FitOptions, String> {
     // A request's counts are bounded here: one scan must not hold the fit worker for days.
     if parsed.max_iterations > MAX_FIT_ITERATIONS {
         return Err(format!(
-            "fit.max_iterations: ({}) must be at most {MAX_FIT_ITERATIONS}",
+            "fit.max_iterations: {} is more than a scan may ask for ({MAX_FIT_ITERATIONS})",
             parsed.max_iterations
         ));
     }

@@ -315,6 +315,10 @@ async fn a_requests_counts_are_bounded_naming_the_field() {
         assert_eq!(r.status, 422, "{body}: {}", r.text());
         let v = r.json().expect("json");
         assert_eq!(v["field"], field, "{body}: {v}");
+        // The message names the field once, in front: "fit.frames: ...".
+        let error = v["error"].as_str().expect("error text");
+        assert!(error.starts_with(&format!("{field}: ")), "{error}");
+        assert_eq!(error.matches(field).count(), 1, "{error}");
     }
     assert!(get(s, "/api/scans")
         .await
