@@ -289,7 +289,10 @@ fn full(
     // Whether the current round is the last: a round that drops nothing is final only once it
     // has run at the tight tolerance.
     let mut last = ROUNDS == 1;
-    while !start_stopped {
+    loop {
+        if start_stopped {
+            break;
+        }
         round += 1;
         let tolerance = if last { tight } else { loose };
         let Some(mut stage) = stage_options(solver, rec, tolerance) else {
