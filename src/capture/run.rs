@@ -662,6 +662,9 @@ fn lab_manifest(config: &Config, plan: &Plan) -> Result<Manifest, CaptureError> 
             exposure_s: Some(c.exposure_s),
         },
         rig: Some(RigRecord::from_geometry(&config.rig.geometry)),
+        object: Some(crate::session::format::ObjectRecord::from_config(
+            &config.object,
+        )),
         calibration: config.calibration(),
         plan: planned(plan),
         mask: "mask.png".into(),

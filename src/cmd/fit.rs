@@ -33,7 +33,10 @@ fn run_fit(
     out: &Path,
     options: &btfrig::fit::FitOptions,
 ) -> anyhow::Result<btfrig::fit::report::Report> {
-    use btfrig::fit::run::{fit_session, FitProgress};
+    use btfrig::fit::run::FitProgress;
+    use btfrig::fit::FitError;
+    use btfrig::relight::holdout::fit_with_holdout;
+    use btfrig::relight::RelightError;
     let max = options.max_iterations as u64;
     let bar = Progress::new("fit", max);
     let progress = |p: &FitProgress| {
@@ -44,9 +47,17 @@ fn run_fit(
         bar.update((p.iteration as u64).min(max), max, &message, None)
     };
     let cancel = super::signals::cancel_on_signal();
-    let result = fit_session(session, out, options, &progress, &cancel);
+    let result = fit_with_holdout(session, out, options, &progress, &cancel);
     bar.finish();
-    let report = result.with_context(|| format!("fitting {}", session.display()))?;
+    let report = result
+        .map_err(|e| match e {
+            // Name the flag, not the library's field.
+            RelightError::Fit(FitError::Options { field, why }) if field == "holdout" => {
+                anyhow::anyhow!("--holdout {why}")
+            }
+            e => anyhow::Error::new(e),
+        })
+        .with_context(|| format!("fitting {}", session.display()))?;
     if report.termination == btfrig::fit::Termination::Cancelled {
         anyhow::bail!(
             "fit cancelled after {} iterations (rms {:.3}); {} holds the last accepted iterate",
@@ -110,6 +121,22 @@ fn summary(report: &btfrig::fit::report::Report, out: &Path) -> String {
             t.albedo_relative_error_median
         ));
     }
+    if let Some(h) = &report.holdout {
+        let rms = |r: Option<f64>| r.map_or("-".to_string(), |x| format!("{x:.3}"));
+        let frames: Vec<String> = h
+            .frames
+            .iter()
+            .map(|f| format!("{} {}", f.index, rms(f.rms)))
+            .collect();
+        text.push_str(&format!(
+            "held out {} frames: rms {} over {} observations (frame rms: {}); comparisons in {}\n",
+            h.frames.len(),
+            rms(h.rms),
+            h.observations,
+            frames.join(", "),
+            out.join("holdout").display()
+        ));
+    }
     for w in &report.warnings {
         text.push_str(&format!("warning: {w}\n"));
     }
@@ -146,8 +173,9 @@ pub struct FitOptionArgs {
     /// Parameter groups: `full` fits reflectance, shape (a distance along every pixel's ray,
     /// starting from the range map) and the rig calibration (q, t, eta) together; `reflectance`
     /// holds shape and lights as recorded; `calibration` fits the rig calibration with the
-    /// shape held (for an object of exactly known shape); `auto` (the default) is `full`, since
-    /// every session has the range map the shape starts from.
+    /// shape held (for an object of exactly known shape); `auto` (the default) is `full`. The
+    /// shape starts from the session's range map or, without `range.npy`, from the images
+    /// (photometric stereo; docs/session-format.md).
     #[arg(long, value_enum, default_value = "auto")]
     pub estimate: EstimateArg,
     /// The minimiser.
@@ -168,6 +196,11 @@ pub struct FitOptionArgs {
     /// Skip the images.
     #[arg(long)]
     pub no_images: bool,
+    /// Hold K frames out of the fit, spread over the lamp heights and angles, and compare the
+    /// fitted model with each under its lamp: `holdout/frame-NNN.png` (measured | rendered |
+    /// difference) and report.json's `holdout` (at most half of the frames).
+    #[arg(long, value_name = "K", default_value_t = 0)]
+    pub holdout: usize,
 }
 
 impl FitOptionArgs {
@@ -188,6 +221,7 @@ impl FitOptionArgs {
             },
             specular_bases: self.specular_bases,
             images: !self.no_images,
+            holdout: self.holdout,
             ..FitOptions::default()
         };
         if let Some(n) = self.max_iterations {

@@ -3,11 +3,12 @@
 //!
 //! | layer | module | owns |
 //! |---|---|---|
-//! | data | [`observations`], [`fixture`] | pixels with geometry and their usable samples (CSR); in-memory test scenes |
+//! | data | [`observations`], [`fixture`], [`holdout`] (the frames `--holdout` keeps out) | pixels with geometry and their usable samples (CSR); in-memory test scenes |
 //! | problem | [`problem`] | parameter blocks (bases, calibration), the three problems and their evaluation passes, the range prior |
 //! | gauges | [`gauge`] | every invariance of the model and how it is fixed |
 //! | linear | [`linear`] | eq 7 per pixel, dense damped steps, the node system, preconditioners, PCG |
 //! | minimisers | [`minimize`] | the one LM loop and its methods, BDCG, cancellation, summaries |
+//! | start | [`start`] | the initial shape without range data: photometric stereo, normals integrated to distances |
 //! | strategy | [`strategy`] | the stages of each `--estimate`, selection rounds, the iteration budget |
 //! | options | [`options`] | what a user asks for, validated; method names |
 //! | I/O | [`io`] | loading, truth comparison, report, images, `fit_session`, benchmarks |
@@ -17,12 +18,14 @@
 
 pub mod fixture;
 pub mod gauge;
+pub mod holdout;
 pub mod io;
 pub mod linear;
 pub mod minimize;
 pub mod observations;
 pub mod options;
 pub mod problem;
+pub mod start;
 pub mod strategy;
 
 use std::path::PathBuf;

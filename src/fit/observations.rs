@@ -481,8 +481,9 @@ pub enum RawPixels<'a> {
 }
 
 impl RawPixels<'_> {
+    /// Sample `k` (row-major RGB) as a number.
     #[inline]
-    fn get(&self, k: usize) -> f64 {
+    pub fn get(&self, k: usize) -> f64 {
         match self {
             RawPixels::U8(d) => f64::from(d[k]),
             RawPixels::U16(d) => f64::from(d[k]),

@@ -144,9 +144,9 @@ pub enum Estimate {
     /// Also the shape (distances along rays, from the range map) and the rig calibration:
     /// light positions (eq 17) and intensities per height (eq 18); see `fit::strategy`.
     Full,
-    /// Choose by the data: `full` where a range map is present, which every session that loads
-    /// has. The default for the CLI and for a scan's fit over HTTP, so that every session's
-    /// refined calibration becomes the rig's for the next one.
+    /// `full`: its shape starts from the range map or, for a session without one, from the
+    /// images (`fit::start`). The default for the CLI and for a scan's fit over HTTP, so that
+    /// every session's refined calibration becomes the rig's for the next one.
     #[default]
     Auto,
     /// The rig calibration with the shape held as recorded (an object of exactly known shape,
@@ -172,6 +172,9 @@ pub struct FitOptions {
     pub frames: Vec<usize>,
     /// Write the images (report.json and weights.npy are always written).
     pub images: bool,
+    /// Frames held out of the fit, spread over heights and angles ([`crate::fit::holdout`]),
+    /// to compare the fitted model with under their lamps (0: none).
+    pub holdout: usize,
 }
 
 impl Default for FitOptions {
@@ -185,6 +188,7 @@ impl Default for FitOptions {
             specular_bases: 1,
             frames: Vec::new(),
             images: true,
+            holdout: 0,
         }
     }
 }

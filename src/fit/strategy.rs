@@ -14,7 +14,8 @@
 //!   observation selected under the noisy range normals may be past the terminator or grazing
 //!   under the fitted ones, where the renderer or camera clamped it and the smooth model would
 //!   be biased, so each round drops those and fits again. The raw range map enters every round
-//!   as a weak measurement ([`RangePrior`], [`RANGE_SIGMA_MM`] against [`IMAGE_SIGMA`]).
+//!   as a weak measurement ([`RangePrior`], [`RANGE_SIGMA_MM`] against [`IMAGE_SIGMA`]); a
+//!   start made from the images (no `range.npy`, `fit::start`) is no measurement and does not.
 //!
 //! The measurements behind each choice are in docs/estimator.md.
 
@@ -58,6 +59,11 @@ pub struct Input<'a> {
     pub maps: &'a ShapeMaps,
     /// The calibration in force at capture.
     pub in_force: Calibration,
+    /// Whether `maps.range` is a measurement (a range finder's), which the shape fit keeps as
+    /// a weak prior; `false` for a start made from the images themselves (`fit::start`): a
+    /// guess from the same data, so no prior ties the shape to it (the scene scale then
+    /// follows `fit::gauge`'s rule: the start's mean distance).
+    pub range_measured: bool,
 }
 
 /// What a shape fit adds to the outputs.
@@ -288,13 +294,20 @@ fn full(
         let sp = ShapeProblem::new(&current, &shape, &lights_of_current)?;
         reference = Some(sp.block.reference());
         let lambda0 = sp.lambda_from(&shape)?;
-        let prior = RangePrior::new(sp.lambda_from(recorded)?, IMAGE_SIGMA, RANGE_SIGMA_MM);
+        let prior = match input.range_measured {
+            true => Some(RangePrior::new(
+                sp.lambda_from(recorded)?,
+                IMAGE_SIGMA,
+                RANGE_SIGMA_MM,
+            )),
+            false => None,
+        };
         let (ss, o) = solve_shape(
             &sp,
             &solution.set,
             &calibration,
             &lambda0,
-            Some(&prior),
+            prior.as_ref(),
             &stage,
             rec,
             control,

@@ -171,14 +171,7 @@ pub fn render_fit(req: &RenderRequest) -> Result<RenderOutcome, RelightError> {
         Some(record) if comparable => {
             let c = compare_frame(&fitted, record, &pixels, &texture, &lamps[0])?;
             if let Some(path) = &req.compare {
-                let (x, y, cw, ch) = bounding_box(&pixels, w, h);
-                let crop =
-                    |img: &image::RgbImage| image::imageops::crop_imm(img, x, y, cw, ch).to_image();
-                let panels = [crop(&c.measured), crop(&c.rendered), crop(&c.difference)];
-                write_png(
-                    &crate::fit::images::strip(&panels.iter().collect::<Vec<_>>()),
-                    path,
-                )?;
+                write_png(&comparison_strip(&c, &pixels, w, h), path)?;
             }
             Some(FrameComparison {
                 frame: record.index,
@@ -197,8 +190,21 @@ pub fn render_fit(req: &RenderRequest) -> Result<RenderOutcome, RelightError> {
     })
 }
 
+/// measured | rendered | difference side by side, cropped to `pixels` (grown by 8).
+pub fn comparison_strip(
+    c: &Comparison,
+    pixels: &[crate::fit::observations::Pixel],
+    w: u32,
+    h: u32,
+) -> image::RgbImage {
+    let (x, y, cw, ch) = bounding_box(pixels, w, h);
+    let crop = |img: &image::RgbImage| image::imageops::crop_imm(img, x, y, cw, ch).to_image();
+    let panels = [crop(&c.measured), crop(&c.rendered), crop(&c.difference)];
+    crate::fit::images::strip(&panels.iter().collect::<Vec<_>>())
+}
+
 /// Compare with the measured `record` (read and checked as the fit reads it).
-fn compare_frame(
+pub fn compare_frame(
     fitted: &Fitted,
     record: &crate::session::FrameRecord,
     pixels: &[crate::fit::observations::Pixel],

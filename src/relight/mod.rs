@@ -10,14 +10,17 @@
 //! | [`render`] | the kernel: per pixel, the sum over lamps of the model's prediction |
 //! | [`compare`] | a rendering against a measured frame: RMS, and measured / rendered / difference |
 //! | [`io`] | `btfrig render` as a library call: read the fit, render, write the PNGs |
+//! | [`holdout`] | `btfrig fit --holdout`: the held-out frames against the fitted model, into the fit's `holdout/` and report |
 //!
 //! Pixel values are linear 8-bit units, like the fit's reconstruction images: a lamp of
 //! intensity 1 is a lamp of the session's reference height (`eta` = 1).
 //!
-//! Architecture Invariant: only [`io`] touches files; the kernels take plain data and never
+//! Architecture Invariant: only [`io`] and [`holdout`] touch files (the latter writes only into
+//! the fit directory it completes); the kernels take plain data and never
 //! re-implement the model.
 
 pub mod compare;
+pub mod holdout;
 pub mod io;
 pub mod render;
 pub mod shapes;

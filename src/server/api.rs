@@ -146,7 +146,7 @@ async fn dashboard(State(ctx): State<Arc<Ctx>>) -> Html<String> {
     let latest_done = scans.iter().rev().find(|s| s.state == ScanState::Done);
     // Its images are listed too, so that the page builds the figures before its load event
     // (a screenshot then shows them).
-    let latest_images = latest_done.map(|s| files::images_in(&ctx.images_dir(&s.id)));
+    let latest_images = latest_done.map(|s| files::images_in_all(&ctx.image_dirs(&s.id)));
     // And its speed-against-error curve: the report's solver and (iteration, seconds, rms).
     let latest_curve = latest_done.and_then(|s| curve_of(&ctx.fit_dir(&s.id)));
     // The rig panel names the scans it mentions, which may be on no page shown.
@@ -172,9 +172,9 @@ async fn dashboard(State(ctx): State<Arc<Ctx>>) -> Html<String> {
     Html(DASHBOARD.replacen("/*INITIAL*/null", &initial, 1))
 }
 
-/// The part of a fit's report.json the dashboard's speed-against-error curve draws: `solver`,
-/// `history` and `note`; `None` when the report is missing or unreadable (the page then asks
-/// for it).
+/// The part of a fit's report.json the dashboard draws: the speed-against-error curve's
+/// `solver`, `history` and `note`, and the held-out comparisons' `holdout`; `None` when the
+/// report is missing or unreadable (the page then asks for it).
 fn curve_of(fit_dir: &std::path::Path) -> Option<Value> {
     let path = files::regular_file_in(fit_dir, "report.json")?;
     let report: Value = serde_json::from_slice(&std::fs::read(path).ok()?).ok()?;
@@ -182,6 +182,7 @@ fn curve_of(fit_dir: &std::path::Path) -> Option<Value> {
         "solver": report.get("solver"),
         "history": report.get("history"),
         "note": report.get("note"),
+        "holdout": report.get("holdout"),
     }))
 }
 
@@ -523,7 +524,7 @@ async fn report(State(ctx): State<Arc<Ctx>>, Path(id): Path<String>) -> Result<R
 #[utoipa::path(get, path = "/scans/{id}/images", tag = "results",
     params(("id" = String, Path, description = "Scan id")),
     responses(
-        (status = 200, description = "The images the fit wrote", body = ImageList),
+        (status = 200, description = "The images the fit wrote (images/ and, with `holdout`, the held-out comparisons of holdout/)", body = ImageList),
         (status = 400, description = "Malformed id", body = ErrorBody),
         (status = 404, description = "No such scan", body = ErrorBody),
     ))]
@@ -532,7 +533,7 @@ async fn list_images(
     Path(id): Path<String>,
 ) -> Result<Json<ImageList>, ApiError> {
     scan_of(&ctx, &id)?;
-    let images = files::images_in(&ctx.images_dir(&id))
+    let images = files::images_in_all(&ctx.image_dirs(&id))
         .into_iter()
         .map(|name| ImageRef {
             url: format!("/api/scans/{id}/images/{name}"),
@@ -560,11 +561,7 @@ async fn image(
             message: "image name must be a plain file name".into(),
         });
     }
-    let dir = ctx.images_dir(&id);
-    if !files::images_in(&dir).contains(&name) {
-        return Err(ApiError::NotFound(format!("scan {id} has no image {name}")));
-    }
-    let path = files::regular_file_in(&dir, &name)
+    let path = files::image_in_all(&ctx.image_dirs(&id), &name)
         .ok_or_else(|| ApiError::NotFound(format!("scan {id} has no image {name}")))?;
     serve_file(path, &name).await
 }

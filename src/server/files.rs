@@ -48,6 +48,21 @@ pub fn content_type(name: &str) -> &'static str {
     }
 }
 
+/// Image files directly in any of `dirs`, sorted, each name once (the first directory's file).
+pub fn images_in_all(dirs: &[PathBuf]) -> Vec<String> {
+    let mut names: Vec<String> = dirs.iter().flat_map(|d| images_in(d)).collect();
+    names.sort();
+    names.dedup();
+    names
+}
+
+/// The first of `dirs` holding the listed image `name`, as a regular file inside it.
+pub fn image_in_all(dirs: &[PathBuf], name: &str) -> Option<PathBuf> {
+    dirs.iter()
+        .filter(|d| images_in(d).iter().any(|n| n == name))
+        .find_map(|d| regular_file_in(d, name))
+}
+
 /// Image files directly in `dir`, sorted.
 pub fn images_in(dir: &Path) -> Vec<String> {
     let Ok(entries) = std::fs::read_dir(dir) else {

@@ -189,6 +189,17 @@ impl Ctx {
         self.fit_dir(id).join("images")
     }
 
+    /// The held-out comparisons (`fit --holdout`: `holdout/frame-NNN.png` of the fit directory).
+    pub fn holdout_dir(&self, id: &str) -> PathBuf {
+        self.fit_dir(id).join("holdout")
+    }
+
+    /// The directories whose images `GET /api/scans/{id}/images` lists and serves, in the
+    /// order a name is looked up.
+    pub fn image_dirs(&self, id: &str) -> [PathBuf; 2] {
+        [self.images_dir(id), self.holdout_dir(id)]
+    }
+
     /// Send an event to SSE clients (none listening is fine).
     pub fn publish(&self, event: Event) {
         let _ = self.events.send(event);

@@ -297,6 +297,12 @@ fn fit_options(options: &Value) -> Result<crate::fit::run::FitOptions, String> {
             parsed.max_iterations
         ));
     }
+    if parsed.holdout > crate::session::format::MAX_FRAMES {
+        return Err(format!(
+            "fit.holdout: {} is more frames than a session holds",
+            parsed.holdout
+        ));
+    }
     if parsed.frames.len() > MAX_FIT_IMAGES {
         return Err(format!(
             "fit.frames: {} frames listed, at most {MAX_FIT_IMAGES} are rendered",
@@ -316,9 +322,11 @@ fn fit_options(options: &Value) -> Result<crate::fit::run::FitOptions, String> {
     Ok(parsed)
 }
 
-/// The real fit (`fit::run::fit_session`): report.json, weights and images in `out_dir`.
+/// The real fit (`fit::run::fit_session`, with its held-out comparisons when `holdout` asks for
+/// them): report.json, weights and images in `out_dir`.
 fn run_fit(job: &FitJob) -> Result<Value, PipelineError> {
-    use crate::fit::run::{fit_session, FitProgress};
+    use crate::fit::run::FitProgress;
+    use crate::relight::holdout::fit_with_holdout;
     let options = fit_options(&job.options).map_err(PipelineError::Failed)?;
     let sink = job.progress.clone();
     let max = options.max_iterations as u64;
@@ -332,7 +340,7 @@ fn run_fit(job: &FitJob) -> Result<Value, PipelineError> {
             ..Progress::default()
         })
     };
-    let report = fit_session(
+    let report = fit_with_holdout(
         &job.session_dir,
         &job.out_dir,
         &options,

@@ -111,6 +111,28 @@ pub struct RigRecord {
     pub firmware: Option<String>,
 }
 
+/// The object as configured (`[object]`): the fit without a range map takes its scale from the
+/// centre's distance to the camera (docs/session-format.md).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ObjectRecord {
+    /// Centre of the object's bounding sphere, object frame (mm).
+    pub centre_mm: [f64; 3],
+    /// Its radius (mm), informational.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub radius_mm: Option<f64>,
+}
+
+impl ObjectRecord {
+    /// The record of a (validated) config's `[object]`.
+    pub fn from_config(o: &crate::config::ObjectConfig) -> ObjectRecord {
+        ObjectRecord {
+            centre_mm: o.centre_mm,
+            radius_mm: Some(o.radius_mm),
+        }
+    }
+}
+
 impl RigRecord {
     /// The record of a (validated) config's rig geometry.
     pub fn from_geometry(g: &crate::config::GeometryConfig) -> RigRecord {
@@ -194,6 +216,8 @@ pub struct Manifest {
     pub camera: CameraRecord,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rig: Option<RigRecord>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub object: Option<ObjectRecord>,
     #[serde(default)]
     pub calibration: Calibration,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -347,6 +371,17 @@ impl Manifest {
         self.calibration
             .validate()
             .map_err(|why| invalid("calibration".into(), why))?;
+        if let Some(o) = &self.object {
+            if !o.centre_mm.iter().all(|v| v.is_finite()) {
+                return Err(invalid("object.centre_mm".into(), "not finite".into()));
+            }
+            if o.radius_mm.is_some_and(|r| !(r.is_finite() && r > 0.0)) {
+                return Err(invalid(
+                    "object.radius_mm".into(),
+                    "must be finite and > 0".into(),
+                ));
+            }
+        }
         check_relative(&self.mask).map_err(|why| invalid("mask".into(), why))?;
         if let Some(range) = &self.range {
             check_relative(range).map_err(|why| invalid("range".into(), why))?;

@@ -386,6 +386,7 @@ mod tests {
                 exposure_s: None,
             },
             rig: None,
+            object: None,
             calibration: Default::default(),
             plan: (0..positions)
                 .map(|i| PlannedPosition {

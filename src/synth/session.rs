@@ -22,7 +22,7 @@ use crate::config::{CalibrationError, Config, SceneKind};
 use crate::geometry::calibration::HEIGHTS;
 use crate::geometry::Calibration;
 use crate::rig::plan::Plan;
-use crate::session::format::{planned, CameraRecord, Response, RigRecord};
+use crate::session::format::{planned, CameraRecord, ObjectRecord, Response, RigRecord};
 use crate::session::npy::Array;
 use crate::session::{atomic::write_atomic, FrameRecord, Manifest, FORMAT_VERSION};
 
@@ -413,6 +413,7 @@ pub fn session_manifest(
             exposure_s: Some(config.camera.exposure_s),
         },
         rig: Some(RigRecord::from_geometry(g)),
+        object: Some(ObjectRecord::from_config(&config.object)),
         calibration: config.calibration(),
         plan: planned(plan),
         mask: "mask.png".into(),

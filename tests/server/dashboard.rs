@@ -1,6 +1,6 @@
 //! The dashboard in headless Chromium (Debian package `chromium`): the page's JavaScript renders
 //! the first page of the queue, the rig panel (idle, and during a capture), a finished scan's
-//! figures and its speed-against-error curve; screenshots at a desktop and a phone size are saved
+//! figures (with its held-out comparisons) and its speed-against-error curve; screenshots at a desktop and a phone size are saved
 //! as artefacts under target/tmp/.
 
 use std::path::{Path, PathBuf};
@@ -162,9 +162,31 @@ async fn dashboard_renders_in_headless_chromium() {
     };
     let ts = TestServer::start(25.0).await;
     let s = ts.server.clone();
-    let done = submit(&s, r#"{"name": "glazed vase"}"#).await;
+    let done = submit(&s, r#"{"name": "glazed vase", "fit": {"holdout": 2}}"#).await;
     wait_for(&s, &done, Duration::from_secs(40), is_terminal).await;
     assert_eq!(state(&scan(&s, &done).await), "done");
+    // Its held-out comparisons are served by the images route; the report that names them
+    // holds paths relative to the fit, never a URL with a token.
+    let report = get(&s, &format!("/api/scans/{done}/report")).await.text();
+    assert!(!report.contains(TOKEN), "a token in report.json");
+    let held: Vec<String> = serde_json::from_str::<serde_json::Value>(&report).expect("report")
+        ["holdout"]["frames"]
+        .as_array()
+        .expect("holdout.frames")
+        .iter()
+        .map(|f| {
+            let image = f["image"].as_str().expect("image");
+            image
+                .strip_prefix("holdout/")
+                .expect("in holdout/")
+                .to_string()
+        })
+        .collect();
+    assert_eq!(held.len(), 2, "{report}");
+    for name in &held {
+        let r = get(&s, &format!("/api/scans/{done}/images/{name}")).await;
+        assert_eq!(r.status, 200, "{name}: {}", r.text());
+    }
     // More scans than a page: cancelled ones (the queue used to grow without limit), then one
     // waiting, whose name tries to inject markup.
     const CANCELLED: usize = 24;
@@ -236,6 +258,21 @@ async fn dashboard_renders_in_headless_chromium() {
         dom.contains(&format!("/api/scans/{done}/frames/")),
         "input frames and the last frame shown: {dom}"
     );
+    // The held-out frames: measured | rendered | difference, each with its RMS, and the
+    // held-out RMS over all of them.
+    for name in &held {
+        assert!(
+            dom.contains(&format!("/api/scans/{done}/images/{name}")),
+            "held-out {name}:\n{dom}"
+        );
+    }
+    assert!(dom.contains("Held-out frames"), "{dom}");
+    let summary = text_of(&dom, "holdout-summary");
+    assert!(
+        summary.starts_with("2 frames kept out of the fit: rms ") && !summary.contains("–"),
+        "{summary}"
+    );
+    assert_eq!(dom.matches("<figcaption>frame ").count(), 2, "{dom}");
     // Its speed-against-error curve: the report's (seconds, rms) history as a line.
     assert!(
         dom.contains("<polyline") && text_of(&dom, "curve").is_empty(),

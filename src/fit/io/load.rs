@@ -1,5 +1,6 @@
 //! Observations from a recorded session directory (docs/session-format.md): the manifest, the
-//! mask, the range map (the initial shape), and every frame checked (present, checksum, size, bit
+//! mask, the range map (the initial shape; without one, the start from the images of
+//! [`crate::fit::start`]), and every frame checked (present, checksum, size, bit
 //! depth, finite samples) before its usable unsaturated samples are taken.
 //!
 //! The light of each frame is its COMMANDED position in the object frame (`light_object`, or
@@ -13,6 +14,7 @@ use std::path::{Path, PathBuf};
 use nalgebra::{Matrix3x4, Vector3};
 use rayon::prelude::*;
 
+use crate::fit::holdout::{choose, Candidate};
 use crate::fit::observations::{
     sample_frame, Encoding, FrameInfo, Observations, RawPixels, Selection, ShapeMaps,
 };
@@ -41,6 +43,11 @@ pub struct Loaded {
     pub encoding: Encoding,
     /// Files of frames skipped because they are flagged `occluded`.
     pub skipped_frames: Vec<String>,
+    /// The start from the images when the session has no range map (then `maps.range` is
+    /// its distances).
+    pub start: Option<crate::fit::start::Start>,
+    /// Frames held out of the fit (`--holdout`), in session order.
+    pub held_out: Vec<FrameRecord>,
 }
 
 /// A decoded frame: row-major RGB samples.
@@ -77,6 +84,17 @@ impl Decoded {
 /// Load `dir`: manifest, mask, range and every frame (in parallel); `frame_done` is called once
 /// per frame read (for progress).
 pub fn load_session(dir: &Path, frame_done: &(dyn Fn() + Sync)) -> Result<Loaded, FitError> {
+    load_session_holding_out(dir, 0, frame_done)
+}
+
+/// [`load_session`] with `holdout` frames kept out of the observations (and out of the start
+/// from the images), chosen by [`crate::fit::holdout::choose`]; they are in
+/// [`Loaded::held_out`].
+pub fn load_session_holding_out(
+    dir: &Path,
+    holdout: usize,
+    frame_done: &(dyn Fn() + Sync),
+) -> Result<Loaded, FitError> {
     let manifest = Manifest::load(dir)?;
     let cam = &manifest.camera;
     let p = Matrix3x4::from_fn(|r, c| cam.projection[r][c]);
@@ -85,19 +103,6 @@ pub fn load_session(dir: &Path, frame_done: &(dyn Fn() + Sync)) -> Result<Loaded
         why: format!("camera.projection: {e}"),
     })?;
     let mask = read_mask(&dir.join(&manifest.mask), cam.width, cam.height)?;
-    let Some(range_rel) = &manifest.range else {
-        return Err(FitError::File {
-            path: dir.join(crate::session::format::MANIFEST),
-            why: "range: missing; the reflectance fit needs an initial shape (range.npy)".into(),
-        });
-    };
-    let range = read_range(&dir.join(range_rel), cam.width, cam.height)?;
-    let maps = ShapeMaps {
-        camera,
-        mask,
-        range,
-    };
-
     let calibration = manifest.calibration;
     let mut records: Vec<&FrameRecord> = Vec::new();
     let mut skipped_frames = Vec::new();
@@ -114,6 +119,38 @@ pub fn load_session(dir: &Path, frame_done: &(dyn Fn() + Sync)) -> Result<Loaded
             dir.display()
         )));
     }
+    let candidates: Vec<Candidate> = records
+        .iter()
+        .map(|f| Candidate {
+            index: f.index,
+            height: f.height,
+            angle_deg: f.angle_deg.unwrap_or(f64::NAN),
+        })
+        .collect();
+    let held = choose(&candidates, holdout)?;
+    let held_out: Vec<FrameRecord> = held.iter().map(|&p| records[p].clone()).collect();
+    let records: Vec<&FrameRecord> = (0..records.len())
+        .filter(|p| held.binary_search(p).is_err())
+        .map(|p| records[p])
+        .collect();
+    let mut maps = ShapeMaps {
+        camera,
+        mask,
+        range: Vec::new(),
+    };
+    // Without a range map the shape starts from the images (photometric stereo).
+    let start = match &manifest.range {
+        Some(rel) => {
+            maps.range = read_range(&dir.join(rel), cam.width, cam.height)?;
+            None
+        }
+        None => {
+            let start = super::photometric::start_from_images(dir, &manifest, &maps, &records)?;
+            maps.range = start.range.clone();
+            Some(start)
+        }
+    };
+
     let frames: Vec<FrameInfo> = records
         .iter()
         .map(|f| frame_info(f, &calibration))
@@ -175,6 +212,8 @@ pub fn load_session(dir: &Path, frame_done: &(dyn Fn() + Sync)) -> Result<Loaded
         observations,
         encoding,
         skipped_frames,
+        start,
+        held_out,
     })
 }
 

@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use super::truth::TruthReport;
 use crate::fit::minimize::{IterationRecord, Termination};
@@ -91,6 +91,45 @@ pub struct Report {
     /// Comparison with the ground truth (synthetic sessions).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub truth: Option<TruthReport>,
+    /// `--holdout K`: the frames kept out of the fit and, once compared
+    /// ([`crate::relight::holdout`]), the fitted model's error under their lamps.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub holdout: Option<Holdout>,
+    /// A session without a range map: how the shape was started from the images.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub initial_shape: Option<crate::fit::start::Start>,
+}
+
+/// `report.json`'s `holdout`: the held-out relighting error.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Holdout {
+    /// The frames held out, in session order.
+    pub frames: Vec<HeldOutFrame>,
+    /// RMS over all their compared observations, `sqrt(sum r^2 / (3 n))` (8-bit units);
+    /// `null` until compared (a cancelled fit is not).
+    pub rms: Option<f64>,
+    /// Observations compared over all held-out frames.
+    pub observations: usize,
+}
+
+/// One held-out frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HeldOutFrame {
+    /// Plan index.
+    pub index: usize,
+    /// Lamp height index.
+    pub height: usize,
+    /// Commanded rig angle (degrees), when recorded.
+    pub angle_deg: Option<f64>,
+    /// The frame's file in the session.
+    pub file: String,
+    /// RMS of the rendering under its lamp as fitted against the frame (docs/render.md);
+    /// `null` until compared, or when no fitted pixel is usable under its lamp.
+    pub rms: Option<f64>,
+    /// Observations compared.
+    pub observations: usize,
+    /// measured | rendered | difference, relative to the fit directory (`holdout/frame-NNN.png`).
+    pub image: Option<String>,
 }
 
 /// The bases of `set` as reported.

@@ -8,8 +8,8 @@ use std::path::Path;
 use std::time::Instant;
 
 use super::images;
-use super::load::{load_session, read_frame, Loaded};
-use super::report::{bases_of, Report};
+use super::load::{load_session_holding_out, read_frame, Loaded};
+use super::report::{bases_of, HeldOutFrame, Holdout, Report};
 use super::truth::{compare, read_truth, shape_errors, Truth};
 use crate::fit::minimize::{Cancel, Control, IterationRecord, Recorder, Solution, Termination};
 use crate::fit::observations::{Observations, ShapeMaps};
@@ -35,17 +35,25 @@ pub fn fit_session(
 ) -> Result<Report, FitError> {
     let start = Instant::now();
     options.validate()?;
-    let loaded = load_session(session, &|| {})?;
+    let loaded = load_session_holding_out(session, options.holdout, &|| {})?;
     let load_seconds = start.elapsed().as_secs_f64();
     let mut warnings: Vec<String> = loaded
         .skipped_frames
         .iter()
         .map(|f| format!("{f}: skipped (flagged occluded)"))
         .collect();
+    if let Some(s) = &loaded.start {
+        warnings.push(format!(
+            "range: none; the shape starts from photometric stereo ({} of {} mask pixels, \
+             nearest point at {:.1} mm from the object distance {:.1} mm)",
+            s.pixels, s.mask_pixels, s.scale.nearest_mm, s.scale.object_distance_mm
+        ));
+    }
     let input = Input {
         observations: &loaded.observations,
         maps: &loaded.maps,
         in_force: loaded.manifest.calibration,
+        range_measured: loaded.start.is_none(),
     };
     let mut observer = |r: &IterationRecord| progress(r);
     let mut rec = Recorder::new(&mut observer);
@@ -99,6 +107,9 @@ pub fn fit_session(
     write_weights(obs, solution, out)?;
     if let Some(s) = &fitted.shape {
         write_distance(&s.fitted, out)?;
+    } else if loaded.start.is_some() {
+        // The shape the fit held came from the images, not from a file in the session.
+        write_distance(&loaded.maps, out)?;
     }
     let image_files = if options.images && !cancelled {
         let shading = ShadingTable::new(obs);
@@ -142,9 +153,32 @@ pub fn fit_session(
         regularised_pixels: summary.regularised_pixels,
         images: image_files,
         truth,
+        holdout: holdout_of(&loaded),
+        initial_shape: loaded.start.clone(),
     };
     super::report::write(&report, out)?;
     Ok(report)
+}
+
+/// The held-out frames, not yet compared (`None` without `--holdout`).
+fn holdout_of(loaded: &Loaded) -> Option<Holdout> {
+    (!loaded.held_out.is_empty()).then(|| Holdout {
+        frames: loaded
+            .held_out
+            .iter()
+            .map(|f| HeldOutFrame {
+                index: f.index,
+                height: f.height,
+                angle_deg: f.angle_deg,
+                file: f.file.clone(),
+                rms: None,
+                observations: 0,
+                image: None,
+            })
+            .collect(),
+        rms: None,
+        observations: 0,
+    })
 }
 
 /// `distance.npy`: the fitted shape, float32 `[H, W]` mm along each ray (the range map where
