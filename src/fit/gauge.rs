@@ -6,7 +6,7 @@
 //! | colour | `(c s_m, c d_m, w_m / c)` for one basis `m` | during a solve, the colour's largest channel is held ([`BasisSet::anchored`]); after it, [`colour`]: the median weight of each basis with a free colour over the pixels where it is active is 1 |
 //! | intensity | `(c eta_h for every h, w / c)` | [`intensity_reference`]: `eta` of the height with most frames is held at its value in force; only ratios are measured |
 //! | unused heights | `eta_h` of a height with no frame | held at its value ([`intensity_reference`] leaves it out of the free heights) |
-//! | scene scale | `lambda -> c lambda`, `Q -> c Q` (`q -> sqrt(c) q`), `t -> c t + (1 - c) v` about the camera centre `v` | without a range prior, after every accepted shape step, [`scene_scale`] puts the mean `lambda` back to the range map's; with one, the range data's absolute scale fixes it (the prior is not invariant) and the rule is not applied |
+//! | scene scale | `lambda -> c lambda`, `Q -> c Q` (`q -> sqrt(c) q`), `t -> c t + (1 - c) v` about the camera centre `v` | without a range prior, after every accepted shape step, [`scene_scale`] puts the mean `lambda` back to the range map's; with one, the range data's absolute scale fixes it (the prior is not invariant) and the rule is not applied; a start from the images (no range data, no prior) is re-scaled after every shape round so that the nearest fitted point keeps the configured object's distance ([`crate::fit::strategy::Anchor`]) |
 //!
 //! The colour gauge must be held during a solve, not left to the damping: the weights' ridge
 //! (part of the objective, see [`crate::fit::linear::Pseudo::penalty`]) is smaller for larger

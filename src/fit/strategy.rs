@@ -19,7 +19,7 @@
 //!
 //! The measurements behind each choice are in docs/estimator.md.
 
-use super::gauge::intensity_reference;
+use super::gauge::{intensity_reference, scene_scale};
 use super::minimize::lm_pcg::solve_shape;
 use super::minimize::reflectance::solve_reflectance;
 use super::minimize::{
@@ -59,11 +59,21 @@ pub struct Input<'a> {
     pub maps: &'a ShapeMaps,
     /// The calibration in force at capture.
     pub in_force: Calibration,
-    /// Whether `maps.range` is a measurement (a range finder's), which the shape fit keeps as
-    /// a weak prior; `false` for a start made from the images themselves (`fit::start`): a
-    /// guess from the same data, so no prior ties the shape to it (the scene scale then
-    /// follows `fit::gauge`'s rule: the start's mean distance).
-    pub range_measured: bool,
+    /// What fixes the shape's absolute distances.
+    pub anchor: Anchor,
+}
+
+/// What `maps.range` is, and so what fixes the scene scale of a shape fit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Anchor {
+    /// A range finder's measurement: the shape fit keeps it as a weak prior, which also fixes
+    /// the scale.
+    Range,
+    /// A start made from the images themselves (`fit::start`): a guess from the same data, so
+    /// no prior ties the shape to it; after every round the scene-scale gauge puts the
+    /// nearest fitted point (`fit::start::nearest`) at this distance (mm), the start's rule,
+    /// so that the fitted shape and lights keep the scale of the configured object.
+    NearestPoint(f64),
 }
 
 /// What a shape fit adds to the outputs.
@@ -294,13 +304,13 @@ fn full(
         let sp = ShapeProblem::new(&current, &shape, &lights_of_current)?;
         reference = Some(sp.block.reference());
         let lambda0 = sp.lambda_from(&shape)?;
-        let prior = match input.range_measured {
-            true => Some(RangePrior::new(
+        let prior = match input.anchor {
+            Anchor::Range => Some(RangePrior::new(
                 sp.lambda_from(recorded)?,
                 IMAGE_SIGMA,
                 RANGE_SIGMA_MM,
             )),
-            false => None,
+            Anchor::NearestPoint(_) => None,
         };
         let (ss, o) = solve_shape(
             &sp,
@@ -323,16 +333,21 @@ fn full(
         method = Method::LmPcg;
         outcome = o;
         calibration = ss.calibration;
+        let mut lambda = ss.lambda;
+        if let Anchor::NearestPoint(nearest) = input.anchor {
+            let low = super::start::nearest(&lambda);
+            let mean = lambda.iter().sum::<f64>() / lambda.len().max(1) as f64;
+            let centre = shape.camera.centre();
+            scene_scale(&centre, mean * nearest / low, &mut lambda, &mut calibration);
+        }
         let w = shape.camera.width() as usize;
-        for (&(u, v), &l) in sp.node_pixels().iter().zip(&ss.lambda) {
+        for (&(u, v), &l) in sp.node_pixels().iter().zip(&lambda) {
             shape.range[v as usize * w + u as usize] = l as f32;
         }
         nodes = sp.node_pixels().to_vec();
-        let at = sp
-            .observations_at(&ss.lambda, &calibration)
-            .ok_or_else(|| {
-                FitError::Data("the fitted shape has a pixel without a normal".into())
-            })?;
+        let at = sp.observations_at(&lambda, &calibration).ok_or_else(|| {
+            FitError::Data("the fitted shape has a pixel without a normal".into())
+        })?;
         solution = ss.solution;
         let (next, dropped) = retain_usable(&at);
         tracing::info!(

@@ -14,7 +14,7 @@ use super::truth::{compare, read_truth, shape_errors, Truth};
 use crate::fit::minimize::{Cancel, Control, IterationRecord, Recorder, Solution, Termination};
 use crate::fit::observations::{Observations, ShapeMaps};
 use crate::fit::problem::ShadingTable;
-use crate::fit::strategy::{self, Input, ShapeFit};
+use crate::fit::strategy::{self, Anchor, Input, ShapeFit};
 use crate::fit::FitError;
 use crate::session::npy::Array;
 
@@ -53,7 +53,10 @@ pub fn fit_session(
         observations: &loaded.observations,
         maps: &loaded.maps,
         in_force: loaded.manifest.calibration,
-        range_measured: loaded.start.is_none(),
+        anchor: match &loaded.start {
+            None => Anchor::Range,
+            Some(s) => Anchor::NearestPoint(s.scale.nearest_mm),
+        },
     };
     let mut observer = |r: &IterationRecord| progress(r);
     let mut rec = Recorder::new(&mut observer);

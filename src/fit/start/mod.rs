@@ -10,7 +10,7 @@
 //! 3. the normals integrated to log-distances over the mask ([`poisson`]);
 //! 4. the scale ([`Scale`]): the integration leaves one factor free per connected region, and
 //!    the model has no fall-off to fix it, so it comes from the configured object: the nearest
-//!    point of the surface is put at `D - rho`, `D` the distance from the camera centre to the
+//!    point of the surface ([`nearest`]) is put at `D - rho`, `D` the distance from the camera centre to the
 //!    object's centre (`session.json`'s `object.centre_mm`, the config's `[object] centre_mm`),
 //!    `rho` the object's half-width, from the smaller angular half-extent of the mask about the
 //!    centre (the radius of the sphere that fills that angle). Exact for a sphere centred
@@ -96,6 +96,22 @@ pub struct Start {
     pub scale: Scale,
     /// Wall time (s).
     pub seconds: f64,
+}
+
+/// The fraction of the distances below a surface's "nearest point" ([`nearest`]).
+pub const NEAREST_QUANTILE: f64 = 0.002;
+
+/// A surface's nearest distance, robustly: the [`NEAREST_QUANTILE`] quantile of `lambda` (at
+/// least the third smallest), so that one stray pixel does not set the scale. On a smooth
+/// convex object it is within ~0.1 mm of the minimum (the vase: 0.0002 mm). `NaN` if empty.
+pub fn nearest(lambda: &[f64]) -> f64 {
+    let mut v: Vec<f64> = lambda.iter().copied().filter(|x| x.is_finite()).collect();
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    let k = ((NEAREST_QUANTILE * v.len() as f64) as usize).max(2);
+    v[k.min(v.len() - 1)]
 }
 
 /// Why there is no start.
@@ -192,15 +208,16 @@ pub fn photometric_start(input: &Input<'_>) -> Result<Start, StartError> {
             .iter()
             .map(|&d| d > 0)
             .collect();
-        let nearest = l
+        let reached: Vec<f64> = l
             .iter()
             .zip(&has_edge)
             .filter(|(_, &e)| e)
             .map(|(l, _)| *l)
-            .fold(f64::INFINITY, f64::min);
+            .collect();
+        let low = nearest(&reached);
         let next: Vec<f64> = l
             .iter()
-            .map(|x| scale.nearest_mm * (x - nearest).exp())
+            .map(|x| scale.nearest_mm * (x - low).exp())
             .collect();
         change = next
             .iter()

@@ -77,17 +77,23 @@ fn the_vase_without_range_data_fits_as_well_as_with_it() {
     };
     let (sa, sb) = (shape(&a), shape(&b));
     let start = b.initial_shape.as_ref().expect("initial_shape");
+    let light = |r: &Report| r.truth.as_ref().expect("truth").light_position_error_mm_max;
     println!(
-        "MEASUREMENT with range.npy: median normal error {:.3} -> {:.3} deg, rms {:.3}, {ta:.1} s; \
-         without: {:.3} (photometric start, {} rounds, {:.2} s) -> {:.3} deg, rms {:.3}, {tb:.1} s; \
-         scale {:?}",
+        "MEASUREMENT with range.npy: median normal error {:.3} -> {:.3} deg, distance {:.3} mm, \
+         worst light {:.3} mm, rms {:.3}, {ta:.1} s; without: {:.3} (photometric start, {} \
+         rounds, {:.2} s) -> {:.3} deg, distance {:.3} mm, worst light {:.3} mm, rms {:.3}, \
+         {tb:.1} s; scale {:?}",
         sa.normal_error_deg_median_initial,
         sa.normal_error_deg_median,
+        sa.distance_error_mm_median,
+        light(&a),
         a.rms,
         sb.normal_error_deg_median_initial,
         start.rounds,
         start.seconds,
         sb.normal_error_deg_median,
+        sb.distance_error_mm_median,
+        light(&b),
         b.rms,
         start.scale
     );
@@ -107,4 +113,9 @@ fn the_vase_without_range_data_fits_as_well_as_with_it() {
         "the start from the images {sb:?} vs the noisy range map {sa:?}"
     );
     assert!(b.truth.as_ref().expect("truth").rms_ratio <= 1.01);
+    // The scale from the configured object: distances and lights as close as a range
+    // finder's fit gets them (the vase is a body of revolution about the object centre, for
+    // which the rule is exact).
+    assert!(sb.distance_error_mm_median < 1.0, "{sb:?}");
+    assert!(light(&b) <= 1.5, "worst light {} mm", light(&b));
 }
