@@ -14,11 +14,12 @@
 //!   observation selected under the noisy range normals may be past the terminator or grazing
 //!   under the fitted ones, where the renderer or camera clamped it and the smooth model would
 //!   be biased, so each round drops those and fits again. The raw range map enters every round
-//!   as a weak measurement ([`RangePrior`], [`RANGE_SIGMA_MM`] against [`IMAGE_SIGMA`]).
+//!   as a weak measurement ([`RangePrior`], [`RANGE_SIGMA_MM`] against [`IMAGE_SIGMA`]); a
+//!   start made from the images (no `range.npy`, `fit::start`) is no measurement and does not.
 //!
 //! The measurements behind each choice are in docs/estimator.md.
 
-use super::gauge::intensity_reference;
+use super::gauge::{intensity_reference, scene_scale};
 use super::minimize::lm_pcg::solve_shape;
 use super::minimize::reflectance::solve_reflectance;
 use super::minimize::{
@@ -63,6 +64,21 @@ pub struct Input<'a> {
     pub maps: &'a ShapeMaps,
     /// The calibration in force at capture.
     pub in_force: Calibration,
+    /// What fixes the shape's absolute distances.
+    pub anchor: Anchor,
+}
+
+/// What `maps.range` is, and so what fixes the scene scale of a shape fit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Anchor {
+    /// A range finder's measurement: the shape fit keeps it as a weak prior, which also fixes
+    /// the scale.
+    Range,
+    /// A start made from the images themselves (`fit::start`): a guess from the same data, so
+    /// no prior ties the shape to it; after every round the scene-scale gauge puts the
+    /// nearest fitted point (`fit::start::nearest`) at this distance (mm), the start's rule,
+    /// so that the fitted shape and lights keep the scale of the configured object.
+    NearestPoint(f64),
 }
 
 /// What a shape fit adds to the outputs.
@@ -308,13 +324,20 @@ fn full(
         let sp = ShapeProblem::new(&current, &shape, &lights_of_current)?;
         reference = Some(sp.block.reference());
         let lambda0 = sp.lambda_from(&shape)?;
-        let prior = RangePrior::new(sp.lambda_from(recorded)?, IMAGE_SIGMA, RANGE_SIGMA_MM);
+        let prior = match input.anchor {
+            Anchor::Range => Some(RangePrior::new(
+                sp.lambda_from(recorded)?,
+                IMAGE_SIGMA,
+                RANGE_SIGMA_MM,
+            )),
+            Anchor::NearestPoint(_) => None,
+        };
         let (ss, o) = solve_shape(
             &sp,
             &solution.set,
             &calibration,
             &lambda0,
-            Some(&prior),
+            prior.as_ref(),
             &stage,
             rec,
             control,
@@ -331,16 +354,21 @@ fn full(
         outcome = o;
         damping = Some(ss.damping);
         calibration = ss.calibration;
+        let mut lambda = ss.lambda;
+        if let Anchor::NearestPoint(nearest) = input.anchor {
+            let low = super::start::nearest(&lambda);
+            let mean = lambda.iter().sum::<f64>() / lambda.len().max(1) as f64;
+            let centre = shape.camera.centre();
+            scene_scale(&centre, mean * nearest / low, &mut lambda, &mut calibration);
+        }
         let w = shape.camera.width() as usize;
-        for (&(u, v), &l) in sp.node_pixels().iter().zip(&ss.lambda) {
+        for (&(u, v), &l) in sp.node_pixels().iter().zip(&lambda) {
             shape.range[v as usize * w + u as usize] = l as f32;
         }
         nodes = sp.node_pixels().to_vec();
-        let at = sp
-            .observations_at(&ss.lambda, &calibration)
-            .ok_or_else(|| {
-                FitError::Data("the fitted shape has a pixel without a normal".into())
-            })?;
+        let at = sp.observations_at(&lambda, &calibration).ok_or_else(|| {
+            FitError::Data("the fitted shape has a pixel without a normal".into())
+        })?;
         solution = ss.solution;
         let (next, dropped) = retain_usable(&at);
         tracing::info!(
