@@ -228,6 +228,11 @@ struct SynthArgs {
     /// Render cast shadows (the model has none).
     #[arg(long)]
     cast_shadows: bool,
+    /// How the lamps' light falls off with distance: `inverse-square` (default: the config's
+    /// `[calibration] falloff`) or `none` (the paper's eq 18, the scenes before fall-off).
+    /// Recorded in session.json's calibration, so `fit` models what was rendered.
+    #[arg(long, value_enum)]
+    falloff: Option<cmd::fit::FalloffArg>,
     /// Config file (TOML); the embedded default when omitted.
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
@@ -411,6 +416,7 @@ fn fit_bench(args: FitBenchArgs) -> anyhow::Result<()> {
                 range_holes: false,
                 range_spikes: false,
                 cast_shadows: false,
+                falloff: None,
                 config: None,
             })?;
             (dir, true)
@@ -462,6 +468,13 @@ fn synth(args: SynthArgs) -> anyhow::Result<()> {
     spec.range_holes |= args.range_holes;
     spec.range_spikes |= args.range_spikes;
     spec.cast_shadows |= args.cast_shadows;
+    if let Some(f) = args.falloff {
+        let f = f.model();
+        config.calibration.falloff = f;
+        if let Some(rig) = &mut config.camera.synthetic.rig_calibration {
+            rig.falloff = f;
+        }
+    }
     match args.size {
         SizeArg::Small => Size::Small.apply(&mut config.camera),
         SizeArg::Paper => Size::Paper.apply(&mut config.camera),

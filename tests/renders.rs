@@ -173,11 +173,18 @@ fn every_render_loads_and_its_truth_is_consistent() {
     }
 }
 
-/// `fit --estimate full` on the vase render finishes with a finite RMS and a report; the
-/// figures are printed for docs/renders.md (run with `--nocapture`).
+/// `fit --estimate full` (inverse-square fall-off, cast shadows) on the vase render, against
+/// the renderer's truth. Issue 13's targets (normals 1 deg, lights 3 mm, eta 1%, RMS within
+/// 15% of the noise) are not met yet; these bounds pin what fall-off and shadows bought, with
+/// some margin over what was measured (docs/renders.md): without fall-off the same fit gave
+/// eta ratios 30-42% off, the worst light 263 mm, normals 2.2 deg and RMS 1.6x the noise.
 #[test]
-fn full_fit_on_a_render_finishes_and_prints_its_figures() {
-    fit_and_print("mitsuba-vase", 1);
+fn full_fit_on_a_render_models_the_falloff() {
+    let fit = fit_and_print("mitsuba-vase", 1, FitOptions::default());
+    assert!(fit.eta_ratio_error <= 0.03, "{fit:?}");
+    assert!(fit.rms_over_noise <= 1.5, "{fit:?}");
+    assert!(fit.normal_error_deg <= 1.7, "{fit:?}");
+    assert!(fit.worst_light_mm <= 120.0, "{fit:?}");
 }
 
 /// The same on every render (slow in a debug build): `cargo test --release --test renders --
@@ -185,19 +192,43 @@ fn full_fit_on_a_render_finishes_and_prints_its_figures() {
 #[test]
 #[ignore = "minutes: fits all three renders; run for the figures of docs/renders.md"]
 fn full_fit_on_every_render_prints_its_figures() {
+    use btfrig::geometry::Falloff;
     for (name, specular_bases) in [("mitsuba-vase", 1), ("mitsuba-tile", 1), ("mitsuba-jar", 2)] {
-        fit_and_print(name, specular_bases);
+        for (falloff, shadows) in [
+            (Falloff::InverseSquare, true),
+            (Falloff::InverseSquare, false),
+            (Falloff::None, true),
+        ] {
+            println!("{name}: falloff {falloff:?}, shadows {shadows}");
+            let options = FitOptions {
+                falloff: Some(falloff),
+                shadows,
+                ..FitOptions::default()
+            };
+            fit_and_print(name, specular_bases, options);
+        }
     }
 }
 
-fn fit_and_print(name: &str, specular_bases: usize) {
+/// What a fit on a render got right, against the renderer's truth.
+#[derive(Debug)]
+#[allow(dead_code)] // Read through `Debug` in the assertions' messages.
+struct RenderFit {
+    rms_over_noise: f64,
+    normal_error_deg: f64,
+    worst_light_mm: f64,
+    /// The largest relative error of a fitted eta ratio to the reference height.
+    eta_ratio_error: f64,
+}
+
+fn fit_and_print(name: &str, specular_bases: usize, options: FitOptions) -> RenderFit {
     let dir = session(name);
     let out = std::env::temp_dir().join(format!("btfrig-renders-{name}-{}", std::process::id()));
     let options = FitOptions {
         estimate: Estimate::Full,
         specular_bases,
         images: false,
-        ..FitOptions::default()
+        ..options
     };
     let report = fit_session(&dir, &out, &options, &|_| {}, &Cancel::new()).expect("fit");
     assert!(
@@ -215,6 +246,7 @@ fn fit_and_print(name: &str, specular_bases: usize) {
     heights.dedup();
     let reference = report.eta_reference_height.unwrap_or(heights[0]);
     let ratio = |c: &btfrig::geometry::Calibration, h: usize| c.eta[h] / c.eta[reference];
+    let mut eta_ratio_error: f64 = 0.0;
     let ratios: Vec<String> = heights
         .iter()
         .map(|&h| {
@@ -222,6 +254,7 @@ fn fit_and_print(name: &str, specular_bases: usize) {
                 ratio(&report.calibration, h),
                 ratio(&t.manifest.calibration, h),
             );
+            eta_ratio_error = eta_ratio_error.max((fitted / want - 1.0).abs());
             format!(
                 "h{h} {fitted:.3} (true {want:.3}, error {:+.1}%)",
                 100.0 * (fitted / want - 1.0)
@@ -255,4 +288,10 @@ fn fit_and_print(name: &str, specular_bases: usize) {
         );
     }
     let _ = std::fs::remove_dir_all(&out);
+    RenderFit {
+        rms_over_noise: report.rms / noise,
+        normal_error_deg: truth.normal_error_deg_median,
+        worst_light_mm: truth.light_position_error_mm_max,
+        eta_ratio_error,
+    }
 }

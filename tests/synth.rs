@@ -88,7 +88,11 @@ fn rms_truth_and_initial(kind: SceneKind, stride: usize) -> (Rms, Rms, f64) {
     for p in plan.positions.iter().step_by(stride) {
         let image = cam.frame(p.height, p.angle_deg).expect("frame");
         let true_light = cam.true_light(p.height, p.angle_deg).expect("light");
-        let commanded = Light::fixed(p.light_object.into(), in_force.eta[p.height]);
+        let commanded = Light::fixed(
+            p.light_object.into(),
+            in_force.eta[p.height],
+            in_force.falloff,
+        );
         for (k, &i) in truth.pixels.iter().enumerate() {
             let (u, v) = ((i % truth.width) as u32, (i / truth.width) as u32);
             let px = image.get_pixel(u, v).0;

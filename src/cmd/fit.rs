@@ -201,6 +201,16 @@ pub struct FitOptionArgs {
     /// difference) and report.json's `holdout` (at most half of the frames).
     #[arg(long, value_name = "K", default_value_t = 0)]
     pub holdout: usize,
+    /// How the lamps' light falls off with distance: `inverse-square` (a point lamp, as real
+    /// bulbs are) or `none` (the paper's eq 18: constant over the sweep). Default: the model
+    /// of the session's calibration in force, which is inverse-square unless the session was
+    /// made with `synth --falloff none`.
+    #[arg(long, value_enum)]
+    pub falloff: Option<FalloffArg>,
+    /// Keep observations whose lamp the object itself hides (by default they are excluded,
+    /// re-tested on the fitted shape after every round).
+    #[arg(long)]
+    pub no_shadows: bool,
 }
 
 impl FitOptionArgs {
@@ -222,6 +232,8 @@ impl FitOptionArgs {
             specular_bases: self.specular_bases,
             images: !self.no_images,
             holdout: self.holdout,
+            falloff: self.falloff.map(FalloffArg::model),
+            shadows: !self.no_shadows,
             ..FitOptions::default()
         };
         if let Some(n) = self.max_iterations {
@@ -240,6 +252,23 @@ pub enum EstimateArg {
     Full,
     Auto,
     Calibration,
+}
+
+/// `--falloff`.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum FalloffArg {
+    InverseSquare,
+    None,
+}
+
+impl FalloffArg {
+    /// The model it names.
+    pub fn model(self) -> btfrig::geometry::Falloff {
+        match self {
+            FalloffArg::InverseSquare => btfrig::geometry::Falloff::InverseSquare,
+            FalloffArg::None => btfrig::geometry::Falloff::None,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]

@@ -3,7 +3,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::HEIGHTS;
-use crate::geometry::Calibration;
+use crate::geometry::{Calibration, Falloff};
 
 /// `[calibration]`: the calibration in force, as in `geometry::Calibration` (eq 17, 18). Its
 /// schema (`ToSchema`) describes it in the scan service's OpenAPI document.
@@ -16,6 +16,9 @@ pub struct CalibrationConfig {
     pub t: [f64; 3],
     /// Relative intensity per lamp height.
     pub eta: [f64; HEIGHTS],
+    /// The fall-off model `eta` is measured under: `inverse-square` (a point lamp, the
+    /// default) or `none` (the paper's eq 18).
+    pub falloff: Falloff,
 }
 
 impl Default for CalibrationConfig {
@@ -30,6 +33,7 @@ impl From<Calibration> for CalibrationConfig {
             q: c.q,
             t: c.t,
             eta: c.eta,
+            falloff: c.falloff,
         }
     }
 }
@@ -41,6 +45,7 @@ impl CalibrationConfig {
             q: self.q,
             t: self.t,
             eta: self.eta,
+            falloff: self.falloff,
         }
     }
 }

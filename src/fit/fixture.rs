@@ -8,7 +8,7 @@ use rayon::prelude::*;
 
 use super::observations::{FrameInfo, Observations, Selection, ShapeMaps};
 use super::problem::BasisSet;
-use crate::geometry::Camera;
+use crate::geometry::{Camera, Falloff};
 use crate::model::{predict, Basis, Light};
 use crate::rng::{SplitMix64, GOLDEN};
 
@@ -170,7 +170,7 @@ pub fn sphere(spec: &SphereSpec) -> Synthetic {
                 index: frames.len(),
                 file: format!("frames/{:04}.png", frames.len()),
                 height: hi,
-                light: Light::fixed(pos, 1.0),
+                light: Light::fixed(pos, 1.0, Falloff::InverseSquare),
             });
         }
     }

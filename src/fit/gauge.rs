@@ -6,15 +6,28 @@
 //! | colour | `(c s_m, c d_m, w_m / c)` for one basis `m` | during a solve, the colour's largest channel is held ([`BasisSet::anchored`]); after it, [`colour`]: the median weight of each basis with a free colour over the pixels where it is active is 1 |
 //! | intensity | `(c eta_h for every h, w / c)` | [`intensity_reference`]: `eta` of the height with most frames is held at its value in force; only ratios are measured |
 //! | unused heights | `eta_h` of a height with no frame | held at its value ([`intensity_reference`] leaves it out of the free heights) |
-//! | scene scale | `lambda -> c lambda`, `Q -> c Q` (`q -> sqrt(c) q`), `t -> c t + (1 - c) v` about the camera centre `v` | without a range prior, after every accepted shape step, [`scene_scale`] puts the mean `lambda` back to the range map's; with one, the range data's absolute scale fixes it (the prior is not invariant) and the rule is not applied; a start from the images (no range data, no prior) is re-scaled after every shape round so that the nearest fitted point keeps the configured object's distance ([`crate::fit::strategy::Anchor`]) |
+//! | scene scale | `lambda -> c lambda`, `Q -> c Q` (`q -> sqrt(c) q`), `t -> c t + (1 - c) v` about the camera centre `v`; with inverse-square fall-off every lamp is then `c` times further from its points, so also `eta_h -> c² eta_h` for every `h` | without a range prior, after every accepted shape step, [`scene_scale`] puts the mean `lambda` back to the range map's; with one, the range data's absolute scale fixes it (the prior is not invariant) and the rule is not applied; a start from the images (no range data, no prior) is re-scaled after every shape round so that the nearest fitted point keeps the configured object's distance ([`crate::fit::strategy::Anchor`]) |
 //!
 //! The colour gauge must be held during a solve, not left to the damping: the weights' ridge
 //! (part of the objective, see [`crate::fit::linear::Pseudo::penalty`]) is smaller for larger
 //! `s` and smaller weights, so along the gauge the objective creeps down for ever (measured:
 //! the shape fit spent dozens of iterations growing `s` 3000-fold, each lowering E by 2e-5).
 //! The truth comparison applies the after-solve rule to the true weights, so errors compare
-//! in one convention. The scene-scale invariance is exact because eq 2 has no fall-off: every point
-//! and light moves along its ray from `v`, every direction is unchanged.
+//! in one convention. The scene-scale invariance is exact: every point and light moves along its ray
+//! from `v`, so every direction is unchanged, and every lamp-to-point distance is `c` times
+//! what it was. Without fall-off (eq 18) that is all. With inverse-square fall-off the
+//! irradiance drops by `1/c²`, which either the weights (`w -> c² w`) or the intensities
+//! (`eta -> c² eta`) can make up. [`scene_scale`] moves the intensities, all heights alike, so
+//! the weights, their ridge and the ratios between heights are unchanged and the move stays an
+//! exact invariance of the objective (the ridge `rho |w|²` would break one through the
+//! weights); the intensity gauge's reference `eta` then takes the new scale, and only ratios
+//! are measured anyway.
+//!
+//! Fall-off adds a near-gauge: the lamps' scale about the object (`Q -> c Q`) changes every
+//! distance by about `c`, which the weights absorb as `c²`; only the object's extent (parallax,
+//! the fall-off across it) tells the scales apart. Any term that is not invariant under
+//! `w -> c² w` pulls along it, which is why the weights' ridge must stay far below the noise
+//! ([`crate::fit::linear::weights::TIKHONOV`]).
 //!
 //! Weakly determined but not a gauge: the lights' distance from the object against a
 //! compensating smooth shape change (parallax tells them apart; the range prior ties it too).
@@ -92,8 +105,8 @@ pub fn colour(set: &mut BasisSet, weights: &mut [f64], energy: &[f64]) {
     }
 }
 
-/// The scene-scale gauge: move `(lambda, q, t)` along the exact invariance about the camera
-/// centre `centre` so that the mean `lambda` is `mean0`.
+/// The scene-scale gauge: move `(lambda, q, t)` (and, under fall-off, `eta`) along the exact
+/// invariance about the camera centre `centre` so that the mean `lambda` is `mean0`.
 pub fn scene_scale(centre: &Vector3<f64>, mean0: f64, lambda: &mut [f64], calib: &mut Calibration) {
     let mean = lambda.iter().sum::<f64>() / lambda.len().max(1) as f64;
     let c = mean0 / mean;
@@ -109,6 +122,11 @@ pub fn scene_scale(centre: &Vector3<f64>, mean0: f64, lambda: &mut [f64], calib:
     }
     for (t, v) in calib.t.iter_mut().zip(centre.iter()) {
         *t = c * *t + (1.0 - c) * v;
+    }
+    if calib.falloff.is_on() {
+        for e in &mut calib.eta {
+            *e *= c * c;
+        }
     }
 }
 

@@ -56,6 +56,9 @@ pub struct Counts {
     pub unusable_observations: usize,
     /// Usable observations left out because a channel was at or above saturation.
     pub saturated_observations: usize,
+    /// Usable observations left out because the object hides their lamp (a cast shadow of the
+    /// fitted shape, [`crate::fit::shadows`]).
+    pub shadowed_observations: usize,
     /// Observations kept.
     pub observations: usize,
     /// Pixels kept.
@@ -574,7 +577,7 @@ mod tests {
             index: i,
             file: format!("frames/{i:04}.png"),
             height: 0,
-            light: Light::fixed(l, 1.0),
+            light: Light::fixed(l, 1.0, crate::geometry::Falloff::None),
         }
     }
 

@@ -6,6 +6,7 @@ use serde::{Deserialize, Serialize};
 
 use super::linear::MAX_BASES;
 use super::FitError;
+use crate::geometry::Falloff;
 
 /// A method that ran, as report.json's `solver` names it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -175,6 +176,12 @@ pub struct FitOptions {
     /// Frames held out of the fit, spread over heights and angles ([`crate::fit::holdout`]),
     /// to compare the fitted model with under their lamps (0: none).
     pub holdout: usize,
+    /// The lamps' fall-off model; `None`: the one of the session's calibration in force
+    /// (inverse-square unless the session says otherwise).
+    pub falloff: Option<Falloff>,
+    /// Exclude observations in a cast shadow of the current shape ([`crate::fit::shadows`]),
+    /// re-selected after every shape round.
+    pub shadows: bool,
 }
 
 impl Default for FitOptions {
@@ -189,6 +196,8 @@ impl Default for FitOptions {
             frames: Vec::new(),
             images: true,
             holdout: 0,
+            falloff: None,
+            shadows: true,
         }
     }
 }

@@ -31,6 +31,7 @@ use super::problem::{
     interior, BasisSet, CalibrationProblem, RangePrior, ReflectanceProblem, ShadingTable,
     ShapeProblem,
 };
+use super::shadows::drop_shadowed;
 use super::FitError;
 use crate::geometry::Calibration;
 
@@ -286,7 +287,15 @@ fn full(
     // The selection was made under the raw range normals (10-20 degrees off); the
     // observations unusable under the smoothed ones (mostly clamped past the terminator)
     // would pull the first round away.
-    let first = retain_usable(&with_geometry(&before, &start_maps)).0;
+    let mut first = retain_usable(&with_geometry(&before, &start_maps)).0;
+    if options.shadows {
+        let (lit, shadowed) = drop_shadowed(&first, &start_maps);
+        tracing::info!(
+            shadowed,
+            "observations in cast shadows of the start shape dropped"
+        );
+        first = lit;
+    }
     let (mut solution, mut outcome) = start(&first, options, solver, rec, control)?;
     let rms_reflectance_only = Some((outcome.cost / outcome.residuals as f64).sqrt());
     let mut method = solver.solver.method();
@@ -370,14 +379,22 @@ fn full(
             FitError::Data("the fitted shape has a pixel without a normal".into())
         })?;
         solution = ss.solution;
-        let (next, dropped) = retain_usable(&at);
+        let (mut next, mut dropped) = retain_usable(&at);
+        fitted_obs = Some(at);
+        if stops(&outcome) || last {
+            break;
+        }
+        if options.shadows {
+            let (lit, shadowed) = drop_shadowed(&next, &shape);
+            next = lit;
+            dropped += shadowed;
+        }
         tracing::info!(
             round,
             dropped,
             "observations re-selected under the fitted shape"
         );
-        fitted_obs = Some(at);
-        if stops(&outcome) || last || (dropped == 0 && tolerance <= tight) {
+        if dropped == 0 && tolerance <= tight {
             break;
         }
         // Nothing dropped: the same observations once more, to the tight tolerance.

@@ -1,6 +1,14 @@
 //! The rig calibration: eq 17 (a non-unit quaternion scale-rotation plus a translation that maps
 //! commanded light positions from the rig frame into the object frame) and eq 18 (one intensity
-//! per lamp height).
+//! per lamp height), and how a lamp's irradiance falls off with distance.
+//!
+//! # Fall-off
+//! The paper's eq 18 takes a lamp's distance to the object as constant while the rig rotates:
+//! the irradiance at a surface point is `eta_h`. With a 500-600 mm radius and a 100-200 mm
+//! object it is not, so the default model is a point lamp with inverse-square fall-off:
+//! `eta_h (D0 / |l' - x|)^2`, `D0 = FALLOFF_REFERENCE_MM`. `D0` only fixes the unit of `eta`
+//! (the irradiance at `D0`); another `D0` would rescale every `eta` by one factor, which the
+//! intensity gauge absorbs.
 
 use nalgebra::{Matrix3, Matrix3x4, Vector3};
 use serde::{Deserialize, Serialize};
@@ -8,7 +16,59 @@ use serde::{Deserialize, Serialize};
 /// Number of lamp heights on the rig.
 pub const HEIGHTS: usize = 6;
 
-/// The calibration in force for a rig: `l_object = Q(q) l_rig + t`, intensity `eta[h]` per height.
+/// The distance at which a lamp's irradiance is `eta` under inverse-square fall-off (mm).
+pub const FALLOFF_REFERENCE_MM: f64 = 600.0;
+
+/// How a lamp's irradiance at a surface point depends on its distance.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "kebab-case")]
+pub enum Falloff {
+    /// A point lamp: `eta (D0 / d)^2` at distance `d` (the physics of a real bulb).
+    #[default]
+    InverseSquare,
+    /// The paper's eq 18: `eta`, whatever the distance.
+    None,
+}
+
+impl Falloff {
+    /// Every fall-off model, for `--help` and error messages.
+    pub const NAMES: [&'static str; 2] = ["inverse-square", "none"];
+
+    /// The model's name as configs and reports spell it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Falloff::InverseSquare => "inverse-square",
+            Falloff::None => "none",
+        }
+    }
+
+    /// The model named `name` ([`Falloff::NAMES`]).
+    pub fn from_name(name: &str) -> Option<Falloff> {
+        match name {
+            "inverse-square" => Some(Falloff::InverseSquare),
+            "none" => Some(Falloff::None),
+            _ => None,
+        }
+    }
+
+    /// The irradiance factor at squared distance `d2` (mm²) from the lamp.
+    #[inline]
+    pub fn factor(self, d2: f64) -> f64 {
+        match self {
+            Falloff::InverseSquare => FALLOFF_REFERENCE_MM * FALLOFF_REFERENCE_MM / d2,
+            Falloff::None => 1.0,
+        }
+    }
+
+    /// Whether the factor depends on the distance at all.
+    #[inline]
+    pub fn is_on(self) -> bool {
+        self != Falloff::None
+    }
+}
+
+/// The calibration in force for a rig: `l_object = Q(q) l_rig + t`, intensity `eta[h]` per
+/// height, under the fall-off model `falloff` (which gives `eta` its meaning).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Calibration {
     /// Non-unit quaternion (q0 scalar part first); `Q(q)` is `|q|^2` times a rotation.
@@ -17,6 +77,10 @@ pub struct Calibration {
     pub t: [f64; 3],
     /// Relative light intensity per lamp height (eq 18), 1.0 when uncalibrated.
     pub eta: [f64; HEIGHTS],
+    /// The fall-off model `eta` is measured under. A record without it (written before
+    /// fall-off existed) reads as the default, inverse-square: a real rig's physics.
+    #[serde(default)]
+    pub falloff: Falloff,
 }
 
 impl Default for Calibration {
@@ -26,12 +90,19 @@ impl Default for Calibration {
 }
 
 impl Calibration {
-    /// No correction: lights exactly where they were commanded, all intensities 1.
+    /// No correction: lights exactly where they were commanded, all intensities 1, with
+    /// inverse-square fall-off.
     pub const IDENTITY: Calibration = Calibration {
         q: [1.0, 0.0, 0.0, 0.0],
         t: [0.0; 3],
         eta: [1.0; HEIGHTS],
+        falloff: Falloff::InverseSquare,
     };
+
+    /// This calibration under the fall-off model `falloff`.
+    pub fn with_falloff(self, falloff: Falloff) -> Calibration {
+        Calibration { falloff, ..self }
+    }
 
     /// The scale-rotation matrix `Q(q)` of eq 17 (not normalised: `det Q = |q|^6`).
     pub fn scale_rotation(&self) -> Matrix3<f64> {

@@ -5,5 +5,5 @@
 pub mod calibration;
 pub mod camera;
 
-pub use calibration::Calibration;
+pub use calibration::{Calibration, Falloff, FALLOFF_REFERENCE_MM};
 pub use camera::Camera;

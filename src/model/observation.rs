@@ -10,7 +10,7 @@ use nalgebra::{Matrix3, Matrix3x4, Vector3};
 use super::basis::{basis_response, basis_value, Basis};
 use super::normal::{PixelGeometry, SurfacePoint, OWN};
 use super::shading::{shading, shading_jacobian, Shading};
-use crate::geometry::Calibration;
+use crate::geometry::{Calibration, Falloff};
 
 /// One image's light, in the object frame, with what the Jacobian needs (built once per image).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -21,6 +21,8 @@ pub struct Light {
     pub d_position_dq: Matrix3x4<f64>,
     /// `eta_h` of the bulb's height (eq 18).
     pub eta: f64,
+    /// How the irradiance falls off with the distance to the lamp.
+    pub falloff: Falloff,
 }
 
 impl Light {
@@ -36,15 +38,40 @@ impl Light {
             position: calib.apply(l_rig),
             d_position_dq: calib.apply_jacobian_q(l_rig),
             eta,
+            falloff: calib.falloff,
         })
     }
 
     /// A light known directly in the object frame (`dl'/dq` zero: no calibration to refine).
-    pub fn fixed(position: Vector3<f64>, eta: f64) -> Light {
+    pub fn fixed(position: Vector3<f64>, eta: f64, falloff: Falloff) -> Light {
         Light {
             position,
             d_position_dq: Matrix3x4::zeros(),
             eta,
+            falloff,
+        }
+    }
+
+    /// The irradiance at surface point `x`: `eta` times the fall-off factor. This is the
+    /// `eta` every basis response is scaled by.
+    #[inline]
+    pub fn irradiance_at(&self, x: &Vector3<f64>) -> f64 {
+        match self.falloff {
+            Falloff::None => self.eta,
+            f => self.eta * f.factor((self.position - x).norm_squared()),
+        }
+    }
+
+    /// `d ln(irradiance) / dx` at `x` (`-` that is the derivative in the light position):
+    /// `2 (l - x) / |l - x|^2` under inverse-square fall-off, zero without.
+    #[inline]
+    pub fn log_irradiance_gradient_x(&self, x: &Vector3<f64>) -> Vector3<f64> {
+        match self.falloff {
+            Falloff::None => Vector3::zeros(),
+            Falloff::InverseSquare => {
+                let d = self.position - x;
+                d * (2.0 / d.norm_squared())
+            }
         }
     }
 }
@@ -69,9 +96,10 @@ pub fn predict(
 ) -> Prediction {
     assert_eq!(bases.len(), weights.len(), "one weight per basis");
     let s = shading(&point.n, &point.x, &point.camera, &light.position);
+    let e = light.irradiance_at(&point.x);
     let mut rgb = Vector3::zeros();
     for (b, w) in bases.iter().zip(weights) {
-        rgb += basis_value(b, light.eta, &s) * *w;
+        rgb += basis_value(b, e, &s) * *w;
     }
     Prediction { rgb, shading: s }
 }
@@ -143,14 +171,13 @@ pub fn observation_jacobian(
     );
     let p = &pixel.point;
     let sj = shading_jacobian(&p.n, &p.x, &p.camera, &light.position);
+    let e = light.irradiance_at(&p.x);
     let mut prediction = Vector3::zeros();
     let mut d_shading = Matrix3::zeros();
-    let mut d_eta = Vector3::zeros();
     for ((b, &w), out) in bases.iter().zip(weights).zip(basis_out.iter_mut()) {
-        let resp = basis_response(b, light.eta, &sj.value);
+        let resp = basis_response(b, e, &sj.value);
         prediction += resp.m * w;
         d_shading += resp.d_shading * w;
-        d_eta += resp.d_eta * w;
         *out = BasisBlock {
             d_weight: resp.m,
             d_diffuse: resp.d_diffuse * w,
@@ -158,6 +185,10 @@ pub fn observation_jacobian(
             d_rho: resp.d_rho * w,
         };
     }
+    // The prediction is linear in the irradiance `e = eta f(|l - x|)`: `dr/deta = i / eta`,
+    // and the fall-off adds `i (d ln f / dx)^T` to `dr/dx` and its negative to `dr/dl`.
+    let d_eta = prediction / light.eta;
+    let g = light.log_irradiance_gradient_x(&p.x);
     let mut d_lambda = [Vector3::zeros(); 5];
     for (k, out) in d_lambda.iter_mut().enumerate() {
         let mut ds = sj.d_n * pixel.d_n[k];
@@ -166,7 +197,8 @@ pub fn observation_jacobian(
         }
         *out = d_shading * ds;
     }
-    let d_l = d_shading * sj.d_l;
+    d_lambda[OWN] += prediction * g.dot(&pixel.ray);
+    let d_l = d_shading * sj.d_l - prediction * g.transpose();
     ObservationJacobian {
         residual: prediction - observed,
         shading: sj.value,
@@ -437,6 +469,27 @@ mod tests {
                 o.rhos = [rng.uniform(-100.0, -2.0), rng.uniform(-100.0, -2.0)];
                 scene(&mut rng, &cam, o).check_all();
             }
+        }
+    }
+
+    /// Every test scene has inverse-square fall-off (`Calibration::IDENTITY`'s); this one
+    /// checks the paper's eq 18 without it, and that fall-off changes what it should.
+    #[test]
+    fn gradients_without_falloff_and_the_falloff_factor() {
+        let cam = camera();
+        let mut rng = SeededRng::new(101);
+        for stencil in stencils() {
+            let mut s = scene(&mut rng, &cam, Opts::new(stencil));
+            let with = s.residual() + s.observed;
+            s.calib.falloff = Falloff::None;
+            s.check_all();
+            let without = s.residual() + s.observed;
+            // Same shading, scaled by (D0 / d)^2.
+            let light = Light::from_calibration(&s.calib, s.l_rig, s.height).expect("height");
+            let point = surface_point(&s.centre, &s.stencil, &s.rays, &s.lambdas).expect("point");
+            let d2 = (light.position - point.x).norm_squared();
+            let factor = crate::geometry::FALLOFF_REFERENCE_MM.powi(2) / d2;
+            assert!((with - without * factor).amax() < 1e-12 * with.amax().max(1.0));
         }
     }
 

@@ -14,6 +14,7 @@ use super::RelightError;
 use crate::fit::load::{encoding_for, read_frame};
 use crate::fit::observations::pixel_geometry;
 use crate::fitted::Fitted;
+use crate::geometry::Falloff;
 use crate::model::Light;
 use crate::session::npy::Array;
 
@@ -64,7 +65,8 @@ pub fn parse_lamp(text: &str) -> Result<Light, String> {
     if !(eta.is_finite() && eta > 0.0) {
         return Err(format!("{text:?}: the intensity must be finite and > 0"));
     }
-    Ok(Light::fixed(position, eta))
+    // Fall-off as the fit was made under is set by `render_fit`.
+    Ok(Light::fixed(position, eta, Falloff::InverseSquare))
 }
 
 /// What to render.
@@ -118,7 +120,16 @@ pub struct FrameComparison {
 /// Render as asked and write the PNG(s).
 pub fn render_fit(req: &RenderRequest) -> Result<RenderOutcome, RelightError> {
     let fitted = crate::fitted::open(&req.fit, req.session.as_deref())?;
-    let mut lamps = req.lamps.clone();
+    // The lamps fall off with distance as the fit's lamps did, so that `eta` and the weights
+    // mean what they meant in the fit.
+    let mut lamps: Vec<Light> = req
+        .lamps
+        .iter()
+        .map(|l| Light {
+            falloff: fitted.calibration.falloff,
+            ..*l
+        })
+        .collect();
     let frame = match req.frame {
         Some(index) => {
             let record = fitted.frame(index)?.clone();

@@ -60,7 +60,8 @@ pub fn shade(
         if !s.usable() {
             continue;
         }
-        let abq = [lamp.eta * s.cos_beta, lamp.eta / s.cos_gamma, s.alpha2];
+        let e = lamp.irradiance_at(&point.x);
+        let abq = [e * s.cos_beta, e / s.cos_gamma, s.alpha2];
         sum += predict_fast(bases, w, &abq);
         lit = true;
     }
@@ -103,7 +104,7 @@ mod tests {
     use super::*;
     use crate::fit::observations::{pixel_geometry, ShapeMaps};
     use crate::fitted::WeightGrid;
-    use crate::geometry::Camera;
+    use crate::geometry::{Camera, Falloff};
     use crate::relight::shapes::{target_maps, Placement, Shape};
     use crate::relight::texture::{Patch, Region};
 
@@ -163,10 +164,10 @@ mod tests {
         let (maps, grid) = scene();
         let (pixels, _) = pixel_geometry(&maps);
         let lamps = [
-            Light::fixed(Vector3::new(300.0, 200.0, 150.0), 1.0),
-            Light::fixed(Vector3::new(200.0, -300.0, -50.0), 0.6),
+            Light::fixed(Vector3::new(300.0, 200.0, 150.0), 1.0, Falloff::None),
+            Light::fixed(Vector3::new(200.0, -300.0, -50.0), 0.6, Falloff::None),
             // Behind the plane: never usable, adds nothing.
-            Light::fixed(Vector3::new(-300.0, 0.0, 0.0), 5.0),
+            Light::fixed(Vector3::new(-300.0, 0.0, 0.0), 5.0, Falloff::None),
         ];
         let img = render(&bases(), &pixels, &Texture::Own(&grid), &lamps, 64, 48);
         for px in &pixels {
@@ -207,7 +208,11 @@ mod tests {
         let mut diffuse = bases();
         diffuse[3].specular = Vector3::zeros();
         let diffuse = &diffuse[..];
-        let lamp = [Light::fixed(Vector3::new(600.0, 300.0, 300.0), 1.0)];
+        let lamp = [Light::fixed(
+            Vector3::new(600.0, 300.0, 300.0),
+            1.0,
+            Falloff::None,
+        )];
         let img = render(diffuse, &pixels, &Texture::Tiled(&patch), &lamp, 64, 48);
         let mut lit = 0;
         for px in &pixels {

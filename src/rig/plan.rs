@@ -607,6 +607,7 @@ mod tests {
             q: [0.99, 0.02, -0.03, 0.05],
             t: [12.0, -7.5, 20.0],
             eta: [1.0; 6],
+            ..Calibration::IDENTITY
         };
         c2.calibration = cal.into();
         let plan2 = Plan::from_config(&c2).expect("plan");

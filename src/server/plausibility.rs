@@ -129,6 +129,7 @@ mod tests {
             q: [0.99, 0.02, -0.03, 0.05],
             t: [5.0, -3.0, 2.0],
             eta: [1.0, 0.9, 1.1, 1.0, 1.2, 0.8],
+            ..Calibration::IDENTITY
         };
         for seed in 0..50 {
             for size in [&PAPER_OFFSET, &HARD_OFFSET] {

@@ -192,6 +192,7 @@ impl SyntheticCamera {
         Ok(Light::fixed(
             self.scene.true_light_position(l_rig),
             self.scene.calibration.eta[height],
+            self.scene.calibration.falloff,
         ))
     }
 

@@ -104,10 +104,11 @@ pub fn radiance(
             f64::INFINITY
         },
     };
+    let e = light.irradiance_at(&point.x);
     let rgb = bases
         .iter()
         .zip(weights)
-        .map(|(b, w)| basis_value(b, light.eta, &clamped) * *w)
+        .map(|(b, w)| basis_value(b, e, &clamped) * *w)
         .sum();
     (rgb, s)
 }

@@ -208,6 +208,7 @@ pub fn offset_calibration(seed: u64, in_force: &Calibration, size: &OffsetSize) 
         q: qe,
         t: te.into(),
         eta: [1.0; HEIGHTS],
+        falloff: in_force.falloff,
     };
     let mut eta = in_force.eta;
     for e in &mut eta {
@@ -217,6 +218,7 @@ pub fn offset_calibration(seed: u64, in_force: &Calibration, size: &OffsetSize) 
         q: quaternion_product(qe, in_force.q),
         t: offset.apply(Vector3::from(in_force.t)).into(),
         eta,
+        falloff: in_force.falloff,
     }
 }
 
@@ -230,6 +232,7 @@ mod tests {
             q: [0.99, 0.02, -0.03, 0.05],
             t: [5.0, -3.0, 2.0],
             eta: [1.0, 0.9, 1.1, 1.0, 1.2, 0.8],
+            ..Calibration::IDENTITY
         };
         for seed in 0..20 {
             let id = paper_calibration(seed, &Calibration::IDENTITY);

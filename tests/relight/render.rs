@@ -112,7 +112,10 @@ fn texture_transfer_tiles_the_patch_onto_other_shapes() {
     let d = files.centre.normalize();
     let side = nalgebra::Vector3::z().cross(&d).normalize();
     let lamp = (d * 0.5 + side * 0.75f64.sqrt()) * 1e6;
-    let light = format!("{},{},{}", lamp.x, lamp.y, lamp.z);
+    // Under inverse-square fall-off (the fit's) a lamp 1 km away needs the intensity that
+    // gives it the irradiance of one at the reference distance.
+    let intensity = (lamp.norm() / btfrig::geometry::FALLOFF_REFERENCE_MM).powi(2);
+    let light = format!("{},{},{},{intensity}", lamp.x, lamp.y, lamp.z);
     let out = f.scratch.join("plane.png");
     let o = btfrig(&[
         "render",

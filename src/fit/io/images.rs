@@ -48,7 +48,8 @@ pub fn render_frame(obs: &Observations, set: &BasisSet, weights: &[f64], f: usiz
         if !s.usable() {
             continue;
         }
-        let (a, b) = (light.eta * s.cos_beta, light.eta / s.cos_gamma);
+        let e = light.irradiance_at(&pt.x);
+        let (a, b) = (e * s.cos_beta, e / s.cos_gamma);
         let mut diffuse = Vector3::zeros();
         let mut specular = Vector3::zeros();
         for (bm, wm) in set.bases.iter().zip(&weights[p * n..(p + 1) * n]) {

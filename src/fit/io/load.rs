@@ -19,7 +19,7 @@ use crate::fit::observations::{
     sample_frame, Encoding, FrameInfo, Observations, RawPixels, Selection, ShapeMaps,
 };
 use crate::fit::FitError;
-use crate::geometry::{Calibration, Camera};
+use crate::geometry::{Calibration, Camera, Falloff};
 use crate::model::Light;
 use crate::session::format::{FrameRecord, Manifest};
 use crate::session::npy::Array;
@@ -84,18 +84,23 @@ impl Decoded {
 /// Load `dir`: manifest, mask, range and every frame (in parallel); `frame_done` is called once
 /// per frame read (for progress).
 pub fn load_session(dir: &Path, frame_done: &(dyn Fn() + Sync)) -> Result<Loaded, FitError> {
-    load_session_holding_out(dir, 0, frame_done)
+    load_session_holding_out(dir, 0, None, frame_done)
 }
 
 /// [`load_session`] with `holdout` frames kept out of the observations (and out of the start
 /// from the images), chosen by [`crate::fit::holdout::choose`]; they are in
-/// [`Loaded::held_out`].
+/// [`Loaded::held_out`]. `falloff`, if given, replaces the fall-off model of the session's
+/// calibration in force (`fit --falloff`), for the start from the images too.
 pub fn load_session_holding_out(
     dir: &Path,
     holdout: usize,
+    falloff: Option<Falloff>,
     frame_done: &(dyn Fn() + Sync),
 ) -> Result<Loaded, FitError> {
-    let manifest = Manifest::load(dir)?;
+    let mut manifest = Manifest::load(dir)?;
+    if let Some(f) = falloff {
+        manifest.calibration.falloff = f;
+    }
     let cam = &manifest.camera;
     let p = Matrix3x4::from_fn(|r, c| cam.projection[r][c]);
     let camera = Camera::new(p, cam.width, cam.height).map_err(|e| FitError::File {
@@ -235,6 +240,7 @@ pub fn frame_info(f: &FrameRecord, calibration: &Calibration) -> FrameInfo {
             d_position_dq,
             // Manifest validation keeps `height` below the number of heights.
             eta: calibration.eta[f.height],
+            falloff: calibration.falloff,
         },
     }
 }

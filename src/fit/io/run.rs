@@ -35,7 +35,7 @@ pub fn fit_session(
 ) -> Result<Report, FitError> {
     let start = Instant::now();
     options.validate()?;
-    let loaded = load_session_holding_out(session, options.holdout, &|| {})?;
+    let loaded = load_session_holding_out(session, options.holdout, options.falloff, &|| {})?;
     let load_seconds = start.elapsed().as_secs_f64();
     let mut warnings: Vec<String> = loaded
         .skipped_frames

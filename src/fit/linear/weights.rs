@@ -35,11 +35,16 @@ pub const MAX_BASES: usize = 8;
 pub const NO_SIGNAL: f64 = 1e-24;
 /// The ridge, relative to the pixel's observed energy `iᵀi`. A diffuse basis has unit colour,
 /// so its weight is the albedo (~100 in 8-bit units) and its column energy is ~`iᵀi / 10^4`:
-/// the albedo shrinks by ~`10^4 TIKHONOV` relative. A shrink of ~1% (the old ridge of 1e-6 of
-/// the largest diagonal) biased the rig calibration the joint fit recovers (exact shape, no
-/// image noise: worst light 0.74 mm, eta 0.25% off); this is ~1e-5. Measured on that test
-/// since: see `fit::tests::noise_free_calibration_fit_is_unbiased`.
-pub const TIKHONOV: f64 = 1e-9;
+/// the albedo shrinks by ~`10^4 TIKHONOV` relative, ~1e-8.
+///
+/// What matters more than the shrink is the ridge's share of the objective, `rho |w|²` against
+/// the residuals' `3 sigma²` per observation: about `TIKHONOV |i|² |w|² / (3 sigma²)`, ~1e-4
+/// here. Along a direction the data barely fix, any term that is not invariant pulls. At 1e-9
+/// the share was ~2.5%, and under inverse-square fall-off the ridge (which prefers small
+/// weights, so bright irradiance, so near lamps) pulled the lamps' scale 2.4-4.8% inward on
+/// the paper vase: worst light 17-35 mm, where 1e-12 gives 0.2-0.3 mm (docs/estimator.md).
+/// Without fall-off the same change took the median distance error from 0.099 to 0.013 mm.
+pub const TIKHONOV: f64 = 1e-12;
 /// A pixel whose smallest squared Cholesky pivot is below this is "regularised".
 pub const REGULARISED: f64 = 1e-4;
 /// Smallest acceptable Cholesky pivot² (else: eigen path).
@@ -415,8 +420,8 @@ mod tests {
         let i = DVector::from_fn(60, |_, _| rng.uniform(0.0, 5.0));
         let (w, st) = solve(&m, &i, &[0.0; 4]);
         assert_eq!(st.truncated, 1);
-        // The split is exact up to ~eps / TIKHONOV (the ridge is all that picks it).
-        assert!((w[1] - w[3]).abs() < 1e-7 * (1.0 + w[1].abs()), "{w:?}");
+        // The split is exact up to ~eps / TIKHONOV = 2e-4 (the ridge is all that picks it).
+        assert!((w[1] - w[3]).abs() < 1e-3 * (1.0 + w[1].abs()), "{w:?}");
         let sub = m.clone().remove_column(3);
         let reference = lstsq(&sub, &i);
         assert!((w[1] + w[3] - reference[1]).abs() < 1e-5 * (1.0 + reference[1].abs()));

@@ -219,8 +219,9 @@ impl<'a> CalibrationProblem<'a> {
                     .map(|k| {
                         let light = &lights[obs.frame_of[k] as usize];
                         let s = shading(&pt.n, &pt.x, &pt.camera, &light.position);
+                        let e = light.irradiance_at(&pt.x);
                         let pred: Vector3<f64> = (0..n)
-                            .map(|m| basis_value(&set.bases[m], light.eta, &s) * w[p * n + m])
+                            .map(|m| basis_value(&set.bases[m], e, &s) * w[p * n + m])
                             .sum();
                         (pred - observed(obs, k)).norm_squared()
                     })

@@ -87,6 +87,7 @@ impl CalibrationBlock {
                 position: calib.apply(l),
                 d_position_dq: calib.apply_jacobian_q(l),
                 eta: calib.eta[h],
+                falloff: calib.falloff,
             })
             .collect()
     }

@@ -32,8 +32,9 @@ pub(crate) fn basis_energy(
         for k in obs.range(p) {
             let light = &lights[obs.frame_of[k] as usize];
             let s = shading(&pt.n, &pt.x, &pt.camera, &light.position);
+            let irradiance = light.irradiance_at(&pt.x);
             for (m, bm) in set.bases.iter().enumerate() {
-                e[m] += basis_value(bm, light.eta, &s).norm_squared();
+                e[m] += basis_value(bm, irradiance, &s).norm_squared();
             }
         }
     });
@@ -77,9 +78,10 @@ impl NormalEquations {
             } else {
                 ne.min_cos_gamma.min(s.cos_gamma)
             };
+            let e = light.irradiance_at(&pt.x);
             let cols: [Vector3<f64>; MAX_BASES] = std::array::from_fn(|m| {
                 if m < n {
-                    basis_value(&bases[m], light.eta, &s)
+                    basis_value(&bases[m], e, &s)
                 } else {
                     Vector3::zeros()
                 }

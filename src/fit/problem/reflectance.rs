@@ -51,7 +51,8 @@ impl ShadingTable {
             for (k, o) in obs.range(p).zip(out.iter_mut()) {
                 let light = &obs.frames[obs.frame_of[k] as usize].light;
                 let s = shading(&pt.n, &pt.x, &pt.camera, &light.position);
-                *o = [light.eta * s.cos_beta, light.eta / s.cos_gamma, s.alpha2];
+                let e = light.irradiance_at(&pt.x);
+                *o = [e * s.cos_beta, e / s.cos_gamma, s.alpha2];
             }
         });
         ShadingTable { abq }

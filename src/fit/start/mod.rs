@@ -171,6 +171,7 @@ pub fn photometric_start(input: &Input<'_>) -> Result<Start, StartError> {
                     Sample {
                         lamp: lamp.position,
                         eta: lamp.eta,
+                        falloff: lamp.falloff,
                         grey: f64::from(grey),
                     }
                 })

@@ -16,6 +16,8 @@
 
 use nalgebra::{Matrix3, Vector3};
 
+use crate::geometry::Falloff;
+
 /// Samples darker than this fraction of a pixel's brightest are taken as unlit or shadowed.
 pub const DARK: f64 = 0.05;
 /// The fraction of the brightest samples (first round) or of the largest positive residuals
@@ -36,6 +38,8 @@ pub struct Sample {
     pub lamp: Vector3<f64>,
     /// The lamp's intensity (eq 18).
     pub eta: f64,
+    /// How its irradiance falls off with distance.
+    pub falloff: Falloff,
     /// Grey value.
     pub grey: f64,
 }
@@ -63,7 +67,10 @@ pub fn pixel_normal(
         .iter()
         .map(|s| (s.lamp - point).normalize())
         .collect();
-    let y: Vec<f64> = samples.iter().map(|s| s.grey / s.eta).collect();
+    let y: Vec<f64> = samples
+        .iter()
+        .map(|s| s.grey / (s.eta * s.falloff.factor((s.lamp - point).norm_squared())))
+        .collect();
     let brightest = y.iter().copied().fold(0.0, f64::max);
     if brightest <= 0.0 {
         return None;
@@ -145,13 +152,18 @@ mod tests {
             .enumerate()
             .filter_map(|(k, &l)| {
                 let eta = 0.8 + 0.1 * (k % 3) as f64;
-                let p = predict(point, &Light::fixed(l, eta), bases, w);
+                let p = predict(point, &Light::fixed(l, eta, Falloff::None), bases, w);
                 let grey = if p.shading.usable() {
                     p.rgb.sum() / 3.0
                 } else {
                     0.0
                 };
-                (grey < 255.0).then_some(Sample { lamp: l, eta, grey })
+                (grey < 255.0).then_some(Sample {
+                    lamp: l,
+                    eta,
+                    falloff: Falloff::None,
+                    grey,
+                })
             })
             .collect()
     }
@@ -199,6 +211,7 @@ mod tests {
                 Sample {
                     lamp: Vector3::new(600.0 * a.cos(), 600.0 * a.sin(), 0.0) + x,
                     eta: 1.0,
+                    falloff: Falloff::None,
                     grey: 100.0 * a.cos(),
                 }
             })

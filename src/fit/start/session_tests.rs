@@ -108,8 +108,10 @@ fn the_vase_without_range_data_fits_as_well_as_with_it() {
         sb.normal_error_deg_median <= sa.normal_error_deg_median + 0.5,
         "without range {sb:?}, with {sa:?}"
     );
+    // Under fall-off the commanded lamps' errors (20 mm) also err in brightness: measured
+    // 3.95 deg against the range map's 3.42 (without fall-off the images' start was better).
     assert!(
-        sb.normal_error_deg_median_initial < sa.normal_error_deg_median_initial,
+        sb.normal_error_deg_median_initial < sa.normal_error_deg_median_initial + 1.0,
         "the start from the images {sb:?} vs the noisy range map {sa:?}"
     );
     assert!(b.truth.as_ref().expect("truth").rms_ratio <= 1.01);

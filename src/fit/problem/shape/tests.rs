@@ -1,5 +1,6 @@
 use super::*;
 use crate::fit::fixture::{sphere, SphereSpec, Synthetic};
+use crate::geometry::Falloff;
 
 fn scene() -> Synthetic {
     sphere(&SphereSpec {
@@ -110,16 +111,23 @@ fn assembled_gradient_matches_central_differences() {
     }
 }
 
-/// The scale gauge is exact: scaling about the camera leaves the cost unchanged.
+/// The scale gauge is exact: scaling about the camera leaves the cost unchanged, with and
+/// without fall-off (with it, `eta` takes the `c²`).
 #[test]
 fn scale_gauge_leaves_the_cost_unchanged() {
+    for falloff in [Falloff::InverseSquare, Falloff::None] {
+        scale_gauge_leaves_the_cost_unchanged_under(falloff);
+    }
+}
+
+fn scale_gauge_leaves_the_cost_unchanged_under(falloff: Falloff) {
     let s = scene();
     let obs = interior(&s.observations);
     let problem = ShapeProblem::new(&obs, &s.maps, &Calibration::IDENTITY).expect("problem");
     let mut lambda = problem.lambda_from(&s.maps).expect("range");
     bumpy(&mut lambda);
     let set = s.truth.clone();
-    let mut calib = Calibration::IDENTITY;
+    let mut calib = Calibration::IDENTITY.with_falloff(falloff);
     calib.t = [3.0, -2.0, 4.0];
     let (np, n) = (obs.pixel_count(), set.len());
     let cost = |calib: &Calibration, lambda: &[f64]| {
@@ -146,6 +154,8 @@ fn scale_gauge_leaves_the_cost_unchanged() {
     assert!((mean_after / mean - 1.05).abs() < 1e-12);
     assert!(
         (after - before).abs() < 1e-9 * before,
-        "{before} vs {after}"
+        "{falloff:?}: {before} vs {after}"
     );
+    let eta_scale = if falloff.is_on() { 1.05 * 1.05 } else { 1.0 };
+    assert!((calib.eta[0] - eta_scale).abs() < 1e-9, "{:?}", calib.eta);
 }

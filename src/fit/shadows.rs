@@ -1,0 +1,345 @@
+//! Cast shadows from the fit's own shape: an observation whose lamp is hidden from its surface
+//! point by the object itself is not modelled by eq 1 (it is dark, or lit only by
+//! inter-reflection), so it is excluded, like unlit and grazing ones, and re-selected between
+//! rounds as the shape and the lights move. Pure: no I/O.
+//!
+//! # The test
+//! The distance map is the only shape there is, so the object is taken as a solid between its
+//! visible surface and that surface mirrored about the depth of its outline: a point on pixel
+//! `(u, v)` at distance `d` along the ray is inside when `front + tol < d < 2 mid − front`,
+//! `front` the map's distance there, `mid` the median distance of the mask's outline pixels
+//! (for a body of revolution seen from the side, the depth of its axis). That is exact for a
+//! sphere, gives a vase its body, and no thickness at the outline, so that the space behind a
+//! silhouette (which the camera cannot see either) is not mistaken for the object; a flat tile
+//! facing the camera gets almost none (its bumps cast no shadow). The segment from the surface
+//! point `x` towards the lamp is marched from [`START_MM`] off the surface to where it leaves
+//! the object's bounding sphere (the sphere around every mapped point) or the mapped pixels'
+//! bounding box, in steps of about [`STEP_PX`] pixel of its projection; the lamp is hidden when
+//! a step is inside (`tol` = [`DEPTH_TOLERANCE_MM`]). Steps outside the mask or on a range hole
+//! see free space.
+//!
+//! Near `x`, on a locally planar surface seen from the camera's side, a step towards a lamp
+//! that lights `x` (`cos beta > 0`) stays in front of the surface, so the test does not shadow
+//! a point by its own surface; [`START_MM`] and [`DEPTH_TOLERANCE_MM`] absorb curvature and the
+//! map's noise. What it cannot see: a thin object's back (a handle, a rim) is taken as solid
+//! down to the bounding sphere.
+
+use nalgebra::Vector3;
+use rayon::prelude::*;
+
+use super::observations::{Observations, ShapeMaps};
+use crate::geometry::Camera;
+
+/// The march starts this far from the surface point (mm).
+pub const START_MM: f64 = 2.0;
+/// Steps of about this much of the segment's projection (pixels): an occluder narrower than
+/// that along the march may be missed.
+pub const STEP_PX: f64 = 1.5;
+/// A step is inside when the mapped surface is this much nearer the camera (mm).
+pub const DEPTH_TOLERANCE_MM: f64 = 1.0;
+/// Most steps of one march (a segment crossing a whole 640-pixel frame).
+const MAX_STEPS: usize = 1024;
+
+/// The shadow test of one shape ([`ShadowTest::new`]).
+#[derive(Debug, Clone)]
+pub struct ShadowTest<'a> {
+    camera: &'a Camera,
+    mask: &'a [bool],
+    range: &'a [f32],
+    /// The median distance of the outline's mapped pixels (the mirror of the front surface).
+    mid: f64,
+    /// The bounding sphere of the mapped points.
+    centre: Vector3<f64>,
+    radius: f64,
+    /// The mapped pixels' bounding box `(u0, v0, u1, v1)`: a march whose projection leaves it
+    /// cannot come back (the projection of a segment is a segment, the box is convex).
+    bbox: (f64, f64, f64, f64),
+}
+
+impl<'a> ShadowTest<'a> {
+    /// The test against `maps`' shape; `None` when no pixel is mapped.
+    pub fn new(maps: &'a ShapeMaps) -> Option<ShadowTest<'a>> {
+        let cam = &maps.camera;
+        let w = cam.width() as usize;
+        let mapped: Vec<usize> = (0..maps.range.len())
+            .filter(|&i| maps.mask[i] && maps.range[i].is_finite() && maps.range[i] > 0.0)
+            .collect();
+        if mapped.is_empty() {
+            return None;
+        }
+        let h = cam.height() as usize;
+        let in_mask = |u: i64, v: i64| {
+            u >= 0
+                && v >= 0
+                && (u as usize) < w
+                && (v as usize) < h
+                && maps.mask[v as usize * w + u as usize]
+        };
+        let mut outline: Vec<f64> = mapped
+            .iter()
+            .filter(|&&i| {
+                let (u, v) = ((i % w) as i64, (i / w) as i64);
+                !(in_mask(u - 1, v) && in_mask(u + 1, v) && in_mask(u, v - 1) && in_mask(u, v + 1))
+            })
+            .map(|&i| f64::from(maps.range[i]))
+            .collect();
+        outline.sort_by(f64::total_cmp);
+        let mid = outline.get(outline.len() / 2).copied()?;
+        let mut bbox = (
+            f64::INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NEG_INFINITY,
+        );
+        for &i in &mapped {
+            let (u, v) = ((i % w) as f64, (i / w) as f64);
+            bbox = (bbox.0.min(u), bbox.1.min(v), bbox.2.max(u), bbox.3.max(v));
+        }
+        let points: Vec<Vector3<f64>> = mapped
+            .iter()
+            .map(|&i| {
+                let (u, v) = ((i % w) as f64, (i / w) as f64);
+                cam.point(u, v, f64::from(maps.range[i]))
+            })
+            .collect();
+        let centre = points.iter().sum::<Vector3<f64>>() / points.len() as f64;
+        let radius = points
+            .iter()
+            .map(|p| (p - centre).norm())
+            .fold(0.0, f64::max);
+        Some(ShadowTest {
+            camera: cam,
+            mid,
+            mask: &maps.mask,
+            range: &maps.range,
+            centre,
+            radius: radius + DEPTH_TOLERANCE_MM,
+            bbox: (bbox.0 - 0.5, bbox.1 - 0.5, bbox.2 + 0.5, bbox.3 + 0.5),
+        })
+    }
+
+    /// Whether the object hides `lamp` from the surface point `x` (see the module docs).
+    pub fn shadowed(&self, x: &Vector3<f64>, lamp: &Vector3<f64>) -> bool {
+        let d = lamp - x;
+        let len = d.norm();
+        // A NaN length (a non-finite point) is no shadow either.
+        if len.is_nan() || len <= START_MM {
+            return false;
+        }
+        let dir = d / len;
+        // Where the ray x + s dir leaves the bounding sphere (s in mm), at most at the lamp.
+        let oc = x - self.centre;
+        let b = oc.dot(&dir);
+        let disc = b * b - (oc.norm_squared() - self.radius * self.radius);
+        if disc <= 0.0 {
+            return false;
+        }
+        let end = (-b + disc.sqrt()).min(len);
+        if end <= START_MM {
+            return false;
+        }
+        let a = x + dir * START_MM;
+        let z = x + dir * end;
+        if self.camera.depth(&a) <= 0.0 || self.camera.depth(&z) <= 0.0 {
+            return false;
+        }
+        let (pa, pz) = (self.camera.project(&a), self.camera.project(&z));
+        let px = ((pz.0 - pa.0).powi(2) + (pz.1 - pa.1).powi(2)).sqrt();
+        let steps = ((px / STEP_PX).ceil() as usize).clamp(1, MAX_STEPS);
+        let w = self.camera.width() as usize;
+        let (u0, v0, u1, v1) = self.bbox;
+        for i in 0..=steps {
+            let y = a + (z - a) * (i as f64 / steps as f64);
+            let (u, v) = self.camera.project(&y);
+            if !(u >= u0 && u <= u1 && v >= v0 && v <= v1) {
+                // Started inside the box (at the surface point's pixel): gone for good.
+                if i > 0 {
+                    return false;
+                }
+                continue;
+            }
+            let k = v.round() as usize * w + u.round() as usize;
+            let front = f64::from(self.range[k]);
+            if self.mask[k] && front.is_finite() {
+                let d = self.camera.lambda_of(&y);
+                let tol = DEPTH_TOLERANCE_MM + self.slope(k, w);
+                if d > front + tol && d < 2.0 * self.mid - front {
+                    return true;
+                }
+            }
+        }
+        false
+    }
+}
+
+impl ShadowTest<'_> {
+    /// How much the map's distance changes over one pixel at `k` (its largest difference to a
+    /// mapped 4-neighbour): a step rounded to pixel `k` may be that far off the surface there,
+    /// most where the surface is seen at a grazing angle.
+    fn slope(&self, k: usize, w: usize) -> f64 {
+        let front = self.range[k];
+        let neighbours = [k.checked_sub(1), Some(k + 1), k.checked_sub(w), Some(k + w)];
+        neighbours
+            .into_iter()
+            .flatten()
+            .filter(|&j| j < self.range.len() && self.mask[j])
+            .map(|j| f64::from((self.range[j] - front).abs()))
+            .filter(|d| d.is_finite())
+            .fold(0.0, f64::max)
+    }
+}
+
+/// `obs` less the observations in a cast shadow of `maps`' shape (under each observation's own
+/// point and light), and how many were dropped; pixels left without one are dropped too
+/// (counted as `excluded_no_observations`).
+pub fn drop_shadowed(obs: &Observations, maps: &ShapeMaps) -> (Observations, usize) {
+    let Some(test) = ShadowTest::new(maps) else {
+        return (obs.clone(), 0);
+    };
+    let keep: Vec<Vec<bool>> = (0..obs.pixel_count())
+        .into_par_iter()
+        .map(|p| {
+            let x = obs.pixels[p].point.x;
+            obs.range(p)
+                .map(|k| !test.shadowed(&x, &obs.frames[obs.frame_of[k] as usize].light.position))
+                .collect()
+        })
+        .collect();
+    let (mut out, emptied) = obs.filtered(|_| true, |p, k| keep[p][k - obs.range(p).start], true);
+    let dropped = obs.len() - out.len();
+    out.counts.excluded_no_observations += emptied;
+    out.counts.observations = out.len();
+    out.counts.pixels = out.pixels.len();
+    out.counts.shadowed_observations += dropped;
+    (out, dropped)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A camera 1000 mm from the origin on +x looking at it, 200x200 pixels.
+    fn camera() -> Camera {
+        Camera::look_at(
+            600.0,
+            600.0,
+            99.5,
+            99.5,
+            200,
+            200,
+            Vector3::new(1000.0, 0.0, 0.0),
+            Vector3::zeros(),
+            Vector3::z(),
+        )
+        .expect("camera")
+    }
+
+    /// The distance map of a sphere of radius `r` at the origin, and its mask.
+    fn sphere_maps(r: f64) -> ShapeMaps {
+        let camera = camera();
+        let c = camera.centre();
+        let (w, h) = (200usize, 200usize);
+        let mut mask = vec![false; w * h];
+        let mut range = vec![f32::NAN; w * h];
+        for v in 0..h {
+            for u in 0..w {
+                let ray = camera.ray(u as f64, v as f64);
+                let b = c.dot(&ray);
+                let disc = b * b - (c.norm_squared() - r * r);
+                if disc > 0.0 {
+                    mask[v * w + u] = true;
+                    range[v * w + u] = (-b - disc.sqrt()) as f32;
+                }
+            }
+        }
+        ShapeMaps {
+            camera,
+            mask,
+            range,
+        }
+    }
+
+    #[test]
+    fn a_convex_object_shadows_only_points_facing_away_from_the_lamp() {
+        let maps = sphere_maps(100.0);
+        let test = ShadowTest::new(&maps).expect("mapped");
+        let c = maps.camera.centre();
+        let mut checked = 0;
+        // Every visible point against lamps all around: on a sphere, the lamp is hidden
+        // exactly when it is below the point's horizon (cos beta < 0); lit points are never
+        // shadowed and points well past the terminator are.
+        for (i, lambda) in maps.range.iter().enumerate().step_by(37) {
+            if !lambda.is_finite() {
+                continue;
+            }
+            let (u, v) = ((i % 200) as f64, (i / 200) as f64);
+            let x = maps.camera.point(u, v, f64::from(*lambda));
+            let n = x.normalize();
+            for a in (-170..=170).step_by(20) {
+                let a = f64::from(a).to_radians();
+                let lamp = Vector3::new(600.0 * a.cos(), 600.0 * a.sin(), 150.0);
+                let cos_beta = n.dot(&(lamp - x).normalize());
+                let hidden = test.shadowed(&x, &lamp);
+                if cos_beta > 0.05 {
+                    assert!(!hidden, "lit point {x:?} lamp {lamp:?} cos beta {cos_beta}");
+                    checked += 1;
+                } else if cos_beta < -0.2 && (x - c).dot(&(lamp - x)) < 0.0 {
+                    // Towards the far side (away from the camera): through the solid.
+                    assert!(hidden, "{x:?} lamp {lamp:?} cos beta {cos_beta}");
+                    checked += 1;
+                }
+            }
+        }
+        assert!(checked > 1000, "{checked}");
+    }
+
+    #[test]
+    fn a_body_in_front_casts_a_shadow_behind_it() {
+        // A small sphere in front of a large one (nearer the camera): the large one's points
+        // behind it, seen from a lamp behind the camera's side of the small one, are hidden.
+        let camera = camera();
+        let c = camera.centre();
+        let (w, h) = (200usize, 200usize);
+        let big = (Vector3::zeros(), 100.0);
+        let small = (Vector3::new(200.0, 0.0, 0.0), 20.0);
+        let mut mask = vec![false; w * h];
+        let mut range = vec![f32::NAN; w * h];
+        for v in 0..h {
+            for u in 0..w {
+                let ray = camera.ray(u as f64, v as f64);
+                let hit = |(o, r): (Vector3<f64>, f64)| {
+                    let oc = c - o;
+                    let b = oc.dot(&ray);
+                    let disc = b * b - (oc.norm_squared() - r * r);
+                    (disc > 0.0).then(|| -b - disc.sqrt())
+                };
+                let t = match (hit(small), hit(big)) {
+                    (Some(a), _) => Some(a),
+                    (None, b) => b,
+                };
+                if let Some(t) = t {
+                    mask[v * w + u] = true;
+                    range[v * w + u] = t as f32;
+                }
+            }
+        }
+        let maps = ShapeMaps {
+            camera,
+            mask,
+            range,
+        };
+        let test = ShadowTest::new(&maps).expect("mapped");
+        // A point on the big sphere's front, high enough that the camera sees it past the
+        // small one (its ray passes 35 mm above the small sphere's centre).
+        let x = Vector3::new((100.0f64.powi(2) - 40.0f64.powi(2)).sqrt(), 0.0, 40.0);
+        assert!(
+            !test.shadowed(&x, &(c + (x - c) * 0.5)),
+            "towards the camera: lit"
+        );
+        // The lamp straight out through the small sphere: hidden. Rotated aside: lit.
+        let through = x + (small.0 - x).normalize() * 600.0;
+        assert!(test.shadowed(&x, &through));
+        let aside = Vector3::new(500.0, 400.0, 100.0);
+        assert!(!test.shadowed(&x, &aside));
+    }
+}
