@@ -34,7 +34,7 @@ use crate::geometry::Camera;
 pub const START_MM: f64 = 2.0;
 /// Steps of about this much of the segment's projection (pixels): an occluder narrower than
 /// that along the march may be missed.
-pub const STEP_PX: f64 = 1.5;
+pub const STEP_PX: f64 = 2.0;
 /// A step is inside when the mapped surface is this much nearer the camera (mm).
 pub const DEPTH_TOLERANCE_MM: f64 = 1.0;
 /// Most steps of one march (a segment crossing a whole 640-pixel frame).
@@ -44,10 +44,12 @@ const MAX_STEPS: usize = 1024;
 #[derive(Debug, Clone)]
 pub struct ShadowTest<'a> {
     camera: &'a Camera,
-    mask: &'a [bool],
-    range: &'a [f32],
-    /// The median distance of the outline's mapped pixels (the mirror of the front surface).
-    mid: f64,
+    camera_centre: Vector3<f64>,
+    /// Per pixel, the squared distances along its ray between which a point is inside (see the
+    /// module docs; empty where unmapped): `(front + tol + slope)²` and `(2 mid - front)²`,
+    /// `slope` the map's largest change to a mapped 4-neighbour (a step rounded to this pixel
+    /// may be that far off the surface, most where it is seen at a grazing angle).
+    inside: Vec<(f64, f64)>,
     /// The bounding sphere of the mapped points.
     centre: Vector3<f64>,
     radius: f64,
@@ -107,11 +109,29 @@ impl<'a> ShadowTest<'a> {
             .iter()
             .map(|p| (p - centre).norm())
             .fold(0.0, f64::max);
+        let range = &maps.range;
+        let inside = (0..range.len())
+            .map(|k| {
+                let front = f64::from(range[k]);
+                if !(maps.mask[k] && front.is_finite()) {
+                    return (f64::INFINITY, f64::NEG_INFINITY);
+                }
+                let (u, v) = ((k % w) as i64, (k / w) as i64);
+                let slope = [(u - 1, v), (u + 1, v), (u, v - 1), (u, v + 1)]
+                    .into_iter()
+                    .filter(|&(a, b)| in_mask(a, b))
+                    .map(|(a, b)| (f64::from(range[b as usize * w + a as usize]) - front).abs())
+                    .filter(|d| d.is_finite())
+                    .fold(0.0, f64::max);
+                let near = front + DEPTH_TOLERANCE_MM + slope;
+                let far = (2.0 * mid - front).max(0.0);
+                (near * near, far * far)
+            })
+            .collect();
         Some(ShadowTest {
             camera: cam,
-            mid,
-            mask: &maps.mask,
-            range: &maps.range,
+            camera_centre: cam.centre(),
+            inside,
             centre,
             radius: radius + DEPTH_TOLERANCE_MM,
             bbox: (bbox.0 - 0.5, bbox.1 - 0.5, bbox.2 + 0.5, bbox.3 + 0.5),
@@ -140,17 +160,22 @@ impl<'a> ShadowTest<'a> {
         }
         let a = x + dir * START_MM;
         let z = x + dir * end;
-        if self.camera.depth(&a) <= 0.0 || self.camera.depth(&z) <= 0.0 {
+        // The projection is linear in homogeneous coordinates along the segment.
+        let p = self.camera.p();
+        let (ha, hz) = (p * a.push(1.0), p * z.push(1.0));
+        if ha.z <= 0.0 || hz.z <= 0.0 {
             return false;
         }
-        let (pa, pz) = (self.camera.project(&a), self.camera.project(&z));
-        let px = ((pz.0 - pa.0).powi(2) + (pz.1 - pa.1).powi(2)).sqrt();
+        let px = ((hz.x / hz.z - ha.x / ha.z).powi(2) + (hz.y / hz.z - ha.y / ha.z).powi(2)).sqrt();
         let steps = ((px / STEP_PX).ceil() as usize).clamp(1, MAX_STEPS);
         let w = self.camera.width() as usize;
         let (u0, v0, u1, v1) = self.bbox;
+        let (ya, dy) = (a - self.camera_centre, z - a);
+        let dh = hz - ha;
         for i in 0..=steps {
-            let y = a + (z - a) * (i as f64 / steps as f64);
-            let (u, v) = self.camera.project(&y);
+            let t = i as f64 / steps as f64;
+            let h = ha + dh * t;
+            let (u, v) = (h.x / h.z, h.y / h.z);
             if !(u >= u0 && u <= u1 && v >= v0 && v <= v1) {
                 // Started inside the box (at the surface point's pixel): gone for good.
                 if i > 0 {
@@ -159,33 +184,13 @@ impl<'a> ShadowTest<'a> {
                 continue;
             }
             let k = v.round() as usize * w + u.round() as usize;
-            let front = f64::from(self.range[k]);
-            if self.mask[k] && front.is_finite() {
-                let d = self.camera.lambda_of(&y);
-                let tol = DEPTH_TOLERANCE_MM + self.slope(k, w);
-                if d > front + tol && d < 2.0 * self.mid - front {
-                    return true;
-                }
+            let (near, far) = self.inside[k];
+            let d2 = (ya + dy * t).norm_squared();
+            if d2 > near && d2 < far {
+                return true;
             }
         }
         false
-    }
-}
-
-impl ShadowTest<'_> {
-    /// How much the map's distance changes over one pixel at `k` (its largest difference to a
-    /// mapped 4-neighbour): a step rounded to pixel `k` may be that far off the surface there,
-    /// most where the surface is seen at a grazing angle.
-    fn slope(&self, k: usize, w: usize) -> f64 {
-        let front = self.range[k];
-        let neighbours = [k.checked_sub(1), Some(k + 1), k.checked_sub(w), Some(k + w)];
-        neighbours
-            .into_iter()
-            .flatten()
-            .filter(|&j| j < self.range.len() && self.mask[j])
-            .map(|j| f64::from((self.range[j] - front).abs()))
-            .filter(|d| d.is_finite())
-            .fold(0.0, f64::max)
     }
 }
 

@@ -384,7 +384,10 @@ fn full(
         if stops(&outcome) || last {
             break;
         }
-        if options.shadows {
+        // Shadows are re-tested once, on the first fitted shape: later rounds move the shape
+        // by hundredths of a millimetre (the paper vase's second test dropped 0.02%), at
+        // ~1.3 s a test.
+        if options.shadows && round == 1 {
             let (lit, shadowed) = drop_shadowed(&next, &shape);
             next = lit;
             dropped += shadowed;
