@@ -158,7 +158,8 @@ pub fn fit(
     let solver = options.solver_options();
     match options.estimate {
         Estimate::Reflectance => {
-            let obs = input.observations;
+            let lit = unshadowed(input.observations, input.maps, options);
+            let obs = &lit;
             let (solution, outcome) = reflectance(obs, options, &solver, rec, control)?;
             Ok(Fitted {
                 solution,
@@ -214,6 +215,19 @@ fn start(
     reflectance(obs, options, &start, rec, control)
 }
 
+/// `obs` less its observations in cast shadows of the recorded shape, with `options.shadows`.
+fn unshadowed(obs: &Observations, maps: &ShapeMaps, options: &FitOptions) -> Observations {
+    if !options.shadows {
+        return obs.clone();
+    }
+    let (lit, shadowed) = drop_shadowed(obs, maps);
+    tracing::info!(
+        shadowed,
+        "observations in cast shadows of the recorded shape dropped"
+    );
+    lit
+}
+
 /// `estimate calibration` (see the module docs).
 fn calibration(
     input: &Input<'_>,
@@ -222,7 +236,9 @@ fn calibration(
     rec: &mut Recorder<'_>,
     control: &Control,
 ) -> Result<Fitted, FitError> {
-    let obs = input.observations;
+    // The shape is held: one shadow test under the commanded lights is all there is.
+    let lit = unshadowed(input.observations, input.maps, options);
+    let obs = &lit;
     let in_force = input.in_force;
     let (mut solution, mut outcome) = start(obs, options, solver, rec, control)?;
     let rms_reflectance_only = Some((outcome.cost / outcome.residuals as f64).sqrt());
