@@ -6,8 +6,9 @@ use std::path::{Path, PathBuf};
 use anyhow::Context as _;
 use btfrig::config::{CalibrationConfig, Config};
 use btfrig::server::calibration::{
-    history, in_force, open_existing_store, open_store, record_fit, revert, HistoryRow,
+    history, in_force, open_existing_store, open_store, record_fit, revert, HistoryRow, Recorded,
 };
+use btfrig::server::plausibility::Bounds;
 
 /// Arguments of `btfrig calibration`.
 #[derive(Debug, clap::Args)]
@@ -31,7 +32,8 @@ pub struct CalibrationArgs {
 pub enum CalibrationAction {
     /// The calibration in force and where it comes from.
     Show,
-    /// Every stored calibration with session, date, RMS and the value it replaced.
+    /// Every stored calibration with session, date, RMS and the value it replaced; those the
+    /// loop rejected are marked REJECTED with their reasons.
     History,
     /// Undo the latest entry still in effect (recorded as a new entry); a second revert goes
     /// one entry further back.
@@ -39,9 +41,14 @@ pub enum CalibrationAction {
 }
 
 fn config_calibration(path: Option<&Path>) -> anyhow::Result<CalibrationConfig> {
+    Ok(load_config(path)?.calibration)
+}
+
+/// The config file, or the embedded default.
+pub fn load_config(path: Option<&Path>) -> anyhow::Result<Config> {
     Ok(match path {
-        Some(p) => Config::load(p)?.calibration,
-        None => Config::embedded_default()?.calibration,
+        Some(p) => Config::load(p)?,
+        None => Config::embedded_default()?,
     })
 }
 
@@ -52,8 +59,24 @@ fn row_text(r: &HistoryRow) -> String {
         .as_deref()
         .map(|n| format!(" ({n})"))
         .unwrap_or_default();
+    let evidence = r.evidence.as_ref().map_or(String::new(), |e| {
+        let num = |k: &str| e[k].as_f64().map_or("-".into(), |v| format!("{v:.4}"));
+        format!(
+            "  held-out rms {} as commanded, {} refined; lamp standard error {} mm\n",
+            num("heldout_rms_as_commanded"),
+            num("heldout_rms_refined"),
+            num("light_se_mm_max")
+        )
+    });
+    let (head, was) = if r.rejected() {
+        ("REJECTED, not in force", "in force")
+    } else {
+        ("accepted", "previous")
+    };
+    let reasons: String = r.reasons.iter().map(|w| format!("  - {w}\n")).collect();
     format!(
-        "#{} {} session {} rms {rms}{note}\n  now      q {:?} t {:?} eta {:?}\n  previous q {:?} t {:?} eta {:?}\n",
+        "#{} {} session {} rms {rms}{note}: {head}\n{reasons}{evidence}  \
+         now      q {:?} t {:?} eta {:?}\n  {was:<8} q {:?} t {:?} eta {:?}\n",
         r.seq,
         r.created,
         r.session,
@@ -131,14 +154,25 @@ pub fn run(args: CalibrationArgs) -> anyhow::Result<String> {
     })
 }
 
-/// `btfrig fit --state-dir`: append a `full` fit's calibration to the history.
-pub fn record(state_dir: &Path, session: &Path, out: &Path) -> anyhow::Result<Option<i64>> {
+/// `btfrig fit --state-dir`: append a fit's refined calibration to the history, accepted or
+/// rejected under `bounds`.
+pub fn record(
+    state_dir: &Path,
+    session: &Path,
+    out: &Path,
+    bounds: &Bounds,
+) -> anyhow::Result<Option<Recorded>> {
     let path = out.join("report.json");
     let text = std::fs::read_to_string(&path).with_context(|| path.display().to_string())?;
     let report: serde_json::Value =
         serde_json::from_str(&text).with_context(|| path.display().to_string())?;
     let store = open_store(state_dir)?;
-    Ok(record_fit(&store, &session.display().to_string(), &report)?)
+    Ok(record_fit(
+        &store,
+        &session.display().to_string(),
+        &report,
+        bounds,
+    )?)
 }
 
 /// `btfrig capture --state-dir`: the calibration in force from the history.

@@ -136,6 +136,31 @@ fn summary(report: &btfrig::fit::report::Report, out: &Path) -> String {
             frames.join(", "),
             out.join("holdout").display()
         ));
+        if h.rms_refined.is_some() {
+            text.push_str(&format!(
+                "held-out rms with the lights as commanded {} -> as refined {} (over the same \
+                 {} observations)\n",
+                rms(h.rms_as_commanded),
+                rms(h.rms_refined),
+                h.paired_observations
+            ));
+        }
+    }
+    if let Some(se) = &report.calibration_standard_error {
+        match (se.light_position_mm_max, &se.undetermined) {
+            (Some(max), _) => text.push_str(&format!(
+                "lamp positions' standard error: up to {max:.3} mm (median {:.3} mm)\n",
+                se.light_position_mm_median.unwrap_or(f64::NAN)
+            )),
+            (None, Some(why)) => text.push_str(&format!("lamp positions: {why}\n")),
+            (None, None) => {}
+        }
+    }
+    if !report.skipped_frames.is_empty() {
+        text.push_str(&format!(
+            "skipped {} frames flagged as occluded (see the warnings)\n",
+            report.skipped_frames.len()
+        ));
     }
     for w in &report.warnings {
         text.push_str(&format!("warning: {w}\n"));
@@ -161,10 +186,17 @@ pub struct FitArgs {
     pub out: PathBuf,
     #[command(flatten)]
     pub options: FitOptionArgs,
-    /// Append a `full` fit's calibration to this state directory's history (the calibration
-    /// the next `capture --state-dir` / `serve` uses; see `btfrig calibration`).
+    /// Append the fit's refined calibration to this state directory's history (the calibration
+    /// the next `capture --state-dir` / `serve` uses; see `btfrig calibration`): in force only
+    /// when it predicts the held-out frames better than the lights as commanded and stays
+    /// within the plausibility bounds, else stored as rejected. Without --holdout or
+    /// --holdout-every, every k-th frame is held out (`[calibration_acceptance] holdout_every`).
     #[arg(long, value_name = "DIR")]
     pub state_dir: Option<PathBuf>,
+    /// With --state-dir: the config whose `[calibration_acceptance]` judges the calibration
+    /// (the embedded default if absent).
+    #[arg(long, value_name = "FILE", requires = "state_dir")]
+    pub config: Option<PathBuf>,
 }
 
 /// The fit's options, shared by `btfrig fit` and `btfrig replay --out`.
@@ -199,8 +231,13 @@ pub struct FitOptionArgs {
     /// Hold K frames out of the fit, spread over the lamp heights and angles, and compare the
     /// fitted model with each under its lamp: `holdout/frame-NNN.png` (measured | rendered |
     /// difference) and report.json's `holdout` (at most half of the frames).
-    #[arg(long, value_name = "K", default_value_t = 0)]
-    pub holdout: usize,
+    #[arg(long, value_name = "K", conflicts_with = "holdout_every")]
+    pub holdout: Option<usize>,
+    /// Hold every K-th frame out instead (floor(N / K) frames, spread the same way); a fit
+    /// that estimates the calibration also compares the lights as commanded and as refined on
+    /// them (report.json `holdout.rms_as_commanded`, `holdout.rms_refined`).
+    #[arg(long, value_name = "K")]
+    pub holdout_every: Option<usize>,
 }
 
 impl FitOptionArgs {
@@ -221,7 +258,8 @@ impl FitOptionArgs {
             },
             specular_bases: self.specular_bases,
             images: !self.no_images,
-            holdout: self.holdout,
+            holdout: self.holdout.unwrap_or(0),
+            holdout_every: self.holdout_every.unwrap_or(0),
             ..FitOptions::default()
         };
         if let Some(n) = self.max_iterations {
@@ -250,26 +288,41 @@ pub enum SolverArg {
 
 /// `btfrig fit`: fit, print a summary, progress on stderr.
 pub fn fit(args: FitArgs) -> anyhow::Result<()> {
-    let report = run_fit(&args.session, &args.out, &args.options.to_options())?;
+    let mut options = args.options.to_options();
+    let acceptance = match &args.state_dir {
+        Some(_) => {
+            Some(super::calibration::load_config(args.config.as_deref())?.calibration_acceptance)
+        }
+        None => None,
+    };
+    // The calibration loop judges a refined calibration on frames the fit never saw.
+    let asked = args.options.holdout.is_some() || args.options.holdout_every.is_some();
+    if let (Some(a), false) = (&acceptance, asked) {
+        if options.estimate != btfrig::fit::Estimate::Reflectance {
+            options.holdout_every = a.holdout_every;
+        }
+    }
+    let report = run_fit(&args.session, &args.out, &options)?;
     let mut text = summary(&report, &args.out);
-    if let Some(state) = &args.state_dir {
-        match super::calibration::record(state, &args.session, &args.out) {
-            Ok(Some(seq)) => text.push_str(&format!("\ncalibration history entry #{seq} in force")),
-            Ok(None) => text.push_str("\ncalibration unchanged (not a full fit)"),
+    if let (Some(state), Some(a)) = (&args.state_dir, &acceptance) {
+        let bounds = a.into();
+        match super::calibration::record(state, &args.session, &args.out, &bounds)? {
+            Some(r) if r.accepted() => {
+                text.push_str(&format!("\ncalibration history entry #{} in force", r.seq))
+            }
             // The fit's outputs are written; only its calibration is refused.
-            Err(e) if not_improved(&e) => text.push_str(&format!("\ncalibration unchanged: {e}")),
-            Err(e) => return Err(e),
+            Some(r) => text.push_str(&format!(
+                "\ncalibration history entry #{} REJECTED, the calibration in force is \
+                 unchanged:\n{}",
+                r.seq,
+                r.reasons
+                    .iter()
+                    .map(|w| format!("  - {w}"))
+                    .collect::<Vec<_>>()
+                    .join("\n")
+            )),
+            None => text.push_str("\ncalibration unchanged (the fit held the lights)"),
         }
     }
     crate::write_stdout(&format!("{text}\n"))
-}
-
-/// Whether `e` is the calibration loop refusing a fit's calibration (not better than the
-/// lights as commanded, or implausible): a warning, not a failure of the fit.
-fn not_improved(e: &anyhow::Error) -> bool {
-    use btfrig::server::calibration::CalibrationLoopError;
-    matches!(
-        e.downcast_ref::<CalibrationLoopError>(),
-        Some(CalibrationLoopError::NotImproved { .. } | CalibrationLoopError::Implausible { .. })
-    )
 }

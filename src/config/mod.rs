@@ -1,5 +1,6 @@
 //! The typed TOML configuration: rig port and simulated firmware, rig geometry, capture plan,
-//! camera, object bounds, calibration in force and HTTP server. Loading rejects typos (unknown
+//! camera, object bounds, calibration in force, the calibration loop's acceptance rule and HTTP
+//! server. Loading rejects typos (unknown
 //! fields), wrong types and bad values with an error naming the file, the field path and what is
 //! wrong; every omitted field takes the default documented in `config/default.toml`.
 
@@ -10,6 +11,7 @@ use thiserror::Error;
 
 use crate::geometry::Calibration;
 
+mod acceptance;
 mod calibration;
 mod camera;
 mod object;
@@ -22,6 +24,7 @@ mod validate;
 #[cfg(test)]
 mod tests;
 
+pub use acceptance::CalibrationAcceptanceConfig;
 pub use calibration::CalibrationConfig;
 pub use camera::{
     CalibrationError, CameraBackend, CameraConfig, CommandCameraConfig, RangeNoiseKind, Response,
@@ -113,6 +116,8 @@ pub struct Config {
     pub object: ObjectConfig,
     /// The rig-to-object calibration in force (eq 17, 18).
     pub calibration: CalibrationConfig,
+    /// When the calibration loop puts a refined calibration in force.
+    pub calibration_acceptance: CalibrationAcceptanceConfig,
     /// The HTTP service.
     pub server: ServerConfig,
 }

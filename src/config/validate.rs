@@ -22,6 +22,7 @@ impl Config {
                 .validate()
                 .map_err(|msg| ValidationError::new("camera.synthetic.rig_calibration", msg))?;
         }
+        self.validate_acceptance()?;
         self.validate_server()
     }
 
@@ -280,6 +281,49 @@ impl Config {
                 ),
             ));
         }
+        Ok(())
+    }
+
+    fn validate_acceptance(&self) -> Result<(), ValidationError> {
+        let a = &self.calibration_acceptance;
+        let field = |f: &str| format!("calibration_acceptance.{f}");
+        if !(2..=1000).contains(&a.holdout_every) {
+            return Err(ValidationError::new(
+                field("holdout_every"),
+                format!(
+                    "({}) must be 2..=1000: the loop needs held-out frames, and the fit keeps \
+                     at least half",
+                    a.holdout_every
+                ),
+            ));
+        }
+        positive(&field("max_scale_change"), a.max_scale_change)?;
+        positive(&field("max_rotation_deg"), a.max_rotation_deg)?;
+        if a.max_rotation_deg > 180.0 {
+            return Err(ValidationError::new(
+                field("max_rotation_deg"),
+                format!("({}) must be at most 180", a.max_rotation_deg),
+            ));
+        }
+        positive(&field("max_translation_mm"), a.max_translation_mm)?;
+        finite(&field("max_eta_factor"), a.max_eta_factor)?;
+        if a.max_eta_factor < 1.0 {
+            return Err(ValidationError::new(
+                field("max_eta_factor"),
+                format!(
+                    "({}) must be >= 1 (each eta may change by this factor either way)",
+                    a.max_eta_factor
+                ),
+            ));
+        }
+        positive(&field("max_light_se_mm"), a.max_light_se_mm)?;
+        if !(1..=HEIGHTS).contains(&a.min_heights) {
+            return Err(ValidationError::new(
+                field("min_heights"),
+                format!("({}) must be 1..={HEIGHTS}", a.min_heights),
+            ));
+        }
+        positive_int(&field("min_frames"), a.min_frames as u64)?;
         Ok(())
     }
 

@@ -3,7 +3,9 @@
 //! index) and the `K` taken at the centres of `K` equal slices of that order: the `i`-th is
 //! at position `floor((i + 1/2) N / K)`. So every height gets a share in proportion to its
 //! frames, and within a height the held-out angles are evenly spaced and away from the ends
-//! of the sweep. The fit keeps at least half of the frames ([`max_holdout`]). Pure.
+//! of the sweep. The fit keeps at least half of the frames ([`max_holdout`]). "Every k-th
+//! frame" ([`HoldOut::Every`]) is `K = floor(N / k)` chosen that way: in that order, one frame
+//! at the centre of each of `K` equal runs of about `k` frames. Pure.
 
 use super::FitError;
 
@@ -16,6 +18,26 @@ pub struct Candidate {
     pub height: usize,
     /// Commanded rig angle (degrees; NaN when the session does not record it).
     pub angle_deg: f64,
+}
+
+/// How many frames to hold out.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum HoldOut {
+    /// Exactly this many (`--holdout K`; 0: none).
+    Frames(usize),
+    /// One in every `k` of the usable frames (`--holdout-every k`; 0: none).
+    Every(usize),
+}
+
+impl HoldOut {
+    /// The number of frames held out of `usable`.
+    pub fn count(self, usable: usize) -> usize {
+        match self {
+            HoldOut::Frames(k) => k,
+            HoldOut::Every(0) => 0,
+            HoldOut::Every(k) => usable / k,
+        }
+    }
 }
 
 /// The most frames that may be held out of `usable`: the fit keeps at least half.
@@ -97,6 +119,28 @@ mod tests {
         let mut all = choose(&frames, 51).expect("51");
         all.dedup();
         assert_eq!(all.len(), 51);
+    }
+
+    #[test]
+    fn every_kth_frame_is_one_per_run_of_k_in_height_and_angle_order() {
+        let frames = rig();
+        assert_eq!(HoldOut::Every(8).count(frames.len()), 12);
+        assert_eq!(HoldOut::Every(8).count(7), 0);
+        assert_eq!(HoldOut::Every(0).count(102), 0);
+        assert_eq!(HoldOut::Frames(5).count(102), 5);
+        let picked = choose(&frames, HoldOut::Every(8).count(frames.len())).expect("12");
+        // Sorted by (height, angle) the rig's frames are heights 0..3 with rising angles:
+        // position p of that order is frame (h, a) with p = 34 h + a.
+        let order = |p: usize| {
+            let f = &frames[p];
+            34 * f.height + ((f.angle_deg + 165.0) / 10.0).round() as usize
+        };
+        let mut at: Vec<usize> = picked.iter().map(|&p| order(p)).collect();
+        at.sort_unstable();
+        for (i, &o) in at.iter().enumerate() {
+            let run = (i * 102 / 12)..((i + 1) * 102 / 12);
+            assert!(run.contains(&o), "{i}: {o} outside {run:?} ({at:?})");
+        }
     }
 
     #[test]

@@ -175,6 +175,10 @@ pub struct FitOptions {
     /// Frames held out of the fit, spread over heights and angles ([`crate::fit::holdout`]),
     /// to compare the fitted model with under their lamps (0: none).
     pub holdout: usize,
+    /// Instead of a count: hold out every k-th of the usable frames (`floor(N / k)` frames,
+    /// spread the same way; 0: none). The calibration loop's default (`[calibration_acceptance]
+    /// holdout_every`), so that a refined calibration is judged on frames the fit never saw.
+    pub holdout_every: usize,
 }
 
 impl Default for FitOptions {
@@ -189,11 +193,22 @@ impl Default for FitOptions {
             frames: Vec::new(),
             images: true,
             holdout: 0,
+            holdout_every: 0,
         }
     }
 }
 
 impl FitOptions {
+    /// Which frames to hold out.
+    pub fn held_out(&self) -> super::holdout::HoldOut {
+        use super::holdout::HoldOut;
+        if self.holdout_every > 0 {
+            HoldOut::Every(self.holdout_every)
+        } else {
+            HoldOut::Frames(self.holdout)
+        }
+    }
+
     /// The minimisers' settings.
     pub fn solver_options(&self) -> Options {
         Options {
@@ -212,6 +227,18 @@ impl FitOptions {
                 field: "specular_bases".into(),
                 why: format!("must be 1..={}", MAX_BASES - 3),
             });
+        }
+        if self.holdout_every == 1 {
+            return bad(
+                "holdout_every",
+                "must be 0 (none) or at least 2: the fit keeps at least half of the frames",
+            );
+        }
+        if self.holdout > 0 && self.holdout_every > 0 {
+            return bad(
+                "holdout_every",
+                "and holdout are both set: give a count (holdout) or a rate (holdout_every)",
+            );
         }
         Ok(())
     }

@@ -93,6 +93,28 @@ pub struct ShapeFit {
     pub fitted: ShapeMaps,
 }
 
+/// The reflectance-only fit with the lights as commanded that starts a calibration or shape
+/// fit (its RMS is `rms_reflectance_only`): the model a refined calibration must beat on
+/// frames held out of the fit.
+pub struct AsCommanded {
+    /// Its bases, weights (over `pixels`) and eq 7 statuses.
+    pub solution: Solution,
+    /// Its pixels `(u, v)`, in the order of the solution's weights.
+    pub pixels: Vec<(u32, u32)>,
+    /// The shape it held: the range map (`calibration`) or its smoothed start (`full`).
+    pub maps: ShapeMaps,
+}
+
+impl AsCommanded {
+    fn of(solution: &Solution, obs: &Observations, maps: &ShapeMaps) -> AsCommanded {
+        AsCommanded {
+            solution: solution.clone(),
+            pixels: obs.pixels.iter().map(|p| (p.u, p.v)).collect(),
+            maps: maps.clone(),
+        }
+    }
+}
+
 /// The result of a fit.
 pub struct Fitted {
     /// Bases, weights, eq 7 statuses over [`Fitted::observations`].
@@ -111,6 +133,8 @@ pub struct Fitted {
     pub observations: Observations,
     /// `full`: the shape's before and after.
     pub shape: Option<ShapeFit>,
+    /// `calibration` and `full`: the reflectance-only model with the lights as commanded.
+    pub as_commanded: Option<AsCommanded>,
 }
 
 /// Whether a stage's end stops the whole fit (cancel, time limit, budget, failure).
@@ -168,6 +192,7 @@ pub fn fit(
                 eta_reference_height: None,
                 observations: obs.clone(),
                 shape: None,
+                as_commanded: None,
             })
         }
         Estimate::Calibration => calibration(input, options, &solver, rec, control),
@@ -225,6 +250,7 @@ fn calibration(
     let in_force = input.in_force;
     let (mut solution, mut outcome) = start(obs, options, solver, rec, control)?;
     let rms_reflectance_only = Some((outcome.cost / outcome.residuals as f64).sqrt());
+    let as_commanded = AsCommanded::of(&solution, obs, input.maps);
     let mut method = solver.solver.method();
     let mut calibration = in_force;
     let mut current = obs.clone();
@@ -268,6 +294,7 @@ fn calibration(
         eta_reference_height: reference,
         observations: current,
         shape: None,
+        as_commanded: Some(as_commanded),
     })
 }
 
@@ -289,6 +316,7 @@ fn full(
     let first = retain_usable(&with_geometry(&before, &start_maps)).0;
     let (mut solution, mut outcome) = start(&first, options, solver, rec, control)?;
     let rms_reflectance_only = Some((outcome.cost / outcome.residuals as f64).sqrt());
+    let as_commanded = AsCommanded::of(&solution, &first, &start_maps);
     let mut method = solver.solver.method();
     let mut calibration = in_force;
     let mut current = first;
@@ -397,6 +425,7 @@ fn full(
             eta_reference_height: None,
             observations: current,
             shape: None,
+            as_commanded: None,
         });
     };
     Ok(Fitted {
@@ -419,5 +448,6 @@ fn full(
             initial: recorded.clone(),
             fitted: shape,
         }),
+        as_commanded: Some(as_commanded),
     })
 }

@@ -96,13 +96,16 @@ fn small_vase_config(error: CalibrationError) -> Config {
 #[test]
 fn calibration_loop_second_capture_uses_the_refined_calibration() {
     use crate::server::calibration::{apply_in_force, history, open_store, record_fit};
+    use crate::server::plausibility::Bounds;
     let first = small_vase_miscalibrated();
+    // The loop's default: every 8th frame held out, to judge the refined lamps on.
     let full = FitOptions {
         estimate: Estimate::Calibration,
         images: false,
+        holdout_every: 8,
         ..FitOptions::default()
     };
-    let report1 = fit_session(
+    let report1 = crate::relight::holdout::fit_with_holdout(
         first,
         &scratch("loop-fit-1"),
         &full,
@@ -112,8 +115,27 @@ fn calibration_loop_second_capture_uses_the_refined_calibration() {
     .expect("fit 1");
     let store = open_store(&scratch("loop-state")).expect("store");
     let json1 = serde_json::to_value(&report1).expect("json");
-    let seq = record_fit(&store, "first", &json1).expect("record");
-    assert!(seq.is_some());
+    let h = report1.holdout.as_ref().expect("held out");
+    let (commanded, refined) = (
+        h.rms_as_commanded.expect("as commanded"),
+        h.rms_refined.expect("refined"),
+    );
+    let se = report1
+        .calibration_standard_error
+        .as_ref()
+        .and_then(|s| s.light_position_mm_max)
+        .expect("standard error");
+    println!(
+        "held out {} frames: rms {commanded:.4} as commanded, {refined:.4} refined over {} \
+         observations; lamps' standard error up to {se:.4} mm",
+        h.frames.len(),
+        h.paired_observations
+    );
+    assert!(refined < 0.6 * commanded, "{h:?}");
+    let recorded = record_fit(&store, "first", &json1, &Bounds::default())
+        .expect("record")
+        .expect("stored");
+    assert!(recorded.accepted(), "{:?}", recorded.reasons);
 
     // The second capture: the history's calibration in force, the same simulated rig.
     let first_scene = Scene::from_config(&small_vase_config(CalibrationError::Paper));
@@ -159,7 +181,10 @@ fn calibration_loop_second_capture_uses_the_refined_calibration() {
     assert!(truth2.light_position_error_mm_max <= 2.0, "{truth2:?}");
     // A reflectance fit leaves the history alone.
     let json2 = serde_json::to_value(&report2).expect("json");
-    assert_eq!(record_fit(&store, "second", &json2).expect("record"), None);
+    assert_eq!(
+        record_fit(&store, "second", &json2, &Bounds::default()).expect("record"),
+        None
+    );
     assert_eq!(
         history(&store, &config.calibration).expect("history").len(),
         1
@@ -429,22 +454,147 @@ fn no_usable_observation_names_its_cause() {
     );
 }
 
-/// Every occlusion flag the session format documents (and capture writes) keeps its frame out
-/// of the fit; other flags do not.
+/// The occlusion flags docs/session-format.md documents for `frames[].flags`: every quoted
+/// `occluded...` token in that table row.
+fn documented_occlusion_flags() -> Vec<String> {
+    let doc = include_str!("../../docs/session-format.md");
+    let row = doc
+        .lines()
+        .find(|l| l.starts_with("| `frames[].flags`"))
+        .expect("session-format.md documents frames[].flags");
+    let mut flags: Vec<String> = row
+        .split('`')
+        .skip(1)
+        .step_by(2)
+        .map(|t| t.trim_matches('"').to_string())
+        .filter(|t| t.starts_with("occluded"))
+        .collect();
+    flags.dedup();
+    flags
+}
+
+/// The flags with a test of their own below.
+const TESTED_OCCLUSION_FLAGS: [&str; 3] = ["occluded", "occluded:bulb", "occluded:arm"];
+
 #[test]
-fn every_documented_occlusion_flag_skips_its_frame() {
-    let dir = copy_of_small_vase("occlusion-flags");
-    let flags = ["occluded", "occluded:bulb", "occluded:arm", "note:retaken"];
+fn every_documented_occlusion_flag_has_a_test() {
+    let documented = documented_occlusion_flags();
+    assert!(documented.len() >= 3, "{documented:?}");
+    for f in &documented {
+        assert!(
+            TESTED_OCCLUSION_FLAGS.contains(&f.as_str()),
+            "{f} is documented but has no test"
+        );
+    }
+    for f in TESTED_OCCLUSION_FLAGS {
+        assert!(
+            documented.iter().any(|d| d == f),
+            "{f} is tested but not documented"
+        );
+    }
+}
+
+/// A frame flagged `flag` (with a harmless flag beside it) is skipped and reported with the
+/// flag; a frame with only a note is fitted.
+fn flag_skips_its_frame(flag: &str) {
+    let dir = copy_of_small_vase(&format!("flag-{}", flag.replace(':', "-")));
     edit_manifest(&dir, |m| {
-        for (f, flag) in m.frames.iter_mut().zip(flags) {
-            f.flags = vec![flag.to_string()];
-        }
+        m.frames[2].flags = vec!["note:retaken".into(), flag.into()];
+        m.frames[3].flags = vec!["note:retaken".into()];
     });
     let m = Manifest::load(&dir).expect("manifest");
     let loaded = load_session(&dir, &|| {}).expect("load");
-    let expected: Vec<String> = m.frames[..3].iter().map(|f| f.file.clone()).collect();
-    assert_eq!(loaded.skipped_frames, expected);
-    assert_eq!(loaded.observations.frames.len(), m.frames.len() - 3);
+    assert_eq!(
+        loaded.skipped_frames,
+        vec![crate::fit::load::SkippedFrame {
+            index: m.frames[2].index,
+            file: m.frames[2].file.clone(),
+            flags: vec![flag.to_string()],
+        }]
+    );
+    assert_eq!(loaded.observations.frames.len(), m.frames.len() - 1);
+    assert!(loaded
+        .observations
+        .frames
+        .iter()
+        .all(|f| f.index != m.frames[2].index));
+}
+
+#[test]
+fn the_occluded_flag_skips_its_frame() {
+    flag_skips_its_frame("occluded");
+}
+
+#[test]
+fn the_occluded_bulb_flag_skips_its_frame() {
+    flag_skips_its_frame("occluded:bulb");
+}
+
+#[test]
+fn the_occluded_arm_flag_skips_its_frame() {
+    flag_skips_its_frame("occluded:arm");
+}
+
+/// The report says how many frames were skipped and why: `skipped_frames` with each frame's
+/// flags, and one warning per frame naming them; none of them is fitted or held out.
+#[test]
+fn the_report_lists_the_skipped_frames_with_their_flags() {
+    let dir = copy_of_small_vase("skipped-report");
+    edit_manifest(&dir, |m| {
+        m.frames[0].flags = vec!["occluded:bulb".into()];
+        m.frames[5].flags = vec!["occluded:bulb".into(), "occluded:arm".into()];
+        m.frames[9].flags = vec!["occluded".into()];
+    });
+    let options = FitOptions {
+        estimate: Estimate::Reflectance,
+        images: false,
+        holdout_every: 4,
+        ..FitOptions::default()
+    };
+    let out = scratch("skipped-report-fit");
+    let report = fit_session(&dir, &out, &options, &|_| {}, &Cancel::new()).expect("fit");
+    let m = Manifest::load(&dir).expect("manifest");
+    let skipped: Vec<(usize, Vec<String>)> = report
+        .skipped_frames
+        .iter()
+        .map(|f| (f.index, f.flags.clone()))
+        .collect();
+    assert_eq!(
+        skipped,
+        vec![
+            (m.frames[0].index, vec!["occluded:bulb".to_string()]),
+            (
+                m.frames[5].index,
+                vec!["occluded:bulb".to_string(), "occluded:arm".to_string()]
+            ),
+            (m.frames[9].index, vec!["occluded".to_string()]),
+        ]
+    );
+    let usable = m.frames.len() - 3;
+    let held = report.holdout.as_ref().expect("held out").frames.len();
+    assert_eq!(held, usable / 4, "every 4th of the usable frames");
+    assert_eq!(report.frames + held, usable);
+    let warned = |file: &str, why: &str| {
+        report
+            .warnings
+            .iter()
+            .any(|w| w == &format!("{file}: skipped (flagged {why})"))
+    };
+    assert!(
+        warned(&m.frames[5].file, "occluded:bulb, occluded:arm"),
+        "{:?}",
+        report.warnings
+    );
+    assert!(
+        warned(&m.frames[9].file, "occluded"),
+        "{:?}",
+        report.warnings
+    );
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).expect("read"))
+            .expect("json");
+    assert_eq!(json["skipped_frames"].as_array().map(Vec::len), Some(3));
+    assert_eq!(json["skipped_frames"][1]["flags"][1], "occluded:arm");
 }
 
 #[test]

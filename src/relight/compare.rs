@@ -110,3 +110,55 @@ pub fn compare(
         difference,
     }
 }
+
+/// One model in a paired comparison: bases, its pixels (aligned with the other model's: the
+/// same `(u, v)` at the same position), its texture and the frame's lamp as it sees it.
+#[derive(Clone, Copy)]
+pub struct Model<'a> {
+    /// Bases (eq 2).
+    pub bases: &'a [Basis],
+    /// Pixels with this model's geometry.
+    pub pixels: &'a [Pixel],
+    /// Its weights.
+    pub texture: &'a Texture<'a>,
+    /// The frame's lamp under this model's calibration.
+    pub lamp: &'a Light,
+}
+
+/// Two models against one measured frame over the same observations: the pixels both fitted,
+/// usable under both models' lamps and unsaturated. Squared residual sums `(a, b)` and the
+/// observations compared.
+pub fn compare_paired(a: &Model<'_>, b: &Model<'_>, frame: &Measured<'_>) -> (f64, f64, usize) {
+    assert_eq!(a.pixels.len(), b.pixels.len(), "aligned pixel lists");
+    let (na, nb) = (a.bases.len(), b.bases.len());
+    assert!(
+        na <= MAX_BASES && nb <= MAX_BASES,
+        "at most {MAX_BASES} bases"
+    );
+    let (mut wa, mut wb) = ([0.0; MAX_BASES], [0.0; MAX_BASES]);
+    let (mut sa, mut sb, mut count) = (0.0, 0.0, 0usize);
+    for (pa, pb) in a.pixels.iter().zip(b.pixels) {
+        debug_assert_eq!((pa.u, pa.v), (pb.u, pb.v));
+        if !(a.texture.weights(pa.u, pa.v, &mut wa[..na])
+            && b.texture.weights(pb.u, pb.v, &mut wb[..nb]))
+        {
+            continue;
+        }
+        let lamp_a = std::slice::from_ref(a.lamp);
+        let lamp_b = std::slice::from_ref(b.lamp);
+        let (Some(ya), Some(yb)) = (
+            shade(a.bases, &wa[..na], &pa.point, lamp_a),
+            shade(b.bases, &wb[..nb], &pb.point, lamp_b),
+        ) else {
+            continue;
+        };
+        let k = 3 * (pa.v as usize * frame.width as usize + pa.u as usize);
+        let Some(meas) = sample(&frame.raw, frame.encoding, k) else {
+            continue;
+        };
+        sa += (ya - meas).norm_squared();
+        sb += (yb - meas).norm_squared();
+        count += 1;
+    }
+    (sa, sb, count)
+}

@@ -156,7 +156,10 @@ async fn dashboard(State(ctx): State<Arc<Ctx>>) -> Html<String> {
         .filter(|s| Some(&s.id) == rig.scan.as_ref() || Some(&s.id) == rig.last_scan.as_ref())
         .map(|s| (s.id.clone(), Value::String(s.name.clone())))
         .collect();
+    // The calibration panel: the history (a fit's refined calibration, accepted or rejected).
+    let calibrations = calibration_history_of(&ctx).ok();
     let initial = json!({
+        "calibrations": calibrations,
         "names": names,
         "scans": page,
         "total": total,
@@ -817,10 +820,20 @@ async fn calibration(State(ctx): State<Arc<Ctx>>) -> Result<Json<CalibrationInFo
 }
 
 #[utoipa::path(get, path = "/calibration/history", tag = "calibration",
-    responses((status = 200, description = "Every refined calibration, oldest first", body = CalibrationHistory)))]
+    responses((status = 200, description = "Every stored calibration, oldest first, accepted or rejected (with its reasons), and the entry in force", body = CalibrationHistory)))]
 async fn calibration_history(
     State(ctx): State<Arc<Ctx>>,
 ) -> Result<Json<CalibrationHistory>, ApiError> {
+    Ok(Json(calibration_history_of(&ctx)?))
+}
+
+/// The history and the entry in force.
+fn calibration_history_of(ctx: &Ctx) -> Result<CalibrationHistory, ApiError> {
     let history = ctx.store.calibrations().map_err(ApiError::internal)?;
-    Ok(Json(CalibrationHistory { history }))
+    let (_, row) = super::calibration::in_force(&ctx.store, &ctx.config.calibration)
+        .map_err(ApiError::internal)?;
+    Ok(CalibrationHistory {
+        history,
+        in_force: row.map(|r| r.seq),
+    })
 }

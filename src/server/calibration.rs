@@ -1,10 +1,12 @@
-//! The calibration loop: the rig calibration in force is the latest entry of the state
-//! directory's calibration history (the `calibrations` table of `queue.sqlite3`, see
-//! [`super::store`]), else the config's `[calibration]`. A `full` fit appends its fitted
-//! `{q, t, eta}` with the session, date and RMS; `revert` undoes the latest entry not yet
-//! reverted, appending the value in force before it (history is append-only, so a revert is
-//! itself recorded). Reverts step back one entry each, like an undo: a second revert goes one
-//! further back, it does not re-apply what the first one removed.
+//! The calibration loop: the rig calibration in force is the latest accepted entry of the
+//! state directory's calibration history (the `calibrations` table of `queue.sqlite3`, see
+//! [`super::store`]), else the config's `[calibration]`. A fit that estimated the lamps
+//! appends its fitted `{q, t, eta}` with the session, date and RMS, accepted or rejected by
+//! [`super::acceptance::judge`] (held-out frames and plausibility bounds); a rejected entry is
+//! kept with its reasons and is never in force. `revert` undoes the latest accepted entry not
+//! yet reverted, appending the value in force before it (history is append-only, so a revert
+//! is itself recorded). Reverts step back one entry each, like an undo: a second revert goes
+//! one further back, it does not re-apply what the first one removed.
 //! The server (`btfrig serve`) and the CLI (`btfrig calibration`, `btfrig fit --state-dir`,
 //! `btfrig capture --state-dir`) go through these functions, so they tell one story.
 //!
@@ -15,7 +17,8 @@ use std::path::Path;
 use serde::Serialize;
 
 use super::model::now_rfc3339;
-use super::store::{CalibrationEntry, Store, StoreError};
+use super::plausibility::Bounds;
+use super::store::{CalibrationEntry, CalibrationStatus, NewCalibration, Store, StoreError};
 use crate::config::{CalibrationConfig, Config};
 
 /// Why the calibration history could not be read or changed.
@@ -32,8 +35,8 @@ pub enum CalibrationLoopError {
         /// What is wrong.
         why: String,
     },
-    /// `revert` with an empty history.
-    #[error("calibration history is empty: nothing to revert")]
+    /// `revert` with no accepted entry in the history.
+    #[error("no calibration in the history was put in force: nothing to revert")]
     Empty,
     /// `revert` when every entry has been reverted already.
     #[error(
@@ -41,25 +44,6 @@ pub enum CalibrationLoopError {
          force, nothing left to revert"
     )]
     NothingToRevert,
-    /// A fit whose RMS ended above the RMS with the lights as commanded (a failed or diverged
-    /// fit): its calibration would make the next session worse.
-    #[error(
-        "the fit's RMS {rms} is above {as_commanded} (the lights as commanded): its \
-         calibration is not kept"
-    )]
-    NotImproved {
-        /// The joint fit's RMS.
-        rms: f64,
-        /// The reflectance-only RMS with the calibration in force.
-        as_commanded: f64,
-    },
-    /// The refined calibration moves the rig further than a drift would, or the data cannot
-    /// support it (see [`super::plausibility`]).
-    #[error("the fit's calibration is implausible, not kept: {}", reasons.join("; "))]
-    Implausible {
-        /// Each bound it breaks.
-        reasons: Vec<String>,
-    },
     /// The state directory could not be created.
     #[error("{path}: {source}")]
     Io {
@@ -83,10 +67,40 @@ pub struct HistoryRow {
     pub rms: Option<f64>,
     /// A note (reverts).
     pub note: Option<String>,
+    /// `accepted` (put in force) or `rejected` by the loop.
+    pub status: CalibrationStatus,
+    /// Why it was rejected.
+    pub reasons: Vec<String>,
+    /// The figures it was judged on (see [`CalibrationEntry::evidence`]).
+    pub evidence: Option<serde_json::Value>,
     /// The value stored.
     pub calibration: CalibrationConfig,
-    /// The value in force before it (the previous entry, or the config's for the first).
+    /// The value in force before it (the previous accepted entry, or the config's); for a
+    /// rejected entry the value it would have replaced.
     pub previous: CalibrationConfig,
+}
+
+impl HistoryRow {
+    /// Whether the loop rejected it.
+    pub fn rejected(&self) -> bool {
+        self.status == CalibrationStatus::Rejected
+    }
+}
+
+/// What [`record_fit`] stored.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Recorded {
+    /// The new entry's `seq`.
+    pub seq: i64,
+    /// Why it is not in force (empty: it is).
+    pub reasons: Vec<String>,
+}
+
+impl Recorded {
+    /// Whether it went into force.
+    pub fn accepted(&self) -> bool {
+        self.reasons.is_empty()
+    }
 }
 
 /// Open the store of `state_dir` (creating the directory and database if needed).
@@ -122,12 +136,12 @@ fn reverted_seq(row: &HistoryRow) -> Option<i64> {
         .ok()
 }
 
-/// The entries still in effect, oldest first: every entry, less those a later revert undid
-/// (and the reverts themselves). A revert whose entry is not in effect (written by an older
-/// btfrig, whose second revert re-applied a value) counts as an entry of its own.
+/// The entries still in effect, oldest first: every accepted entry, less those a later revert
+/// undid (and the reverts themselves). A revert whose entry is not in effect (written by an
+/// older btfrig, whose second revert re-applied a value) counts as an entry of its own.
 fn in_effect(rows: &[HistoryRow]) -> Vec<&HistoryRow> {
     let mut stack: Vec<&HistoryRow> = Vec::new();
-    for row in rows {
+    for row in rows.iter().filter(|r| !r.rejected()) {
         match reverted_seq(row).and_then(|n| stack.iter().position(|r| r.seq == n)) {
             Some(at) => {
                 stack.remove(at);
@@ -155,7 +169,8 @@ fn parse(entry: &CalibrationEntry) -> Result<CalibrationConfig, CalibrationLoopE
     Ok(cal)
 }
 
-/// The history, oldest first, each row with the value it replaced.
+/// The history, oldest first, each row with the value it replaced (a rejected row: the value
+/// it would have replaced; it replaces nothing).
 pub fn history(
     store: &Store,
     config: &CalibrationConfig,
@@ -164,25 +179,38 @@ pub fn history(
     let mut out = Vec::new();
     for e in store.calibrations()? {
         let calibration = parse(&e)?;
+        let before = if e.status == CalibrationStatus::Rejected {
+            previous.clone()
+        } else {
+            std::mem::replace(&mut previous, calibration.clone())
+        };
         out.push(HistoryRow {
             seq: e.seq,
             session: e.scan_id,
             created: e.created,
             rms: e.rms,
             note: e.note,
-            calibration: calibration.clone(),
-            previous: std::mem::replace(&mut previous, calibration),
+            status: e.status,
+            reasons: e.reasons,
+            evidence: e.evidence,
+            calibration,
+            previous: before,
         });
     }
     Ok(out)
 }
 
-/// The calibration in force and the history row it comes from (`None`: the config's).
+/// The calibration in force and the history row it comes from (`None`: the config's): the
+/// latest accepted row.
 pub fn in_force(
     store: &Store,
     config: &CalibrationConfig,
 ) -> Result<(CalibrationConfig, Option<HistoryRow>), CalibrationLoopError> {
-    Ok(match history(store, config)?.pop() {
+    let latest = history(store, config)?
+        .into_iter()
+        .rev()
+        .find(|r| !r.rejected());
+    Ok(match latest {
         Some(row) => (row.calibration.clone(), Some(row)),
         None => (config.clone(), None),
     })
@@ -207,15 +235,16 @@ pub fn apply_in_force(
 
 /// Append the calibration of a fit's `report` (report.json's content) if the fit estimated the
 /// rig calibration (`estimate` lists `light_position`); a reflectance fit's calibration is the
-/// one in force and is not recorded. Returns the new entry's `seq`. A fit whose RMS is above
-/// its own reflectance-only RMS (`rms_reflectance_only`, the lights as commanded) is
-/// refused with [`CalibrationLoopError::NotImproved`], since scans over HTTP record every
-/// `auto` fit.
+/// one in force and is not recorded (`None`). The entry is accepted (in force from now on) or
+/// rejected with its reasons, as [`super::acceptance::judge`] decides under `bounds`; either
+/// way it is in the history. A report whose calibration does not parse is an error and
+/// stores nothing.
 pub fn record_fit(
     store: &Store,
     session: &str,
     report: &serde_json::Value,
-) -> Result<Option<i64>, CalibrationLoopError> {
+    bounds: &Bounds,
+) -> Result<Option<Recorded>, CalibrationLoopError> {
     let estimated = report["estimate"]
         .as_array()
         .is_some_and(|a| a.iter().any(|g| g == "light_position"));
@@ -231,45 +260,26 @@ pub fn record_fit(
         .calibration()
         .validate()
         .map_err(|why| CalibrationLoopError::Entry { seq: 0, why })?;
-    if let Some(in_force) = report.get("calibration_in_force") {
-        let in_force: CalibrationConfig =
-            serde_json::from_value(in_force.clone()).map_err(|e| CalibrationLoopError::Entry {
-                seq: 0,
-                why: format!("report.json calibration_in_force: {e}"),
-            })?;
-        // Reports from before `frames_per_height` count as spread over heights.
-        let per_height: Vec<usize> = match report["frames_per_height"].as_array() {
-            Some(a) => a.iter().map(|n| n.as_u64().unwrap_or(0) as usize).collect(),
-            None => vec![usize::MAX / 8; 2],
-        };
-        let reasons = super::plausibility::check(
-            &parsed.calibration(),
-            &in_force.calibration(),
-            &per_height,
-            &super::plausibility::Bounds::default(),
-        );
-        if !reasons.is_empty() {
-            return Err(CalibrationLoopError::Implausible { reasons });
-        }
-    }
-    let rms = report["rms"].as_f64();
-    if let Some(as_commanded) = report["rms_reflectance_only"].as_f64() {
-        let r = rms.unwrap_or(f64::NAN);
-        // A fit without a finite RMS is refused too.
-        if r.is_nan() || r > as_commanded {
-            return Err(CalibrationLoopError::NotImproved {
-                rms: r,
-                as_commanded,
-            });
-        }
-    }
-    Ok(Some(store.add_calibration_entry(
-        session,
-        &now_rfc3339(),
-        cal,
-        rms,
-        None,
-    )?))
+    let verdict = super::acceptance::judge(report, &parsed, bounds);
+    let status = if verdict.accepted() {
+        CalibrationStatus::Accepted
+    } else {
+        CalibrationStatus::Rejected
+    };
+    let seq = store.add_calibration_entry(&NewCalibration {
+        scan_id: session,
+        created: &now_rfc3339(),
+        calibration: cal,
+        rms: report["rms"].as_f64(),
+        note: None,
+        status,
+        reasons: &verdict.reasons,
+        evidence: Some(&verdict.evidence),
+    })?;
+    Ok(Some(Recorded {
+        seq,
+        reasons: verdict.reasons,
+    }))
 }
 
 /// Undo the latest entry still in effect: append the value in force before it (the entry
@@ -279,7 +289,7 @@ pub fn revert(
     config: &CalibrationConfig,
 ) -> Result<HistoryRow, CalibrationLoopError> {
     let rows = history(store, config)?;
-    if rows.is_empty() {
+    if rows.iter().all(HistoryRow::rejected) {
         return Err(CalibrationLoopError::Empty);
     }
     let mut effective = in_effect(&rows);
@@ -288,13 +298,16 @@ pub fn revert(
         .ok_or(CalibrationLoopError::NothingToRevert)?;
     let back_to = effective.last().map_or(config, |r| &r.calibration);
     let value = serde_json::to_value(back_to).map_err(StoreError::from)?;
-    store.add_calibration_entry(
-        &undone.session,
-        &now_rfc3339(),
-        &value,
-        None,
-        Some(&revert_note(undone.seq)),
-    )?;
+    store.add_calibration_entry(&NewCalibration {
+        scan_id: &undone.session,
+        created: &now_rfc3339(),
+        calibration: &value,
+        rms: None,
+        note: Some(&revert_note(undone.seq)),
+        status: CalibrationStatus::Accepted,
+        reasons: &[],
+        evidence: None,
+    })?;
     history(store, config)?
         .pop()
         .ok_or(CalibrationLoopError::Empty)
@@ -312,8 +325,27 @@ mod tests {
         }
     }
 
-    fn report(estimate: &[&str], c: &CalibrationConfig, rms: f64) -> serde_json::Value {
-        json!({"estimate": estimate, "calibration": c, "rms": rms})
+    const FULL: [&str; 4] = ["reflection", "weights", "light_position", "light_intensity"];
+
+    /// A report of a fit starting from `from` that ended at `c`, with evidence for it: held-out
+    /// frames predicted better, lamps to 0.05 mm, three heights.
+    fn report(
+        estimate: &[&str],
+        c: &CalibrationConfig,
+        from: &CalibrationConfig,
+    ) -> serde_json::Value {
+        json!({
+            "estimate": estimate, "calibration": c, "calibration_in_force": from,
+            "rms": 2.1, "rms_reflectance_only": 4.0,
+            "frames_per_height": [0, 30, 30, 30, 0, 0],
+            "calibration_standard_error": {"light_position_mm_max": 0.05},
+            "holdout": {"frames": [{}, {}], "rms_as_commanded": 4.1, "rms_refined": 2.2,
+                        "paired_observations": 5000},
+        })
+    }
+
+    fn record(store: &Store, s: &str, r: &serde_json::Value) -> Option<Recorded> {
+        record_fit(store, s, r, &Bounds::default()).expect("record")
     }
 
     #[test]
@@ -328,51 +360,60 @@ mod tests {
                 (config.clone(), None)
             );
             // A reflectance fit does not change the calibration.
-            let r = report(&["reflection", "weights"], &cal(9.0), 5.0);
-            assert_eq!(record_fit(&store, "s0", &r).expect("record"), None);
-            let full = ["reflection", "weights", "light_position", "light_intensity"];
-            let a = record_fit(&store, "s1", &report(&full, &cal(1.0), 2.5)).expect("a");
-            let b = record_fit(&store, "s2", &report(&full, &cal(2.0), 2.1)).expect("b");
-            assert!(a.is_some() && b > a);
+            let r = report(&["reflection", "weights"], &cal(9.0), &config);
+            assert_eq!(record(&store, "s0", &r), None);
+            let a = record(&store, "s1", &report(&FULL, &cal(1.0), &cal(0.0))).expect("a");
+            let b = record(&store, "s2", &report(&FULL, &cal(2.0), &cal(1.0))).expect("b");
+            assert!(a.accepted() && b.accepted() && b.seq > a.seq);
             let e = record_fit(
                 &store,
                 "s3",
-                &json!({"estimate": full, "calibration": {"q": 1}}),
+                &json!({"estimate": FULL, "calibration": {"q": 1}}),
+                &Bounds::default(),
             )
             .expect_err("bad calibration");
             assert!(e.to_string().contains("report.json calibration"), "{e}");
-            // A fit that ended above the RMS with the lights as commanded is not kept.
-            let mut worse = report(&full, &cal(7.0), 3.0);
-            worse["rms_reflectance_only"] = json!(2.9);
-            let e = record_fit(&store, "s4", &worse).expect_err("not improved");
-            assert!(matches!(e, CalibrationLoopError::NotImproved { .. }), "{e}");
-            assert!(e.to_string().contains("not kept"), "{e}");
-            // A fit from two frames at one height, 117 mm off, is not kept either.
-            let mut few = report(&full, &cal(117.0), 1.0);
-            few["calibration_in_force"] = json!(cal(0.0));
+            // A fit that predicts the held-out frames worse is stored, rejected, not in force.
+            let mut worse = report(&FULL, &cal(7.0), &cal(2.0));
+            worse["holdout"]["rms_refined"] = json!(4.3);
+            let w = record(&store, "s4", &worse).expect("stored");
+            assert!(
+                !w.accepted() && w.reasons[0].contains("held-out RMS 4.3000"),
+                "{w:?}"
+            );
+            assert_eq!(in_force(&store, &config).expect("in force").0, cal(2.0));
+            // A fit from two frames at one height, 117 mm off, is rejected too.
+            let mut few = report(&FULL, &cal(117.0), &cal(0.0));
             few["frames_per_height"] = json!([0, 2, 0, 0, 0, 0]);
-            let e = record_fit(&store, "s5", &few).expect_err("implausible");
-            let text = e.to_string();
-            assert!(matches!(e, CalibrationLoopError::Implausible { .. }), "{e}");
-            for part in [
-                "1 lamp height",
-                "2 frames",
-                "translates by 117.0 mm",
-                "not kept",
-            ] {
+            let f = record(&store, "s5", &few).expect("stored");
+            let text = f.reasons.join("; ");
+            for part in ["1 lamp height", "2 frames", "translates by 117.0 mm"] {
                 assert!(text.contains(part), "{text}");
             }
         }
-        // Reopened: the history persists, with the previous values and RMS.
+        // Reopened: the history persists, with the previous values, RMS and verdicts.
         let store = open_store(&dir).expect("reopen");
         let h = history(&store, &config).expect("history");
-        assert_eq!(h.len(), 2);
-        assert_eq!((h[0].session.as_str(), h[0].rms), ("s1", Some(2.5)));
+        assert_eq!(h.len(), 4);
+        assert_eq!((h[0].session.as_str(), h[0].rms), ("s1", Some(2.1)));
         assert_eq!(h[0].previous, config);
         assert_eq!(h[1].previous, cal(1.0));
+        assert!(!h[1].rejected() && h[2].rejected() && h[3].rejected());
+        assert_eq!(h[2].previous, cal(2.0), "a rejected row replaced nothing");
+        assert_eq!(h[3].previous, cal(2.0));
+        assert_eq!(
+            h[2].evidence.as_ref().expect("evidence")["heldout_rms_refined"],
+            4.3
+        );
+        assert!(
+            h[3].reasons.iter().any(|r| r.contains("2 frames")),
+            "{:?}",
+            h[3]
+        );
         assert_eq!(in_force(&store, &config).expect("in force").0, cal(2.0));
-        // Revert steps back like an undo: to s1's value, then to the config's, then there is
-        // nothing left; it never re-applies what a revert removed.
+        // Revert steps back like an undo over the accepted entries: to s1's value, then to
+        // the config's, then there is nothing left; it never re-applies what a revert removed
+        // and never goes to a rejected value.
         let r = revert(&store, &config).expect("revert");
         assert_eq!(r.calibration, cal(1.0));
         assert_eq!(
@@ -393,11 +434,10 @@ mod tests {
         let e = revert(&store, &config).expect_err("nothing left");
         assert!(matches!(e, CalibrationLoopError::NothingToRevert), "{e}");
         // A new fit after the reverts is in force, and reverting it goes back to the config.
-        let full = ["reflection", "weights", "light_position", "light_intensity"];
-        record_fit(&store, "s5", &report(&full, &cal(5.0), 2.0)).expect("s5");
+        record(&store, "s6", &report(&FULL, &cal(5.0), &config));
         assert_eq!(in_force(&store, &config).expect("in force").0, cal(5.0));
         assert_eq!(
-            revert(&store, &config).expect("revert s5").calibration,
+            revert(&store, &config).expect("revert s6").calibration,
             config
         );
         assert!(
@@ -407,6 +447,19 @@ mod tests {
                 && !dir.join("nowhere").exists(),
             "looking creates nothing"
         );
+        // A history of rejected entries only has nothing to revert.
+        let only = open_store(&dir.join("only-rejected")).expect("store");
+        let mut worse = report(&FULL, &cal(3.0), &config);
+        worse["holdout"] = serde_json::Value::Null;
+        assert!(!record(&only, "r1", &worse).expect("stored").accepted());
+        assert_eq!(
+            in_force(&only, &config).expect("in force"),
+            (config.clone(), None)
+        );
+        assert!(matches!(
+            revert(&only, &config),
+            Err(CalibrationLoopError::Empty)
+        ));
         let empty = open_store(&dir.join("empty")).expect("empty store");
         assert!(matches!(
             revert(&empty, &config),

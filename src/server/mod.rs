@@ -10,6 +10,7 @@
 //! Architecture Invariant: only `server` knows HTTP and JSON DTOs; it runs captures and fits only
 //! through [`pipeline::Pipeline`], never the rig or the estimator directly.
 
+pub mod acceptance;
 pub mod access;
 pub mod api;
 pub mod auth;

@@ -317,8 +317,11 @@ pub struct CalibrationInForce {
 /// `GET /api/calibration/history`.
 #[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct CalibrationHistory {
-    /// Every refined calibration, oldest first.
+    /// Every stored calibration, oldest first: accepted ones (put in force when stored),
+    /// reverts, and those the calibration loop rejected (`status` `rejected`, with `reasons`).
     pub history: Vec<super::store::CalibrationEntry>,
+    /// The `seq` of the entry in force (`null`: the config's `[calibration]`).
+    pub in_force: Option<i64>,
 }
 
 /// `POST /api/rig/stop`.

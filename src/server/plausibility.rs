@@ -7,9 +7,10 @@
 
 use nalgebra::Vector3;
 
+use crate::config::CalibrationAcceptanceConfig;
 use crate::geometry::Calibration;
 
-/// How far a refined calibration may move from the one in force.
+/// How far a refined calibration may move from the one in force (`[calibration_acceptance]`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Bounds {
     /// Largest relative change of the scale of `Q` (its cube-root determinant).
@@ -25,21 +26,30 @@ pub struct Bounds {
     pub min_heights: usize,
     /// Fewest frames.
     pub min_frames: usize,
+    /// Largest standard error of a fitted lamp position (mm).
+    pub max_light_se_mm: f64,
+}
+
+impl From<&CalibrationAcceptanceConfig> for Bounds {
+    fn from(c: &CalibrationAcceptanceConfig) -> Bounds {
+        Bounds {
+            max_scale_change: c.max_scale_change,
+            max_rotation_deg: c.max_rotation_deg,
+            max_translation_mm: c.max_translation_mm,
+            eta_ratio: (1.0 / c.max_eta_factor, c.max_eta_factor),
+            min_heights: c.min_heights,
+            min_frames: c.min_frames,
+            max_light_se_mm: c.max_light_se_mm,
+        }
+    }
 }
 
 impl Default for Bounds {
     /// A rig that drifted between sessions, not one that was rebuilt: the paper-like error
     /// `synth --calibration-error paper` uses (1% scale, 1.5°, 20 mm, eta ±10%) and the hard
-    /// one (1.5%, 2.5°, 28 mm, ±15%) pass with room.
+    /// one (1.5%, 2.5°, 28 mm, ±15%) pass with room (the config's default).
     fn default() -> Bounds {
-        Bounds {
-            max_scale_change: 0.05,
-            max_rotation_deg: 5.0,
-            max_translation_mm: 50.0,
-            eta_ratio: (2.0 / 3.0, 1.5),
-            min_heights: 2,
-            min_frames: 12,
-        }
+        Bounds::from(&CalibrationAcceptanceConfig::default())
     }
 }
 
@@ -137,6 +147,33 @@ mod tests {
                 assert!(why.is_empty(), "seed {seed}: {why:?}");
             }
         }
+    }
+
+    #[test]
+    fn the_default_bounds_are_the_configs() {
+        let b = Bounds::default();
+        assert_eq!(
+            (b.max_scale_change, b.max_rotation_deg, b.max_translation_mm),
+            (0.05, 5.0, 50.0)
+        );
+        assert_eq!((b.min_heights, b.min_frames), (2, 12));
+        assert!((b.eta_ratio.0 - 2.0 / 3.0).abs() < 1e-15 && b.eta_ratio.1 == 1.5);
+        let tight = CalibrationAcceptanceConfig {
+            max_translation_mm: 10.0,
+            max_eta_factor: 1.25,
+            ..CalibrationAcceptanceConfig::default()
+        };
+        let c = Calibration {
+            t: [0.0, 12.0, 0.0],
+            ..Calibration::IDENTITY
+        };
+        let why = check(&c, &Calibration::IDENTITY, &SPREAD, &Bounds::from(&tight));
+        assert!(
+            why.len() == 1 && why[0].contains("at most 10.0 mm"),
+            "{why:?}"
+        );
+        assert!(check(&c, &Calibration::IDENTITY, &SPREAD, &b).is_empty());
+        assert_eq!(Bounds::from(&tight).eta_ratio, (0.8, 1.25));
     }
 
     #[test]

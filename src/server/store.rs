@@ -12,8 +12,9 @@ use rusqlite::{params, Connection, OptionalExtension};
 use super::model::{Scan, ScanRequest, ScanState};
 use super::pipeline::Progress;
 
-/// Schema version in `PRAGMA user_version`.
-const SCHEMA_VERSION: i64 = 1;
+/// Schema version in `PRAGMA user_version` (2: calibrations gained `status`, `reasons` and
+/// `evidence`).
+const SCHEMA_VERSION: i64 = 2;
 
 /// Progress is persisted at most this often (state changes always are).
 const PROGRESS_PERSIST_EVERY: Duration = Duration::from_millis(500);
@@ -37,6 +38,59 @@ pub enum StoreError {
     Json(#[from] serde_json::Error),
 }
 
+/// Whether a stored calibration was put in force.
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Default,
+    serde::Serialize,
+    serde::Deserialize,
+    utoipa::ToSchema,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum CalibrationStatus {
+    /// Put in force (every entry stored before the calibration loop could reject one).
+    #[default]
+    Accepted,
+    /// Refused by the calibration loop (`reasons` says why): stored for the record, never in
+    /// force, never reverted to.
+    Rejected,
+}
+
+impl CalibrationStatus {
+    /// Its name in the database and the API.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            CalibrationStatus::Accepted => "accepted",
+            CalibrationStatus::Rejected => "rejected",
+        }
+    }
+}
+
+/// A calibration to store.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NewCalibration<'a> {
+    /// The scan (or session) whose fit produced it.
+    pub scan_id: &'a str,
+    /// When (RFC 3339).
+    pub created: &'a str,
+    /// `{q, t, eta}`.
+    pub calibration: &'a serde_json::Value,
+    /// The fit's final RMS.
+    pub rms: Option<f64>,
+    /// Why it was stored when not by a fit (`revert of #3`).
+    pub note: Option<&'a str>,
+    /// Accepted or rejected.
+    pub status: CalibrationStatus,
+    /// Why it was rejected (empty when accepted).
+    pub reasons: &'a [String],
+    /// The figures it was judged on (held-out RMS, standard error), a JSON object.
+    pub evidence: Option<&'a serde_json::Value>,
+}
+
 /// A stored calibration: the refined one a fit produced.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
 pub struct CalibrationEntry {
@@ -53,6 +107,14 @@ pub struct CalibrationEntry {
     pub rms: Option<f64>,
     /// Why it was stored when not by a fit (e.g. `revert of #3`).
     pub note: Option<String>,
+    /// `accepted` (put in force) or `rejected` by the calibration loop.
+    pub status: CalibrationStatus,
+    /// Why it was rejected (empty when accepted).
+    pub reasons: Vec<String>,
+    /// The figures it was judged on: `heldout_rms_as_commanded`, `heldout_rms_refined`,
+    /// `heldout_observations`, `light_se_mm_max` (absent on older entries and reverts).
+    #[schema(value_type = Option<Object>)]
+    pub evidence: Option<serde_json::Value>,
 }
 
 /// The queue.
@@ -87,6 +149,20 @@ impl Store {
             conn.execute_batch(
                 "ALTER TABLE calibrations ADD COLUMN rms REAL;
                  ALTER TABLE calibrations ADD COLUMN note TEXT;",
+            )?;
+        }
+        // Schema 2: the loop's verdict; older rows were all put in force (status NULL reads
+        // as accepted).
+        let has_status: bool = conn.query_row(
+            "SELECT COUNT(*) FROM pragma_table_info('calibrations') WHERE name = 'status'",
+            [],
+            |r| r.get::<_, i64>(0).map(|n| n > 0),
+        )?;
+        if !has_status {
+            conn.execute_batch(
+                "ALTER TABLE calibrations ADD COLUMN status TEXT;
+                 ALTER TABLE calibrations ADD COLUMN reasons TEXT;
+                 ALTER TABLE calibrations ADD COLUMN evidence TEXT;",
             )?;
         }
         conn.pragma_update(None, "user_version", SCHEMA_VERSION)?;
@@ -227,31 +303,46 @@ impl Store {
             }))
     }
 
-    /// Store a refined calibration.
+    /// Store a refined calibration, accepted.
     pub fn add_calibration(
         &self,
         scan_id: &str,
         created: &str,
         calibration: &serde_json::Value,
     ) -> Result<(), StoreError> {
-        self.add_calibration_entry(scan_id, created, calibration, None, None)
-            .map(|_| ())
+        self.add_calibration_entry(&NewCalibration {
+            scan_id,
+            created,
+            calibration,
+            rms: None,
+            note: None,
+            status: CalibrationStatus::Accepted,
+            reasons: &[],
+            evidence: None,
+        })
+        .map(|_| ())
     }
 
-    /// Store a calibration with the fit's RMS and a note; returns its `seq`.
-    pub fn add_calibration_entry(
-        &self,
-        scan_id: &str,
-        created: &str,
-        calibration: &serde_json::Value,
-        rms: Option<f64>,
-        note: Option<&str>,
-    ) -> Result<i64, StoreError> {
+    /// Store a calibration; returns its `seq`.
+    pub fn add_calibration_entry(&self, e: &NewCalibration<'_>) -> Result<i64, StoreError> {
+        let reasons = (!e.reasons.is_empty())
+            .then(|| serde_json::to_string(e.reasons))
+            .transpose()?;
         let db = self.db();
         db.execute(
-            "INSERT INTO calibrations (scan_id, created, calibration, rms, note)
-             VALUES (?1, ?2, ?3, ?4, ?5)",
-            params![scan_id, created, calibration.to_string(), rms, note],
+            "INSERT INTO calibrations
+                (scan_id, created, calibration, rms, note, status, reasons, evidence)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)",
+            params![
+                e.scan_id,
+                e.created,
+                e.calibration.to_string(),
+                e.rms,
+                e.note,
+                e.status.as_str(),
+                reasons,
+                e.evidence.map(|v| v.to_string()),
+            ],
         )?;
         Ok(db.last_insert_rowid())
     }
@@ -260,7 +351,8 @@ impl Store {
     pub fn calibrations(&self) -> Result<Vec<CalibrationEntry>, StoreError> {
         let db = self.db();
         let mut stmt = db.prepare(
-            "SELECT seq, scan_id, created, calibration, rms, note FROM calibrations ORDER BY seq",
+            "SELECT seq, scan_id, created, calibration, rms, note, status, reasons, evidence
+             FROM calibrations ORDER BY seq",
         )?;
         let rows = stmt.query_map([], |r| {
             Ok((
@@ -271,15 +363,34 @@ impl Store {
                     r.get::<_, String>(3)?,
                 ),
                 (r.get::<_, Option<f64>>(4)?, r.get::<_, Option<String>>(5)?),
+                (
+                    r.get::<_, Option<String>>(6)?,
+                    r.get::<_, Option<String>>(7)?,
+                    r.get::<_, Option<String>>(8)?,
+                ),
             ))
         })?;
         let mut out = Vec::new();
         for row in rows {
-            let ((seq, scan_id, created, text), (rms, note)) = row?;
-            let calibration = serde_json::from_str(&text).map_err(|e| StoreError::Corrupt {
+            let ((seq, scan_id, created, text), (rms, note), (status, reasons, evidence)) = row?;
+            let corrupt = |what: &str, e: &dyn std::fmt::Display| StoreError::Corrupt {
                 id: scan_id.clone(),
-                problem: format!("calibration {seq}: {e}"),
-            })?;
+                problem: format!("calibration {seq}: {what}{e}"),
+            };
+            let calibration = serde_json::from_str(&text).map_err(|e| corrupt("", &e))?;
+            let status = match status.as_deref() {
+                None | Some("accepted") => CalibrationStatus::Accepted,
+                Some("rejected") => CalibrationStatus::Rejected,
+                Some(other) => return Err(corrupt("status ", &format!("{other:?}"))),
+            };
+            let reasons = match reasons {
+                Some(t) => serde_json::from_str(&t).map_err(|e| corrupt("reasons: ", &e))?,
+                None => Vec::new(),
+            };
+            let evidence = evidence
+                .map(|t| serde_json::from_str(&t))
+                .transpose()
+                .map_err(|e| corrupt("evidence: ", &e))?;
             out.push(CalibrationEntry {
                 seq,
                 scan_id,
@@ -287,6 +398,9 @@ impl Store {
                 calibration,
                 rms,
                 note,
+                status,
+                reasons,
+                evidence,
             });
         }
         Ok(out)

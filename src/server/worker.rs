@@ -490,11 +490,11 @@ pub async fn fit_loop(ctx: Arc<Ctx>, mut rx: mpsc::UnboundedReceiver<String>) {
         if ctx.store.get(&id).map(|s| s.state) != Some(ScanState::Fitting) {
             continue; // cancelled while waiting
         }
-        let options = ctx
-            .store
-            .get(&id)
-            .and_then(|s| s.request.fit)
-            .map_or_else(|| serde_json::json!({}), serde_json::Value::Object);
+        let requested = ctx.store.get(&id).and_then(|s| s.request.fit);
+        let options = with_default_holdout(
+            requested.unwrap_or_default(),
+            ctx.config.calibration_acceptance.holdout_every,
+        );
         let cancel = crate::fit::Cancel::new();
         let job = FitJob {
             session_dir: ctx.session_dir(&id),
@@ -572,11 +572,41 @@ fn store_report(ctx: &Ctx, id: &str, report: &serde_json::Value) -> Result<(), S
         crate::session::atomic::write_atomic(&path, &text)
             .map_err(|e| format!("{}: {e}", path.display()))?;
     }
-    // Only a fit that estimated the rig calibration changes the one in force.
-    if let Err(e) = super::calibration::record_fit(&ctx.store, id, report) {
-        tracing::warn!(scan = %id, "report.json calibration not kept: {e}");
+    // Only a fit that estimated the rig calibration changes the one in force, and only when
+    // the loop accepts it; a rejected one is kept in the history with its reasons.
+    let bounds = (&ctx.config.calibration_acceptance).into();
+    match super::calibration::record_fit(&ctx.store, id, report, &bounds) {
+        Ok(Some(r)) if r.accepted() => {
+            tracing::info!(scan = %id, entry = r.seq, "refined calibration in force")
+        }
+        Ok(Some(r)) => tracing::warn!(
+            scan = %id,
+            entry = r.seq,
+            "refined calibration rejected: {}",
+            r.reasons.join("; ")
+        ),
+        Ok(None) => {}
+        Err(e) => tracing::warn!(scan = %id, "report.json calibration not kept: {e}"),
     }
     Ok(())
+}
+
+/// A scan's fit options with the calibration loop's hold-out: a fit that estimates the rig
+/// calibration (`estimate` absent = `auto`, `full`, `calibration`) and asks for no hold-out of
+/// its own holds out every `every`-th frame, so that the loop can judge its calibration on
+/// frames it never saw.
+pub fn with_default_holdout(
+    mut fit: serde_json::Map<String, serde_json::Value>,
+    every: usize,
+) -> serde_json::Value {
+    let estimates = !matches!(
+        fit.get("estimate").and_then(|e| e.as_str()),
+        Some("reflectance")
+    );
+    if estimates && !fit.contains_key("holdout") && !fit.contains_key("holdout_every") {
+        fit.insert("holdout_every".into(), every.into());
+    }
+    serde_json::Value::Object(fit)
 }
 
 /// Rename a partial session directory aside (`session.aside-N`); nothing recorded is deleted.

@@ -241,13 +241,23 @@ async fn submit_capture_fit_and_download() {
             .is_some_and(|e| e.iter().any(|g| g == "light_position")),
         "{report}"
     );
-    assert_eq!(cal["source"], "fit", "{cal}");
-    assert_eq!(cal["scan"], id.as_str(), "{cal}");
-    assert_eq!(cal["calibration"], report["calibration"], "{cal}");
     let hist = get(s, "/api/calibration/history").await;
     assert_eq!(hist.status, 200);
     let hist = hist.json().expect("json");
     assert_eq!(hist["history"].as_array().map(Vec::len), Some(1), "{hist}");
+    assert_eq!(hist["history"][0]["status"], "accepted", "{hist}");
+    assert_eq!(hist["in_force"], hist["history"][0]["seq"], "{hist}");
+    assert_eq!(cal["source"], "fit", "{cal}");
+    assert_eq!(cal["scan"], id.as_str(), "{cal}");
+    assert_eq!(cal["calibration"], report["calibration"], "{cal}");
+    // It was judged on frames held out of the fit by default (every 8th of 18: 2).
+    let h = &report["holdout"];
+    assert_eq!(h["every"], 8, "{h}");
+    assert_eq!(h["frames"].as_array().map(Vec::len), Some(2), "{h}");
+    assert!(
+        h["rms_refined"].as_f64() < h["rms_as_commanded"].as_f64(),
+        "{h}"
+    );
     // The generated OpenAPI document: every route, every answer validates (openapi.rs).
     crate::openapi::check_document(s, &id).await;
     let page = get(s, "/").await;

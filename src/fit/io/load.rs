@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use nalgebra::{Matrix3x4, Vector3};
 use rayon::prelude::*;
 
-use crate::fit::holdout::{choose, Candidate};
+use crate::fit::holdout::{choose, Candidate, HoldOut};
 use crate::fit::observations::{
     sample_frame, Encoding, FrameInfo, Observations, RawPixels, Selection, ShapeMaps,
 };
@@ -41,13 +41,24 @@ pub struct Loaded {
     pub observations: Observations,
     /// How the frames' samples map to linear 8-bit units.
     pub encoding: Encoding,
-    /// Files of frames skipped because they are flagged `occluded`.
-    pub skipped_frames: Vec<String>,
+    /// Frames skipped because an occlusion flag marks them ([`is_occlusion_flag`]).
+    pub skipped_frames: Vec<SkippedFrame>,
     /// The start from the images when the session has no range map (then `maps.range` is
     /// its distances).
     pub start: Option<crate::fit::start::Start>,
     /// Frames held out of the fit (`--holdout`), in session order.
     pub held_out: Vec<FrameRecord>,
+}
+
+/// A frame the fit skipped, and why: report.json's `skipped_frames`.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct SkippedFrame {
+    /// Plan index.
+    pub index: usize,
+    /// The frame's file in the session.
+    pub file: String,
+    /// Its occlusion flags (`occluded`, `occluded:bulb`, `occluded:arm`, ...).
+    pub flags: Vec<String>,
 }
 
 /// A decoded frame: row-major RGB samples.
@@ -84,15 +95,15 @@ impl Decoded {
 /// Load `dir`: manifest, mask, range and every frame (in parallel); `frame_done` is called once
 /// per frame read (for progress).
 pub fn load_session(dir: &Path, frame_done: &(dyn Fn() + Sync)) -> Result<Loaded, FitError> {
-    load_session_holding_out(dir, 0, frame_done)
+    load_session_holding_out(dir, HoldOut::Frames(0), frame_done)
 }
 
-/// [`load_session`] with `holdout` frames kept out of the observations (and out of the start
-/// from the images), chosen by [`crate::fit::holdout::choose`]; they are in
-/// [`Loaded::held_out`].
+/// [`load_session`] with the frames `holdout` says kept out of the observations (and out of
+/// the start from the images), chosen by [`crate::fit::holdout::choose`] among the frames not
+/// flagged occluded; they are in [`Loaded::held_out`].
 pub fn load_session_holding_out(
     dir: &Path,
-    holdout: usize,
+    holdout: HoldOut,
     frame_done: &(dyn Fn() + Sync),
 ) -> Result<Loaded, FitError> {
     let manifest = Manifest::load(dir)?;
@@ -107,10 +118,20 @@ pub fn load_session_holding_out(
     let mut records: Vec<&FrameRecord> = Vec::new();
     let mut skipped_frames = Vec::new();
     for f in &manifest.frames {
-        if f.flags.iter().any(|x| is_occlusion_flag(x)) {
-            skipped_frames.push(f.file.clone());
-        } else {
+        let flags: Vec<String> = f
+            .flags
+            .iter()
+            .filter(|x| is_occlusion_flag(x))
+            .cloned()
+            .collect();
+        if flags.is_empty() {
             records.push(f);
+        } else {
+            skipped_frames.push(SkippedFrame {
+                index: f.index,
+                file: f.file.clone(),
+                flags,
+            });
         }
     }
     if records.is_empty() {
@@ -127,7 +148,7 @@ pub fn load_session_holding_out(
             angle_deg: f.angle_deg.unwrap_or(f64::NAN),
         })
         .collect();
-    let held = choose(&candidates, holdout)?;
+    let held = choose(&candidates, holdout.count(candidates.len()))?;
     let held_out: Vec<FrameRecord> = held.iter().map(|&p| records[p].clone()).collect();
     let records: Vec<&FrameRecord> = (0..records.len())
         .filter(|p| held.binary_search(p).is_err())

@@ -5,11 +5,12 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use super::load::SkippedFrame;
 use super::truth::TruthReport;
 use crate::fit::minimize::{IterationRecord, Termination};
 use crate::fit::observations::Counts;
 use crate::fit::options::Estimate;
-use crate::fit::problem::BasisSet;
+use crate::fit::problem::{BasisSet, CalibrationErrors};
 use crate::fit::FitError;
 use crate::geometry::Calibration;
 
@@ -91,6 +92,12 @@ pub struct Report {
     /// Comparison with the ground truth (synthetic sessions).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub truth: Option<TruthReport>,
+    /// A fit that estimated the rig calibration: how well the data determine it (the
+    /// calibration loop bounds `light_position_mm_max`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub calibration_standard_error: Option<CalibrationStandardError>,
+    /// Frames not fitted because an occlusion flag marks them, each with its flags.
+    pub skipped_frames: Vec<SkippedFrame>,
     /// `--holdout K`: the frames kept out of the fit and, once compared
     /// ([`crate::relight::holdout`]), the fitted model's error under their lamps.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -100,16 +107,80 @@ pub struct Report {
     pub initial_shape: Option<crate::fit::start::Start>,
 }
 
+/// `report.json`'s `calibration_standard_error` (see `fit::problem::covariance`): standard
+/// errors given the fitted shape, or why the data do not determine the calibration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CalibrationStandardError {
+    /// The largest standard error of a fitted lamp position (mm); `null`: undetermined.
+    pub light_position_mm_max: Option<f64>,
+    /// Their median (mm).
+    pub light_position_mm_median: Option<f64>,
+    /// Of the translation `t`, per axis (mm).
+    pub t_mm: Option<[f64; 3]>,
+    /// Of each height's `eta` (`null`: held or unused).
+    pub eta: Option<[Option<f64>; crate::geometry::calibration::HEIGHTS]>,
+    /// The residual standard deviation per channel the errors scale with (8-bit units).
+    pub sigma: Option<f64>,
+    /// Why there are no standard errors (the normal matrix is singular: the data do not
+    /// place the lamps).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub undetermined: Option<String>,
+}
+
+impl CalibrationStandardError {
+    /// The report of `e`.
+    pub fn of(e: &CalibrationErrors) -> Self {
+        let mut se = e.light_se_mm.clone();
+        se.sort_by(f64::total_cmp);
+        Self {
+            light_position_mm_max: se.last().copied(),
+            light_position_mm_median: (!se.is_empty()).then(|| se[se.len() / 2]),
+            t_mm: Some(e.t_se_mm),
+            eta: Some(e.eta_se),
+            sigma: Some(e.sigma),
+            undetermined: None,
+        }
+    }
+
+    /// No standard errors, because of `why`.
+    pub fn undetermined(why: String) -> Self {
+        Self {
+            light_position_mm_max: None,
+            light_position_mm_median: None,
+            t_mm: None,
+            eta: None,
+            sigma: None,
+            undetermined: Some(why),
+        }
+    }
+}
+
 /// `report.json`'s `holdout`: the held-out relighting error.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Holdout {
     /// The frames held out, in session order.
     pub frames: Vec<HeldOutFrame>,
+    /// `holdout_every`: one frame in this many was held out (absent: a count was asked for).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub every: Option<usize>,
     /// RMS over all their compared observations, `sqrt(sum r^2 / (3 n))` (8-bit units);
     /// `null` until compared (a cancelled fit is not).
     pub rms: Option<f64>,
     /// Observations compared over all held-out frames.
     pub observations: usize,
+    /// A fit that estimated the calibration: the held-out RMS of the reflectance-only model
+    /// with the lights as commanded (`rms_reflectance_only`'s model) ...
+    #[serde(default)]
+    pub rms_as_commanded: Option<f64>,
+    /// ... and of the final model with the lights as refined, over the same observations
+    /// (`paired_observations`: fitted by both models, usable under both models' lamps,
+    /// unsaturated). The calibration loop keeps a refined calibration only when this is the
+    /// lower one.
+    #[serde(default)]
+    pub rms_refined: Option<f64>,
+    /// Observations in that paired comparison.
+    #[serde(default)]
+    pub paired_observations: usize,
 }
 
 /// One held-out frame.

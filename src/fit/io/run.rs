@@ -9,12 +9,13 @@ use std::time::Instant;
 
 use super::images;
 use super::load::{load_session_holding_out, read_frame, Loaded};
-use super::report::{bases_of, HeldOutFrame, Holdout, Report};
+use super::report::{bases_of, CalibrationStandardError, HeldOutFrame, Holdout, Report};
 use super::truth::{compare, read_truth, shape_errors, Truth};
 use crate::fit::minimize::{Cancel, Control, IterationRecord, Recorder, Solution, Termination};
 use crate::fit::observations::{Observations, ShapeMaps};
+use crate::fit::problem::CalibrationProblem;
 use crate::fit::problem::ShadingTable;
-use crate::fit::strategy::{self, Anchor, Input, ShapeFit};
+use crate::fit::strategy::{self, Anchor, AsCommanded, Input, ShapeFit};
 use crate::fit::FitError;
 use crate::session::npy::Array;
 
@@ -33,14 +34,27 @@ pub fn fit_session(
     progress: &(dyn Fn(&FitProgress) + Sync),
     cancel: &Cancel,
 ) -> Result<Report, FitError> {
+    fit_session_keeping_start(session, out, options, progress, cancel).map(|(r, _)| r)
+}
+
+/// [`fit_session`], also returning the reflectance-only model with the lights as commanded
+/// of a fit that estimated the calibration (what `relight::holdout` compares the refined one
+/// with on the held-out frames).
+pub fn fit_session_keeping_start(
+    session: &Path,
+    out: &Path,
+    options: &FitOptions,
+    progress: &(dyn Fn(&FitProgress) + Sync),
+    cancel: &Cancel,
+) -> Result<(Report, Option<AsCommanded>), FitError> {
     let start = Instant::now();
     options.validate()?;
-    let loaded = load_session_holding_out(session, options.holdout, &|| {})?;
+    let loaded = load_session_holding_out(session, options.held_out(), &|| {})?;
     let load_seconds = start.elapsed().as_secs_f64();
     let mut warnings: Vec<String> = loaded
         .skipped_frames
         .iter()
-        .map(|f| format!("{f}: skipped (flagged occluded)"))
+        .map(|f| format!("{}: skipped (flagged {})", f.file, f.flags.join(", ")))
         .collect();
     if let Some(s) = &loaded.start {
         warnings.push(format!(
@@ -69,6 +83,9 @@ pub fn fit_session(
     if summary.termination != Termination::Converged {
         warnings.push(format!("{:?}: {}", summary.termination, summary.message));
     }
+
+    let standard_error = (fitted.groups.contains(&"light_position") && !cancelled)
+        .then(|| calibration_standard_error(obs, solution, &fitted.calibration));
 
     let mut truth_arrays = None;
     let truth = match &loaded.manifest.truth {
@@ -156,15 +173,33 @@ pub fn fit_session(
         regularised_pixels: summary.regularised_pixels,
         images: image_files,
         truth,
-        holdout: holdout_of(&loaded),
+        calibration_standard_error: standard_error,
+        skipped_frames: loaded.skipped_frames.clone(),
+        holdout: holdout_of(&loaded, options),
         initial_shape: loaded.start.clone(),
     };
     super::report::write(&report, out)?;
-    Ok(report)
+    Ok((report, fitted.as_commanded))
+}
+
+/// The fitted calibration's standard errors over the final observations (their lights are
+/// under `calibration`), given the fitted shape.
+fn calibration_standard_error(
+    obs: &Observations,
+    solution: &Solution,
+    calibration: &crate::geometry::Calibration,
+) -> CalibrationStandardError {
+    let errors = CalibrationProblem::new(obs, calibration)
+        .map_err(|e| e.to_string())
+        .and_then(|p| p.standard_errors(&solution.set, calibration, &solution.weights));
+    match errors {
+        Ok(e) => CalibrationStandardError::of(&e),
+        Err(why) => CalibrationStandardError::undetermined(why),
+    }
 }
 
 /// The held-out frames, not yet compared (`None` without `--holdout`).
-fn holdout_of(loaded: &Loaded) -> Option<Holdout> {
+fn holdout_of(loaded: &Loaded, options: &FitOptions) -> Option<Holdout> {
     (!loaded.held_out.is_empty()).then(|| Holdout {
         frames: loaded
             .held_out
@@ -179,8 +214,12 @@ fn holdout_of(loaded: &Loaded) -> Option<Holdout> {
                 image: None,
             })
             .collect(),
+        every: (options.holdout_every > 0).then_some(options.holdout_every),
         rms: None,
         observations: 0,
+        rms_as_commanded: None,
+        rms_refined: None,
+        paired_observations: 0,
     })
 }
 
