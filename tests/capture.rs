@@ -504,7 +504,15 @@ fn calibration_loop_through_the_cli_across_two_captures() {
         os("--state-dir"),
         state.clone(),
     ]);
-    assert!(fit1.contains("calibration history entry #1"), "{fit1}");
+    assert!(
+        fit1.contains("calibration history entry #1 in force"),
+        "{fit1}"
+    );
+    // Judged on every 8th frame, held out of the fit by default with --state-dir.
+    assert!(
+        fit1.contains("held-out rms with the lights as commanded"),
+        "{fit1}"
+    );
     let read = |path: PathBuf| -> serde_json::Value {
         serde_json::from_str(&std::fs::read_to_string(path).expect("read")).expect("json")
     };

@@ -124,10 +124,15 @@ pub fn run(args: CalibrationArgs) -> anyhow::Result<String> {
             if args.json {
                 to_json(&serde_json::json!({"calibration": cal, "entry": row}))?
             } else {
+                let why = if history(&store, &config)?.is_empty() {
+                    "no history"
+                } else {
+                    "no accepted entry in the history"
+                };
                 match row {
                     Some(r) => format!("in force: history entry\n{}", row_text(&r)),
                     None => format!(
-                        "in force: the config's [calibration] (no history)\n  q {:?} t {:?} eta {:?}\n",
+                        "in force: the config's [calibration] ({why})\n  q {:?} t {:?} eta {:?}\n",
                         cal.q, cal.t, cal.eta
                     ),
                 }

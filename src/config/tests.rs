@@ -262,3 +262,48 @@ fn serialised_default_round_trips() {
         Config::default()
     );
 }
+
+#[test]
+fn calibration_acceptance_values_are_checked_by_name() {
+    let e = err_of("[calibration_acceptance]\nmax_translation = 30.0\n");
+    assert!(
+        e.contains("calibration_acceptance") && e.contains("max_translation"),
+        "{e}"
+    );
+    for (body, field) in [
+        ("holdout_every = 1", "calibration_acceptance.holdout_every"),
+        ("holdout_every = 0", "calibration_acceptance.holdout_every"),
+        (
+            "max_scale_change = 0.0",
+            "calibration_acceptance.max_scale_change",
+        ),
+        (
+            "max_rotation_deg = 200.0",
+            "calibration_acceptance.max_rotation_deg",
+        ),
+        (
+            "max_translation_mm = -1.0",
+            "calibration_acceptance.max_translation_mm",
+        ),
+        (
+            "max_eta_factor = 0.9",
+            "calibration_acceptance.max_eta_factor",
+        ),
+        (
+            "max_light_se_mm = nan",
+            "calibration_acceptance.max_light_se_mm",
+        ),
+        ("min_heights = 7", "calibration_acceptance.min_heights"),
+        ("min_frames = 0", "calibration_acceptance.min_frames"),
+    ] {
+        let e = err_of(&format!("[calibration_acceptance]\n{body}\n"));
+        assert!(e.contains(field), "{body}: {e}");
+    }
+    let c = Config::from_toml_str(
+        "[calibration_acceptance]\nholdout_every = 5\nmax_translation_mm = 30.0\n",
+    )
+    .expect("valid");
+    assert_eq!(c.calibration_acceptance.holdout_every, 5);
+    assert_eq!(c.calibration_acceptance.max_translation_mm, 30.0);
+    assert_eq!(c.calibration_acceptance.min_frames, 12, "the rest default");
+}

@@ -191,6 +191,79 @@ fn calibration_loop_second_capture_uses_the_refined_calibration() {
     );
 }
 
+/// The calibration loop cannot be fooled by a fit that lowers its own RMS but predicts new
+/// frames worse. The session's fitted frames come from the rig with the paper-like calibration
+/// error, its held-out frames (every 8th) from the same rig and scene with the lamps exactly as
+/// commanded (a rig that moved during the session): refining the lamps takes the fitted
+/// frames' RMS from 5.8 to the noise, 2.0, and is plausible, yet the lamps as commanded predict
+/// the held-out frames better (3.2 against 6.3). Stored as rejected, for that reason alone.
+#[test]
+fn a_fit_that_lowers_its_rms_but_not_the_held_out_rms_is_rejected() {
+    use crate::fit::holdout::HoldOut;
+    use crate::fit::load::load_session_holding_out;
+    use crate::server::calibration::{history, in_force, open_store, record_fit};
+    use crate::server::plausibility::Bounds;
+    let dir = copy_of(small_vase_miscalibrated(), "spliced");
+    let held = load_session_holding_out(&dir, HoldOut::Every(8), &|| {})
+        .expect("load")
+        .held_out;
+    assert_eq!(held.len(), 12);
+    let exact = Manifest::load(small_vase()).expect("exact session");
+    edit_manifest(&dir, |m| {
+        for f in m
+            .frames
+            .iter_mut()
+            .filter(|f| held.iter().any(|h| h.index == f.index))
+        {
+            let twin = exact
+                .frames
+                .iter()
+                .find(|e| e.index == f.index)
+                .expect("twin");
+            std::fs::copy(small_vase().join(&twin.file), dir.join(&f.file)).expect("copy");
+            f.sha256.clone_from(&twin.sha256);
+        }
+    });
+    let options = FitOptions {
+        estimate: Estimate::Calibration,
+        images: false,
+        holdout_every: 8,
+        ..FitOptions::default()
+    };
+    let out = scratch("spliced-fit");
+    let report =
+        crate::relight::holdout::fit_with_holdout(&dir, &out, &options, &|_| {}, &Cancel::new())
+            .expect("fit");
+    let before = report.rms_reflectance_only.expect("as commanded");
+    let h = report.holdout.as_ref().expect("held out");
+    let (commanded, refined) = (
+        h.rms_as_commanded.expect("as commanded"),
+        h.rms_refined.expect("refined"),
+    );
+    println!(
+        "fitted frames: rms {before:.3} as commanded -> {:.3} refined; held-out frames: \
+         {commanded:.3} as commanded, {refined:.3} refined",
+        report.rms
+    );
+    assert!(report.rms < 0.5 * before, "the fit's own RMS falls");
+    assert!(refined > 1.5 * commanded, "{h:?}");
+    let store = open_store(&scratch("spliced-state")).expect("store");
+    let json = serde_json::to_value(&report).expect("json");
+    let r = record_fit(&store, "spliced", &json, &Bounds::default())
+        .expect("record")
+        .expect("stored");
+    assert_eq!(r.reasons.len(), 1, "{:?}", r.reasons);
+    assert!(
+        r.reasons[0].starts_with("held-out RMS ") && r.reasons[0].contains("not below"),
+        "{:?}",
+        r.reasons
+    );
+    let config = crate::config::CalibrationConfig::default();
+    let rows = history(&store, &config).expect("history");
+    assert!(rows.len() == 1 && rows[0].rejected(), "stored as rejected");
+    assert_eq!(in_force(&store, &config).expect("in force"), (config, None));
+}
+
 /// `--estimate calibration` (shape exact and held): the rig calibration is recovered.
 /// Tolerances (measured in brackets): RMS within 2% of the RMS at the truth; every light within
 /// 1 mm (0.31; the lights are ~600 mm away, the paper-like error moves them by 20-40 mm); eta
@@ -394,7 +467,11 @@ fn small_tile_shape_fit_keeps_its_edges_straight() {
 
 /// A copy of the small vase session to damage.
 fn copy_of_small_vase(name: &str) -> PathBuf {
-    let src = small_vase();
+    copy_of(small_vase(), name)
+}
+
+/// A copy of the session `src` (its manifest, mask, range and frames; not its truth).
+fn copy_of(src: &Path, name: &str) -> PathBuf {
     let dst = scratch(name);
     for sub in ["", "frames"] {
         std::fs::create_dir_all(dst.join(sub)).expect("mkdir");

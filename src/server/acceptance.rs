@@ -45,11 +45,11 @@ pub fn judge(report: &Value, fitted: &CalibrationConfig, bounds: &Bounds) -> Ver
     let held = holdout["frames"].as_array().map_or(0, Vec::len);
     let paired = holdout["paired_observations"].as_u64().unwrap_or(0);
     match (as_commanded, refined) {
-        _ if held == 0 => reasons.push(
-            "no frame was held out of the fit: nothing shows that the refined lamps predict \
-             new frames better (fit with --holdout-every K)"
-                .into(),
-        ),
+        _ if held == 0 => reasons.push(format!(
+            "no frame was held out of the fit ({} fitted): nothing shows that the refined \
+             lamps predict new frames better (hold frames out with --holdout-every K)",
+            report["frames"].as_u64().unwrap_or(0)
+        )),
         (Some(c), Some(r)) if r < c => {}
         (Some(c), Some(r)) => reasons.push(format!(
             "held-out RMS {r:.4} with the lamps as refined is not below {c:.4} with the lamps \

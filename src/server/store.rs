@@ -476,6 +476,61 @@ mod tests {
         );
     }
 
+    /// A database written by an older btfrig (schema 1: no verdict columns) opens, its
+    /// calibrations reading as accepted, and then stores rejected ones beside them.
+    #[test]
+    fn a_schema_1_database_gains_the_verdict_columns() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("q.sqlite3");
+        {
+            let old = Connection::open(&path).expect("sqlite");
+            old.execute_batch(
+                "CREATE TABLE scans (id TEXT PRIMARY KEY, seq INTEGER NOT NULL, record TEXT NOT NULL);
+                 CREATE TABLE calibrations (seq INTEGER PRIMARY KEY AUTOINCREMENT,
+                    scan_id TEXT NOT NULL, created TEXT NOT NULL, calibration TEXT NOT NULL,
+                    rms REAL, note TEXT);
+                 CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+                 INSERT INTO calibrations (scan_id, created, calibration, rms)
+                    VALUES ('old', 't0', '{\"q\": [1, 0, 0, 0]}', 2.5);
+                 PRAGMA user_version = 1;",
+            )
+            .expect("schema 1");
+        }
+        let store = Store::open(&path).expect("open");
+        let old = store.calibrations().expect("calibrations");
+        assert_eq!(old.len(), 1);
+        assert_eq!(
+            (old[0].status, old[0].reasons.is_empty(), old[0].rms),
+            (CalibrationStatus::Accepted, true, Some(2.5))
+        );
+        let reasons = vec!["translates by 117.0 mm (at most 50.0 mm)".to_string()];
+        let evidence = serde_json::json!({"heldout_rms_refined": 3.0});
+        store
+            .add_calibration_entry(&NewCalibration {
+                scan_id: "new",
+                created: "t1",
+                calibration: &serde_json::json!({"q": [1, 0, 0, 0]}),
+                rms: Some(1.0),
+                note: None,
+                status: CalibrationStatus::Rejected,
+                reasons: &reasons,
+                evidence: Some(&evidence),
+            })
+            .expect("add");
+        drop(store);
+        let store = Store::open(&path).expect("reopen");
+        let all = store.calibrations().expect("calibrations");
+        assert_eq!(all.len(), 2);
+        assert_eq!(all[1].status, CalibrationStatus::Rejected);
+        assert_eq!(all[1].reasons, reasons);
+        assert_eq!(all[1].evidence, Some(evidence));
+        let version: i64 = store
+            .db()
+            .query_row("PRAGMA user_version", [], |r| r.get(0))
+            .expect("version");
+        assert_eq!(version, SCHEMA_VERSION);
+    }
+
     #[test]
     fn scans_survive_reopening_in_order() {
         let dir = tempfile::tempdir().expect("tempdir");

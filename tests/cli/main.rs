@@ -1,7 +1,9 @@
 //! The `btfrig` binary as a user runs it: its log on stderr (colour only on a terminal,
 //! `NO_COLOR`, `--log-format json`), `btfrig doctor`, and the wording of messages people read
-//! (replay's checksum and completeness lines, `calibration` on a directory without history).
+//! (replay's checksum and completeness lines, `calibration` on a directory without history),
+//! and the calibration loop rejecting a fit the data cannot support.
 
+mod calibration_loop;
 mod doctor;
 mod logging;
 mod messages;

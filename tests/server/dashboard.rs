@@ -1,6 +1,7 @@
 //! The dashboard in headless Chromium (Debian package `chromium`): the page's JavaScript renders
 //! the first page of the queue, the rig panel (idle, and during a capture), a finished scan's
-//! figures (with its held-out comparisons) and its speed-against-error curve; screenshots at a desktop and a phone size are saved
+//! figures (with its held-out comparisons), its speed-against-error curve and the calibration
+//! loop's history (the entry in force, a rejected one with its reasons); screenshots at a desktop and a phone size are saved
 //! as artefacts under target/tmp/.
 
 use std::path::{Path, PathBuf};
@@ -162,9 +163,30 @@ async fn dashboard_renders_in_headless_chromium() {
     };
     let ts = TestServer::start(25.0).await;
     let s = ts.server.clone();
+    // A scan whose fit holds no frame out: the calibration loop has no evidence for its
+    // refined calibration and stores it as rejected; the next one's is put in force.
+    let blind = submit(
+        &s,
+        r#"{"name": "no evidence", "fit": {"holdout": 0, "images": false}}"#,
+    )
+    .await;
+    wait_for(&s, &blind, Duration::from_secs(40), is_terminal).await;
+    assert_eq!(state(&scan(&s, &blind).await), "done");
     let done = submit(&s, r#"{"name": "glazed vase", "fit": {"holdout": 2}}"#).await;
     wait_for(&s, &done, Duration::from_secs(40), is_terminal).await;
     assert_eq!(state(&scan(&s, &done).await), "done");
+    let history = get(&s, "/api/calibration/history")
+        .await
+        .json()
+        .expect("json");
+    let entries = history["history"].as_array().expect("history");
+    assert_eq!(entries.len(), 2, "{history}");
+    assert_eq!(
+        (&entries[0]["status"], &entries[1]["status"]),
+        (&"rejected".into(), &"accepted".into()),
+        "{history}"
+    );
+    assert_eq!(history["in_force"], entries[1]["seq"], "{history}");
     // Its held-out comparisons are served by the images route; the report that names them
     // holds paths relative to the fit, never a URL with a token.
     let report = get(&s, &format!("/api/scans/{done}/report")).await.text();
@@ -204,7 +226,7 @@ async fn dashboard_renders_in_headless_chromium() {
         r#"{"name": "tonight </script><i>x", "not_before": "2999-01-01T00:00:00Z"}"#,
     )
     .await;
-    let total = CANCELLED + 2;
+    let total = CANCELLED + 3;
     let url = format!("http://{}/", s.authority);
     let profile = ts.dir.path().join("chromium-profile");
 
@@ -273,6 +295,24 @@ async fn dashboard_renders_in_headless_chromium() {
         "{summary}"
     );
     assert_eq!(dom.matches("<figcaption>frame ").count(), 2, "{dom}");
+    // The calibration panel: the entry in force, and the rejected one with its reason.
+    let summary = text_of(&dom, "calibration-summary");
+    assert!(
+        summary.starts_with("in force: #2 from scan “glazed vase”"),
+        "{summary}"
+    );
+    let rejected = dom
+        .find("data-seq=\"1\" class=\"cal-rejected\"")
+        .map(|at| &dom[at..])
+        .unwrap_or_else(|| panic!("no rejected entry:\n{dom}"));
+    let item = &rejected[..rejected.find("</li></ul></li>").unwrap_or(rejected.len())];
+    assert!(item.contains("#1 rejected"), "{item}");
+    assert!(item.contains("no frame was held out of the fit"), "{item}");
+    assert!(
+        dom.contains("data-seq=\"2\" class=\"cal-accepted\"") && dom.contains("#2 in force"),
+        "{dom}"
+    );
+    assert!(dom.contains("held-out rms "), "the evidence of #2: {dom}");
     // Its speed-against-error curve: the report's (seconds, rms) history as a line.
     assert!(
         dom.contains("<polyline") && text_of(&dom, "curve").is_empty(),
