@@ -94,6 +94,28 @@ pub struct ShapeFit {
     pub fitted: ShapeMaps,
 }
 
+/// The reflectance-only fit with the lights as commanded that starts a calibration or shape
+/// fit (its RMS is `rms_reflectance_only`): the model a refined calibration must beat on
+/// frames held out of the fit.
+pub struct AsCommanded {
+    /// Its bases, weights (over `pixels`) and eq 7 statuses.
+    pub solution: Solution,
+    /// Its pixels `(u, v)`, in the order of the solution's weights.
+    pub pixels: Vec<(u32, u32)>,
+    /// The shape it held: the range map (`calibration`) or its smoothed start (`full`).
+    pub maps: ShapeMaps,
+}
+
+impl AsCommanded {
+    fn of(solution: &Solution, obs: &Observations, maps: &ShapeMaps) -> AsCommanded {
+        AsCommanded {
+            solution: solution.clone(),
+            pixels: obs.pixels.iter().map(|p| (p.u, p.v)).collect(),
+            maps: maps.clone(),
+        }
+    }
+}
+
 /// The result of a fit.
 pub struct Fitted {
     /// Bases, weights, eq 7 statuses over [`Fitted::observations`].
@@ -112,6 +134,8 @@ pub struct Fitted {
     pub observations: Observations,
     /// `full`: the shape's before and after.
     pub shape: Option<ShapeFit>,
+    /// `calibration` and `full`: the reflectance-only model with the lights as commanded.
+    pub as_commanded: Option<AsCommanded>,
 }
 
 /// Whether a stage's end stops the whole fit (cancel, time limit, budget, failure).
@@ -170,6 +194,7 @@ pub fn fit(
                 eta_reference_height: None,
                 observations: obs.clone(),
                 shape: None,
+                as_commanded: None,
             })
         }
         Estimate::Calibration => calibration(input, options, &solver, rec, control),
@@ -242,6 +267,7 @@ fn calibration(
     let in_force = input.in_force;
     let (mut solution, mut outcome) = start(obs, options, solver, rec, control)?;
     let rms_reflectance_only = Some((outcome.cost / outcome.residuals as f64).sqrt());
+    let as_commanded = AsCommanded::of(&solution, obs, input.maps);
     let mut method = solver.solver.method();
     let mut calibration = in_force;
     let mut current = obs.clone();
@@ -285,6 +311,7 @@ fn calibration(
         eta_reference_height: reference,
         observations: current,
         shape: None,
+        as_commanded: Some(as_commanded),
     })
 }
 
@@ -314,6 +341,7 @@ fn full(
     }
     let (mut solution, mut outcome) = start(&first, options, solver, rec, control)?;
     let rms_reflectance_only = Some((outcome.cost / outcome.residuals as f64).sqrt());
+    let as_commanded = AsCommanded::of(&solution, &first, &start_maps);
     let mut method = solver.solver.method();
     let mut calibration = in_force;
     let mut current = first;
@@ -433,6 +461,7 @@ fn full(
             eta_reference_height: None,
             observations: current,
             shape: None,
+            as_commanded: None,
         });
     };
     Ok(Fitted {
@@ -455,5 +484,6 @@ fn full(
             initial: recorded.clone(),
             fitted: shape,
         }),
+        as_commanded: Some(as_commanded),
     })
 }
