@@ -10,11 +10,10 @@
 
 use std::path::Path;
 
-use super::compare::{compare_paired, Measured, Model};
-use super::io::{compare_frame, comparison_strip, write_png};
+use super::compare::{compare, compare_paired, Model};
+use super::io::{comparison_strip, with_measured, write_png};
 use super::texture::Texture;
 use super::RelightError;
-use crate::fit::load::{encoding_for, read_frame};
 use crate::fit::minimize::{Cancel, Termination};
 use crate::fit::observations::Pixel;
 use crate::fit::report::Report;
@@ -58,16 +57,36 @@ pub fn compare_held_out(
     let fitted = crate::fitted::open(out, Some(session))?;
     let surface = fitted.surface();
     let texture = Texture::Own(&fitted.weights);
-    let commanded = as_commanded.map(|a| commanded_model(&fitted, a));
-    let commanded_texture = commanded.as_ref().map(|c| Texture::Own(&c.weights));
-    let paired = commanded.as_ref().map(|c| aligned(&surface, &c.surface()));
+    let pair = as_commanded.map(|a| Pair::new(&fitted, &surface, a));
     let (w, h) = (fitted.camera.width(), fitted.camera.height());
     let (mut sum, mut count) = (0.0, 0usize);
     let (mut sum_c, mut sum_r, mut count_p) = (0.0, 0.0, 0usize);
     for frame in &mut holdout.frames {
         let record = fitted.frame(frame.index)?.clone();
         let lamp = fitted.lamp_of(&record)?;
-        let c = compare_frame(&fitted, &record, &surface, &texture, &lamp)?;
+        let commanded_lamp = pair
+            .as_ref()
+            .map(|p| p.model.lamp_of(&record))
+            .transpose()?;
+        let (c, sums) = with_measured(&fitted, &record, |measured| {
+            let c = compare(&fitted.bases, &surface, &texture, &lamp, measured);
+            let sums = pair.as_ref().zip(commanded_lamp.as_ref()).map(|(p, cl)| {
+                let as_refined = Model {
+                    bases: &fitted.bases,
+                    pixels: &p.refined,
+                    texture: &texture,
+                    lamp: &lamp,
+                };
+                let as_commanded = Model {
+                    bases: &p.model.bases,
+                    pixels: &p.commanded,
+                    texture: &Texture::Own(&p.model.weights),
+                    lamp: cl,
+                };
+                compare_paired(&as_commanded, &as_refined, measured)
+            });
+            (c, sums)
+        })?;
         let name = image_name(frame.index);
         write_png(&comparison_strip(&c, &surface, w, h), &out.join(&name))?;
         frame.image = Some(name);
@@ -77,34 +96,7 @@ pub fn compare_held_out(
             sum += c.rms * c.rms * c.observations as f64;
             count += c.observations;
         }
-        if let (Some(cm), Some(ct), Some((refined_px, commanded_px))) =
-            (&commanded, &commanded_texture, &paired)
-        {
-            let commanded_lamp = cm.lamp_of(&record)?;
-            let cam = &fitted.manifest.camera;
-            let decoded = read_frame(&fitted.session_dir, &record, cam.width, cam.height)?;
-            let encoding = encoding_for(&fitted.manifest, decoded.bit_depth());
-            let measured = Measured {
-                raw: decoded.raw(),
-                encoding: &encoding,
-                width: cam.width,
-                height: cam.height,
-            };
-            let (sc, sr, n) = compare_paired(
-                &Model {
-                    bases: &cm.bases,
-                    pixels: commanded_px,
-                    texture: ct,
-                    lamp: &commanded_lamp,
-                },
-                &Model {
-                    bases: &fitted.bases,
-                    pixels: refined_px,
-                    texture: &texture,
-                    lamp: &lamp,
-                },
-                &measured,
-            );
+        if let Some((sc, sr, n)) = sums {
             (sum_c, sum_r, count_p) = (sum_c + sc, sum_r + sr, count_p + n);
         }
     }
@@ -146,12 +138,30 @@ fn commanded_model(fitted: &Fitted, a: &AsCommanded) -> Fitted {
     }
 }
 
-/// The pixels both surfaces have, as two lists aligned by `(u, v)` (each with its own
-/// geometry), in `a`'s order.
-fn aligned(a: &[Pixel], b: &[Pixel]) -> (Vec<Pixel>, Vec<Pixel>) {
-    let index: std::collections::HashMap<(u32, u32), &Pixel> =
-        b.iter().map(|p| ((p.u, p.v), p)).collect();
-    a.iter()
-        .filter_map(|p| index.get(&(p.u, p.v)).map(|&&q| (*p, q)))
-        .unzip()
+/// The reflectance-only model with the lamps as commanded, and the pixels it shares with the
+/// final model as two lists aligned by `(u, v)` (each with its own model's geometry).
+struct Pair {
+    model: Fitted,
+    refined: Vec<Pixel>,
+    commanded: Vec<Pixel>,
+}
+
+impl Pair {
+    fn new(fitted: &Fitted, surface: &[Pixel], a: &AsCommanded) -> Pair {
+        let model = commanded_model(fitted, a);
+        let theirs: std::collections::HashMap<(u32, u32), Pixel> = model
+            .surface()
+            .into_iter()
+            .map(|p| ((p.u, p.v), p))
+            .collect();
+        let (refined, commanded) = surface
+            .iter()
+            .filter_map(|p| theirs.get(&(p.u, p.v)).map(|&q| (*p, q)))
+            .unzip();
+        Pair {
+            model,
+            refined,
+            commanded,
+        }
+    }
 }

@@ -211,16 +211,26 @@ pub fn compare_frame(
     texture: &Texture<'_>,
     lamp: &Light,
 ) -> Result<Comparison, RelightError> {
+    with_measured(fitted, record, |frame| {
+        compare(&fitted.bases, pixels, texture, lamp, frame)
+    })
+}
+
+/// `f` of the fitted session's frame `record`, read and checked as the fit reads it.
+pub fn with_measured<T>(
+    fitted: &Fitted,
+    record: &crate::session::FrameRecord,
+    f: impl FnOnce(&Measured<'_>) -> T,
+) -> Result<T, RelightError> {
     let cam = &fitted.manifest.camera;
     let decoded = read_frame(&fitted.session_dir, record, cam.width, cam.height)?;
     let encoding = encoding_for(&fitted.manifest, decoded.bit_depth());
-    let frame = Measured {
+    Ok(f(&Measured {
         raw: decoded.raw(),
         encoding: &encoding,
         width: cam.width,
         height: cam.height,
-    };
-    Ok(compare(&fitted.bases, pixels, texture, lamp, &frame))
+    }))
 }
 
 /// The target shape, a depth map read and checked against the image size.

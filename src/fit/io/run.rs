@@ -189,9 +189,14 @@ fn calibration_standard_error(
     solution: &Solution,
     calibration: &crate::geometry::Calibration,
 ) -> CalibrationStandardError {
+    let started = Instant::now();
     let errors = CalibrationProblem::new(obs, calibration)
         .map_err(|e| e.to_string())
         .and_then(|p| p.standard_errors(&solution.set, calibration, &solution.weights));
+    tracing::info!(
+        seconds = started.elapsed().as_secs_f64(),
+        "calibration standard errors"
+    );
     match errors {
         Ok(e) => CalibrationStandardError::of(&e),
         Err(why) => CalibrationStandardError::undetermined(why),

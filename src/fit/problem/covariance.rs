@@ -108,7 +108,9 @@ fn inverse_scaled(m: &DMatrix<f64>) -> Result<DMatrix<f64>, String> {
         .fold((f64::INFINITY, 0.0f64), |(lo, hi), &l| {
             (lo.min(l), hi.max(l))
         });
-    if !(lo > CONDITION_FLOOR * hi) {
+    // NaN eigenvalues count as singular too.
+    let determined = lo > CONDITION_FLOOR * hi;
+    if !determined {
         return Err(format!(
             "the data do not determine the calibration (normal matrix condition {:.1e})",
             hi / lo.max(f64::MIN_POSITIVE)
