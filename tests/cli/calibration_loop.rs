@@ -1,7 +1,8 @@
-//! The calibration loop through the CLI on a fit the data cannot support: two frames at one
-//! lamp height (the 2-frame, single-height fit). `fit --state-dir` stores its
-//! calibration as rejected with every reason, `calibration history` shows it as rejected (text
-//! and JSON), `show` keeps the config's in force and `revert` has nothing to undo.
+//! The calibration loop through the CLI on fits it must not believe: two frames at one lamp
+//! height (the 2-frame, single-height fit), whose calibration `fit --state-dir` stores
+//! as rejected with every reason, `calibration history` shows as rejected (text and JSON),
+//! `show` keeps out of force and `revert` has nothing to undo; and a fit without fall-off on a
+//! scene rendered with it.
 
 use crate::{btfrig, text};
 
@@ -119,4 +120,84 @@ fn a_two_frame_single_height_fit_is_stored_as_rejected() {
         "{}",
         text(&out.stderr)
     );
+}
+
+/// A fit whose model lacks the lamps' fall-off, on a scene rendered with it: refining the
+/// lamps lowers the RMS on the fitted and the held-out frames alike (the missing fall-off goes
+/// into `eta` and the lamps' geometry), so only the plausibility bounds catch it: the lamps'
+/// scale shrinks by 27% (200 mm at the lamps). The same session fitted with fall-off is
+/// accepted and put in force.
+#[test]
+fn a_fit_without_fall_off_on_fall_off_data_is_rejected() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let p = |name: &str| dir.path().join(name).display().to_string();
+    let (session, state) = (p("S"), p("state"));
+    run(&[
+        "synth",
+        "--scene",
+        "vase",
+        "--size",
+        "small",
+        "--calibration-error",
+        "paper",
+        "--range-noise",
+        "none",
+        "--falloff",
+        "inverse-square",
+        "--out",
+        &session,
+    ]);
+    let fit = |out: &str, falloff: &str| {
+        run(&[
+            "fit",
+            &session,
+            "--out",
+            &p(out),
+            "--estimate",
+            "calibration",
+            "--falloff",
+            falloff,
+            "--no-images",
+            "--state-dir",
+            &state,
+        ])
+    };
+    let without = fit("F-none", "none");
+    let report = |out: &str| -> serde_json::Value {
+        let path = dir.path().join(out).join("report.json");
+        serde_json::from_str(&std::fs::read_to_string(path).expect("report")).expect("json")
+    };
+    let r = report("F-none");
+    let f = |v: &serde_json::Value| v.as_f64().expect("number");
+    let h = &r["holdout"];
+    assert!(
+        f(&r["rms"]) < 0.5 * f(&r["rms_reflectance_only"])
+            && f(&h["rms_refined"]) < 0.5 * f(&h["rms_as_commanded"]),
+        "the RMS falls, held out too: {h}"
+    );
+    assert!(
+        without.contains("calibration history entry #1 REJECTED"),
+        "{without}"
+    );
+    assert!(without.contains("  - scale changes by -2"), "{without}");
+    let with = fit("F-inverse-square", "inverse-square");
+    assert!(
+        with.contains("calibration history entry #2 in force"),
+        "{with}"
+    );
+    let json: serde_json::Value = serde_json::from_str(&run(&[
+        "calibration",
+        "history",
+        "--state-dir",
+        &state,
+        "--json",
+    ]))
+    .expect("history json");
+    assert_eq!(
+        (&json[0]["status"], &json[1]["status"]),
+        (&"rejected".into(), &"accepted".into()),
+        "{json}"
+    );
+    let shown = run(&["calibration", "show", "--state-dir", &state]);
+    assert!(shown.starts_with("in force: history entry\n#2 "), "{shown}");
 }
