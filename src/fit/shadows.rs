@@ -183,7 +183,8 @@ impl<'a> ShadowTest<'a> {
                 }
                 continue;
             }
-            let k = v.round() as usize * w + u.round() as usize;
+            // In the box, u and v >= -0.5: truncating `+ 0.5` rounds (and is not a libm call).
+            let k = (v + 0.5) as usize * w + (u + 0.5) as usize;
             let (near, far) = self.inside[k];
             let d2 = (ya + dy * t).norm_squared();
             if d2 > near && d2 < far {

@@ -55,6 +55,11 @@ pub const START_TOLERANCE: f64 = 1e-4;
 /// last round runs to the fit's own tolerance; a loose round that drops nothing is followed by
 /// a tight one on the same observations (docs/estimator.md, "Selection rounds").
 pub const ROUND_TOLERANCE: f64 = 1e-4;
+/// A re-selection that drops less than this share of a round's observations changes the
+/// problem too little for another loose round: the next round is the last, run to the fit's
+/// tolerance (the paper vase's first re-selection drops 1.7%, its second 0.05%; a third round
+/// bought 1e-5 of the RMS for ~20% of the time).
+pub const LAST_ROUND_DROP: f64 = 0.05;
 
 /// What a fit starts from: the loaded observations (commanded lights, geometry from the
 /// range map), the shape as recorded and the calibration in force.
@@ -444,8 +449,9 @@ fn full(
         if dropped == 0 && tolerance <= tight {
             break;
         }
-        // Nothing dropped: the same observations once more, to the tight tolerance.
-        last = dropped == 0 || round + 1 >= ROUNDS;
+        // Few dropped: the next round is the last, to the tight tolerance (nothing dropped: the
+        // same observations once more).
+        last = (dropped as f64) < LAST_ROUND_DROP * current.len() as f64 || round + 1 >= ROUNDS;
         current = next;
         lights_of_current = calibration;
     }

@@ -79,14 +79,68 @@ pub struct ShadingJacobian {
     pub d_l: Matrix3<f64>,
 }
 
-/// `alpha / sin(alpha)` for `alpha` in `[0, pi)`, stable at 0.
+/// `alpha / sin(alpha)` for `alpha = atan2(s, c)` in `[0, pi)`, stable at 0 (`sin alpha` is
+/// `s / |(s, c)|`, so no `sin` is evaluated).
 #[inline]
-fn alpha_over_sin(alpha: f64) -> f64 {
+fn alpha_over_sin(alpha: f64, s: f64, c: f64) -> f64 {
     if alpha < 1e-3 {
         let a2 = alpha * alpha;
         1.0 + a2 * (1.0 / 6.0 + a2 * (7.0 / 360.0))
     } else {
-        alpha / alpha.sin()
+        alpha * s.hypot(c) / s
+    }
+}
+
+/// `atan2(y, x)` for `y >= 0`: an angle in `[0, pi]`, within about an ulp of [`f64::atan2`]
+/// (Cephes' `atan`: a range reduction and a rational approximation) at a fraction of its cost
+/// (glibc's `atan2` was ~9% of a shape fit's time). NaN in, NaN out.
+#[inline]
+pub fn angle(y: f64, x: f64) -> f64 {
+    const P: [f64; 5] = [
+        -8.750_608_600_031_904e-1,
+        -1.615_753_718_733_365e1,
+        -7.500_855_792_314_705e1,
+        -1.228_866_684_490_136e2,
+        -6.485_021_904_942_025e1,
+    ];
+    const Q: [f64; 5] = [
+        2.485_846_490_142_306e1,
+        1.650_270_098_316_988e2,
+        4.328_810_604_912_903e2,
+        4.853_903_996_359_137e2,
+        1.945_506_571_482_614e2,
+    ];
+    const TAN_3PI_8: f64 = 2.414_213_562_373_095;
+    // pi/2 = FRAC_PI_2 + MOREBITS to twice the precision.
+    const MOREBITS: f64 = 6.123_233_995_736_766e-17;
+    // atan(t), t >= 0.
+    let atan = |t: f64| -> f64 {
+        let (base, t, extra) = if t > TAN_3PI_8 {
+            (std::f64::consts::FRAC_PI_2, -1.0 / t, MOREBITS)
+        } else if t <= 0.66 {
+            (0.0, t, 0.0)
+        } else {
+            (
+                std::f64::consts::FRAC_PI_4,
+                (t - 1.0) / (t + 1.0),
+                0.5 * MOREBITS,
+            )
+        };
+        let z = t * t;
+        let p = P.iter().fold(0.0, |acc, &c| acc * z + c);
+        let q = Q.iter().fold(1.0, |acc, &c| acc * z + c);
+        base + (t * (z * p / q) + t + extra)
+    };
+    if x > 0.0 {
+        atan(y / x)
+    } else if x == 0.0 {
+        if y > 0.0 {
+            std::f64::consts::FRAC_PI_2
+        } else {
+            0.0
+        }
+    } else {
+        std::f64::consts::PI - atan(y / -x)
     }
 }
 
@@ -97,7 +151,7 @@ pub fn shading(n: &Vector3<f64>, x: &Vector3<f64>, v: &Vector3<f64>, l: &Vector3
     let vh = (v - x).normalize();
     let hh = (lh + vh).normalize();
     let ca = n.dot(&hh);
-    let alpha = n.cross(&hh).norm().atan2(ca);
+    let alpha = angle(n.cross(&hh).norm(), ca);
     Shading {
         cos_beta: n.dot(&lh),
         cos_gamma: n.dot(&vh),
@@ -129,9 +183,10 @@ pub fn shading_jacobian(
     let cb = n.dot(&lh);
     let cg = n.dot(&vh);
     let ca = n.dot(&hh);
-    let alpha = n.cross(&hh).norm().atan2(ca);
+    let sa = n.cross(&hh).norm();
+    let alpha = angle(sa, ca);
     // d alpha^2 / d cos alpha
-    let k = -2.0 * alpha_over_sin(alpha);
+    let k = -2.0 * alpha_over_sin(alpha, sa, ca);
 
     // Gradients of the cosines; unit-vector derivative d N[a]/da = (I - a^ a^T) / |a|.
     let cb_l = (n - lh * cb) / l_len;
@@ -231,7 +286,7 @@ mod tests {
             .chain(j.d_x.iter())
             .chain(j.d_l.iter())
             .all(|v| v.is_finite()));
-        assert_eq!(alpha_over_sin(0.0), 1.0);
+        assert_eq!(alpha_over_sin(0.0, 0.0, 1.0), 1.0);
         check_all(n, x, v, l);
     }
 
@@ -249,8 +304,34 @@ mod tests {
         );
         check_all(n, x, v, l);
         // Either side of the series switch-over agrees.
-        let (below, above) = (alpha_over_sin(1e-3 - 1e-12), alpha_over_sin(1e-3 + 1e-12));
+        let at = |a: f64| alpha_over_sin(a, a.sin(), a.cos());
+        let (below, above) = (at(1e-3 - 1e-12), at(1e-3 + 1e-12));
         assert!((below - above).abs() < 1e-15);
+    }
+
+    #[test]
+    fn angle_agrees_with_atan2_to_an_ulp_or_two() {
+        let mut rng = SeededRng::new(11);
+        let mut worst = 0.0f64;
+        for i in 0..200_000 {
+            // Magnitudes over many decades, both signs of x.
+            let y = rng.uniform(0.0, 1.0) * 10f64.powi(-(i % 12));
+            let x = rng.uniform(-1.0, 1.0) * 10f64.powi(-(i % 7));
+            let (got, want) = (angle(y, x), y.atan2(x));
+            worst = worst.max((got - want).abs() / want.max(f64::MIN_POSITIVE));
+        }
+        assert!(worst <= 4.0 * f64::EPSILON, "relative error {worst:e}");
+        for (y, x) in [
+            (0.0, 1.0),
+            (0.0, -1.0),
+            (1.0, 0.0),
+            (0.0, 0.0),
+            (1e-300, 1.0),
+            (1.0, 1e-300),
+        ] {
+            assert_eq!(angle(y, x), y.atan2(x), "({y}, {x})");
+        }
+        assert!(angle(f64::NAN, 1.0).is_nan() && angle(1.0, f64::NAN).is_nan());
     }
 
     #[test]

@@ -173,7 +173,7 @@ impl<'a> CalibrationProblem<'a> {
             stencil: px.stencil,
         };
         let mut blocks = [BasisBlock::default(); MAX_BASES];
-        let mut gram = Gram::new(kt, n);
+        let mut gram = Gram::new(kt, ctx.params.len() + 7, n);
         let mut g = Columns::new();
         for k in obs.range(p) {
             let f = obs.frame_of[k] as usize;
@@ -181,7 +181,7 @@ impl<'a> CalibrationProblem<'a> {
             let i = observed(obs, k);
             let oj = observation_jacobian(&geom, light, &set.bases, w, &i, &mut blocks[..n]);
             let eta_col = ctx.eta_col[obs.frames[f].height];
-            g.set_globals(0, kt, ctx.params, &blocks[..n], &oj, eta_col);
+            g.set_globals(0, ctx.params, &blocks[..n], &oj, eta_col);
             gram.add(&g, &blocks[..n], &oj.residual);
         }
         let Gram { gtr, gtg, mtg, .. } = gram;

@@ -123,11 +123,14 @@ impl NormalEquations {
 
 /// The Jacobian columns of one observation, channel by channel (structure of arrays, so the
 /// Gram sums below run along contiguous rows and vectorise): `x[j]`, `y[j]`, `z[j]` are the R,
-/// G, B rows of column `j`.
+/// G, B rows of column `j`. The `eta` columns are sparse (an observation has only its own
+/// height's), so that one is kept apart in `eta` and [`Gram::add`] adds only its products.
 pub(crate) struct Columns {
     pub x: [f64; 5 + MAX_K],
     pub y: [f64; 5 + MAX_K],
     pub z: [f64; 5 + MAX_K],
+    /// The one non-zero `eta` column: its index and its rows.
+    pub eta: Option<(usize, Vector3<f64>)>,
 }
 
 impl Columns {
@@ -136,6 +139,7 @@ impl Columns {
             x: [0.0; 5 + MAX_K],
             y: [0.0; 5 + MAX_K],
             z: [0.0; 5 + MAX_K],
+            eta: None,
         }
     }
 
@@ -157,13 +161,13 @@ impl Columns {
 
     /// One observation's global columns `∂r/∂(θ, q, t, free eta)` into columns `offset..offset
     /// + k` ([`super::CalibrationBlock::pack`]'s order): θ from the basis blocks, `q` and `t`
-    /// from `oj`, and `oj.d_eta` in `eta_col` (this frame's height, relative to `offset`; the
-    /// other heights' columns are zero, and so are all of them when its `eta` is held).
+    /// from `oj` (the dense columns, up to `offset + T + 7`), and `oj.d_eta` as the sparse
+    /// column `eta_col` (this frame's height, relative to `offset`; the other heights' columns
+    /// are zero, and so are all of them when its `eta` is held).
     #[inline]
     pub(crate) fn set_globals(
         &mut self,
         offset: usize,
-        k: usize,
         params: &[Param],
         blocks: &[BasisBlock],
         oj: &ObservationJacobian,
@@ -183,41 +187,40 @@ impl Columns {
         for j in 0..3 {
             self.set(offset + t + 4 + j, &oj.d_t.column(j).into_owned());
         }
-        for c in offset + t + 7..offset + k {
-            self.set(c, &Vector3::zeros());
-        }
-        if let Some(c) = eta_col {
-            self.set(offset + c, &oj.d_eta);
-        }
+        self.eta = eta_col.map(|c| (offset + c, oj.d_eta));
     }
 }
 
 /// The Gram sums of a pixel's columns `G` (`l` of them) against themselves, the basis columns
 /// `M` (`n`) and the residual, over its observations: `Gᵀr`, the upper triangle of `GᵀG`
-/// (row-major `l x l`) and `MᵀG` (row-major `n x l`).
+/// (row-major `l x l`) and `MᵀG` (row-major `n x l`). Columns `0..dense` are dense, the rest
+/// are the sparse `eta` columns ([`Columns::eta`]), whose products with each other are zero.
 pub(crate) struct Gram {
     pub gtr: Vec<f64>,
     pub gtg: Vec<f64>,
     pub mtg: Vec<f64>,
     l: usize,
+    dense: usize,
 }
 
 impl Gram {
-    pub(crate) fn new(l: usize, n: usize) -> Gram {
+    pub(crate) fn new(l: usize, dense: usize, n: usize) -> Gram {
+        assert!(dense <= l, "dense columns are the first of the l");
         Gram {
             gtr: vec![0.0; l],
             gtg: vec![0.0; l * l],
             mtg: vec![0.0; n * l],
             l,
+            dense,
         }
     }
 
-    /// Add one observation: its first `l` columns `g`, its basis blocks (their `d_weight` is
-    /// `M`) and its residual `r`.
+    /// Add one observation: its columns `g`, its basis blocks (their `d_weight` is `M`) and its
+    /// residual `r`.
     #[inline]
     pub(crate) fn add(&mut self, g: &Columns, blocks: &[BasisBlock], r: &Vector3<f64>) {
-        let l = self.l;
-        let (gx, gy, gz) = (&g.x[..l], &g.y[..l], &g.z[..l]);
+        let (l, dense) = (self.l, self.dense);
+        let (gx, gy, gz) = (&g.x[..dense], &g.y[..dense], &g.z[..dense]);
         // Row `x` of the triangle, `M_m`'s row and `r`'s: `row += a gx + b gy + c gz`.
         let axpy3 = |row: &mut [f64], a: f64, b: f64, c: f64, from: usize| {
             for (((v, &p), &q), &s) in row
@@ -229,10 +232,10 @@ impl Gram {
                 *v += a * p + b * q + c * s;
             }
         };
-        axpy3(&mut self.gtr, r.x, r.y, r.z, 0);
-        for x in 0..l {
+        axpy3(&mut self.gtr[..dense], r.x, r.y, r.z, 0);
+        for x in 0..dense {
             axpy3(
-                &mut self.gtg[x * l + x..(x + 1) * l],
+                &mut self.gtg[x * l + x..x * l + dense],
                 gx[x],
                 gy[x],
                 gz[x],
@@ -241,7 +244,18 @@ impl Gram {
         }
         for (m, b) in blocks.iter().enumerate() {
             let w = &b.d_weight;
-            axpy3(&mut self.mtg[m * l..(m + 1) * l], w.x, w.y, w.z, 0);
+            axpy3(&mut self.mtg[m * l..m * l + dense], w.x, w.y, w.z, 0);
+        }
+        if let Some((c, e)) = g.eta {
+            debug_assert!(c >= dense && c < l, "an eta column past the dense ones");
+            for x in 0..dense {
+                self.gtg[x * l + c] += gx[x] * e.x + gy[x] * e.y + gz[x] * e.z;
+            }
+            self.gtg[c * l + c] += e.norm_squared();
+            self.gtr[c] += e.dot(r);
+            for (m, b) in blocks.iter().enumerate() {
+                self.mtg[m * l + c] += b.d_weight.dot(&e);
+            }
         }
     }
 

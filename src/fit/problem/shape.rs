@@ -441,7 +441,7 @@ impl<'a> ShapeProblem<'a> {
         let kg = ctx.k;
         let l = 5 + kg;
         let mut blocks = [BasisBlock::default(); MAX_BASES];
-        let mut gram = Gram::new(l, n);
+        let mut gram = Gram::new(l, 5 + ctx.params.len() + 7, n);
         let mut mtr = [0.0; MAX_BASES];
         let mut g = Columns::new();
         for k in obs.range(p) {
@@ -453,7 +453,7 @@ impl<'a> ShapeProblem<'a> {
                 g.set(j, d);
             }
             let eta_col = ctx.eta_col[obs.frames[f].height];
-            g.set_globals(5, kg, ctx.params, &blocks[..n], &oj, eta_col);
+            g.set_globals(5, ctx.params, &blocks[..n], &oj, eta_col);
             gram.add(&g, &blocks[..n], &oj.residual);
             for m in 0..n {
                 mtr[m] += blocks[m].d_weight.dot(&oj.residual);
