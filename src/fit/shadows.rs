@@ -39,6 +39,12 @@ pub const STEP_PX: f64 = 2.0;
 pub const DEPTH_TOLERANCE_MM: f64 = 1.0;
 /// Most steps of one march (a segment crossing a whole 640-pixel frame).
 const MAX_STEPS: usize = 1024;
+/// The march looks at [`GROUP`] steps at a time first against the bounds of the
+/// [`TILE`]-pixel tiles around them (see [`ShadowTest::clear`]): most groups of a lit
+/// observation's march are in front of every surface near them and need no per-step look.
+const GROUP: usize = 8;
+/// Side of a tile of the coarse bounds (pixels).
+const TILE: usize = 16;
 
 /// The shadow test of one shape ([`ShadowTest::new`]).
 #[derive(Debug, Clone)]
@@ -50,6 +56,10 @@ pub struct ShadowTest<'a> {
     /// `slope` the map's largest change to a mapped 4-neighbour (a step rounded to this pixel
     /// may be that far off the surface, most where it is seen at a grazing angle).
     inside: Vec<(f64, f64)>,
+    /// Per tile of [`TILE`] x [`TILE`] pixels, the least `near` and the largest `far` of
+    /// `inside` over it and its 8 neighbours (row-major, `tiles_wide` per row).
+    coarse: Vec<(f64, f64)>,
+    tiles_wide: usize,
     /// The bounding sphere of the mapped points.
     centre: Vector3<f64>,
     radius: f64,
@@ -110,7 +120,7 @@ impl<'a> ShadowTest<'a> {
             .map(|p| (p - centre).norm())
             .fold(0.0, f64::max);
         let range = &maps.range;
-        let inside = (0..range.len())
+        let inside: Vec<(f64, f64)> = (0..range.len())
             .map(|k| {
                 let front = f64::from(range[k]);
                 if !(maps.mask[k] && front.is_finite()) {
@@ -128,18 +138,28 @@ impl<'a> ShadowTest<'a> {
                 (near * near, far * far)
             })
             .collect();
+        let (coarse, tiles_wide) = coarse_bounds(&inside, w, h);
         Some(ShadowTest {
             camera: cam,
             camera_centre: cam.centre(),
             inside,
+            coarse,
+            tiles_wide,
             centre,
             radius: radius + DEPTH_TOLERANCE_MM,
-            bbox: (bbox.0 - 0.5, bbox.1 - 0.5, bbox.2 + 0.5, bbox.3 + 0.5),
+            // Up to +0.49 so that a step in the box rounds to a pixel of the frame.
+            bbox: (bbox.0 - 0.5, bbox.1 - 0.5, bbox.2 + 0.49, bbox.3 + 0.49),
         })
     }
 
     /// Whether the object hides `lamp` from the surface point `x` (see the module docs).
     pub fn shadowed(&self, x: &Vector3<f64>, lamp: &Vector3<f64>) -> bool {
+        self.march(x, lamp, true)
+    }
+
+    /// [`Self::shadowed`], with the coarse look ahead of the steps or without it (the same
+    /// answer, slower: for the tests).
+    fn march(&self, x: &Vector3<f64>, lamp: &Vector3<f64>, coarse: bool) -> bool {
         let d = lamp - x;
         let len = d.norm();
         // A NaN length (a non-finite point) is no shadow either.
@@ -172,27 +192,100 @@ impl<'a> ShadowTest<'a> {
         let (u0, v0, u1, v1) = self.bbox;
         let (ya, dy) = (a - self.camera_centre, z - a);
         let dh = hz - ha;
-        for i in 0..=steps {
+        let sample = |i: usize| {
             let t = i as f64 / steps as f64;
             let h = ha + dh * t;
-            let (u, v) = (h.x / h.z, h.y / h.z);
-            if !(u >= u0 && u <= u1 && v >= v0 && v <= v1) {
-                // Started inside the box (at the surface point's pixel): gone for good.
-                if i > 0 {
-                    return false;
-                }
+            (h.x / h.z, h.y / h.z, t)
+        };
+        let in_box = |u: f64, v: f64| u >= u0 && u <= u1 && v >= v0 && v <= v1;
+        let mut first = 0;
+        while first <= steps {
+            let last = (first + GROUP - 1).min(steps);
+            if coarse && self.clear(sample(first), sample(last), &ya, &dy, in_box) {
+                first = last + 1;
                 continue;
             }
-            // In the box, u and v >= -0.5: truncating `+ 0.5` rounds (and is not a libm call).
-            let k = (v + 0.5) as usize * w + (u + 0.5) as usize;
-            let (near, far) = self.inside[k];
-            let d2 = (ya + dy * t).norm_squared();
-            if d2 > near && d2 < far {
-                return true;
+            for i in first..=last {
+                let (u, v, t) = sample(i);
+                if !in_box(u, v) {
+                    // Started inside the box (at the surface point's pixel): gone for good.
+                    if i > 0 {
+                        return false;
+                    }
+                    continue;
+                }
+                // In the box, u and v >= -0.5: truncating `+ 0.5` rounds (and is not a libm
+                // call).
+                let k = (v + 0.5) as usize * w + (u + 0.5) as usize;
+                let (near, far) = self.inside[k];
+                let d2 = (ya + dy * t).norm_squared();
+                if d2 > near && d2 < far {
+                    return true;
+                }
             }
+            first = last + 1;
         }
         false
     }
+
+    /// Whether no step from sample `a` to sample `b` (each `(u, v, t)`, both in the box) of the
+    /// march `ya + t dy` (from the camera centre) can be inside: the steps' squared distances
+    /// lie between the segment's least and largest (`|ya + t dy|²` is convex in `t`), and
+    /// their pixels in the tiles around `a`'s when `b`'s tile is one of them (the projection
+    /// is a straight segment).
+    fn clear(
+        &self,
+        a: (f64, f64, f64),
+        b: (f64, f64, f64),
+        ya: &Vector3<f64>,
+        dy: &Vector3<f64>,
+        in_box: impl Fn(f64, f64) -> bool,
+    ) -> bool {
+        let ((ua, va, ta), (ub, vb, tb)) = (a, b);
+        if !(in_box(ua, va) && in_box(ub, vb)) {
+            return false;
+        }
+        let tile = |u: f64, v: f64| ((u + 0.5) as usize / TILE, (v + 0.5) as usize / TILE);
+        let ((xa, ya_t), (xb, yb_t)) = (tile(ua, va), tile(ub, vb));
+        if xa.abs_diff(xb) > 1 || ya_t.abs_diff(yb_t) > 1 {
+            return false;
+        }
+        let (near, far) = self.coarse[ya_t * self.tiles_wide + xa];
+        let d2 = |t: f64| (ya + dy * t).norm_squared();
+        let largest = d2(ta).max(d2(tb));
+        let vertex = -ya.dot(dy) / dy.norm_squared();
+        let least = d2(if vertex.is_finite() {
+            vertex.clamp(ta, tb)
+        } else {
+            ta
+        });
+        largest <= near || least >= far
+    }
+}
+
+/// Per tile of [`TILE`] pixels, the least `near` and the largest `far` of `inside` over the
+/// tile and its 8 neighbours, and the number of tiles per row.
+fn coarse_bounds(inside: &[(f64, f64)], w: usize, h: usize) -> (Vec<(f64, f64)>, usize) {
+    let (tw, th) = (w.div_ceil(TILE), h.div_ceil(TILE));
+    let mut own = vec![(f64::INFINITY, f64::NEG_INFINITY); tw * th];
+    for (k, &(near, far)) in inside.iter().enumerate() {
+        let t = &mut own[(k / w) / TILE * tw + (k % w) / TILE];
+        *t = (t.0.min(near), t.1.max(far));
+    }
+    let mut around = own.clone();
+    for ty in 0..th {
+        for tx in 0..tw {
+            let mut b = (f64::INFINITY, f64::NEG_INFINITY);
+            for ny in ty.saturating_sub(1)..(ty + 2).min(th) {
+                for nx in tx.saturating_sub(1)..(tx + 2).min(tw) {
+                    let o = own[ny * tw + nx];
+                    b = (b.0.min(o.0), b.1.max(o.1));
+                }
+            }
+            around[ty * tw + tx] = b;
+        }
+    }
+    (around, tw)
 }
 
 /// `obs` less the observations in a cast shadow of `maps`' shape (under each observation's own
@@ -265,6 +358,41 @@ mod tests {
         }
     }
 
+    /// A sphere of radius 20 at (200, 0, 0), in front of one of radius 100 at the origin.
+    fn two_spheres() -> ShapeMaps {
+        let camera = camera();
+        let c = camera.centre();
+        let (w, h) = (200usize, 200usize);
+        let big = (Vector3::zeros(), 100.0);
+        let small = (Vector3::new(200.0, 0.0, 0.0), 20.0);
+        let mut mask = vec![false; w * h];
+        let mut range = vec![f32::NAN; w * h];
+        for v in 0..h {
+            for u in 0..w {
+                let ray = camera.ray(u as f64, v as f64);
+                let hit = |(o, r): (Vector3<f64>, f64)| {
+                    let oc = c - o;
+                    let b = oc.dot(&ray);
+                    let disc = b * b - (oc.norm_squared() - r * r);
+                    (disc > 0.0).then(|| -b - disc.sqrt())
+                };
+                let t = match (hit(small), hit(big)) {
+                    (Some(a), _) => Some(a),
+                    (None, b) => b,
+                };
+                if let Some(t) = t {
+                    mask[v * w + u] = true;
+                    range[v * w + u] = t as f32;
+                }
+            }
+        }
+        ShapeMaps {
+            camera,
+            mask,
+            range,
+        }
+    }
+
     #[test]
     fn a_convex_object_shadows_only_points_facing_away_from_the_lamp() {
         let maps = sphere_maps(100.0);
@@ -300,40 +428,41 @@ mod tests {
     }
 
     #[test]
+    fn the_coarse_look_ahead_changes_no_answer() {
+        let maps = two_spheres();
+        let test = ShadowTest::new(&maps).expect("mapped");
+        let mut rng = crate::rng::SplitMix64::new(5);
+        let (mut hidden, mut checked) = (0, 0);
+        for (i, lambda) in maps.range.iter().enumerate().step_by(7) {
+            if !lambda.is_finite() {
+                continue;
+            }
+            let (u, v) = ((i % 200) as f64, (i / 200) as f64);
+            let x = maps.camera.point(u, v, f64::from(*lambda));
+            for _ in 0..8 {
+                let a = rng.uniform(-std::f64::consts::PI, std::f64::consts::PI);
+                let lamp =
+                    Vector3::new(600.0 * a.cos(), 600.0 * a.sin(), rng.uniform(-300.0, 300.0));
+                let want = test.march(&x, &lamp, false);
+                assert_eq!(test.march(&x, &lamp, true), want, "{x:?} lamp {lamp:?}");
+                hidden += usize::from(want);
+                checked += 1;
+            }
+        }
+        // Both answers are common, so both paths of the look-ahead were taken.
+        assert!(
+            hidden > checked / 10 && hidden < checked * 9 / 10,
+            "{hidden} of {checked}"
+        );
+    }
+
+    #[test]
     fn a_body_in_front_casts_a_shadow_behind_it() {
         // A small sphere in front of a large one (nearer the camera): the large one's points
         // behind it, seen from a lamp behind the camera's side of the small one, are hidden.
-        let camera = camera();
-        let c = camera.centre();
-        let (w, h) = (200usize, 200usize);
-        let big = (Vector3::zeros(), 100.0);
+        let maps = two_spheres();
+        let c = maps.camera.centre();
         let small = (Vector3::new(200.0, 0.0, 0.0), 20.0);
-        let mut mask = vec![false; w * h];
-        let mut range = vec![f32::NAN; w * h];
-        for v in 0..h {
-            for u in 0..w {
-                let ray = camera.ray(u as f64, v as f64);
-                let hit = |(o, r): (Vector3<f64>, f64)| {
-                    let oc = c - o;
-                    let b = oc.dot(&ray);
-                    let disc = b * b - (oc.norm_squared() - r * r);
-                    (disc > 0.0).then(|| -b - disc.sqrt())
-                };
-                let t = match (hit(small), hit(big)) {
-                    (Some(a), _) => Some(a),
-                    (None, b) => b,
-                };
-                if let Some(t) = t {
-                    mask[v * w + u] = true;
-                    range[v * w + u] = t as f32;
-                }
-            }
-        }
-        let maps = ShapeMaps {
-            camera,
-            mask,
-            range,
-        };
         let test = ShadowTest::new(&maps).expect("mapped");
         // A point on the big sphere's front, high enough that the camera sees it past the
         // small one (its ray passes 35 mm above the small sphere's centre).
