@@ -1,6 +1,8 @@
 //! The external-command backend: runs a program (e.g. `gphoto2 --capture-image-and-download
 //! --filename {path}`) that writes one frame to `{path}`, with a timeout and retries.
 //! The template is split on whitespace and run without a shell, so no quoting surprises.
+//! `{exposure_s}` and `{shutter}` become the exposure being taken (once per exposure of a
+//! bracket), e.g. `gphoto2 --set-config-value shutterspeed={shutter} ...`.
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -10,7 +12,8 @@ use super::{check_frame, CameraError, Frame, FrameSpec};
 /// Runs the configured command once per frame.
 #[derive(Debug, Clone)]
 pub struct CommandCamera {
-    /// Program and arguments; `{path}` in any argument is replaced by the output path.
+    /// Program and arguments; `{path}` in any argument is replaced by the output path,
+    /// `{exposure_s}` and `{shutter}` by the exposure ([`seconds_text`], [`shutter_text`]).
     pub template: Vec<String>,
     pub timeout: Duration,
     /// Attempts after the first for transient failures (non-zero exit, timeout, no file).
@@ -21,11 +24,12 @@ pub struct CommandCamera {
 }
 
 impl CommandCamera {
-    /// Captures one frame, retrying transient failures; `tag` names the frame in file names.
-    pub async fn capture(&self, tag: &str) -> Result<Frame, CameraError> {
+    /// Captures one frame exposed `exposure_s` seconds, retrying transient failures; `tag`
+    /// names the frame in file names.
+    pub async fn capture(&self, tag: &str, exposure_s: f64) -> Result<Frame, CameraError> {
         let mut attempt = 0;
         loop {
-            match self.capture_once(tag).await {
+            match self.capture_once(tag, exposure_s).await {
                 Ok(frame) => return Ok(frame),
                 Err(e) if e.is_transient() && attempt < self.retries => {
                     attempt += 1;
@@ -37,13 +41,18 @@ impl CommandCamera {
         }
     }
 
-    async fn capture_once(&self, tag: &str) -> Result<Frame, CameraError> {
+    async fn capture_once(&self, tag: &str, exposure_s: f64) -> Result<Frame, CameraError> {
         let path = self.scratch.join(format!("{tag}.capture"));
         let _ = tokio::fs::remove_file(&path).await;
+        let (seconds, shutter) = (seconds_text(exposure_s), shutter_text(exposure_s));
         let args: Vec<String> = self
             .template
             .iter()
-            .map(|a| a.replace("{path}", &path.to_string_lossy()))
+            .map(|a| {
+                a.replace("{path}", &path.to_string_lossy())
+                    .replace("{exposure_s}", &seconds)
+                    .replace("{shutter}", &shutter)
+            })
             .collect();
         let shown = args.join(" ");
         let (program, rest) = args.split_first().ok_or_else(|| CameraError::Command {
@@ -88,6 +97,24 @@ impl CommandCamera {
         }
         read_frame(&path, self.spec).await
     }
+}
+
+/// `{exposure_s}`: the time in seconds, shortest form (`0.125`, `2`).
+pub fn seconds_text(exposure_s: f64) -> String {
+    format!("{exposure_s}")
+}
+
+/// `{shutter}`: the time as cameras (and gphoto2's `shutterspeed` choices) write it: `1/N`
+/// below a second when `1/exposure_s` is a whole number (`1/8`, `1/250`), else seconds (`0.3`,
+/// `2`).
+pub fn shutter_text(exposure_s: f64) -> String {
+    if exposure_s < 1.0 {
+        let n = (1.0 / exposure_s).round();
+        if n >= 2.0 && ((1.0 / exposure_s) - n).abs() < 1e-6 * n {
+            return format!("1/{n}");
+        }
+    }
+    seconds_text(exposure_s)
 }
 
 async fn read_frame(path: &Path, spec: FrameSpec) -> Result<Frame, CameraError> {
@@ -142,12 +169,52 @@ mod tests {
         )
         .unwrap();
         let cam = camera(&format!("sh {} {{path}}", script.display()), dir.clone(), 2);
-        let frame = cam.capture("0001").await.unwrap();
+        let frame = cam.capture("0001", 1.0).await.unwrap();
         assert_eq!(frame.extension, "png");
 
         let cam = camera("false {path}", dir.clone(), 1);
-        let e = cam.capture("0002").await.unwrap_err().to_string();
+        let e = cam.capture("0002", 1.0).await.unwrap_err().to_string();
         assert!(e.contains("false") && e.contains("exit"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[tokio::test]
+    async fn the_exposure_reaches_the_command_line_in_both_notations() {
+        let dir = scratch("exposure");
+        let source = dir.join("source.png");
+        std::fs::write(&source, crate::camera::tests::png(8, 6)).unwrap();
+        let log = dir.join("args.log");
+        let script = dir.join("shot.sh");
+        std::fs::write(
+            &script,
+            format!(
+                "#!/bin/sh\necho \"$1 $2\" >> {log}\ncp {s} \"$3\"\n",
+                log = log.display(),
+                s = source.display()
+            ),
+        )
+        .unwrap();
+        let cam = camera(
+            &format!(
+                "sh {} shutterspeed={{shutter}} t={{exposure_s}} {{path}}",
+                script.display()
+            ),
+            dir.clone(),
+            0,
+        );
+        for e in [0.125, 1.0 / 250.0, 0.3, 2.0] {
+            cam.capture("0004", e).await.unwrap();
+        }
+        let text = std::fs::read_to_string(&log).unwrap();
+        assert_eq!(
+            text.lines().collect::<Vec<_>>(),
+            [
+                "shutterspeed=1/8 t=0.125",
+                "shutterspeed=1/250 t=0.004",
+                "shutterspeed=0.3 t=0.3",
+                "shutterspeed=2 t=2"
+            ]
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
@@ -156,7 +223,7 @@ mod tests {
         let dir = scratch("hang");
         let mut cam = camera("sleep 30", dir.clone(), 0);
         cam.timeout = Duration::from_millis(200);
-        let e = cam.capture("0003").await.unwrap_err();
+        let e = cam.capture("0003", 1.0).await.unwrap_err();
         assert!(matches!(e, CameraError::Timeout { .. }), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();
     }

@@ -39,6 +39,17 @@ pub enum CameraError {
     Timeout { command: String, seconds: f64 },
     #[error("no frame appeared in {dir} within {seconds} s")]
     WatchTimeout { dir: PathBuf, seconds: f64 },
+    #[error(
+        "{dir}: {found} image file(s) for one trigger, but camera.exposures_s lists {expected} \
+         exposures (the camera's own bracketing must take {expected} shots); moved to {kept}"
+    )]
+    WrongCount {
+        dir: PathBuf,
+        found: usize,
+        expected: usize,
+        /// Where the files went, so that the next trigger starts from an empty directory.
+        kept: PathBuf,
+    },
     #[error("{source_name}: {why}")]
     BadFrame { source_name: String, why: String },
     #[error("{path}: {source}")]

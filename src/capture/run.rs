@@ -17,10 +17,13 @@ use super::source::{Shot, Source};
 use crate::config::{CameraBackend, Config};
 use crate::rig::driver::{Rig, RigError, RigEvent};
 use crate::rig::plan::Plan;
-use crate::session::format::{planned, CameraRecord, PlannedPosition, Response, RigRecord};
+use crate::session::format::{
+    planned, recorded_bracket, BracketRecord, CameraRecord, PlannedPosition, Response, RigRecord,
+};
 use crate::session::journal::{Lifecycle, Note, Record, RigCommand};
 use crate::session::lock::SessionLock;
-use crate::session::store::{now, ResumeReport, SessionStore};
+use crate::session::store::{now, Image, ResumeReport, SessionStore};
+use crate::synth::render::Exposure;
 use crate::session::{FrameRecord, Manifest, FORMAT_VERSION};
 use crate::synth::session::{plan_stats, session_manifest, write_truth};
 
@@ -659,7 +662,8 @@ fn lab_manifest(config: &Config, plan: &Plan) -> Result<Manifest, CaptureError> 
                 crate::config::Response::Srgb => Response::Srgb,
             },
             saturation: Some(c.saturation_level),
-            exposure_s: Some(c.exposure_s),
+            exposure_s: Some(c.reference_exposure()),
+            exposures_s: recorded_bracket(&c.exposures_s),
         },
         rig: Some(RigRecord::from_geometry(&config.rig.geometry)),
         object: Some(crate::session::format::ObjectRecord::from_config(
@@ -826,11 +830,16 @@ impl Run<'_> {
                     "rig reconnected mid-position; capturing it again"
                 );
             };
-            let (record, frame) = record;
+            let (record, frames) = record;
             let commit = Instant::now();
-            let committed = self
-                .store
-                .commit_frame(&frame.bytes, frame.extension, record)?;
+            let images: Vec<Image<'_>> = frames
+                .iter()
+                .map(|f| Image {
+                    bytes: &f.bytes,
+                    extension: f.extension,
+                })
+                .collect();
+            let committed = self.store.commit_bracket(&images, record)?;
             stats.commit_ms += commit.elapsed().as_secs_f64() * 1e3;
             stats.captured += 1;
             if !committed.flags.is_empty() {
@@ -910,12 +919,12 @@ impl Run<'_> {
         }
     }
 
-    /// One position: move, lamp on, settle, trigger, frame, lamp off.
+    /// One position: move, lamp on, settle, trigger and frame for each exposure, lamp off.
     async fn position(
         &mut self,
         p: &PlannedPosition,
         config: &Config,
-    ) -> Result<(FrameRecord, crate::camera::Frame), CaptureError> {
+    ) -> Result<(FrameRecord, Vec<crate::camera::Frame>), CaptureError> {
         let started = now();
         self.doing(RigActivity::Moving {
             angle_deg: p.angle_deg,
@@ -942,20 +951,8 @@ impl Run<'_> {
         )
         .await?;
         tokio::time::sleep(self.settle).await;
-        let count = self
-            .exchange(
-                RigCommand::Trig { ms: TRIGGER_MS },
-                self.rig.trigger(TRIGGER_MS),
-            )
-            .await?;
-        let shot = Shot {
-            index: p.index,
-            height: p.height,
-            angle_deg: p.angle_deg,
-            trigger_count: count,
-        };
-        let frame = self.source.frame(shot).await;
-        // Lamp off even when the camera failed.
+        // Every exposure in this one settle, lamp lit; the lamp goes off even when one failed.
+        let frames = self.bracket(p, &config.camera.exposures_s).await;
         let off = self
             .exchange(
                 RigCommand::Lamp {
@@ -965,17 +962,15 @@ impl Run<'_> {
                 self.rig.lamp(h, false),
             )
             .await;
-        let frame = frame.map_err(|error| CaptureError::Camera {
-            index: p.index,
-            error,
-        })?;
+        let frames = frames?;
         off?;
         self.drain_events()?;
         let flags = self
             .occlusion
             .as_ref()
-            .map(|o| o.flags(&frame.bytes, p.light_object, config))
+            .map(|o| o.flags(&frames[0].bytes, p.light_object, config))
             .unwrap_or_default();
+        let exposures = &config.camera.exposures_s;
         Ok((
             FrameRecord {
                 index: p.index,
@@ -986,12 +981,65 @@ impl Run<'_> {
                 light_object: Some(p.light_object),
                 started: Some(started),
                 captured: Some(now()),
-                exposure_s: Some(config.camera.exposure_s),
+                exposure_s: Some(config.camera.reference_exposure()),
                 sha256: None,
                 flags,
+                bracket: exposures
+                    .iter()
+                    .skip(1)
+                    .map(|&exposure_s| BracketRecord {
+                        exposure_s,
+                        file: String::new(),
+                        sha256: None,
+                    })
+                    .collect(),
             },
-            frame,
+            frames,
         ))
+    }
+
+    /// The frames of every exposure of `exposures` at position `p` (the lamp lit, the arm
+    /// settled): one trigger each, or one for a camera that brackets by itself.
+    async fn bracket(
+        &mut self,
+        p: &PlannedPosition,
+        exposures: &[f64],
+    ) -> Result<Vec<crate::camera::Frame>, CaptureError> {
+        let camera_err = |error| CaptureError::Camera {
+            index: p.index,
+            error,
+        };
+        let triggers = if self.source.brackets_itself() {
+            1
+        } else {
+            exposures.len()
+        };
+        let mut frames = Vec::with_capacity(exposures.len());
+        for (slot, &seconds) in exposures.iter().enumerate().take(triggers) {
+            let count = self
+                .exchange(
+                    RigCommand::Trig { ms: TRIGGER_MS },
+                    self.rig.trigger(TRIGGER_MS),
+                )
+                .await?;
+            let shot = Shot {
+                index: p.index,
+                height: p.height,
+                angle_deg: p.angle_deg,
+                trigger_count: count,
+                exposure: Exposure { seconds, slot },
+            };
+            if triggers == 1 {
+                frames = self
+                    .source
+                    .bracket(shot, exposures.len())
+                    .await
+                    .map_err(camera_err)?;
+            } else {
+                frames.push(self.source.frame(shot).await.map_err(camera_err)?);
+            }
+        }
+        Ok(frames)
     }
 
     /// Journals a command, awaits it, journals the reply (or error) and the rig's events.

@@ -11,7 +11,8 @@ use crate::camera::watch::WatchCamera;
 use crate::camera::{CameraError, Frame, FrameSpec};
 use crate::config::{CameraBackend, Config};
 use crate::rig::sim::TriggerPulse;
-use crate::synth::session::encode_frame;
+use crate::synth::render::Exposure;
+use crate::synth::session::encode_exposure;
 use crate::synth::{SynthError, SyntheticCamera};
 
 /// How long to wait for the simulator's pulse notice after `OK TRIG`.
@@ -37,6 +38,8 @@ pub struct Shot {
     pub angle_deg: f64,
     /// The pulse count `OK TRIG` returned.
     pub trigger_count: u32,
+    /// Which exposure of the bracket this trigger takes.
+    pub exposure: Exposure,
 }
 
 impl Source {
@@ -89,10 +92,31 @@ impl Source {
         }
     }
 
-    /// The frame of `shot`, after the trigger pulse was sent.
+    /// Whether one trigger delivers the whole bracket (a camera that brackets by itself drops
+    /// one file per exposure into the watched directory); otherwise each exposure takes its
+    /// own trigger.
+    pub fn brackets_itself(&self) -> bool {
+        matches!(self, Source::Watch(_))
+    }
+
+    /// The `n` frames of a bracket after its one trigger `shot` ([`Source::brackets_itself`]).
+    pub async fn bracket(&mut self, shot: Shot, n: usize) -> Result<Vec<Frame>, CameraError> {
+        match self {
+            Source::Watch(cam) => cam.capture_bracket(n).await,
+            _ => Ok(vec![self.frame(shot).await?]),
+        }
+    }
+
+    /// The frame of `shot` (one exposure), after the trigger pulse was sent.
     pub async fn frame(&mut self, shot: Shot) -> Result<Frame, CameraError> {
         match self {
-            Source::Command(cam) => cam.capture(&format!("{:04}", shot.index)).await,
+            Source::Command(cam) => {
+                let tag = match shot.exposure.slot {
+                    0 => format!("{:04}", shot.index),
+                    k => format!("{:04}-e{k}", shot.index),
+                };
+                cam.capture(&tag, shot.exposure.seconds).await
+            }
             Source::Watch(cam) => cam.capture().await,
             Source::Synthetic { camera, pulses } => {
                 let (height, angle_deg) = match pulses {
@@ -112,7 +136,7 @@ impl Source {
                     None => (shot.height, shot.angle_deg),
                 };
                 let name = PathBuf::from(format!("synthetic frame {:04}", shot.index));
-                let (bytes, _) = encode_frame(camera, height, angle_deg, &name)
+                let (bytes, _) = encode_exposure(camera, height, angle_deg, shot.exposure, &name)
                     .map_err(|e| synth_err(shot, e.to_string()))?;
                 Ok(Frame {
                     bytes,

@@ -33,7 +33,9 @@ pub enum Response {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct CommandCameraConfig {
-    /// Program and arguments, split on whitespace (no shell); `{path}` becomes the frame's file.
+    /// Program and arguments, split on whitespace (no shell); `{path}` becomes the frame's file,
+    /// `{exposure_s}` the exposure time in seconds (`0.125`) and `{shutter}` the same as a
+    /// camera writes it (`1/8`; `2` for two seconds): run once per exposure of `exposures_s`.
     pub template: String,
     /// How long one capture may take before it is killed.
     pub timeout_s: f64,
@@ -171,8 +173,12 @@ pub struct CameraConfig {
     /// Raw value at or above which a sample is saturated and not used (paper: saturated
     /// observations are dropped).
     pub saturation_level: u32,
-    /// Exposure time (s) recorded with each frame; the synthetic backend scales radiance by it.
-    pub exposure_s: f64,
+    /// The exposure times (s) taken at every position, in this order, all with the lamp lit in
+    /// one settle (a bracket); the first is the reference exposure, the one `frames[].file`
+    /// holds and the fit reads. One entry (the default) is a single exposure. `exposure_s = X`
+    /// is accepted for `exposures_s = [X]`. The synthetic backend scales radiance by each.
+    #[serde(alias = "exposure_s", deserialize_with = "one_or_many")]
+    pub exposures_s: Vec<f64>,
     /// Image width in pixels.
     pub width: u32,
     /// Image height in pixels.
@@ -209,7 +215,7 @@ impl Default for CameraConfig {
             bit_depth: 8,
             response: Response::Linear,
             saturation_level: 255,
-            exposure_s: 1.0,
+            exposures_s: vec![1.0],
             width: 640,
             height: 480,
             fx: 1300.0,
@@ -224,7 +230,34 @@ impl Default for CameraConfig {
     }
 }
 
+/// The placeholders of `[camera.command] template` that become the exposure being taken:
+/// `{exposure_s}` in seconds (`0.125`), `{shutter}` as cameras write it (`1/8`, `2`).
+pub const EXPOSURE_PLACEHOLDERS: [&str; 2] = ["{exposure_s}", "{shutter}"];
+
+/// Most exposures a bracket may list.
+pub const MAX_EXPOSURES: usize = 16;
+
+/// `exposures_s`: one number (a single exposure, as `exposure_s` always was) or a list.
+fn one_or_many<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
+    #[derive(Deserialize)]
+    #[serde(untagged, expecting = "an exposure time in seconds or a list of them")]
+    enum OneOrMany {
+        One(f64),
+        Many(Vec<f64>),
+    }
+    Ok(match OneOrMany::deserialize(d)? {
+        OneOrMany::One(x) => vec![x],
+        OneOrMany::Many(v) => v,
+    })
+}
+
 impl CameraConfig {
+    /// The reference exposure (s): the first of `exposures_s`, the one the fit reads
+    /// (`frames[].file`); 1 s if the list is empty (which `validate` rejects).
+    pub fn reference_exposure(&self) -> f64 {
+        self.exposures_s.first().copied().unwrap_or(1.0)
+    }
+
     /// The camera centre: `eye_mm`, or `-R⁻¹ t` of the explicit projection (eq 12). NaN when
     /// the projection's left 3x3 is singular (which `validate` rejects).
     pub fn eye(&self) -> Vector3<f64> {

@@ -27,7 +27,7 @@ mod tests;
 pub use acceptance::CalibrationAcceptanceConfig;
 pub use calibration::CalibrationConfig;
 pub use camera::{
-    CalibrationError, CameraBackend, CameraConfig, CommandCameraConfig, RangeNoiseKind, Response,
+    CalibrationError, EXPOSURE_PLACEHOLDERS, MAX_EXPOSURES, CameraBackend, CameraConfig, CommandCameraConfig, RangeNoiseKind, Response,
     SceneKind, SyntheticCameraConfig, WatchCameraConfig,
 };
 pub use object::ObjectConfig;
@@ -166,7 +166,7 @@ impl Config {
     }
 
     /// The dotted keys whose values differ between `self` and `other`, sorted: tables compared
-    /// key by key, arrays and plain values whole (`camera.exposure_s`, `plan.heights`).
+    /// key by key, arrays and plain values whole (`camera.exposures_s`, `plan.heights`).
     pub fn differing_keys(&self, other: &Config) -> Vec<String> {
         fn walk(
             prefix: &str,

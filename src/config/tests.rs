@@ -167,12 +167,12 @@ fn sizes_counts_and_secrets_are_bounded() {
 fn differing_keys_are_named_by_their_dotted_paths() {
     let a = Config::default();
     let mut b = a.clone();
-    b.camera.exposure_s = 0.5;
+    b.camera.exposures_s = vec![0.5];
     b.plan.heights = vec![1];
     b.server.token = Some("x".into());
     assert_eq!(
         a.differing_keys(&b),
-        ["camera.exposure_s", "plan.heights", "server.token"]
+        ["camera.exposures_s", "plan.heights", "server.token"]
     );
     assert!(a.differing_keys(&a).is_empty());
 }

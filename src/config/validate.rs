@@ -4,7 +4,7 @@ use std::net::SocketAddr;
 
 use nalgebra::{Matrix3, Vector3};
 
-use super::camera::POSE_KEYS;
+use super::camera::{EXPOSURE_PLACEHOLDERS, MAX_EXPOSURES, POSE_KEYS};
 use super::*;
 
 impl Config {
@@ -202,7 +202,7 @@ impl Config {
                 ),
             ));
         }
-        positive("camera.exposure_s", c.exposure_s)?;
+        check_exposures(c)?;
         positive_int("camera.width", c.width as u64)?;
         positive_int("camera.height", c.height as u64)?;
         crate::session::format::check_image_size(c.width, c.height)
@@ -443,6 +443,51 @@ pub(super) fn split_calibration_message(msg: &str) -> ValidationError {
 }
 
 /// `projection` replaces the intrinsics and the pose: both given is ambiguous.
+/// `camera.exposures_s`: 1 to [`MAX_EXPOSURES`] finite times > 0, none twice (any order: the
+/// order they are taken in, which a self-bracketing camera's files follow); a command camera
+/// taking more than one must be told each exposure by a placeholder in its template.
+fn check_exposures(c: &CameraConfig) -> Result<(), ValidationError> {
+    let field = "camera.exposures_s";
+    let n = c.exposures_s.len();
+    if n == 0 || n > MAX_EXPOSURES {
+        return Err(ValidationError::new(
+            field,
+            format!("must list 1 to {MAX_EXPOSURES} exposure times, found {n}"),
+        ));
+    }
+    for (i, &e) in c.exposures_s.iter().enumerate() {
+        if !(e.is_finite() && e > 0.0) {
+            return Err(ValidationError::new(
+                format!("{field}[{i}]"),
+                format!("must be a finite time > 0 s, found {e}"),
+            ));
+        }
+        if let Some(j) = c.exposures_s[..i].iter().position(|&x| x == e) {
+            return Err(ValidationError::new(
+                format!("{field}[{i}]"),
+                format!("({e} s) repeats {field}[{j}]: list each exposure once"),
+            ));
+        }
+    }
+    if n > 1 && c.backend == CameraBackend::Command {
+        let told = c
+            .command
+            .template
+            .split_whitespace()
+            .any(|a| EXPOSURE_PLACEHOLDERS.iter().any(|p| a.contains(p)));
+        if !told {
+            return Err(ValidationError::new(
+                "camera.command.template",
+                format!(
+                    "has neither {{exposure_s}} nor {{shutter}}, so the command cannot set the \
+                     {n} exposures of camera.exposures_s"
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
 pub(super) fn check_projection_conflict(s: &str) -> Result<(), ValidationError> {
     let Ok(table) = s.parse::<toml::Table>() else {
         return Ok(());

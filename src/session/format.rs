@@ -1,5 +1,5 @@
-//! The session manifest `session.json` (docs/session-format.md, version 1): serde types, loading
-//! with validation that names the bad field, and saving (atomically).
+//! The session manifest `session.json` (docs/session-format.md, version 2; version 1 is read
+//! too): serde types, loading with validation that names the bad field, and saving (atomically).
 
 use std::path::{Component, Path, PathBuf};
 
@@ -8,8 +8,12 @@ use serde::{Deserialize, Serialize};
 use crate::geometry::calibration::HEIGHTS;
 use crate::geometry::Calibration;
 
-/// The format version this build reads and writes.
-pub const FORMAT_VERSION: u32 = 1;
+/// The format version this build writes. Version 2 added exposure brackets (`frames[].bracket`,
+/// `camera.exposures_s`); a version 1 manifest is the same without them and is read as it is.
+pub const FORMAT_VERSION: u32 = 2;
+
+/// The oldest format version this build reads.
+pub const OLDEST_FORMAT_VERSION: u32 = 1;
 
 /// File name of the manifest inside a session directory.
 pub const MANIFEST: &str = "session.json";
@@ -53,7 +57,7 @@ pub enum SessionError {
         path: PathBuf,
         source: serde_json::Error,
     },
-    #[error("{path}: format_version {found} is not supported (this build reads {supported})")]
+    #[error("{path}: format_version {found} is not supported (this build reads 1 to {supported})")]
     Version {
         path: PathBuf,
         found: u32,
@@ -83,8 +87,28 @@ pub struct CameraRecord {
     /// Values at or above this are saturated and unused; default full scale of the bit depth.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub saturation: Option<u32>,
+    /// The reference exposure (s): every frame's `file` was taken with it (unless the frame's
+    /// own `exposure_s` says otherwise; the fit then scales its values to this one).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub exposure_s: Option<f64>,
+    /// The bracket every position was taken with, in order, `exposure_s` first (version 2;
+    /// absent for a single exposure).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub exposures_s: Option<Vec<f64>>,
+}
+
+/// A further exposure of a bracketed frame (version 2), taken in the same settle with the same
+/// lamp as its frame's `file`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BracketRecord {
+    /// Exposure time (s).
+    pub exposure_s: f64,
+    /// Image path relative to the session directory.
+    pub file: String,
+    /// Hex SHA-256 of the file, checked on resume (and by `replay`) when present.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sha256: Option<String>,
 }
 
 /// How stored pixel values map to linear radiance.
@@ -148,6 +172,12 @@ impl RigRecord {
     }
 }
 
+/// `camera.exposures_s` as a manifest records it: the list for a bracket, nothing for a single
+/// exposure (whose `camera.exposure_s` says it all, as in version 1).
+pub fn recorded_bracket(exposures_s: &[f64]) -> Option<Vec<f64>> {
+    (exposures_s.len() > 1).then(|| exposures_s.to_vec())
+}
+
 /// The manifest's plan: every position of `plan`.
 pub fn planned(plan: &crate::rig::plan::Plan) -> Vec<PlannedPosition> {
     plan.positions
@@ -200,6 +230,19 @@ pub struct FrameRecord {
     pub sha256: Option<String>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub flags: Vec<String>,
+    /// The position's other exposures, in the order taken after `file` (version 2; empty for
+    /// a single exposure). A position is listed only once every exposure is on disk.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub bracket: Vec<BracketRecord>,
+}
+
+/// One image of a frame: the reference (`file`) or one of its `bracket`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ExposureFile<'a> {
+    /// Exposure time (s), when recorded.
+    pub exposure_s: Option<f64>,
+    pub file: &'a str,
+    pub sha256: Option<&'a str>,
 }
 
 /// `session.json`.
@@ -261,7 +304,7 @@ impl Manifest {
             source,
         })?;
         match version.format_version {
-            Some(FORMAT_VERSION) => {}
+            Some(OLDEST_FORMAT_VERSION..=FORMAT_VERSION) => {}
             Some(found) => {
                 return Err(SessionError::Version {
                     path,
@@ -363,6 +406,7 @@ impl Manifest {
                 "its left 3x3 block is singular".into(),
             ));
         }
+        check_exposures(self, &invalid)?;
         if let Some(depth) = cam.bit_depth {
             if depth != 8 && depth != 16 {
                 return Err(invalid("camera.bit_depth".into(), "must be 8 or 16".into()));
@@ -428,7 +472,93 @@ impl Manifest {
     }
 }
 
+/// The exposure fields: positive finite times, `camera.exposures_s` beginning with
+/// `camera.exposure_s`, brackets only from version 2 on, each bracket file a distinct path.
+fn check_exposures(
+    m: &Manifest,
+    invalid: &dyn Fn(String, String) -> SessionError,
+) -> Result<(), SessionError> {
+    let time = |field: String, e: f64| {
+        if e.is_finite() && e > 0.0 {
+            Ok(())
+        } else {
+            Err(invalid(field, format!("must be a finite time > 0 s, found {e}")))
+        }
+    };
+    if let Some(e) = m.camera.exposure_s {
+        time("camera.exposure_s".into(), e)?;
+    }
+    if let Some(list) = &m.camera.exposures_s {
+        for (i, &e) in list.iter().enumerate() {
+            time(format!("camera.exposures_s[{i}]"), e)?;
+        }
+        match (list.first(), m.camera.exposure_s) {
+            (None, _) => {
+                return Err(invalid(
+                    "camera.exposures_s".into(),
+                    "is empty (leave it out for a single exposure)".into(),
+                ))
+            }
+            (Some(&first), Some(reference)) if first != reference => {
+                return Err(invalid(
+                    "camera.exposures_s[0]".into(),
+                    format!("({first} s) must be camera.exposure_s ({reference} s), the reference"),
+                ))
+            }
+            _ => {}
+        }
+    }
+    for (i, frame) in m.frames.iter().enumerate() {
+        let field = |name: &str| format!("frames[{i}].{name}");
+        if let Some(e) = frame.exposure_s {
+            time(field("exposure_s"), e)?;
+        }
+        if frame.bracket.is_empty() {
+            continue;
+        }
+        if m.format_version < 2 {
+            return Err(invalid(
+                field("bracket"),
+                format!("needs format_version 2, the file says {}", m.format_version),
+            ));
+        }
+        if frame.exposure_s.is_none() {
+            return Err(invalid(
+                field("exposure_s"),
+                "is required on a bracketed frame".into(),
+            ));
+        }
+        let mut files = std::collections::HashSet::from([frame.file.as_str()]);
+        for (k, b) in frame.bracket.iter().enumerate() {
+            let field = |name: &str| format!("frames[{i}].bracket[{k}].{name}");
+            time(field("exposure_s"), b.exposure_s)?;
+            check_relative(&b.file).map_err(|why| invalid(field("file"), why))?;
+            if !files.insert(b.file.as_str()) {
+                return Err(invalid(
+                    field("file"),
+                    format!("{:?} is listed twice in the frame", b.file),
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
 impl FrameRecord {
+    /// Every image of the frame: the reference `file` first, then its `bracket`.
+    pub fn exposures(&self) -> impl Iterator<Item = ExposureFile<'_>> {
+        std::iter::once(ExposureFile {
+            exposure_s: self.exposure_s,
+            file: &self.file,
+            sha256: self.sha256.as_deref(),
+        })
+        .chain(self.bracket.iter().map(|b| ExposureFile {
+            exposure_s: Some(b.exposure_s),
+            file: &b.file,
+            sha256: b.sha256.as_deref(),
+        }))
+    }
+
     /// The commanded light in the object frame: recorded, or from `light_rig` via the calibration.
     pub fn light_object(&self, calibration: &Calibration) -> [f64; 3] {
         match (self.light_object, self.light_rig) {

@@ -5,7 +5,7 @@ use std::path::Path;
 use serde::Serialize;
 
 use super::journal::{self, Record};
-use super::store::verify_frame;
+use super::store::verify_file;
 use super::{Manifest, SessionError};
 
 /// What [`inspect`] found.
@@ -18,8 +18,13 @@ pub struct Inspection {
     pub marked_complete: bool,
     pub planned: usize,
     pub frames: usize,
-    /// Frames whose file was checked against a sha256 in the manifest.
+    /// Image files listed: one per frame, more for bracketed frames (docs/session-format.md).
+    pub images: usize,
+    /// Images checked against a sha256 in the manifest.
     pub verified: usize,
+    /// The exposures every position was taken with (s), the reference first; empty when the
+    /// manifest records none.
+    pub exposures_s: Vec<f64>,
     /// Planned positions with no frame.
     pub missing: usize,
     /// Frames per lamp height index.
@@ -74,6 +79,9 @@ impl std::fmt::Display for Inspection {
             self.lifecycle.join(" → "),
             self.torn_lines
         )?;
+        if !self.exposures_s.is_empty() {
+            writeln!(f, "{}", exposures_line(&self.exposures_s))?;
+        }
         for (file, flags) in &self.flagged {
             writeln!(f, "flagged {file}: {}", flags.join(", "))?;
         }
@@ -81,10 +89,15 @@ impl std::fmt::Display for Inspection {
             writeln!(f, "BAD {file}: {why}")?;
         }
         if self.bad_frames.is_empty() {
-            let unchecked = self.frames - self.verified;
+            let unchecked = self.images - self.verified;
+            let what = if self.images == self.frames {
+                "frame"
+            } else {
+                "image"
+            };
             match (self.verified, unchecked) {
                 (0, 0) => write!(f, "no frames")?,
-                (v, 0) => write!(f, "all {v} frame checksums verified")?,
+                (v, 0) => write!(f, "all {v} {what} checksums verified")?,
                 (0, u) => write!(
                     f,
                     "no frame has a checksum (sha256) in session.json: {u} frame file(s) present \
@@ -101,6 +114,27 @@ impl std::fmt::Display for Inspection {
     }
 }
 
+/// `exposures: 1 s (reference, the frames the fit reads), 0.25 s, 4 s` (or `exposure: 1 s`).
+pub fn exposures_line(exposures_s: &[f64]) -> String {
+    match exposures_s {
+        [one] => format!("exposure: {one} s"),
+        [reference, rest @ ..] => format!(
+            "exposures: {reference} s (reference, the frames the fit reads){}",
+            rest.iter().map(|e| format!(", {e} s")).collect::<String>()
+        ),
+        [] => "exposure: not recorded".into(),
+    }
+}
+
+/// The exposures a manifest records: `camera.exposures_s`, else `camera.exposure_s`.
+pub fn exposures_of(m: &Manifest) -> Vec<f64> {
+    match (&m.camera.exposures_s, m.camera.exposure_s) {
+        (Some(list), _) => list.clone(),
+        (None, Some(e)) => vec![e],
+        (None, None) => Vec::new(),
+    }
+}
+
 /// Loads and validates the manifest of `dir`, verifies every frame, reads the journal.
 pub fn inspect(dir: &Path) -> Result<Inspection, SessionError> {
     let m = Manifest::load(dir)?;
@@ -108,15 +142,19 @@ pub fn inspect(dir: &Path) -> Result<Inspection, SessionError> {
     let mut flagged = Vec::new();
     let mut bad = Vec::new();
     let mut verified = 0;
+    let mut images = 0;
     for frame in &m.frames {
         per_height[frame.height] += 1;
         if !frame.flags.is_empty() {
             flagged.push((frame.file.clone(), frame.flags.clone()));
         }
-        match verify_frame(dir, frame) {
-            Ok(()) if frame.sha256.is_some() => verified += 1,
-            Ok(()) => {}
-            Err(why) => bad.push((frame.file.clone(), why)),
+        for image in frame.exposures() {
+            images += 1;
+            match verify_file(dir, image) {
+                Ok(()) if image.sha256.is_some() => verified += 1,
+                Ok(()) => {}
+                Err(why) => bad.push((image.file.to_string(), why)),
+            }
         }
     }
     let (entries, torn_lines) = journal::read(dir).unwrap_or_default();
@@ -136,7 +174,9 @@ pub fn inspect(dir: &Path) -> Result<Inspection, SessionError> {
         marked_complete: m.complete,
         planned: m.plan.len(),
         frames: m.frames.len(),
+        images,
         verified,
+        exposures_s: exposures_of(&m),
         missing,
         frames_per_height: per_height,
         flagged,

@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use sha2::{Digest, Sha256};
 
 use super::atomic::{self, TMP_SUFFIX};
-use super::format::{FrameRecord, Manifest, PlannedPosition, SessionError, MANIFEST};
+use super::format::{ExposureFile, FrameRecord, Manifest, PlannedPosition, SessionError, MANIFEST};
 use super::journal::{self, Journal, Lifecycle, Record};
 use super::lock::{SessionLock, LOCK_FILE};
 
@@ -34,6 +34,20 @@ pub enum StoreError {
     NotEmpty(PathBuf),
     #[error("position {index} is not in the session's plan")]
     UnknownPosition { index: usize },
+    #[error("position {index}: {images} images for {exposures} exposures (the frame and its bracket)")]
+    BracketMismatch {
+        index: usize,
+        images: usize,
+        exposures: usize,
+    },
+}
+
+/// One encoded image of a position, as a camera delivered it.
+#[derive(Debug, Clone, Copy)]
+pub struct Image<'a> {
+    pub bytes: &'a [u8],
+    /// `png` or `tiff`.
+    pub extension: &'a str,
 }
 
 impl StoreError {
@@ -156,22 +170,31 @@ impl SessionStore {
         }
         let mut kept = Vec::new();
         for frame in std::mem::take(&mut manifest.frames) {
-            match verify_frame(dir, &frame) {
+            // A position is kept whole or retaken whole: one bad exposure rejects its bracket
+            // (the others, no longer listed, are set aside as orphans below).
+            let verified = frame.exposures().try_for_each(|e| {
+                verify_file(dir, e).map_err(|why| (e.file.to_string(), why))
+            });
+            match verified {
                 Ok(()) => kept.push(frame),
-                Err(why) => {
-                    let path = dir.join(&frame.file);
+                Err((file, why)) => {
+                    let path = dir.join(&file);
                     if path.exists() {
                         set_aside(&path, "corrupt")?;
                     }
-                    report.rejected.push((frame.file.clone(), why));
+                    report.rejected.push((file, why));
                 }
             }
         }
         report.kept = kept.len();
         manifest.frames = kept;
-        // Frame files the manifest does not list: a crash after the file, before the manifest.
-        let listed: std::collections::HashSet<&str> =
-            manifest.frames.iter().map(|f| f.file.as_str()).collect();
+        // Frame files the manifest does not list: a crash after the file, before the manifest
+        // (or after part of a bracket).
+        let listed: std::collections::HashSet<&str> = manifest
+            .frames
+            .iter()
+            .flat_map(|f| f.exposures().map(|e| e.file))
+            .collect();
         for entry in std::fs::read_dir(&frames_dir)
             .map_err(io_err(&frames_dir))?
             .flatten()
@@ -239,6 +262,19 @@ impl SessionStore {
         &mut self,
         bytes: &[u8],
         extension: &str,
+        record: FrameRecord,
+    ) -> Result<FrameRecord, StoreError> {
+        self.commit_bracket(&[Image { bytes, extension }], record)
+    }
+
+    /// [`SessionStore::commit_frame`] for a bracket: `images[0]` is the reference exposure
+    /// (`frames/NNNN.ext`), `images[k]` the exposure of `record.bracket[k - 1]`
+    /// (`frames/NNNN-eK.ext`). Every file is written before the position is journalled and
+    /// listed, so a crash part-way leaves it unlisted: resume sets its files aside and takes
+    /// the position again whole. Files and checksums are filled in here.
+    pub fn commit_bracket(
+        &mut self,
+        images: &[Image<'_>],
         mut record: FrameRecord,
     ) -> Result<FrameRecord, StoreError> {
         if !self.manifest.plan.iter().any(|p| p.index == record.index) {
@@ -246,16 +282,34 @@ impl SessionStore {
                 index: record.index,
             });
         }
-        let rel = format!("{FRAMES_DIR}/{:04}.{extension}", record.index);
-        let path = self.dir.join(&rel);
-        if path.exists() {
-            // Never overwrite: whatever is there was not listed, so keep it aside.
-            set_aside(&path, "orphan")?;
+        if images.len() != record.bracket.len() + 1 {
+            return Err(StoreError::BracketMismatch {
+                index: record.index,
+                images: images.len(),
+                exposures: record.bracket.len() + 1,
+            });
         }
-        // On a full disk this fails before anything is listed: no half-committed frame.
-        self.write_frame(&path, bytes).map_err(io_err(&path))?;
-        record.file = rel;
-        record.sha256 = Some(sha256_hex(bytes));
+        for (slot, image) in images.iter().enumerate() {
+            let rel = match slot {
+                0 => format!("{FRAMES_DIR}/{:04}.{}", record.index, image.extension),
+                k => format!("{FRAMES_DIR}/{:04}-e{k}.{}", record.index, image.extension),
+            };
+            let path = self.dir.join(&rel);
+            if path.exists() {
+                // Never overwrite: whatever is there was not listed, so keep it aside.
+                set_aside(&path, "orphan")?;
+            }
+            // On a full disk this fails before anything is listed: no half-committed frame.
+            self.write_frame(&path, image.bytes).map_err(io_err(&path))?;
+            let sha = Some(sha256_hex(image.bytes));
+            match slot {
+                0 => (record.file, record.sha256) = (rel, sha),
+                k => {
+                    let b = &mut record.bracket[k - 1];
+                    (b.file, b.sha256) = (rel, sha);
+                }
+            }
+        }
         self.journal
             .record(Record::Capture(record.clone()))
             .and_then(|_| self.journal.sync())
@@ -319,17 +373,29 @@ impl SessionStore {
     }
 }
 
-/// Checks that a listed frame's file exists and matches its sha256 (when it has one).
+/// Checks that a listed frame's (reference) file exists and matches its sha256 (when it has one).
 pub fn verify_frame(dir: &Path, frame: &FrameRecord) -> Result<(), String> {
-    let path = dir.join(&frame.file);
-    let bytes = std::fs::read(&path).map_err(|e| format!("{}: {e}", frame.file))?;
-    match &frame.sha256 {
+    verify_file(
+        dir,
+        ExposureFile {
+            exposure_s: frame.exposure_s,
+            file: &frame.file,
+            sha256: frame.sha256.as_deref(),
+        },
+    )
+}
+
+/// Checks that one image of a frame exists and matches its sha256 (when it has one).
+pub fn verify_file(dir: &Path, image: ExposureFile<'_>) -> Result<(), String> {
+    let path = dir.join(image.file);
+    let bytes = std::fs::read(&path).map_err(|e| format!("{}: {e}", image.file))?;
+    match image.sha256 {
         Some(expected) => {
             let found = sha256_hex(&bytes);
             if !found.eq_ignore_ascii_case(expected) {
                 return Err(format!(
                     "{}: checksum mismatch (sha256 {found}, session.json says {expected})",
-                    frame.file
+                    image.file
                 ));
             }
             Ok(())
@@ -384,6 +450,7 @@ mod tests {
                 response: Default::default(),
                 saturation: None,
                 exposure_s: None,
+                exposures_s: None,
             },
             rig: None,
             object: None,
@@ -418,6 +485,7 @@ mod tests {
             exposure_s: None,
             sha256: None,
             flags: vec![],
+            bracket: vec![],
         }
     }
 

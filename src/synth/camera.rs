@@ -7,7 +7,7 @@
 use image::RgbImage;
 use nalgebra::{Matrix3, Vector3};
 
-use super::render::{frame_key, render_frame, FrameStats, FULL_SCALE};
+use super::render::{exposure_key, render_frame, Exposure, FrameStats, FULL_SCALE};
 use super::scene::Scene;
 use super::truth::GroundTruth;
 use super::SynthError;
@@ -139,7 +139,7 @@ impl SyntheticCamera {
         }
         if !(exposure_s.is_finite() && exposure_s > 0.0) {
             return Err(
-                crate::config::ValidationError::new("camera.exposure_s", "must be > 0").into(),
+                crate::config::ValidationError::new("camera.exposures_s[0]", "must be > 0").into(),
             );
         }
         let truth = GroundTruth::compute(&scene, &camera);
@@ -165,7 +165,7 @@ impl SyntheticCamera {
             Scene::from_config(config),
             camera_of(&config.camera)?,
             config.rig.geometry.clone(),
-            config.camera.exposure_s,
+            config.camera.reference_exposure(),
         )
     }
 
@@ -207,14 +207,33 @@ impl SyntheticCamera {
         height: usize,
         angle_deg: f64,
     ) -> Result<(RgbImage, FrameStats), SynthError> {
+        self.exposed_with_stats(
+            height,
+            angle_deg,
+            Exposure {
+                seconds: self.scale / FULL_SCALE,
+                slot: 0,
+            },
+        )
+    }
+
+    /// The frame of one exposure of a bracket: radiance scaled by its time, clipped at 255,
+    /// with its own noise ([`exposure_key`]; slot 0 is [`SyntheticCamera::frame_with_stats`]
+    /// at that time).
+    pub fn exposed_with_stats(
+        &self,
+        height: usize,
+        angle_deg: f64,
+        exposure: Exposure,
+    ) -> Result<(RgbImage, FrameStats), SynthError> {
         let light = self.true_light(height, angle_deg)?;
-        let key = frame_key(self.scene.seed, height, angle_deg);
+        let key = exposure_key(self.scene.seed, height, angle_deg, exposure.slot);
         Ok(render_frame(
             &self.scene,
             &self.truth,
             &light,
             key,
-            self.scale,
+            FULL_SCALE * exposure.seconds,
         ))
     }
 

@@ -15,6 +15,8 @@ pub mod domain {
     pub const CALIBRATION: u64 = 0x4341_4c49_4200_0004;
     /// The range finder's error field, white noise, holes and spikes.
     pub const RANGE: u64 = 0x5241_4e47_4500_0005;
+    /// The further exposures of a bracket (the first keeps the frame's own noise).
+    pub const BRACKET: u64 = 0x4252_4143_4b00_0006;
 }
 
 pub use crate::rng::mix;

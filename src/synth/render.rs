@@ -79,6 +79,27 @@ pub fn frame_key(seed: u64, height: usize, angle_deg: f64) -> u64 {
     ])
 }
 
+/// One exposure of a bracket: its time and its place in `camera.exposures_s`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Exposure {
+    /// Exposure time (s): the pixel value of the model's unit intensity is `FULL_SCALE * seconds`,
+    /// so saturation (8-bit clipping) comes at an intensity inversely proportional to it.
+    pub seconds: f64,
+    /// 0 for the reference exposure (the first), whose noise is the single-exposure frame's.
+    pub slot: usize,
+}
+
+/// The noise key of exposure `slot` of the frame at `height`, `angle_deg`: [`frame_key`] for the
+/// first (so a bracket's reference frames are byte-identical to a single-exposure capture's),
+/// an independent stream for each further one.
+pub fn exposure_key(seed: u64, height: usize, angle_deg: f64, slot: usize) -> u64 {
+    let base = frame_key(seed, height, angle_deg);
+    match slot {
+        0 => base,
+        k => key(&[base, domain::BRACKET, k as u64]),
+    }
+}
+
 /// The noise-free intensity of one observation under the rules of the module docs (model
 /// units), and its shading.
 pub fn radiance(

@@ -15,14 +15,16 @@ use sha2::{Digest, Sha256};
 
 use super::camera::{camera_of, SyntheticCamera};
 use super::range::{self, AngleStats};
-use super::render::{FrameStats, SATURATION};
+use super::render::{Exposure, FrameStats, SATURATION};
 use super::scene::{RangeNoise, Scene};
 use super::SynthError;
 use crate::config::{CalibrationError, Config, SceneKind};
 use crate::geometry::calibration::HEIGHTS;
 use crate::geometry::Calibration;
 use crate::rig::plan::Plan;
-use crate::session::format::{planned, CameraRecord, ObjectRecord, Response, RigRecord};
+use crate::session::format::{
+    planned, recorded_bracket, BracketRecord, CameraRecord, ObjectRecord, Response, RigRecord,
+};
 use crate::session::npy::Array;
 use crate::session::{atomic::write_atomic, FrameRecord, Manifest, FORMAT_VERSION};
 
@@ -251,6 +253,18 @@ pub fn encode_frame(
     Ok((png_bytes(&image, name)?, stats))
 }
 
+/// [`encode_frame`] for one exposure of a bracket.
+pub fn encode_exposure(
+    cam: &SyntheticCamera,
+    height: usize,
+    angle_deg: f64,
+    exposure: Exposure,
+    name: &Path,
+) -> Result<(Vec<u8>, FrameStats), SynthError> {
+    let (image, stats) = cam.exposed_with_stats(height, angle_deg, exposure)?;
+    Ok((png_bytes(&image, name)?, stats))
+}
+
 /// The counts of every plan position's frame (rendered, not encoded), in plan order.
 pub fn plan_stats(cam: &SyntheticCamera, plan: &Plan) -> Result<Vec<FrameStats>, SynthError> {
     plan.positions
@@ -410,7 +424,8 @@ pub fn session_manifest(
             bit_depth: Some(8),
             response: Response::Linear,
             saturation: Some(u32::from(SATURATION)),
-            exposure_s: Some(config.camera.exposure_s),
+            exposure_s: Some(config.camera.reference_exposure()),
+            exposures_s: recorded_bracket(&config.camera.exposures_s),
         },
         rig: Some(RigRecord::from_geometry(g)),
         object: Some(ObjectRecord::from_config(&config.object)),
@@ -438,7 +453,7 @@ pub fn write_session(
         scene.clone(),
         camera,
         config.rig.geometry.clone(),
-        config.camera.exposure_s,
+        config.camera.reference_exposure(),
     )?;
     prepare(out_dir)?;
 
@@ -451,6 +466,25 @@ pub fn write_session(
             let path = out_dir.join(&file);
             let (bytes, stats) = encode_frame(&cam, p.height, p.angle_deg, &path)?;
             write_file(&path, &bytes)?;
+            // The bracket's further exposures, named as a capture names them.
+            let exposures = &config.camera.exposures_s;
+            let bracket = (1..exposures.len())
+                .map(|slot| {
+                    let file = format!("frames/{:04}-e{slot}.png", p.index);
+                    let path = out_dir.join(&file);
+                    let exposure = Exposure {
+                        seconds: exposures[slot],
+                        slot,
+                    };
+                    let (bytes, _) = encode_exposure(&cam, p.height, p.angle_deg, exposure, &path)?;
+                    write_file(&path, &bytes)?;
+                    Ok(BracketRecord {
+                        exposure_s: exposure.seconds,
+                        file,
+                        sha256: Some(format!("{:x}", Sha256::digest(&bytes))),
+                    })
+                })
+                .collect::<Result<Vec<_>, SynthError>>()?;
             let record = FrameRecord {
                 index: p.index,
                 file,
@@ -460,9 +494,10 @@ pub fn write_session(
                 light_object: Some(p.light_object),
                 started: None,
                 captured: None,
-                exposure_s: Some(config.camera.exposure_s),
+                exposure_s: Some(config.camera.reference_exposure()),
                 sha256: Some(format!("{:x}", Sha256::digest(&bytes))),
                 flags: Vec::new(),
+                bracket,
             };
             Ok((record, stats))
         })

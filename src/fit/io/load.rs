@@ -8,6 +8,11 @@
 //! calibration: the reflectance fit takes the rig as recorded; refining it is the joint fit's job.
 //! Frames with an occlusion flag are skipped (the bulb or the arm is in the object region):
 //! see [`is_occlusion_flag`].
+//!
+//! Exposures: each frame's `file` (its reference exposure; a bracket's further exposures are
+//! not read) is put on the scale of the session's reference exposure `camera.exposure_s`: a
+//! frame recorded with another `exposure_s` has its linear samples multiplied by
+//! [`exposure_gain`]. Saturation is judged on the stored values, before the scaling.
 
 use std::path::{Path, PathBuf};
 
@@ -200,7 +205,7 @@ pub fn load_session_holding_out(
                 }
             }
             let encoding = encoding_for(&manifest, depth);
-            let samples = sample_frame(&selection, f, frame.raw(), &encoding).map_err(|nf| {
+            let mut samples = sample_frame(&selection, f, frame.raw(), &encoding).map_err(|nf| {
                 FitError::FramePixel {
                     file: dir.join(&record.file),
                     u: nf.u,
@@ -208,6 +213,12 @@ pub fn load_session_holding_out(
                     why: "sample is NaN or infinite".into(),
                 }
             })?;
+            let gain = exposure_gain(&manifest, record);
+            if gain != 1.0 {
+                for rgb in samples.iter_mut().flatten() {
+                    *rgb = rgb.map(|x| (f64::from(x) * gain) as f32);
+                }
+            }
             frame_done();
             Ok((f, depth, samples))
         })
@@ -242,6 +253,16 @@ pub fn load_session_holding_out(
         start,
         held_out,
     })
+}
+
+/// The factor that puts frame `f`'s linear samples on the scale of the session's reference
+/// exposure: `camera.exposure_s / frames[].exposure_s` (radiance is proportional to the value
+/// over the exposure time); 1 when either is not recorded.
+pub fn exposure_gain(manifest: &Manifest, f: &FrameRecord) -> f64 {
+    match (manifest.camera.exposure_s, f.exposure_s) {
+        (Some(reference), Some(own)) => reference / own,
+        _ => 1.0,
+    }
 }
 
 /// The fit's view of a frame record under `calibration`.
