@@ -196,7 +196,14 @@ struct DemoArgs {
     /// Simulated rig's time compression.
     #[arg(long, value_name = "K", default_value_t = 50.0)]
     speedup: f64,
+    /// Bracket every position: exposures of 1 s (the reference, which the fit reads), 0.25 s
+    /// and 4 s, taken with the lamp lit in one settle (`[camera] exposures_s`).
+    #[arg(long)]
+    hdr: bool,
 }
+
+/// `demo --hdr`'s bracket: the reference first, then two stops under and over.
+const DEMO_BRACKET_S: [f64; 3] = [1.0, 0.25, 4.0];
 
 /// Arguments of `btfrig synth`; omitted options take `[camera.synthetic]` of the config.
 #[derive(Debug, clap::Args)]
@@ -536,6 +543,9 @@ fn demo(args: DemoArgs) -> anyhow::Result<()> {
     let mut config = Config::embedded_default()?;
     config.rig.port = "sim".into();
     config.rig.sim.speedup = args.speedup;
+    if args.hdr {
+        config.camera.exposures_s = DEMO_BRACKET_S.to_vec();
+    }
     match args.size {
         SizeArg::Small => Size::Small.apply(&mut config.camera),
         SizeArg::Paper => Size::Paper.apply(&mut config.camera),
@@ -546,8 +556,15 @@ fn demo(args: DemoArgs) -> anyhow::Result<()> {
     let capture_s = started.elapsed().as_secs_f64();
     let fit_dir = out.join("fit");
     let fit = cmd::fit::demo_fit(&session, &fit_dir)?;
+    let bracket = match summary.exposures_s.len() {
+        0 | 1 => String::new(),
+        n => format!(
+            "{n} exposures per position ({}); the fit reads the reference\n",
+            btfrig::session::inspect::exposures_line(&summary.exposures_s)
+        ),
+    };
     write_stdout(&format!(
-        "captured {} frames through the simulated rig in {capture_s:.1} s ({})\n{fit}\n\
+        "captured {} frames through the simulated rig in {capture_s:.1} s ({})\n{bracket}{fit}\n\
          total {:.1} s; session in {}, report and images in {}\n",
         summary.frames,
         session.display(),

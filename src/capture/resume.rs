@@ -8,7 +8,8 @@ use std::time::Instant;
 use super::error::CaptureError;
 use super::run::{CaptureSummary, CONFIG_FILE};
 use crate::config::Config;
-use crate::session::store::verify_frame;
+use crate::session::inspect::exposures_of;
+use crate::session::store::verify_file;
 use crate::session::Manifest;
 
 /// Keys a resume may change from the recorded config: where the rig is now, and how fast the
@@ -76,7 +77,12 @@ pub fn already_complete(dir: &Path, started: Instant) -> Option<CaptureSummary> 
     let m = Manifest::load(dir).ok()?;
     let listed: std::collections::HashSet<usize> = m.frames.iter().map(|f| f.index).collect();
     let all_planned = m.plan.iter().all(|p| listed.contains(&p.index));
-    if !m.complete || !all_planned || m.frames.iter().any(|f| verify_frame(dir, f).is_err()) {
+    // Every exposure of every frame: a bracket missing one is retaken whole.
+    let damaged = m
+        .frames
+        .iter()
+        .any(|f| f.exposures().any(|e| verify_file(dir, e).is_err()));
+    if !m.complete || !all_planned || damaged {
         return None;
     }
     Some(CaptureSummary {
@@ -92,5 +98,6 @@ pub fn already_complete(dir: &Path, started: Instant) -> Option<CaptureSummary> 
         already_complete: true,
         wall_seconds: started.elapsed().as_secs_f64(),
         commit_ms_mean: 0.0,
+        exposures_s: exposures_of(&m),
     })
 }

@@ -22,6 +22,7 @@ use crate::session::format::{
 };
 use crate::session::journal::{Lifecycle, Note, Record, RigCommand};
 use crate::session::lock::SessionLock;
+use crate::session::inspect::{exposures_line, exposures_of};
 use crate::session::store::{now, Image, ResumeReport, SessionStore};
 use crate::synth::render::Exposure;
 use crate::session::{FrameRecord, Manifest, FORMAT_VERSION};
@@ -142,6 +143,8 @@ pub struct CaptureSummary {
     pub wall_seconds: f64,
     /// Mean time to commit one frame (write, fsync, journal fsync, manifest), ms.
     pub commit_ms_mean: f64,
+    /// The exposures of every position (s), the reference first (`camera.exposures_s`).
+    pub exposures_s: Vec<f64>,
 }
 
 impl std::fmt::Display for CaptureSummary {
@@ -176,7 +179,11 @@ impl std::fmt::Display for CaptureSummary {
             self.wall_seconds,
             self.commit_ms_mean,
             if self.complete { "" } else { " — INCOMPLETE" }
-        )
+        )?;
+        if self.exposures_s.len() > 1 {
+            write!(f, "\n{}", exposures_line(&self.exposures_s))?;
+        }
+        Ok(())
     }
 }
 
@@ -394,6 +401,7 @@ fn finish_offline(
         already_complete: false,
         wall_seconds: started.elapsed().as_secs_f64(),
         commit_ms_mean: 0.0,
+        exposures_s: exposures_of(m),
     })
 }
 
@@ -459,6 +467,7 @@ async fn run_on(
                 already_complete: false,
                 wall_seconds: started.elapsed().as_secs_f64(),
                 commit_ms_mean: stats.commit_ms / stats.captured.max(1) as f64,
+                exposures_s: exposures_of(store.manifest()),
             })
         }
         LoopEnd::Cancelled => {

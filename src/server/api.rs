@@ -29,7 +29,7 @@ use super::json::{StrictJson, BODY_LIMIT};
 use super::model::{
     is_valid_id, merged_plan, new_id, now_rfc3339, parse_time, CalibrationHistory,
     CalibrationInForce, ErrorBody, Health, ImageList, ImageRef, Scan, ScanQuery, ScanRequest,
-    ScanState, StopAnswer, MAX_NAME_CHARS,
+    ScanState, SessionSummary, StopAnswer, MAX_NAME_CHARS,
 };
 use super::worker;
 use super::{Ctx, StopReason};
@@ -91,6 +91,7 @@ fn routes() -> OpenApiRouter<Arc<Ctx>> {
         .routes(routes!(list_images))
         .routes(routes!(image))
         .routes(routes!(frame))
+        .routes(routes!(session_summary))
         .routes(routes!(session_tar))
         .routes(routes!(rig_status))
         .routes(routes!(rig_stop))
@@ -149,6 +150,8 @@ async fn dashboard(State(ctx): State<Arc<Ctx>>) -> Html<String> {
     let latest_images = latest_done.map(|s| files::images_in_all(&ctx.image_dirs(&s.id)));
     // And its speed-against-error curve: the report's solver and (iteration, seconds, rms).
     let latest_curve = latest_done.and_then(|s| curve_of(&ctx.fit_dir(&s.id)));
+    // And what its session holds (the exposures of each position).
+    let latest_session = latest_done.and_then(|s| session_summary_of(&ctx.session_dir(&s.id)));
     // The rig panel names the scans it mentions, which may be on no page shown.
     let rig = rig_snapshot(&ctx);
     let names: serde_json::Map<String, Value> = scans
@@ -167,6 +170,7 @@ async fn dashboard(State(ctx): State<Arc<Ctx>>) -> Html<String> {
         "latest_done": latest_done,
         "latest_images": latest_images,
         "latest_curve": latest_curve,
+        "latest_session": latest_session,
         "rig": rig,
         "reads_need_token": false,
     })
@@ -574,41 +578,104 @@ async fn image(
 }
 
 #[utoipa::path(get, path = "/scans/{id}/frames/{index}", tag = "results",
-    params(("id" = String, Path, description = "Scan id"), ("index" = usize, Path, description = "Plan index of the frame")),
+    params(("id" = String, Path, description = "Scan id"), ("index" = usize, Path, description = "Plan index of the frame"),
+        ("exposure" = Option<usize>, Query, description = "Which exposure of a bracketed frame: the K-th of the session's `camera.exposures_s` (0, the default, is the reference)")),
     responses(
         (status = 200, description = "The captured frame as recorded (PNG or TIFF), live during the capture",
             content((Vec<u8> = "image/png"), (Vec<u8> = "image/tiff"))),
-        (status = 400, description = "Malformed id or index", body = ErrorBody),
-        (status = 404, description = "No such scan or frame", body = ErrorBody),
+        (status = 400, description = "Malformed id, index or exposure", body = ErrorBody),
+        (status = 404, description = "No such scan, frame or exposure", body = ErrorBody),
     ))]
 async fn frame(
     State(ctx): State<Arc<Ctx>>,
     Path((id, index)): Path<(String, String)>,
+    Query(pairs): Query<Vec<(String, String)>>,
 ) -> Result<Response, ApiError> {
     scan_of(&ctx, &id)?;
     let index: usize = index.parse().map_err(|_| ApiError::BadRequest {
         field: Some("index".into()),
         message: "frame index must be a non-negative integer".into(),
     })?;
+    let mut exposure = 0usize;
+    for (key, value) in &pairs {
+        match key.as_str() {
+            "exposure" => {
+                exposure = value.parse().map_err(|_| ApiError::BadRequest {
+                    field: Some("exposure".into()),
+                    message: "exposure must be a non-negative integer (0 is the reference)".into(),
+                })?
+            }
+            other => {
+                return Err(ApiError::BadRequest {
+                    field: Some(other.to_string()),
+                    message: format!("unknown parameter {other:?} (only exposure)"),
+                })
+            }
+        }
+    }
     let dir = ctx.session_dir(&id);
     let manifest: Value = tokio::fs::read(dir.join("session.json"))
         .await
         .ok()
         .and_then(|b| serde_json::from_slice(&b).ok())
         .ok_or_else(|| ApiError::NotFound(format!("scan {id} has no session yet")))?;
-    let file = manifest["frames"]
+    let record = manifest["frames"]
         .as_array()
         .and_then(|frames| {
             frames
                 .iter()
                 .find(|f| f["index"].as_u64() == Some(index as u64))
         })
-        .and_then(|f| f["file"].as_str())
         .ok_or_else(|| ApiError::NotFound(format!("scan {id} has no frame {index}")))?;
+    let file = match exposure {
+        0 => record["file"].as_str(),
+        k => record["bracket"]
+            .as_array()
+            .and_then(|b| b.get(k - 1))
+            .and_then(|b| b["file"].as_str()),
+    }
+    .ok_or_else(|| {
+        ApiError::NotFound(format!("scan {id} frame {index} has no exposure {exposure}"))
+    })?;
     let path = files::regular_file_in(&dir, file)
         .ok_or_else(|| ApiError::NotFound(format!("scan {id} frame {index}: file not servable")))?;
     let name = file.to_string();
     serve_file(path, &name).await
+}
+
+#[utoipa::path(get, path = "/scans/{id}/session", tag = "results",
+    params(("id" = String, Path, description = "Scan id")),
+    responses(
+        (status = 200, description = "What the scan's session holds: frames, plan, the exposures of every position", body = SessionSummary),
+        (status = 400, description = "Malformed id", body = ErrorBody),
+        (status = 404, description = "No such scan, or no session yet", body = ErrorBody),
+    ))]
+async fn session_summary(
+    State(ctx): State<Arc<Ctx>>,
+    Path(id): Path<String>,
+) -> Result<Json<SessionSummary>, ApiError> {
+    scan_of(&ctx, &id)?;
+    let dir = ctx.session_dir(&id);
+    tokio::task::spawn_blocking(move || session_summary_of(&dir))
+        .await
+        .ok()
+        .flatten()
+        .map(Json)
+        .ok_or_else(|| ApiError::NotFound(format!("scan {id} has no session yet")))
+}
+
+/// The summary of the session in `dir`; `None` when it has no readable manifest (yet).
+fn session_summary_of(dir: &std::path::Path) -> Option<SessionSummary> {
+    let m = crate::session::Manifest::load(dir).ok()?;
+    let taken: std::collections::HashSet<usize> = m.frames.iter().map(|f| f.index).collect();
+    Some(SessionSummary {
+        frames: m.frames.len(),
+        planned: m.plan.len(),
+        complete: m.complete && m.plan.iter().all(|p| taken.contains(&p.index)),
+        images: m.frames.iter().map(|f| 1 + f.bracket.len()).sum(),
+        exposures_s: crate::session::inspect::exposures_of(&m),
+        format_version: m.format_version,
+    })
 }
 
 /// Forwards archive bytes from the blocking tar writer to the response body.

@@ -303,6 +303,24 @@ pub struct ImageList {
     pub images: Vec<ImageRef>,
 }
 
+/// `GET /api/scans/{id}/session`: what the scan's session holds (its manifest, summarised).
+#[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct SessionSummary {
+    /// Frames on disk (positions captured).
+    pub frames: usize,
+    /// Positions in the plan.
+    pub planned: usize,
+    /// Every planned position has its frame.
+    pub complete: bool,
+    /// Image files: one per frame, one per exposure for a bracket.
+    pub images: usize,
+    /// The exposures (s) every position was taken with, the reference (the frames the fit
+    /// reads) first; one entry for a single exposure, empty when none is recorded.
+    pub exposures_s: Vec<f64>,
+    /// Session format version (docs/session-format.md).
+    pub format_version: u32,
+}
+
 /// `GET /api/calibration`: the calibration the next capture commands its lights with.
 #[derive(Debug, Clone, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct CalibrationInForce {
