@@ -678,3 +678,225 @@ fn sigterm_makes_the_rig_safe_and_leaves_a_resumable_session() {
     assert!(status.success());
     assert_eq!(checksums(&session), synth_reference(&config, "sigterm-ref"));
 }
+
+/// [`test_config`] with one lamp height (9 positions) and the bracket `exposures`.
+fn bracket_config(exposures: &[f64]) -> Config {
+    let mut config = test_config();
+    config.plan.heights = vec![2];
+    config.camera.exposures_s = exposures.to_vec();
+    config
+}
+
+/// Sha256 of every image of a session: (frame index, exposure slot) -> checksum.
+fn all_checksums(dir: &Path) -> BTreeMap<(usize, usize), String> {
+    let m = Manifest::load(dir).expect("manifest");
+    m.frames
+        .iter()
+        .flat_map(|f| {
+            f.exposures()
+                .enumerate()
+                .map(|(k, e)| ((f.index, k), e.sha256.expect("sha256").to_string()))
+                .collect::<Vec<_>>()
+        })
+        .collect()
+}
+
+#[test]
+fn a_bracketed_capture_takes_every_exposure_in_one_settle_and_fits_as_its_reference() {
+    let _pty = pty_lock();
+    let root = temp_dir("bracket");
+    let exposures = [1.0, 0.25, 4.0];
+    let config = bracket_config(&exposures);
+    let session = root.join("session");
+    let summary = runtime()
+        .block_on(capture(&config, &session, false, &|_| {}, no_cancel()))
+        .expect("capture");
+    assert!(summary.complete, "{summary}");
+    assert_eq!(summary.exposures_s, exposures);
+    assert!(
+        summary.to_string().contains("exposures: 1 s (reference"),
+        "{summary}"
+    );
+    let m = Manifest::load(&session).expect("manifest");
+    assert_eq!(m.format_version, btfrig::session::FORMAT_VERSION);
+    assert_eq!(m.camera.exposures_s.as_deref(), Some(&exposures[..]));
+    for f in &m.frames {
+        let taken: Vec<f64> = f.exposures().map(|e| e.exposure_s.expect("exposure")).collect();
+        assert_eq!(taken, exposures, "frame {}", f.index);
+    }
+
+    // The same files as `btfrig synth` writes for the bracket, and the reference exposures
+    // are the frames of a single-exposure capture.
+    let synth = temp_dir("bracket-synth").join("synth");
+    btfrig::synth::write_session(&Scene::from_config(&config), &config, &synth).expect("synth");
+    assert_eq!(all_checksums(&session), all_checksums(&synth));
+    let single = bracket_config(&exposures[..1]);
+    let single_dir = root.join("single");
+    btfrig::synth::write_session(&Scene::from_config(&single), &single, &single_dir)
+        .expect("synth");
+    assert_eq!(checksums(&session), checksums(&single_dir));
+
+    // Clipping scales with the exposure: the 4 s frames saturate most, the 0.25 s ones least,
+    // and an unclipped lit pixel is 4 times brighter at 4 s than at 1 s.
+    let pixels = |file: &str| {
+        image::open(session.join(file))
+            .expect("frame")
+            .to_rgb8()
+            .into_raw()
+    };
+    let (mut clipped, mut ratios) = ([0usize; 3], Vec::new());
+    for f in &m.frames {
+        let images: Vec<Vec<u8>> = f.exposures().map(|e| pixels(e.file)).collect();
+        for (k, img) in images.iter().enumerate() {
+            clipped[k] += img.iter().filter(|&&v| v == 255).count();
+        }
+        for (&a, &b) in images[0].iter().zip(&images[2]) {
+            if (40..60).contains(&a) && b < 250 {
+                ratios.push(f64::from(b) / f64::from(a));
+            }
+        }
+    }
+    assert!(clipped[2] > clipped[0] && clipped[0] > clipped[1], "{clipped:?}");
+    let mean = ratios.iter().sum::<f64>() / ratios.len() as f64;
+    assert!(ratios.len() > 100 && (mean - 4.0).abs() < 0.1, "{mean} over {}", ratios.len());
+
+    // One settle per position: move, lamp on, one trigger per exposure, lamp off.
+    let (entries, _) = journal::read(&session).expect("journal");
+    let verbs: Vec<&str> = entries
+        .iter()
+        .filter_map(|e| match &e.record {
+            Record::Command(c) => Some(c.verb()),
+            _ => None,
+        })
+        .filter(|v| *v != "STAT" && *v != "HOME")
+        .collect();
+    let per_position = ["MOVE", "LAMP", "TRIG", "TRIG", "TRIG", "LAMP"];
+    assert_eq!(verbs.len(), per_position.len() * m.frames.len(), "{verbs:?}");
+    for chunk in verbs.chunks(per_position.len()) {
+        assert_eq!(chunk, per_position);
+    }
+    // The journal replays against a fresh rig without a difference.
+    let report = runtime()
+        .block_on(btfrig::capture::replay::replay_journal(
+            &session, &config, "sim",
+        ))
+        .expect("replay");
+    assert!(report.differences.is_empty(), "{report}");
+    // `btfrig replay` verifies every image and names the exposures.
+    let inspection = btfrig::session::inspect::inspect(&session).expect("inspect");
+    assert_eq!((inspection.images, inspection.verified), (27, 27));
+    let text = inspection.to_string();
+    assert!(
+        text.contains("exposures: 1 s (reference, the frames the fit reads), 0.25 s, 4 s")
+            && text.contains("all 27 image checksums verified"),
+        "{text}"
+    );
+
+    // The fit reads the reference exposure: the same fit as the single-exposure session.
+    let options = btfrig::fit::FitOptions {
+        estimate: btfrig::fit::Estimate::Reflectance,
+        ..btfrig::fit::FitOptions::default()
+    };
+    let fit = |dir: &Path, out: &str| {
+        btfrig::fit::fit_session(
+            dir,
+            &root.join(out),
+            &options,
+            &|_| {},
+            &btfrig::fit::Cancel::new(),
+        )
+        .expect("fit")
+    };
+    let (a, b) = (fit(&session, "fit-bracket"), fit(&single_dir, "fit-single"));
+    assert_eq!((a.residuals, a.rms), (b.residuals, b.rms));
+    let _ = std::fs::remove_dir_all(&root);
+    let _ = std::fs::remove_dir_all(synth.parent().expect("parent"));
+}
+
+#[test]
+fn kill_9_in_the_middle_of_a_bracket_leaves_the_position_to_be_retaken_whole() {
+    use std::os::unix::process::ExitStatusExt;
+    let root = temp_dir("kill-bracket");
+    let exposures = [0.5, 0.125, 2.0];
+    let mut config = bracket_config(&exposures);
+    config.plan.step_deg = 40.0;
+    config.camera.backend = CameraBackend::Command;
+    let script = root.join("camera.sh");
+    config.camera.command.template = format!("sh {} {{path}} {{exposure_s}}", script.display());
+    let plan = btfrig::rig::plan::Plan::from_config(&config).expect("plan");
+    assert!(plan.positions.len() >= 4, "{}", plan.positions.len());
+    let victim = plan.positions[2].index;
+    // One source image per exposure, so that each file's exposure can be told.
+    let (w, h) = (config.camera.width, config.camera.height);
+    for (k, e) in exposures.iter().enumerate() {
+        let img = image::RgbImage::from_pixel(w, h, image::Rgb([40 * k as u8 + 10, 20, 30]));
+        img.save(root.join(format!("src-{e}.png"))).expect("source png");
+    }
+    // The camera: logs each shot, copies the exposure's image; the first time it is asked for
+    // the victim's second exposure it kills the capture (its parent) with SIGKILL.
+    std::fs::write(
+        &script,
+        format!(
+            "#!/bin/sh\necho \"$(basename \"$1\") $2\" >> {root}/shots.log\n\
+             case \"$1\" in *{victim:04}-e1.capture)\n\
+             if [ ! -e {root}/killed ]; then touch {root}/killed; kill -9 $PPID; sleep 2; exit 1; fi;;\n\
+             esac\ncp {root}/src-$2.png \"$1\"\n",
+            root = root.display()
+        ),
+    )
+    .expect("script");
+    let config_path = root.join("config.toml");
+    std::fs::write(&config_path, toml::to_string(&config).expect("toml")).expect("config");
+    let session = root.join("session");
+    let (s, c) = (
+        session.to_str().expect("utf8"),
+        config_path.to_str().expect("utf8"),
+    );
+    let status = spawn_capture(&["capture", "--config", c, "--out", s])
+        .wait()
+        .expect("wait");
+    assert_eq!(status.signal(), Some(9), "killed in the bracket: {status}");
+    let m = Manifest::load(&session).expect("the killed capture left a session");
+    assert!(!m.complete);
+    assert!(
+        m.frames.iter().all(|f| f.index != victim),
+        "the interrupted position is not listed"
+    );
+    let before = m.frames.len();
+    assert_eq!(before, 2, "the two positions before the victim");
+    let status = spawn_capture(&["capture", "--resume", s]).wait().expect("wait");
+    assert!(status.success(), "resume: {status}");
+
+    let m = Manifest::load(&session).expect("manifest");
+    assert!(m.complete && m.frames.len() == plan.positions.len());
+    let inspection = btfrig::session::inspect::inspect(&session).expect("inspect");
+    assert!(inspection.bad_frames.is_empty(), "{inspection}");
+    assert_eq!(inspection.images, 3 * plan.positions.len());
+    for f in &m.frames {
+        for (image, e) in f.exposures().zip(exposures) {
+            assert_eq!(image.exposure_s, Some(e));
+            let bytes = std::fs::read(session.join(image.file)).expect("frame");
+            let src = std::fs::read(root.join(format!("src-{e}.png"))).expect("src");
+            assert!(bytes == src, "{} holds the {e} s image", image.file);
+        }
+    }
+    // The victim was taken again from its first exposure; every other shot once.
+    let log = std::fs::read_to_string(root.join("shots.log")).expect("log");
+    for p in &plan.positions {
+        for (k, e) in exposures.iter().enumerate() {
+            let name = match k {
+                0 => format!("{:04}.capture {e}", p.index),
+                k => format!("{:04}-e{k}.capture {e}", p.index),
+            };
+            let times = log.lines().filter(|l| *l == name).count();
+            let want = match (p.index == victim, k) {
+                (true, 0 | 1) => 2,
+                _ => 1,
+            };
+            assert_eq!(times, want, "{name} in\n{log}");
+        }
+    }
+    let (entries, _) = journal::read(&session).expect("journal");
+    assert_eq!(lifecycle(&entries), ["created", "resumed", "completed"]);
+    let _ = std::fs::remove_dir_all(&root);
+}

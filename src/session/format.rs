@@ -711,6 +711,57 @@ mod tests {
     }
 
     #[test]
+    fn a_bracket_needs_version_2_and_its_fields_are_checked_by_name() {
+        let p = Path::new("s/session.json");
+        let mut m = minimal();
+        m.frames[0].exposure_s = Some(1.0);
+        m.frames[0].bracket = vec![BracketRecord {
+            exposure_s: 0.25,
+            file: "frames/0000-e1.png".into(),
+            sha256: None,
+        }];
+        let e = m.validate(p).unwrap_err().to_string();
+        assert!(e.contains("frames[0].bracket") && e.contains("format_version 2"), "{e}");
+        m.format_version = 2;
+        m.camera.exposure_s = Some(1.0);
+        m.camera.exposures_s = Some(vec![1.0, 0.25]);
+        m.validate(p).expect("a version 2 bracket");
+        let files: Vec<_> = m.frames[0].exposures().map(|e| (e.file, e.exposure_s)).collect();
+        assert_eq!(
+            files,
+            [("frames/0000.png", Some(1.0)), ("frames/0000-e1.png", Some(0.25))]
+        );
+        // Written and read back whole; a version 1 file (no exposure fields) is still read.
+        let d = dir("bracket");
+        m.save(&d).unwrap();
+        assert_eq!(Manifest::load(&d).unwrap(), m);
+        minimal().save(&d).unwrap();
+        assert_eq!(Manifest::load(&d).unwrap().format_version, 1);
+        std::fs::remove_dir_all(&d).unwrap();
+
+        let mut bad = m.clone();
+        bad.frames[0].exposure_s = None;
+        let e = bad.validate(p).unwrap_err().to_string();
+        assert!(e.contains("frames[0].exposure_s") && e.contains("required"), "{e}");
+        let mut bad = m.clone();
+        bad.frames[0].bracket[0].file = "frames/0000.png".into();
+        let e = bad.validate(p).unwrap_err().to_string();
+        assert!(e.contains("frames[0].bracket[0].file"), "{e}");
+        let mut bad = m.clone();
+        bad.frames[0].bracket[0].exposure_s = f64::NAN;
+        let e = bad.validate(p).unwrap_err().to_string();
+        assert!(e.contains("frames[0].bracket[0].exposure_s"), "{e}");
+        let mut bad = m.clone();
+        bad.frames[0].bracket[0].file = "/etc/passwd".into();
+        let e = bad.validate(p).unwrap_err().to_string();
+        assert!(e.contains("frames[0].bracket[0].file"), "{e}");
+        let mut bad = m.clone();
+        bad.camera.exposures_s = Some(vec![0.25, 1.0]);
+        let e = bad.validate(p).unwrap_err().to_string();
+        assert!(e.contains("camera.exposures_s[0]") && e.contains("reference"), "{e}");
+    }
+
+    #[test]
     fn newer_version_is_refused_with_both_numbers() {
         let d = dir("ver");
         std::fs::write(d.join(MANIFEST), r#"{"format_version": 7, "whatever": 1}"#).unwrap();

@@ -544,6 +544,80 @@ mod tests {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
+    fn bracketed(index: usize) -> FrameRecord {
+        FrameRecord {
+            exposure_s: Some(1.0),
+            bracket: [0.25, 4.0]
+                .iter()
+                .map(|&exposure_s| crate::session::format::BracketRecord {
+                    exposure_s,
+                    file: String::new(),
+                    sha256: None,
+                })
+                .collect(),
+            ..record(index)
+        }
+    }
+
+    fn images<'a>(bytes: &'a [Vec<u8>]) -> Vec<Image<'a>> {
+        bytes
+            .iter()
+            .map(|b| Image {
+                bytes: b,
+                extension: "png",
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_bracket_is_listed_whole_or_retaken_whole() {
+        let dir = tmpdir("bracket");
+        let mut m = manifest(4);
+        m.format_version = super::super::FORMAT_VERSION;
+        let mut store = SessionStore::create(&dir, m, lock(&dir)).unwrap();
+        let shots = |i: usize| -> Vec<Vec<u8>> {
+            (0..3).map(|k| format!("frame {i} exposure {k}").into_bytes()).collect()
+        };
+        for i in 0..3 {
+            let r = store
+                .commit_bracket(&images(&shots(i)), bracketed(i))
+                .unwrap();
+            assert_eq!(r.file, format!("frames/{i:04}.png"));
+            assert_eq!(r.bracket[1].file, format!("frames/{i:04}-e2.png"));
+            assert_eq!(r.bracket[1].sha256.as_deref(), Some(sha256_hex(&shots(i)[2]).as_str()));
+        }
+        let e = store
+            .commit_bracket(&images(&shots(3)[..2]), bracketed(3))
+            .unwrap_err();
+        assert!(matches!(e, StoreError::BracketMismatch { images: 2, exposures: 3, .. }), "{e}");
+        drop(store);
+        // A crash in the middle of position 3's commit: two of its files, unlisted. And a
+        // damaged further exposure of position 1.
+        std::fs::write(dir.join("frames/0003.png"), b"frame 3 exposure 0").unwrap();
+        std::fs::write(dir.join("frames/0003-e1.png"), b"frame 3 exposure 1").unwrap();
+        std::fs::write(dir.join("frames/0001-e2.png"), b"frame X").unwrap();
+        let (store, report) = SessionStore::resume(&dir, lock(&dir)).unwrap();
+        assert_eq!(report.kept, 2);
+        assert_eq!(report.rejected.len(), 1);
+        assert_eq!(report.rejected[0].0, "frames/0001-e2.png");
+        let mut orphans = report.orphans.clone();
+        orphans.sort();
+        assert_eq!(
+            orphans,
+            [
+                "frames/0001-e1.png",
+                "frames/0001.png",
+                "frames/0003-e1.png",
+                "frames/0003.png"
+            ]
+        );
+        let pending: Vec<usize> = store.pending().iter().map(|p| p.index).collect();
+        assert_eq!(pending, [1, 3], "each retaken whole");
+        assert!(dir.join("frames/0001-e2.png.corrupt").exists());
+        assert!(dir.join("frames/0003.png.orphan").exists());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
     #[test]
     fn create_refuses_existing_session_and_foreign_directory() {
         let dir = tmpdir("exists");

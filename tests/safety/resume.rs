@@ -78,7 +78,7 @@ fn a_resume_uses_the_sessions_own_config_and_refuses_another_naming_the_keys() {
     let before = snapshot(&session);
 
     let mut other = config.clone();
-    other.camera.exposure_s = 0.5;
+    other.camera.exposures_s = vec![0.5];
     other.plan.step_deg = 10.0;
     let other_path = root.join("other.toml");
     std::fs::write(&other_path, toml::to_string(&other).expect("toml")).expect("write");
@@ -93,7 +93,7 @@ fn a_resume_uses_the_sessions_own_config_and_refuses_another_naming_the_keys() {
     let text = stderr(&out);
     assert!(!out.status.success());
     assert!(
-        text.contains("camera.exposure_s") && text.contains("plan.step_deg"),
+        text.contains("camera.exposures_s") && text.contains("plan.step_deg"),
         "names the differing keys: {text}"
     );
     assert!(

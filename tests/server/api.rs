@@ -293,6 +293,47 @@ fn tar_names(bytes: &[u8]) -> Vec<String> {
     names
 }
 
+/// A daemon whose camera brackets (`exposures_s`): the scan's session lists the exposures, each
+/// one is served, and the fit runs on the reference.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_bracketed_scan_lists_its_exposures_and_serves_each() {
+    let text = format!("{}exposures_s = [1.0, 0.25]\n", small_config(25.0));
+    let config = btfrig::config::Config::from_toml_str(&text).expect("config");
+    let ts = TestServer::start_with(config, TOKEN).await;
+    let s = &ts.server;
+    let id = submit(
+        s,
+        r#"{"name": "bracket", "fit": {"estimate": "reflectance", "holdout": 0, "images": false}}"#,
+    )
+    .await;
+    wait_for(s, &id, LONG, is_terminal).await;
+    assert_eq!(state(&scan(s, &id).await), "done", "{}", scan(s, &id).await);
+    let session = get(s, &format!("/api/scans/{id}/session"))
+        .await
+        .json()
+        .expect("json");
+    assert_eq!(session["exposures_s"], serde_json::json!([1.0, 0.25]), "{session}");
+    assert_eq!(session["format_version"], 2, "{session}");
+    let frames = session["frames"].as_u64().expect("frames");
+    assert!(frames > 0 && session["complete"] == true, "{session}");
+    assert_eq!(session["images"].as_u64(), Some(2 * frames), "{session}");
+    // The reference and the short exposure are different images of one position.
+    let reference = get(s, &format!("/api/scans/{id}/frames/0")).await;
+    let short = get(s, &format!("/api/scans/{id}/frames/0?exposure=1")).await;
+    assert_eq!((reference.status, short.status), (200, 200));
+    assert!(short.body.starts_with(b"\x89PNG") && short.body != reference.body);
+    let explicit = get(s, &format!("/api/scans/{id}/frames/0?exposure=0")).await;
+    assert!(explicit.body == reference.body);
+    let r = get(s, &format!("/api/scans/{id}/frames/0?exposure=2")).await;
+    assert_eq!(r.status, 404, "{}", r.text());
+    let r = get(s, &format!("/api/scans/{id}/frames/0?exposure=short")).await;
+    assert_eq!(r.status, 400, "{}", r.text());
+    assert!(r.text().contains("exposure"), "{}", r.text());
+    let report = get(s, &format!("/api/scans/{id}/report")).await.json().expect("report");
+    assert!(report["rms"].as_f64().is_some_and(f64::is_finite), "{report}");
+    ts.stop().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn auth_missing_wrong_right() {
     let ts = TestServer::start(25.0).await;

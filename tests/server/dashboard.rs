@@ -161,7 +161,10 @@ async fn dashboard_renders_in_headless_chromium() {
     let Some(bin) = chromium("dashboard_renders_in_headless_chromium") else {
         return;
     };
-    let ts = TestServer::start(25.0).await;
+    // The camera brackets (two exposures a position): the results list them.
+    let text = format!("{}exposures_s = [1.0, 0.5]\n", small_config(25.0));
+    let config = btfrig::config::Config::from_toml_str(&text).expect("config");
+    let ts = TestServer::start_with(config, TOKEN).await;
     let s = ts.server.clone();
     // A scan whose fit holds no frame out: the calibration loop has no evidence for its
     // refined calibration and stores it as rejected; the next one's is put in force.
@@ -279,6 +282,12 @@ async fn dashboard_renders_in_headless_chromium() {
     assert!(
         dom.contains(&format!("/api/scans/{done}/frames/")),
         "input frames and the last frame shown: {dom}"
+    );
+    let session = text_of(&dom, "exposures");
+    assert!(
+        session.starts_with("Session: exposures: 1 s (reference, fitted), 0.5 s;")
+            && session.contains(" images"),
+        "{session}"
     );
     // The held-out frames: measured | rendered | difference, each with its RMS, and the
     // held-out RMS over all of them.

@@ -21,6 +21,7 @@ pub const OPERATIONS: &[(&str, &str)] = &[
     ("get", "/api/scans/{id}/images"),
     ("get", "/api/scans/{id}/images/{name}"),
     ("get", "/api/scans/{id}/frames/{index}"),
+    ("get", "/api/scans/{id}/session"),
     ("get", "/api/scans/{id}/session.tar"),
     ("get", "/api/rig"),
     ("post", "/api/rig/stop"),
