@@ -1,5 +1,6 @@
-//! The capture loop: for each pending plan position move, lamp on, settle, trigger, take the
-//! frame, lamp off, commit. Every rig exchange and event goes to the session journal; a frame is
+//! The capture loop: for each pending plan position move, lamp on, settle, trigger and take the
+//! frame of each exposure of `camera.exposures_s` (one settle for the bracket), lamp off, commit
+//! the position whole. Every rig exchange and event goes to the session journal; a frame is
 //! on disk (fsynced, checksummed, listed) before the next position starts, so a crash at any
 //! point leaves a session that `--resume` continues.
 
