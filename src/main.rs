@@ -559,7 +559,7 @@ fn demo(args: DemoArgs) -> anyhow::Result<()> {
     let bracket = match summary.exposures_s.len() {
         0 | 1 => String::new(),
         n => format!(
-            "{n} exposures per position ({}); the fit reads the reference\n",
+            "{n} per position, {}\n",
             btfrig::session::inspect::exposures_line(&summary.exposures_s)
         ),
     };

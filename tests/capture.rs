@@ -721,7 +721,10 @@ fn a_bracketed_capture_takes_every_exposure_in_one_settle_and_fits_as_its_refere
     assert_eq!(m.format_version, btfrig::session::FORMAT_VERSION);
     assert_eq!(m.camera.exposures_s.as_deref(), Some(&exposures[..]));
     for f in &m.frames {
-        let taken: Vec<f64> = f.exposures().map(|e| e.exposure_s.expect("exposure")).collect();
+        let taken: Vec<f64> = f
+            .exposures()
+            .map(|e| e.exposure_s.expect("exposure"))
+            .collect();
         assert_eq!(taken, exposures, "frame {}", f.index);
     }
 
@@ -756,9 +759,16 @@ fn a_bracketed_capture_takes_every_exposure_in_one_settle_and_fits_as_its_refere
             }
         }
     }
-    assert!(clipped[2] > clipped[0] && clipped[0] > clipped[1], "{clipped:?}");
+    assert!(
+        clipped[2] > clipped[0] && clipped[0] > clipped[1],
+        "{clipped:?}"
+    );
     let mean = ratios.iter().sum::<f64>() / ratios.len() as f64;
-    assert!(ratios.len() > 100 && (mean - 4.0).abs() < 0.1, "{mean} over {}", ratios.len());
+    assert!(
+        ratios.len() > 100 && (mean - 4.0).abs() < 0.1,
+        "{mean} over {}",
+        ratios.len()
+    );
 
     // One settle per position: move, lamp on, one trigger per exposure, lamp off.
     let (entries, _) = journal::read(&session).expect("journal");
@@ -771,7 +781,11 @@ fn a_bracketed_capture_takes_every_exposure_in_one_settle_and_fits_as_its_refere
         .filter(|v| *v != "STAT" && *v != "HOME")
         .collect();
     let per_position = ["MOVE", "LAMP", "TRIG", "TRIG", "TRIG", "LAMP"];
-    assert_eq!(verbs.len(), per_position.len() * m.frames.len(), "{verbs:?}");
+    assert_eq!(
+        verbs.len(),
+        per_position.len() * m.frames.len(),
+        "{verbs:?}"
+    );
     for chunk in verbs.chunks(per_position.len()) {
         assert_eq!(chunk, per_position);
     }
@@ -830,7 +844,8 @@ fn kill_9_in_the_middle_of_a_bracket_leaves_the_position_to_be_retaken_whole() {
     let (w, h) = (config.camera.width, config.camera.height);
     for (k, e) in exposures.iter().enumerate() {
         let img = image::RgbImage::from_pixel(w, h, image::Rgb([40 * k as u8 + 10, 20, 30]));
-        img.save(root.join(format!("src-{e}.png"))).expect("source png");
+        img.save(root.join(format!("src-{e}.png")))
+            .expect("source png");
     }
     // The camera: logs each shot, copies the exposure's image; the first time it is asked for
     // the victim's second exposure it kills the capture (its parent) with SIGKILL.
@@ -864,7 +879,9 @@ fn kill_9_in_the_middle_of_a_bracket_leaves_the_position_to_be_retaken_whole() {
     );
     let before = m.frames.len();
     assert_eq!(before, 2, "the two positions before the victim");
-    let status = spawn_capture(&["capture", "--resume", s]).wait().expect("wait");
+    let status = spawn_capture(&["capture", "--resume", s])
+        .wait()
+        .expect("wait");
     assert!(status.success(), "resume: {status}");
 
     let m = Manifest::load(&session).expect("manifest");

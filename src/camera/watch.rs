@@ -237,11 +237,21 @@ mod tests {
         drop_files(&["d1.png", "d2.png", "d3.png", "d4.png"]);
         let e = cam.capture_bracket(3).await.unwrap_err();
         assert!(
-            matches!(e, CameraError::WrongCount { found: 4, expected: 3, .. }),
+            matches!(
+                e,
+                CameraError::WrongCount {
+                    found: 4,
+                    expected: 3,
+                    ..
+                }
+            ),
             "{e}"
         );
         let text = e.to_string();
-        assert!(text.contains("camera.exposures_s") && text.contains("unmatched"), "{text}");
+        assert!(
+            text.contains("camera.exposures_s") && text.contains("unmatched"),
+            "{text}"
+        );
         assert!(images_in(&dir).unwrap().is_empty());
         assert_eq!(images_in(&dir.join(UNMATCHED_DIR)).unwrap().len(), 4);
 
@@ -249,7 +259,14 @@ mod tests {
         drop_files(&["e1.png", "e2.png"]);
         let e = cam.capture_bracket(3).await.unwrap_err();
         assert!(
-            matches!(e, CameraError::WrongCount { found: 2, expected: 3, .. }),
+            matches!(
+                e,
+                CameraError::WrongCount {
+                    found: 2,
+                    expected: 3,
+                    ..
+                }
+            ),
             "{e}"
         );
         assert_eq!(images_in(&dir.join(UNMATCHED_DIR)).unwrap().len(), 6);

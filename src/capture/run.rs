@@ -21,12 +21,12 @@ use crate::rig::plan::Plan;
 use crate::session::format::{
     planned, recorded_bracket, BracketRecord, CameraRecord, PlannedPosition, Response, RigRecord,
 };
+use crate::session::inspect::{exposures_line, exposures_of};
 use crate::session::journal::{Lifecycle, Note, Record, RigCommand};
 use crate::session::lock::SessionLock;
-use crate::session::inspect::{exposures_line, exposures_of};
 use crate::session::store::{now, Image, ResumeReport, SessionStore};
-use crate::synth::render::Exposure;
 use crate::session::{FrameRecord, Manifest, FORMAT_VERSION};
+use crate::synth::render::Exposure;
 use crate::synth::session::{plan_stats, session_manifest, write_truth};
 
 /// The config a session was captured with, saved beside its manifest.

@@ -27,8 +27,8 @@ mod tests;
 pub use acceptance::CalibrationAcceptanceConfig;
 pub use calibration::CalibrationConfig;
 pub use camera::{
-    CalibrationError, EXPOSURE_PLACEHOLDERS, MAX_EXPOSURES, CameraBackend, CameraConfig, CommandCameraConfig, RangeNoiseKind, Response,
-    SceneKind, SyntheticCameraConfig, WatchCameraConfig,
+    CalibrationError, CameraBackend, CameraConfig, CommandCameraConfig, RangeNoiseKind, Response,
+    SceneKind, SyntheticCameraConfig, WatchCameraConfig, EXPOSURE_PLACEHOLDERS, MAX_EXPOSURES,
 };
 pub use object::ObjectConfig;
 pub use plan::{PlanConfig, PlanOrder, PositionRef};

@@ -48,23 +48,35 @@ fn exposures_are_one_number_or_a_bracket_and_bad_ones_are_named() {
     let e = err_of("[camera]\nexposures_s = []\n");
     assert!(e.contains("camera.exposures_s must list 1 to 16"), "{e}");
     let e = err_of("[camera]\nexposures_s = [0.5, -1.0]\n");
-    assert!(e.contains("camera.exposures_s[1] must be a finite time > 0"), "{e}");
+    assert!(
+        e.contains("camera.exposures_s[1] must be a finite time > 0"),
+        "{e}"
+    );
     let e = err_of("[camera]\nexposures_s = [0.5, nan]\n");
     assert!(e.contains("camera.exposures_s[1]"), "{e}");
     let e = err_of("[camera]\nexposures_s = [0.5, 0.25, 0.5]\n");
-    assert!(e.contains("camera.exposures_s[2] (0.5 s) repeats camera.exposures_s[0]"), "{e}");
+    assert!(
+        e.contains("camera.exposures_s[2] (0.5 s) repeats camera.exposures_s[0]"),
+        "{e}"
+    );
     let e = err_of("[camera]\nexposures_s = [\"1/8\"]\n");
     assert!(e.contains("camera.exposures_s"), "{e}");
     let e = err_of("[camera]\nexposure_s = 0.5\nexposures_s = [0.5, 1.0]\n");
     assert!(e.contains("duplicate field"), "{e}");
-    let e = err_of(&format!("[camera]\nexposures_s = [{}]\n", vec!["1"; 17].join(", ")));
+    let e = err_of(&format!(
+        "[camera]\nexposures_s = [{}]\n",
+        vec!["1"; 17].join(", ")
+    ));
     assert!(e.contains("found 17"), "{e}");
     // A command camera must be told each exposure of a bracket.
     let e = err_of(
         "[camera]\nbackend = \"command\"\nexposures_s = [0.5, 1.0]\n\
          [camera.command]\ntemplate = \"gphoto2 --filename {path}\"\n",
     );
-    assert!(e.contains("camera.command.template has neither {exposure_s} nor {shutter}"), "{e}");
+    assert!(
+        e.contains("camera.command.template has neither {exposure_s} nor {shutter}"),
+        "{e}"
+    );
     Config::from_toml_str(
         "[camera]\nbackend = \"command\"\nexposures_s = [0.5, 1.0]\n\
          [camera.command]\ntemplate = \"shoot --t {exposure_s} {path}\"\n",

@@ -635,7 +635,9 @@ async fn frame(
             .and_then(|b| b["file"].as_str()),
     }
     .ok_or_else(|| {
-        ApiError::NotFound(format!("scan {id} frame {index} has no exposure {exposure}"))
+        ApiError::NotFound(format!(
+            "scan {id} frame {index} has no exposure {exposure}"
+        ))
     })?;
     let path = files::regular_file_in(&dir, file)
         .ok_or_else(|| ApiError::NotFound(format!("scan {id} frame {index}: file not servable")))?;

@@ -482,7 +482,10 @@ fn check_exposures(
         if e.is_finite() && e > 0.0 {
             Ok(())
         } else {
-            Err(invalid(field, format!("must be a finite time > 0 s, found {e}")))
+            Err(invalid(
+                field,
+                format!("must be a finite time > 0 s, found {e}"),
+            ))
         }
     };
     if let Some(e) = m.camera.exposure_s {
@@ -721,15 +724,24 @@ mod tests {
             sha256: None,
         }];
         let e = m.validate(p).unwrap_err().to_string();
-        assert!(e.contains("frames[0].bracket") && e.contains("format_version 2"), "{e}");
+        assert!(
+            e.contains("frames[0].bracket") && e.contains("format_version 2"),
+            "{e}"
+        );
         m.format_version = 2;
         m.camera.exposure_s = Some(1.0);
         m.camera.exposures_s = Some(vec![1.0, 0.25]);
         m.validate(p).expect("a version 2 bracket");
-        let files: Vec<_> = m.frames[0].exposures().map(|e| (e.file, e.exposure_s)).collect();
+        let files: Vec<_> = m.frames[0]
+            .exposures()
+            .map(|e| (e.file, e.exposure_s))
+            .collect();
         assert_eq!(
             files,
-            [("frames/0000.png", Some(1.0)), ("frames/0000-e1.png", Some(0.25))]
+            [
+                ("frames/0000.png", Some(1.0)),
+                ("frames/0000-e1.png", Some(0.25))
+            ]
         );
         // Written and read back whole; a version 1 file (no exposure fields) is still read.
         let d = dir("bracket");
@@ -742,7 +754,10 @@ mod tests {
         let mut bad = m.clone();
         bad.frames[0].exposure_s = None;
         let e = bad.validate(p).unwrap_err().to_string();
-        assert!(e.contains("frames[0].exposure_s") && e.contains("required"), "{e}");
+        assert!(
+            e.contains("frames[0].exposure_s") && e.contains("required"),
+            "{e}"
+        );
         let mut bad = m.clone();
         bad.frames[0].bracket[0].file = "frames/0000.png".into();
         let e = bad.validate(p).unwrap_err().to_string();
@@ -758,7 +773,10 @@ mod tests {
         let mut bad = m.clone();
         bad.camera.exposures_s = Some(vec![0.25, 1.0]);
         let e = bad.validate(p).unwrap_err().to_string();
-        assert!(e.contains("camera.exposures_s[0]") && e.contains("reference"), "{e}");
+        assert!(
+            e.contains("camera.exposures_s[0]") && e.contains("reference"),
+            "{e}"
+        );
     }
 
     #[test]

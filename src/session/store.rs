@@ -34,7 +34,9 @@ pub enum StoreError {
     NotEmpty(PathBuf),
     #[error("position {index} is not in the session's plan")]
     UnknownPosition { index: usize },
-    #[error("position {index}: {images} images for {exposures} exposures (the frame and its bracket)")]
+    #[error(
+        "position {index}: {images} images for {exposures} exposures (the frame and its bracket)"
+    )]
     BracketMismatch {
         index: usize,
         images: usize,
@@ -172,9 +174,9 @@ impl SessionStore {
         for frame in std::mem::take(&mut manifest.frames) {
             // A position is kept whole or retaken whole: one bad exposure rejects its bracket
             // (the others, no longer listed, are set aside as orphans below).
-            let verified = frame.exposures().try_for_each(|e| {
-                verify_file(dir, e).map_err(|why| (e.file.to_string(), why))
-            });
+            let verified = frame
+                .exposures()
+                .try_for_each(|e| verify_file(dir, e).map_err(|why| (e.file.to_string(), why)));
             match verified {
                 Ok(()) => kept.push(frame),
                 Err((file, why)) => {
@@ -300,7 +302,8 @@ impl SessionStore {
                 set_aside(&path, "orphan")?;
             }
             // On a full disk this fails before anything is listed: no half-committed frame.
-            self.write_frame(&path, image.bytes).map_err(io_err(&path))?;
+            self.write_frame(&path, image.bytes)
+                .map_err(io_err(&path))?;
             let sha = Some(sha256_hex(image.bytes));
             match slot {
                 0 => (record.file, record.sha256) = (rel, sha),
@@ -576,7 +579,9 @@ mod tests {
         m.format_version = super::super::FORMAT_VERSION;
         let mut store = SessionStore::create(&dir, m, lock(&dir)).unwrap();
         let shots = |i: usize| -> Vec<Vec<u8>> {
-            (0..3).map(|k| format!("frame {i} exposure {k}").into_bytes()).collect()
+            (0..3)
+                .map(|k| format!("frame {i} exposure {k}").into_bytes())
+                .collect()
         };
         for i in 0..3 {
             let r = store
@@ -584,12 +589,25 @@ mod tests {
                 .unwrap();
             assert_eq!(r.file, format!("frames/{i:04}.png"));
             assert_eq!(r.bracket[1].file, format!("frames/{i:04}-e2.png"));
-            assert_eq!(r.bracket[1].sha256.as_deref(), Some(sha256_hex(&shots(i)[2]).as_str()));
+            assert_eq!(
+                r.bracket[1].sha256.as_deref(),
+                Some(sha256_hex(&shots(i)[2]).as_str())
+            );
         }
         let e = store
             .commit_bracket(&images(&shots(3)[..2]), bracketed(3))
             .unwrap_err();
-        assert!(matches!(e, StoreError::BracketMismatch { images: 2, exposures: 3, .. }), "{e}");
+        assert!(
+            matches!(
+                e,
+                StoreError::BracketMismatch {
+                    images: 2,
+                    exposures: 3,
+                    ..
+                }
+            ),
+            "{e}"
+        );
         drop(store);
         // A crash in the middle of position 3's commit: two of its files, unlisted. And a
         // damaged further exposure of position 1.

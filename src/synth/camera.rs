@@ -138,9 +138,11 @@ impl SyntheticCamera {
             .into());
         }
         if !(exposure_s.is_finite() && exposure_s > 0.0) {
-            return Err(
-                crate::config::ValidationError::new("camera.exposures_s[0]", "must be > 0").into(),
-            );
+            return Err(crate::config::ValidationError::new(
+                "camera.exposures_s[0]",
+                "must be > 0",
+            )
+            .into());
         }
         let truth = GroundTruth::compute(&scene, &camera);
         if truth.object_pixels() == 0 {

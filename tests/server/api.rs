@@ -312,7 +312,11 @@ async fn a_bracketed_scan_lists_its_exposures_and_serves_each() {
         .await
         .json()
         .expect("json");
-    assert_eq!(session["exposures_s"], serde_json::json!([1.0, 0.25]), "{session}");
+    assert_eq!(
+        session["exposures_s"],
+        serde_json::json!([1.0, 0.25]),
+        "{session}"
+    );
     assert_eq!(session["format_version"], 2, "{session}");
     let frames = session["frames"].as_u64().expect("frames");
     assert!(frames > 0 && session["complete"] == true, "{session}");
@@ -329,8 +333,14 @@ async fn a_bracketed_scan_lists_its_exposures_and_serves_each() {
     let r = get(s, &format!("/api/scans/{id}/frames/0?exposure=short")).await;
     assert_eq!(r.status, 400, "{}", r.text());
     assert!(r.text().contains("exposure"), "{}", r.text());
-    let report = get(s, &format!("/api/scans/{id}/report")).await.json().expect("report");
-    assert!(report["rms"].as_f64().is_some_and(f64::is_finite), "{report}");
+    let report = get(s, &format!("/api/scans/{id}/report"))
+        .await
+        .json()
+        .expect("report");
+    assert!(
+        report["rms"].as_f64().is_some_and(f64::is_finite),
+        "{report}"
+    );
     ts.stop().await;
 }
 

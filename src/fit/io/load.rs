@@ -205,14 +205,15 @@ pub fn load_session_holding_out(
                 }
             }
             let encoding = encoding_for(&manifest, depth);
-            let mut samples = sample_frame(&selection, f, frame.raw(), &encoding).map_err(|nf| {
-                FitError::FramePixel {
-                    file: dir.join(&record.file),
-                    u: nf.u,
-                    v: nf.v,
-                    why: "sample is NaN or infinite".into(),
-                }
-            })?;
+            let mut samples =
+                sample_frame(&selection, f, frame.raw(), &encoding).map_err(|nf| {
+                    FitError::FramePixel {
+                        file: dir.join(&record.file),
+                        u: nf.u,
+                        v: nf.v,
+                        why: "sample is NaN or infinite".into(),
+                    }
+                })?;
             let gain = exposure_gain(&manifest, record);
             if gain != 1.0 {
                 for rgb in samples.iter_mut().flatten() {
