@@ -28,7 +28,7 @@ pub use acceptance::CalibrationAcceptanceConfig;
 pub use calibration::CalibrationConfig;
 pub use camera::{
     CalibrationError, CameraBackend, CameraConfig, CommandCameraConfig, RangeNoiseKind, Response,
-    SceneKind, SyntheticCameraConfig, WatchCameraConfig,
+    SceneKind, SyntheticCameraConfig, WatchCameraConfig, EXPOSURE_PLACEHOLDERS, MAX_EXPOSURES,
 };
 pub use object::ObjectConfig;
 pub use plan::{PlanConfig, PlanOrder, PositionRef};
@@ -166,7 +166,7 @@ impl Config {
     }
 
     /// The dotted keys whose values differ between `self` and `other`, sorted: tables compared
-    /// key by key, arrays and plain values whole (`camera.exposure_s`, `plan.heights`).
+    /// key by key, arrays and plain values whole (`camera.exposures_s`, `plan.heights`).
     pub fn differing_keys(&self, other: &Config) -> Vec<String> {
         fn walk(
             prefix: &str,
