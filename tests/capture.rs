@@ -823,6 +823,14 @@ fn a_bracketed_capture_takes_every_exposure_in_one_settle_and_fits_as_its_refere
     };
     let (a, b) = (fit(&session, "fit-bracket"), fit(&single_dir, "fit-single"));
     assert_eq!((a.residuals, a.rms), (b.residuals, b.rms));
+    // report.json says which exposures the session has, the reference first.
+    assert_eq!(a.exposures_s, exposures.to_vec());
+    assert_eq!(b.exposures_s, vec![exposures[0]]);
+    let written: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(root.join("fit-bracket/report.json")).expect("report.json"),
+    )
+    .expect("json");
+    assert_eq!(written["exposures_s"], serde_json::json!(exposures));
     let _ = std::fs::remove_dir_all(&root);
     let _ = std::fs::remove_dir_all(synth.parent().expect("parent"));
 }

@@ -98,6 +98,9 @@ pub struct Report {
     pub calibration_standard_error: Option<CalibrationStandardError>,
     /// Frames not fitted because an occlusion flag marks them, each with its flags.
     pub skipped_frames: Vec<SkippedFrame>,
+    /// The exposures the session recorded per position (seconds; the first is the reference
+    /// exposure, the one the fit reads); empty when the session records none.
+    pub exposures_s: Vec<f64>,
     /// `--holdout K`: the frames kept out of the fit and, once compared
     /// ([`crate::relight::holdout`]), the fitted model's error under their lamps.
     #[serde(skip_serializing_if = "Option::is_none")]

@@ -175,6 +175,7 @@ pub fn fit_session_keeping_start(
         truth,
         calibration_standard_error: standard_error,
         skipped_frames: loaded.skipped_frames.clone(),
+        exposures_s: crate::session::inspect::exposures_of(&loaded.manifest),
         holdout: holdout_of(&loaded, options),
         initial_shape: loaded.start.clone(),
     };
