@@ -14,7 +14,9 @@ use crate::fit::gauge;
 use crate::fit::linear::pcg::{pcg, Settings as PcgSettings};
 use crate::fit::linear::{NodeSystem, SolveStatus};
 use crate::fit::options::Options;
-use crate::fit::problem::{BasisSet, RangePrior, ShapePass, ShapeProblem, Weights, MAX_K};
+use crate::fit::problem::{
+    BasisSet, NormalEquations, RangePrior, Reuse, ShapePass, ShapeProblem, Weights, MAX_K,
+};
 use crate::fit::FitError;
 use crate::geometry::Calibration;
 
@@ -70,6 +72,11 @@ struct LmPcg<'p> {
     trial_counts: (usize, usize),
     passes: usize,
     cg_iterations: usize,
+    /// Every pixel's eq 7 normal equations from the last trial pass, and whether they are the
+    /// current point's (its trial was accepted and the gauge did not move it): then the next
+    /// linearisation takes them ([`Reuse`]).
+    kept: Vec<Option<NormalEquations>>,
+    kept_is_current: bool,
 }
 
 impl LmPcg<'_> {
@@ -77,14 +84,22 @@ impl LmPcg<'_> {
         self.prior.map_or(0.0, |p| p.cost(lambda))
     }
 
+    /// A pass at `point`; a linearisation (`blocks`) takes the kept normal equations when they
+    /// are the current point's, a trial keeps its own.
     fn eval(&mut self, point: &Point, mode: Weights, blocks: bool) -> ShapePass {
         self.passes += 1;
+        let mut kept = std::mem::take(&mut self.kept);
+        let reuse = match (blocks, self.kept_is_current) {
+            (true, true) => Reuse::Take(&kept),
+            (true, false) => Reuse::None,
+            (false, _) => Reuse::Keep(&mut kept),
+        };
         let out = if blocks {
             &mut self.blocks[..]
         } else {
             &mut []
         };
-        self.problem.pass(
+        let pass = self.problem.pass_reusing(
             &point.set,
             &point.calib,
             &point.lambda,
@@ -93,7 +108,11 @@ impl LmPcg<'_> {
             &mut self.scratch,
             &mut self.scratch_status,
             out,
-        )
+            reuse,
+        );
+        self.kept = kept;
+        self.kept_is_current = false;
+        pass
     }
 }
 
@@ -200,6 +219,8 @@ impl LeastSquares for LmPcg<'_> {
                     &mut t.calib,
                 );
             }
+            // Without the gauge's move the trial's normal equations are the new point's.
+            self.kept_is_current = self.prior.is_some();
             self.current = t;
             // The trial's pass left its weights and statuses in the scratch buffers.
             std::mem::swap(&mut self.weights, &mut self.scratch);
@@ -310,6 +331,8 @@ pub fn solve_shape(
         trial_counts: (0, 0),
         passes: 0,
         cg_iterations: 0,
+        kept: vec![None; np],
+        kept_is_current: false,
     };
     let r = minimize(&mut m, &options.lm(), control, &mut |c, it, m| {
         rec.record_point(c, it, || m.snapshot())

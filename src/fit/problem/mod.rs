@@ -21,6 +21,7 @@ pub use bases::{BasisSet, Free, MAX_COLUMNS};
 pub use calibration::CalibrationProblem;
 pub use covariance::CalibrationErrors;
 pub use globals::{CalibrationBlock, MAX_K};
+pub use pixel::NormalEquations;
 pub use prior::RangePrior;
 pub use reflectance::{predict_fast, Mode, PassResult, ReflectanceProblem, ShadingTable};
-pub use shape::{interior, ShapePass, ShapeProblem, Weights};
+pub use shape::{interior, Reuse, ShapePass, ShapeProblem, Weights};

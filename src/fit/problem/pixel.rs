@@ -44,7 +44,8 @@ pub(crate) fn basis_energy(
 /// Eq 7's normal equations of one pixel over its observations: `A = MᵀM` (upper triangle,
 /// row-major `n x n`), `b = Mᵀi`, `iᵀi`, and the smallest `cos gamma` met (the shape fit's
 /// grazing test). Shared by every variable-projection pass.
-pub(crate) struct NormalEquations {
+#[derive(Debug, Clone)]
+pub struct NormalEquations {
     pub a: [f64; MAX_BASES * MAX_BASES],
     pub b: [f64; MAX_BASES],
     pub ii: f64,

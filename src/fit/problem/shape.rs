@@ -344,6 +344,33 @@ impl<'a> ShapeProblem<'a> {
         status: &mut [SolveStatus],
         blocks: &mut [f64],
     ) -> ShapePass {
+        self.pass_reusing(
+            set,
+            calib,
+            lambda,
+            mode,
+            w_in,
+            w_out,
+            status,
+            blocks,
+            Reuse::None,
+        )
+    }
+
+    /// [`Self::pass`], keeping or taking every pixel's eq 7 normal equations (see [`Reuse`]).
+    #[allow(clippy::too_many_arguments)]
+    pub fn pass_reusing(
+        &self,
+        set: &BasisSet,
+        calib: &Calibration,
+        lambda: &[f64],
+        mode: Weights,
+        w_in: &[f64],
+        w_out: &mut [f64],
+        status: &mut [SolveStatus],
+        blocks: &mut [f64],
+        reuse: Reuse<'_>,
+    ) -> ShapePass {
         let n = set.len();
         let params = set.params();
         let k = self.globals(set);
@@ -369,17 +396,38 @@ impl<'a> ShapeProblem<'a> {
         // Zero-stride modes still need chunked slices: use an empty per-chunk view.
         let mut dummy = vec![0.0; if stride == 0 { np } else { 0 }];
         let blocks: &mut [f64] = if stride == 0 { &mut dummy } else { blocks };
+        // One slot per pixel to keep into, or none (`Keep` fills them all).
+        let (mut keep, taken): (&mut [Option<NormalEquations>], _) = match reuse {
+            Reuse::None => (&mut [], None),
+            Reuse::Keep(k) => {
+                assert_eq!(k.len(), np, "one kept slot per pixel");
+                (k, None)
+            }
+            Reuse::Take(t) => {
+                assert_eq!(t.len(), np, "one kept slot per pixel");
+                (&mut [], Some(t))
+            }
+        };
+        let keeping = !keep.is_empty();
+        let mut no_slots = vec![None; if keeping { 0 } else { np }];
+        if !keeping {
+            keep = &mut no_slots;
+        }
         let partials: Vec<ShapePass> = w_out
             .par_chunks_mut(CHUNK * n)
             .zip(status.par_chunks_mut(CHUNK))
             .zip(blocks.par_chunks_mut(CHUNK * stride_or_1))
+            .zip(keep.par_chunks_mut(CHUNK))
             .enumerate()
-            .map(|(chunk, ((w_chunk, st_chunk), b_chunk))| {
+            .map(|(chunk, (((w_chunk, st_chunk), b_chunk), k_chunk))| {
                 let mut acc = ShapePass::empty(kk);
                 for (i, (w_px, st)) in w_chunk.chunks_mut(n).zip(st_chunk.iter_mut()).enumerate() {
                     let p = chunk * CHUNK + i;
                     let b = &mut b_chunk[i * stride_or_1..(i + 1) * stride_or_1];
-                    self.pixel(&ctx, p, &w_in[p * n..(p + 1) * n], w_px, st, b, &mut acc);
+                    let given = taken.and_then(|t| t[p].as_ref());
+                    let slot = keeping.then(|| &mut k_chunk[i]);
+                    let w = &w_in[p * n..(p + 1) * n];
+                    self.pixel(&ctx, p, w, w_px, st, b, &mut acc, given, slot);
                 }
                 acc
             })
@@ -401,6 +449,8 @@ impl<'a> ShapeProblem<'a> {
         st: &mut SolveStatus,
         block: &mut [f64],
         acc: &mut ShapePass,
+        given: Option<&NormalEquations>,
+        keep: Option<&mut Option<NormalEquations>>,
     ) {
         let set = ctx.set;
         let n = set.len();
@@ -411,8 +461,14 @@ impl<'a> ShapeProblem<'a> {
             return;
         };
         let pt: &SurfacePoint = &geom.point;
-        // Loop 1: eq 7's normal equations (and the cost).
-        let ne = NormalEquations::of_pixel(obs, p, pt, &set.bases, ctx.lights);
+        // Loop 1: eq 7's normal equations (and the cost), unless a pass at this point kept them.
+        let ne = match given {
+            Some(ne) => ne.clone(),
+            None => NormalEquations::of_pixel(obs, p, pt, &set.bases, ctx.lights),
+        };
+        if let Some(slot) = keep {
+            *slot = Some(ne.clone());
+        }
         acc.invalid += usize::from(ne.min_cos_gamma <= COS_GAMMA_FLOOR);
         let projected = matches!(ctx.mode, Weights::Projected { .. });
         let pseudo = if projected {
@@ -596,6 +652,19 @@ impl<'a> ShapeProblem<'a> {
             self.geometry(p, lambda).map(|g| g.point)
         })
     }
+}
+
+/// Eq 7's per-pixel normal equations carried from one pass to the next at the same point: the
+/// trial pass of a step the minimiser accepts keeps them, and the linearisation at that point
+/// takes them instead of summing every observation again (the same numbers: the sums depend
+/// only on the point).
+pub enum Reuse<'a> {
+    /// Neither.
+    None,
+    /// Keep every pixel's (one slot per pixel; `None` where the pixel has no geometry).
+    Keep(&'a mut [Option<NormalEquations>]),
+    /// Take them from a pass at exactly this point.
+    Take(&'a [Option<NormalEquations>]),
 }
 
 /// What every pixel of a pass shares.
