@@ -79,6 +79,10 @@ pub struct Options {
     pub inner_iterations: usize,
     /// Initial LM damping (relative to the floored diagonal of `JᵀJ`).
     pub initial_damping: f64,
+    /// Also stop when the next iteration's decrease, extrapolated from the last two, is below
+    /// the tolerance: for stages whose tail the next stage redoes (set by the fit's strategy,
+    /// not by users).
+    pub extrapolated_stop: bool,
 }
 
 impl Default for Options {
@@ -89,6 +93,7 @@ impl Default for Options {
             function_tolerance: 1e-6,
             inner_iterations: 3,
             initial_damping: 1e-3,
+            extrapolated_stop: false,
         }
     }
 }
@@ -125,6 +130,7 @@ impl Options {
             max_iterations: self.max_iterations,
             function_tolerance: self.function_tolerance,
             initial_damping: self.initial_damping,
+            extrapolate: self.extrapolated_stop,
         }
     }
 }

@@ -28,8 +28,8 @@ use super::minimize::{
 use super::observations::{retain_usable, smoothed, with_geometry, Observations, ShapeMaps};
 use super::options::{Estimate, FitOptions, Method, Options};
 use super::problem::{
-    interior, BasisSet, CalibrationProblem, RangePrior, ReflectanceProblem, ShadingTable,
-    ShapeProblem,
+    interior, BasisSet, CalibrationProblem, GlobalsNormal, RangePrior, ReflectanceProblem,
+    ShadingTable, ShapeProblem,
 };
 use super::shadows::drop_shadowed;
 use super::FitError;
@@ -48,13 +48,17 @@ pub const RANGE_SIGMA_MM: f64 = 1.0;
 /// Passes of [`smoothed`] over the range map before a shape fit starts from it.
 pub const SMOOTHING_PASSES: usize = 3;
 /// The relative decrease at which the reflectance fit that starts a calibration or shape fit
-/// stops: its θ is refined with everything else next, so its tail is wasted work.
-pub const START_TOLERANCE: f64 = 1e-4;
-/// The relative decrease at which a shape round that is not the last stops: the next round
-/// re-selects the observations and fits again from its end, so its tail is wasted work. The
-/// last round runs to the fit's own tolerance; a loose round that drops nothing is followed by
-/// a tight one on the same observations (docs/estimator.md, "Selection rounds").
-pub const ROUND_TOLERANCE: f64 = 1e-4;
+/// stops (also on the extrapolated decrease): its θ is refined with everything else next, so
+/// its tail is wasted work. Under the commanded lights and the raw range normals its steps buy
+/// little (the paper vase: 10.95 to 10.48 in five iterations, which the shape fit's first step
+/// makes irrelevant), so it mostly stops at its first step (docs/estimator.md, "Loose stages").
+pub const START_TOLERANCE: f64 = 3e-2;
+/// The relative decrease at which a shape round that is not the last stops (also on the
+/// extrapolated decrease): the next round re-selects the observations and fits again from its
+/// end, so its tail is wasted work. The last round runs to the fit's own tolerance; a loose
+/// round that drops nothing is followed by a tight one on the same observations
+/// (docs/estimator.md, "Selection rounds" and "Loose stages").
+pub const ROUND_TOLERANCE: f64 = 1e-2;
 /// A re-selection that drops less than this share of a round's observations changes the
 /// problem too little for another loose round: the next round is the last, run to the fit's
 /// tolerance (the paper vase's first re-selection drops 1.7%, its second 0.05%; a third round
@@ -141,6 +145,9 @@ pub struct Fitted {
     pub shape: Option<ShapeFit>,
     /// `calibration` and `full`: the reflectance-only model with the lights as commanded.
     pub as_commanded: Option<AsCommanded>,
+    /// `full`: the globals' normal matrix at the final point over [`Fitted::observations`]
+    /// when the last shape round left one (the standard errors are computed from it).
+    pub normal: Option<GlobalsNormal>,
 }
 
 /// Whether a stage's end stops the whole fit (cancel, time limit, budget, failure).
@@ -164,6 +171,16 @@ fn stage_options(options: &Options, rec: &Recorder<'_>, tolerance: f64) -> Optio
         function_tolerance: tolerance,
         ..options.clone()
     })
+}
+
+/// The options of a stage whose tail the next stage redoes (a reflectance start, a loose
+/// shape round): at `tolerance`, stopping on the extrapolated decrease too.
+fn loose(options: &Options, tolerance: f64) -> Options {
+    Options {
+        function_tolerance: options.function_tolerance.max(tolerance),
+        extrapolated_stop: true,
+        ..options.clone()
+    }
 }
 
 /// The outcome of a stage that could not run because the budget was spent.
@@ -200,6 +217,7 @@ pub fn fit(
                 observations: obs.clone(),
                 shape: None,
                 as_commanded: None,
+                normal: None,
             })
         }
         Estimate::Calibration => calibration(input, options, &solver, rec, control),
@@ -237,12 +255,7 @@ fn start(
     rec: &mut Recorder<'_>,
     control: &Control,
 ) -> Result<(Solution, Outcome), FitError> {
-    let tolerance = solver.function_tolerance.max(START_TOLERANCE);
-    let start = Options {
-        function_tolerance: tolerance,
-        ..solver.clone()
-    };
-    reflectance(obs, options, &start, rec, control)
+    reflectance(obs, options, &loose(solver, START_TOLERANCE), rec, control)
 }
 
 /// `obs` less its observations in cast shadows of the recorded shape, with `options.shadows`.
@@ -317,6 +330,7 @@ fn calibration(
         observations: current,
         shape: None,
         as_commanded: Some(as_commanded),
+        normal: None,
     })
 }
 
@@ -355,9 +369,10 @@ fn full(
     let mut nodes = Vec::new();
     let mut reference = None;
     let mut fitted_obs = None;
+    let mut normal = None;
     let start_stopped = interrupted(&outcome);
     let tight = solver.function_tolerance;
-    let loose = tight.max(ROUND_TOLERANCE);
+    let loose_round = loose(solver, ROUND_TOLERANCE);
     let mut round = 0;
     let mut damping: Option<f64> = None;
     // Whether the current round is the last: a round that drops nothing is final only once it
@@ -368,8 +383,12 @@ fn full(
             break;
         }
         round += 1;
-        let tolerance = if last { tight } else { loose };
-        let Some(mut stage) = stage_options(solver, rec, tolerance) else {
+        let (stage_solver, tolerance) = if last {
+            (solver, tight)
+        } else {
+            (&loose_round, loose_round.function_tolerance)
+        };
+        let Some(mut stage) = stage_options(stage_solver, rec, tolerance) else {
             outcome = budget_spent(solver, outcome.cost, &outcome);
             break;
         };
@@ -390,7 +409,7 @@ fn full(
             )),
             Anchor::NearestPoint(_) => None,
         };
-        let (ss, o) = solve_shape(
+        let (mut ss, o) = solve_shape(
             &sp,
             &solution.set,
             &calibration,
@@ -410,6 +429,12 @@ fn full(
         );
         method = Method::LmPcg;
         outcome = o;
+        // The nearest-point anchor rescales the point below: its normal matrix is not the
+        // final point's.
+        normal = ss
+            .final_normal
+            .take()
+            .filter(|_| matches!(input.anchor, Anchor::Range));
         damping = Some(ss.damping);
         calibration = ss.calibration;
         let mut lambda = ss.lambda;
@@ -468,6 +493,7 @@ fn full(
             observations: current,
             shape: None,
             as_commanded: None,
+            normal: None,
         });
     };
     Ok(Fitted {
@@ -491,5 +517,6 @@ fn full(
             fitted: shape,
         }),
         as_commanded: Some(as_commanded),
+        normal,
     })
 }

@@ -13,8 +13,8 @@ use super::report::{bases_of, CalibrationStandardError, HeldOutFrame, Holdout, R
 use super::truth::{compare, read_truth, shape_errors, Truth};
 use crate::fit::minimize::{Cancel, Control, IterationRecord, Recorder, Solution, Termination};
 use crate::fit::observations::{Observations, ShapeMaps};
-use crate::fit::problem::CalibrationProblem;
 use crate::fit::problem::ShadingTable;
+use crate::fit::problem::{CalibrationProblem, GlobalsNormal};
 use crate::fit::strategy::{self, Anchor, AsCommanded, Input, ShapeFit};
 use crate::fit::FitError;
 use crate::session::npy::Array;
@@ -84,8 +84,9 @@ pub fn fit_session_keeping_start(
         warnings.push(format!("{:?}: {}", summary.termination, summary.message));
     }
 
-    let standard_error = (fitted.groups.contains(&"light_position") && !cancelled)
-        .then(|| calibration_standard_error(obs, solution, &fitted.calibration));
+    let standard_error = (fitted.groups.contains(&"light_position") && !cancelled).then(|| {
+        calibration_standard_error(obs, solution, &fitted.calibration, fitted.normal.as_ref())
+    });
 
     let mut truth_arrays = None;
     let truth = match &loaded.manifest.truth {
@@ -184,18 +185,24 @@ pub fn fit_session_keeping_start(
 }
 
 /// The fitted calibration's standard errors over the final observations (their lights are
-/// under `calibration`), given the fitted shape.
+/// under `calibration`), given the fitted shape: from the fit's final normal matrix when it
+/// left one, from a pass otherwise.
 fn calibration_standard_error(
     obs: &Observations,
     solution: &Solution,
     calibration: &crate::geometry::Calibration,
+    normal: Option<&GlobalsNormal>,
 ) -> CalibrationStandardError {
     let started = Instant::now();
     let errors = CalibrationProblem::new(obs, calibration)
         .map_err(|e| e.to_string())
-        .and_then(|p| p.standard_errors(&solution.set, calibration, &solution.weights));
+        .and_then(|p| match normal {
+            Some(normal) => p.standard_errors_from(&solution.set, calibration, normal),
+            None => p.standard_errors(&solution.set, calibration, &solution.weights),
+        });
     tracing::info!(
         seconds = started.elapsed().as_secs_f64(),
+        reused = normal.is_some(),
         "calibration standard errors"
     );
     match errors {

@@ -360,6 +360,7 @@ pub fn solve_bdcg(
             calibration: calib,
             lambda,
             cg_iterations: 0,
+            final_normal: None,
             damping: options.initial_damping,
         },
         outcome,

@@ -15,7 +15,10 @@
 //! # Stopping
 //! - `Converged`: an accepted step lowered `E` by less than `function_tolerance` relative, or
 //!   the model predicts less than that (no trial pass is spent then: at the noise floor every
-//!   step is noise), or [`MAX_REJECTIONS`] steps in a row did not lower `E`.
+//!   step is noise), or [`MAX_REJECTIONS`] steps in a row did not lower `E`. With
+//!   `extrapolate`, also when the next step's decrease, extrapolated geometrically from the
+//!   last two accepted ones (`rel² / prev`), is below the tolerance: for a stage whose tail the
+//!   next stage redoes, this saves the linearisation that would only confirm convergence.
 //! - `NoConvergence`: the iteration budget ran out.
 //! - `NumericalFailure`: the cost at the start or after a linearisation is not finite.
 //! - `Cancelled` / `TimeLimit`: checked before every linear solve and trial, so the result is
@@ -63,6 +66,8 @@ pub struct Settings {
     pub function_tolerance: f64,
     /// Initial damping.
     pub initial_damping: f64,
+    /// Also stop on the extrapolated decrease of the next step (see the module docs).
+    pub extrapolate: bool,
 }
 
 /// How the loop ended.
@@ -120,6 +125,7 @@ pub fn minimize(
     let mut mu = settings.initial_damping;
     let mut nu = 2.0;
     let mut iterations = 0;
+    let mut previous: Option<f64> = None;
     loop {
         if iterations >= settings.max_iterations {
             let why = format!("the iteration budget ({}) ran out", settings.max_iterations);
@@ -189,6 +195,19 @@ pub fn minimize(
             let why = format!("the last step lowered the cost by {rel:.1e} (< {tol:.0e})");
             return end(Termination::Converged, why, iterations, cost, mu);
         }
+        if let Some(next) = previous
+            .filter(|&prev| settings.extrapolate && rel < prev)
+            .map(|prev| rel * rel / prev)
+        {
+            if next < tol {
+                let why = format!(
+                    "the next step would lower the cost by about {next:.1e} (< {tol:.0e}), \
+                     extrapolated from the last two"
+                );
+                return end(Termination::Converged, why, iterations, cost, mu);
+            }
+        }
+        previous = Some(rel);
         if let Some(stop) = control.stop() {
             return end(
                 stop.into(),
@@ -304,6 +323,7 @@ pub(crate) mod tests {
 
     fn settings(max_iterations: usize) -> Settings {
         Settings {
+            extrapolate: false,
             max_iterations,
             function_tolerance: 1e-12,
             initial_damping: 1e-3,
@@ -367,6 +387,55 @@ pub(crate) mod tests {
             (m.x[0] - 2.0).abs() < 0.05 && (m.x[1] + 0.7).abs() < 0.05,
             "{:?}",
             m.x
+        );
+    }
+
+    /// The extrapolated stop saves the confirming linearisation of a loose stage and ends
+    /// where the plain stop would, to the tolerance: on an exponential fit with a large
+    /// residual (Gauss-Newton converges linearly there), the same tolerance with and without.
+    #[test]
+    fn the_extrapolated_stop_ends_earlier_at_the_same_cost() {
+        let t: Vec<f64> = (0..16).map(|i| i as f64 * 0.25).collect();
+        let y: Vec<f64> = t
+            .iter()
+            .enumerate()
+            .map(|(i, &t)| 2.0 * (-0.7 * t).exp() + if i % 2 == 0 { 0.4 } else { -0.3 })
+            .collect();
+        let res = move |x: &[f64]| -> Vec<f64> {
+            t.iter()
+                .zip(&y)
+                .map(|(&t, &y)| x[0] * (x[1] * t).exp() - y)
+                .collect()
+        };
+        let (tol, x0) = (1e-3, vec![10.0, 2.0]);
+        let run = |extrapolate: bool| {
+            let mut m = Dense::new(res.clone(), x0.clone());
+            let s = Settings {
+                extrapolate,
+                function_tolerance: tol,
+                ..settings(100)
+            };
+            let r = minimize(&mut m, &s, &Control::unlimited(), &mut |_, _, _| {});
+            (r, m.data_cost(), m.evaluations)
+        };
+        let (plain, plain_cost, plain_evaluations) = run(false);
+        let (early, early_cost, early_evaluations) = run(true);
+        println!("plain {plain:?}\nextrapolated {early:?}");
+        assert_eq!(early.termination, Termination::Converged, "{early:?}");
+        assert!(early.message.contains("extrapolated"), "{}", early.message);
+        // Measured: both take 13 steps; the plain stop then linearises once more to learn
+        // that the next would predict 5.7e-5.
+        assert!(
+            early.iterations <= plain.iterations,
+            "{early:?} vs {plain:?}"
+        );
+        assert!(
+            early_evaluations < plain_evaluations,
+            "{early_evaluations} vs {plain_evaluations}"
+        );
+        assert!(
+            (early_cost - plain_cost) / plain_cost < 3.0 * tol,
+            "{early_cost} vs {plain_cost}"
         );
     }
 

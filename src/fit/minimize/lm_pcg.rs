@@ -15,7 +15,8 @@ use crate::fit::linear::pcg::{pcg, Settings as PcgSettings};
 use crate::fit::linear::{NodeSystem, SolveStatus};
 use crate::fit::options::Options;
 use crate::fit::problem::{
-    BasisSet, NormalEquations, RangePrior, Reuse, ShapePass, ShapeProblem, Weights, MAX_K,
+    BasisSet, GlobalsNormal, NormalEquations, RangePrior, Reuse, ShapePass, ShapeProblem, Weights,
+    MAX_K,
 };
 use crate::fit::FitError;
 use crate::geometry::Calibration;
@@ -37,6 +38,10 @@ pub struct ShapeSolution {
     pub cg_iterations: usize,
     /// The LM damping at the end (the next selection round starts from it).
     pub damping: f64,
+    /// The globals' block of the last linearisation with the data cost, when it was made at
+    /// the final point (the fit ended on a predicted decrease, not on an accepted step): what
+    /// the calibration's standard errors need, without another pass.
+    pub final_normal: Option<GlobalsNormal>,
 }
 
 /// What a step changes.
@@ -341,6 +346,11 @@ pub fn solve_shape(
     // pass is needed.
     rec.count_passes(m.passes);
     let (held_pixels, regularised_pixels) = m.counts;
+    // `accept` drops the system, so one left over was made at the current point.
+    let final_normal = m.sys.take().map(|sys| GlobalsNormal {
+        jtj: sys.hgg,
+        cost: m.data,
+    });
     let Point {
         mut set,
         calib,
@@ -368,6 +378,7 @@ pub fn solve_shape(
         lambda,
         cg_iterations: m.cg_iterations,
         damping: r.damping,
+        final_normal,
     };
     Ok((solution, outcome))
 }
@@ -467,5 +478,65 @@ mod tests {
             bd.termination, bd.iterations, bd.rms
         );
         assert!(bd.rms > lm.rms, "bdcg {} lm {}", bd.rms, lm.rms);
+    }
+
+    /// The standard errors from the fit's last linearisation (its `H_gg`, saved with the
+    /// solution) are the ones a fresh calibration-problem pass at the final point gives: the
+    /// same sums, so the report need not pay that pass. Not to the last digit: the fresh pass
+    /// runs on the colour-gauged bases, and the held and regularised pixels' eq 7 weights are
+    /// not invariant under that gauge (measured 0.45% apart on this 18-frame sphere, 4e-6 on
+    /// the paper vase); a wrong layout or point would be off by far more.
+    #[test]
+    fn the_final_normal_matrix_gives_the_standard_errors_of_a_fresh_pass() {
+        let s = scene();
+        let obs = interior(&s.observations);
+        let problem = ShapeProblem::new(&obs, &s.maps, &Calibration::IDENTITY).expect("problem");
+        let mut lambda = problem.lambda_from(&s.maps).expect("range");
+        for (i, l) in lambda.iter_mut().enumerate() {
+            *l += 0.05 * ((i as f64) * 0.7).sin();
+        }
+        let mut calib = Calibration::IDENTITY;
+        calib.t = [2.0, -1.0, 1.0];
+        let options = Options {
+            function_tolerance: 1e-9,
+            ..Options::default()
+        };
+        let mut silent = Silent;
+        let mut rec = Recorder::new(&mut silent);
+        let (ss, _) = solve_shape(
+            &problem,
+            &s.truth,
+            &calib,
+            &lambda,
+            None,
+            &options,
+            &mut rec,
+            &Control::unlimited(),
+        )
+        .expect("lm");
+        let normal = ss
+            .final_normal
+            .as_ref()
+            .expect("ended on a predicted decrease");
+        let at = problem
+            .observations_at(&ss.lambda, &ss.calibration)
+            .expect("normals");
+        let cp = crate::fit::problem::CalibrationProblem::new(&at, &ss.calibration)
+            .expect("calibration problem");
+        let sol = &ss.solution;
+        let fresh = cp
+            .standard_errors(&sol.set, &ss.calibration, &sol.weights)
+            .expect("determined");
+        let reused = cp
+            .standard_errors_from(&sol.set, &ss.calibration, normal)
+            .expect("determined");
+        let close = |a: f64, b: f64| (a - b).abs() <= 0.01 * a.abs().max(b.abs());
+        assert!(close(fresh.sigma, reused.sigma), "{fresh:?} vs {reused:?}");
+        for (a, b) in fresh.light_se_mm.iter().zip(&reused.light_se_mm) {
+            assert!(close(*a, *b), "{fresh:?} vs {reused:?}");
+        }
+        for (a, b) in fresh.t_se_mm.iter().zip(&reused.t_se_mm) {
+            assert!(close(*a, *b), "{fresh:?} vs {reused:?}");
+        }
     }
 }

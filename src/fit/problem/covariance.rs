@@ -33,6 +33,18 @@ pub struct CalibrationErrors {
     pub eta_se: [Option<f64>; HEIGHTS],
 }
 
+/// The globals' Kaufman-reduced `JᵀJ` (`K x K` row-major, the weights eliminated, the shape
+/// held) and the data cost at a fit's end: what the standard errors are computed from. The
+/// calibration problem's pass gives it, and so does the shape fit's last linearisation when it
+/// was made at the final point (its `H_gg`: the same sums), which saves a pass.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GlobalsNormal {
+    /// `JᵀJ` over `(θ, q, t, free eta)` of the anchored bases.
+    pub jtj: Vec<f64>,
+    /// The data cost `E`.
+    pub cost: f64,
+}
+
 impl CalibrationProblem<'_> {
     /// The standard errors of `calib` with the bases `set` and eq 7 weights `weights` (the
     /// fit's end, over the problem's observations); why not when the data do not determine it.
@@ -48,7 +60,30 @@ impl CalibrationProblem<'_> {
         let mut w = vec![0.0; np * n];
         let mut status = vec![SolveStatus::default(); np];
         let pass = self.pass(set, calib, true, weights, &mut w, &mut status);
+        let normal = GlobalsNormal {
+            jtj: pass.jtj,
+            cost: pass.cost,
+        };
+        self.standard_errors_from(set, calib, &normal)
+    }
+
+    /// The standard errors of `calib` from the normal matrix `normal` of the bases `set` at the
+    /// fit's end.
+    pub fn standard_errors_from(
+        &self,
+        set: &BasisSet,
+        calib: &Calibration,
+        normal: &GlobalsNormal,
+    ) -> Result<CalibrationErrors, String> {
+        let set = &set.anchored();
+        let (np, n) = (self.obs.pixel_count(), set.len());
         let k = self.block.globals(set);
+        if normal.jtj.len() != k * k {
+            return Err(format!(
+                "a normal matrix of {} entries for {k} globals",
+                normal.jtj.len()
+            ));
+        }
         let parameters = k + n * np;
         let residuals = self.obs.residuals();
         if residuals <= parameters {
@@ -57,8 +92,8 @@ impl CalibrationProblem<'_> {
                  the noise"
             ));
         }
-        let sigma2 = pass.cost / (residuals - parameters) as f64;
-        let jtj = DMatrix::from_row_slice(k, k, &pass.jtj);
+        let sigma2 = normal.cost / (residuals - parameters) as f64;
+        let jtj = DMatrix::from_row_slice(k, k, &normal.jtj);
         let cov = inverse_scaled(&jtj)? * sigma2;
         let t0 = set.parameter_count();
         let qt = SMatrix::<f64, 7, 7>::from_fn(|r, c| cov[(t0 + r, t0 + c)]);

@@ -19,7 +19,7 @@ pub mod shape;
 
 pub use bases::{BasisSet, Free, MAX_COLUMNS};
 pub use calibration::CalibrationProblem;
-pub use covariance::CalibrationErrors;
+pub use covariance::{CalibrationErrors, GlobalsNormal};
 pub use globals::{CalibrationBlock, MAX_K};
 pub use pixel::NormalEquations;
 pub use prior::RangePrior;
