@@ -60,6 +60,9 @@ pub struct ShadowTest<'a> {
     /// `inside` over it and its 8 neighbours (row-major, `tiles_wide` per row).
     coarse: Vec<(f64, f64)>,
     tiles_wide: usize,
+    /// The least `near` and the largest `far` of `inside` over the whole map: a rest of a march
+    /// whose squared distances all lie below the one or above the other is clear.
+    whole: (f64, f64),
     /// The bounding sphere of the mapped points.
     centre: Vector3<f64>,
     radius: f64,
@@ -139,12 +142,17 @@ impl<'a> ShadowTest<'a> {
             })
             .collect();
         let (coarse, tiles_wide) = coarse_bounds(&inside, w, h);
+        let whole = inside.iter().fold(
+            (f64::INFINITY, f64::NEG_INFINITY),
+            |(n, f), &(near, far)| (n.min(near), f.max(far)),
+        );
         Some(ShadowTest {
             camera: cam,
             camera_centre: cam.centre(),
             inside,
             coarse,
             tiles_wide,
+            whole,
             centre,
             radius: radius + DEPTH_TOLERANCE_MM,
             // Up to +0.49 so that a step in the box rounds to a pixel of the frame.
@@ -198,8 +206,24 @@ impl<'a> ShadowTest<'a> {
             (h.x / h.z, h.y / h.z, t)
         };
         let in_box = |u: f64, v: f64| u >= u0 && u <= u1 && v >= v0 && v <= v1;
+        let d2 = |t: f64| (ya + dy * t).norm_squared();
+        // `d2` is convex in `t`: on `[t, 1]` it is at most `max(d2(t), d2(1))`, and at least its
+        // value at the vertex (clamped), so the rest of a march can be cleared at once.
+        let vertex = -ya.dot(&dy) / dy.norm_squared();
+        let end_d2 = d2(1.0);
+        let rest_clear = |t: f64| {
+            let least = d2(if vertex.is_finite() {
+                vertex.clamp(t, 1.0)
+            } else {
+                t
+            });
+            d2(t).max(end_d2) <= self.whole.0 || least >= self.whole.1
+        };
         let mut first = 0;
         while first <= steps {
+            if coarse && rest_clear(first as f64 / steps as f64) {
+                return false;
+            }
             let last = (first + GROUP - 1).min(steps);
             if coarse && self.clear(sample(first), sample(last), &ya, &dy, in_box) {
                 first = last + 1;
