@@ -248,6 +248,13 @@ pub struct FitOptionArgs {
     /// re-tested on the fitted shape after every round).
     #[arg(long)]
     pub no_shadows: bool,
+    /// A robust loss against what the model still lacks (inter-reflection, the soft edges of
+    /// shadows, lobes the bases do not contain), by IRLS: each selection round after the first
+    /// weighs every observation by its residual at the last round's end, at a scale estimated
+    /// from the data. `huber` grows linearly past 2.8 sigma; `cauchy` lets far outliers count
+    /// for almost nothing. Costs one to three more shape rounds. `estimate full` only.
+    #[arg(long, value_enum, default_value = "none")]
+    pub robust: RobustArg,
 }
 
 impl FitOptionArgs {
@@ -272,6 +279,11 @@ impl FitOptionArgs {
             holdout_every: self.holdout_every.unwrap_or(0),
             falloff: self.falloff.map(FalloffArg::model),
             shadows: !self.no_shadows,
+            robust: match self.robust {
+                RobustArg::None => btfrig::fit::robust::Loss::None,
+                RobustArg::Huber => btfrig::fit::robust::Loss::Huber,
+                RobustArg::Cauchy => btfrig::fit::robust::Loss::Cauchy,
+            },
             ..FitOptions::default()
         };
         if let Some(n) = self.max_iterations {
@@ -290,6 +302,14 @@ pub enum EstimateArg {
     Full,
     Auto,
     Calibration,
+}
+
+/// `--robust`.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum RobustArg {
+    None,
+    Huber,
+    Cauchy,
 }
 
 /// `--falloff`.

@@ -25,6 +25,7 @@ pub mod minimize;
 pub mod observations;
 pub mod options;
 pub mod problem;
+pub mod robust;
 pub mod shadows;
 pub mod start;
 pub mod strategy;

@@ -82,6 +82,9 @@ pub struct Observations {
     pub frame_of: Vec<u16>,
     /// Linear RGB of each observation in 8-bit units (16-bit and float frames are rescaled).
     pub rgb: Vec<[f32; 3]>,
+    /// Weight of each observation in the objective `sum w_k |r_k|²` (the robust loss's IRLS
+    /// weights, [`crate::fit::robust`]); empty: every weight is 1.
+    pub weight: Vec<f32>,
     /// What was excluded.
     pub counts: Counts,
 }
@@ -100,6 +103,12 @@ impl Observations {
     /// Whether there is no observation.
     pub fn is_empty(&self) -> bool {
         self.frame_of.is_empty()
+    }
+
+    /// Weight of observation `k` ([`Observations::weight`]).
+    #[inline]
+    pub fn weight_of(&self, k: usize) -> f64 {
+        self.weight.get(k).map_or(1.0, |&w| f64::from(w))
     }
 
     /// Observation index range of pixel `p`.
@@ -121,6 +130,8 @@ impl Observations {
         out.offsets = vec![0];
         out.frame_of.clear();
         out.rgb.clear();
+        out.weight.clear();
+        let weighted = !self.weight.is_empty();
         let mut emptied = 0;
         for (p, px) in self.pixels.iter().enumerate() {
             if !keep_pixel(p) {
@@ -130,6 +141,9 @@ impl Observations {
             for k in self.range(p).filter(|&k| keep_sample(p, k)) {
                 out.frame_of.push(self.frame_of[k]);
                 out.rgb.push(self.rgb[k]);
+                if weighted {
+                    out.weight.push(self.weight[k]);
+                }
             }
             if drop_empty && out.frame_of.len() == before {
                 emptied += 1;
@@ -339,6 +353,7 @@ impl Selection {
             offsets,
             frame_of,
             rgb,
+            weight: Vec::new(),
             counts,
         }
     }

@@ -188,6 +188,9 @@ pub struct FitOptions {
     /// Exclude observations in a cast shadow of the current shape ([`crate::fit::shadows`]),
     /// re-selected after every shape round.
     pub shadows: bool,
+    /// The loss of a `full` fit: least squares (`none`) or a robust loss by IRLS, one
+    /// reweighting per selection round ([`crate::fit::robust`]).
+    pub robust: super::robust::Loss,
     /// Instead of a count: hold out every k-th of the usable frames (`floor(N / k)` frames,
     /// spread the same way; 0: none). The calibration loop's default (`[calibration_acceptance]
     /// holdout_every`), so that a refined calibration is judged on frames the fit never saw.
@@ -208,6 +211,7 @@ impl Default for FitOptions {
             holdout: 0,
             falloff: None,
             shadows: true,
+            robust: super::robust::Loss::None,
             holdout_every: 0,
         }
     }

@@ -31,13 +31,18 @@ use super::problem::{
     interior, BasisSet, CalibrationProblem, GlobalsNormal, RangePrior, ReflectanceProblem,
     ShadingTable, ShapeProblem,
 };
+use super::robust::{self, Loss};
 use super::shadows::drop_shadowed;
 use super::FitError;
 use crate::geometry::Calibration;
+use serde::Serialize;
 
 /// Selection rounds of the shape fit at most (measured at paper size: round 1 drops ~100,000
 /// of 6.8 M observations, round 2 ~30,000, round 3 ~1,000).
 pub const ROUNDS: usize = 3;
+/// Selection rounds of a shape fit with a robust loss at most (each after the first is one
+/// IRLS reweighting).
+pub const ROBUST_ROUNDS: usize = 5;
 /// Selection rounds of the calibration fit at most.
 pub const CALIBRATION_ROUNDS: usize = 2;
 /// Noise of one image channel the range prior is weighed against (8-bit units).
@@ -148,6 +153,25 @@ pub struct Fitted {
     /// `full`: the globals' normal matrix at the final point over [`Fitted::observations`]
     /// when the last shape round left one (the standard errors are computed from it).
     pub normal: Option<GlobalsNormal>,
+    /// `full` with a robust loss: how IRLS ended.
+    pub robust: Option<RobustFit>,
+}
+
+/// How a robust fit's IRLS ended ([`crate::fit::robust`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct RobustFit {
+    /// The loss.
+    pub loss: Loss,
+    /// The robust scale of the last reweighting (8-bit units per channel).
+    pub sigma: f64,
+    /// Observations weighted below 1 by it (Cauchy: every one).
+    pub downweighted: usize,
+    /// Their mean weight.
+    pub mean_weight: f64,
+    /// Reweightings made (one per selection round after the first).
+    pub reweightings: usize,
+    /// The RMS of the weighted objective at the end (the report's `rms` is the plain one).
+    pub rms_weighted: Option<f64>,
 }
 
 /// Whether a stage's end stops the whole fit (cancel, time limit, budget, failure).
@@ -218,6 +242,7 @@ pub fn fit(
                 shape: None,
                 as_commanded: None,
                 normal: None,
+                robust: None,
             })
         }
         Estimate::Calibration => calibration(input, options, &solver, rec, control),
@@ -331,6 +356,7 @@ fn calibration(
         shape: None,
         as_commanded: Some(as_commanded),
         normal: None,
+        robust: None,
     })
 }
 
@@ -370,6 +396,7 @@ fn full(
     let mut reference = None;
     let mut fitted_obs = None;
     let mut normal = None;
+    let mut robust_fit: Option<RobustFit> = None;
     let start_stopped = interrupted(&outcome);
     let tight = solver.function_tolerance;
     let loose_round = loose(solver, ROUND_TOLERANCE);
@@ -453,11 +480,38 @@ fn full(
             FitError::Data("the fitted shape has a pixel without a normal".into())
         })?;
         solution = ss.solution;
-        let (mut next, mut dropped) = retain_usable(&at);
-        fitted_obs = Some(at);
         if stops(&outcome) || last {
+            fitted_obs = Some(at);
             break;
         }
+        // IRLS: the next round weighs each observation by its residual at this round's end.
+        let mut at = at;
+        let mut settled = true;
+        if options.robust != Loss::None {
+            let e2 = robust::squared_residuals(&at, &solution);
+            if let Some(rw) = robust::reweight(options.robust, &e2) {
+                let change = robust::change(&at.weight, &rw.weights);
+                settled = change < robust::SETTLED;
+                tracing::info!(
+                    round,
+                    sigma = rw.sigma,
+                    downweighted = rw.downweighted,
+                    change,
+                    "robust weights"
+                );
+                robust_fit = Some(RobustFit {
+                    loss: options.robust,
+                    sigma: rw.sigma,
+                    downweighted: rw.downweighted,
+                    mean_weight: rw.mean_weight,
+                    reweightings: robust_fit.map_or(1, |r: RobustFit| r.reweightings + 1),
+                    rms_weighted: None,
+                });
+                at.weight = rw.weights;
+            }
+        }
+        let (mut next, mut dropped) = retain_usable(&at);
+        fitted_obs = Some(at);
         // Shadows are re-tested once, on the first fitted shape: later rounds move the shape
         // by hundredths of a millimetre (the paper vase's second test dropped 0.02%), at
         // ~1.3 s a test.
@@ -471,16 +525,22 @@ fn full(
             dropped,
             "observations re-selected under the fitted shape"
         );
-        if dropped == 0 && tolerance <= tight {
+        if dropped == 0 && tolerance <= tight && settled {
             break;
         }
         // Few dropped: the next round is the last, to the tight tolerance (nothing dropped: the
-        // same observations once more).
-        last = (dropped as f64) < LAST_ROUND_DROP * current.len() as f64 || round + 1 >= ROUNDS;
+        // same observations once more); with a robust loss, once the weights have settled too.
+        let rounds = if options.robust == Loss::None {
+            ROUNDS
+        } else {
+            ROBUST_ROUNDS
+        };
+        last = ((dropped as f64) < LAST_ROUND_DROP * current.len() as f64 && settled)
+            || round + 1 >= rounds;
         current = next;
         lights_of_current = calibration;
     }
-    let Some(observations) = fitted_obs else {
+    let Some(mut observations) = fitted_obs else {
         // Stopped before a shape round: the reflectance start is the result.
         let groups = vec!["reflection", "weights"];
         return Ok(Fitted {
@@ -494,8 +554,20 @@ fn full(
             shape: None,
             as_commanded: None,
             normal: None,
+            robust: None,
         });
     };
+    // The report's RMS is the plain one over the final observations; the weighted objective's
+    // goes beside it.
+    if let Some(r) = robust_fit.as_mut() {
+        if !observations.weight.is_empty() {
+            r.rms_weighted = Some((outcome.cost / outcome.residuals as f64).sqrt());
+            outcome.cost = robust::squared_residuals(&observations, &solution)
+                .iter()
+                .sum();
+        }
+        observations.weight.clear();
+    }
     Ok(Fitted {
         solution,
         summary: Summary::assemble(method, outcome, rec),
@@ -518,5 +590,6 @@ fn full(
         }),
         as_commanded: Some(as_commanded),
         normal,
+        robust: robust_fit,
     })
 }

@@ -108,6 +108,10 @@ pub struct Report {
     /// A session without a range map: how the shape was started from the images.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub initial_shape: Option<crate::fit::start::Start>,
+    /// `--robust huber|cauchy`: the loss, its last scale and reweighting (`rms` above is the
+    /// plain RMS over the final observations, `rms_weighted` the objective's).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub robust: Option<crate::fit::strategy::RobustFit>,
 }
 
 /// `report.json`'s `calibration_standard_error` (see `fit::problem::covariance`): standard

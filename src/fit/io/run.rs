@@ -179,6 +179,7 @@ pub fn fit_session_keeping_start(
         exposures_s: crate::session::inspect::exposures_of(&loaded.manifest),
         holdout: holdout_of(&loaded, options),
         initial_shape: loaded.start.clone(),
+        robust: fitted.robust,
     };
     super::report::write(&report, out)?;
     Ok((report, fitted.as_commanded))

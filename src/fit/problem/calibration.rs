@@ -182,7 +182,7 @@ impl<'a> CalibrationProblem<'a> {
             let oj = observation_jacobian(&geom, light, &set.bases, w, &i, &mut blocks[..n]);
             let eta_col = ctx.eta_col[obs.frames[f].height];
             g.set_globals(0, ctx.params, &blocks[..n], &oj, eta_col);
-            gram.add(&g, &blocks[..n], &oj.residual);
+            gram.add(&g, &blocks[..n], &oj.residual, obs.weight_of(k));
         }
         let Gram { gtr, gtg, mtg, .. } = gram;
         // JᵀJ = GᵀG − Cᵀ A⁺ C with C = MᵀG (n x K).
@@ -223,7 +223,7 @@ impl<'a> CalibrationProblem<'a> {
                         let pred: Vector3<f64> = (0..n)
                             .map(|m| basis_value(&set.bases[m], e, &s) * w[p * n + m])
                             .sum();
-                        (pred - observed(obs, k)).norm_squared()
+                        obs.weight_of(k) * (pred - observed(obs, k)).norm_squared()
                     })
                     .sum::<f64>()
             })

@@ -25,3 +25,6 @@ pub use pixel::NormalEquations;
 pub use prior::RangePrior;
 pub use reflectance::{predict_fast, Mode, PassResult, ReflectanceProblem, ShadingTable};
 pub use shape::{interior, Reuse, ShapePass, ShapeProblem, Weights};
+
+#[cfg(test)]
+mod weighted_tests;

@@ -88,13 +88,14 @@ impl NormalEquations {
                 }
             });
             let i = observed(obs, k);
+            let wk = obs.weight_of(k);
             for r in 0..n {
-                ne.b[r] += cols[r].dot(&i);
+                ne.b[r] += wk * cols[r].dot(&i);
                 for c in r..n {
-                    ne.a[r * n + c] += cols[r].dot(&cols[c]);
+                    ne.a[r * n + c] += wk * cols[r].dot(&cols[c]);
                 }
             }
-            ne.ii += i.norm_squared();
+            ne.ii += wk * i.norm_squared();
         }
         ne
     }
@@ -216,10 +217,10 @@ impl Gram {
         }
     }
 
-    /// Add one observation: its columns `g`, its basis blocks (their `d_weight` is `M`) and its
-    /// residual `r`.
+    /// Add one observation of weight `wk` ([`Observations::weight`]): its columns `g`, its
+    /// basis blocks (their `d_weight` is `M`) and its residual `r`.
     #[inline]
-    pub(crate) fn add(&mut self, g: &Columns, blocks: &[BasisBlock], r: &Vector3<f64>) {
+    pub(crate) fn add(&mut self, g: &Columns, blocks: &[BasisBlock], r: &Vector3<f64>, wk: f64) {
         let (l, dense) = (self.l, self.dense);
         let (gx, gy, gz) = (&g.x[..dense], &g.y[..dense], &g.z[..dense]);
         // Row `x` of the triangle, `M_m`'s row and `r`'s: `row += a gx + b gy + c gz`.
@@ -233,29 +234,32 @@ impl Gram {
                 *v += a * p + b * q + c * s;
             }
         };
+        // The weight scales the left factor of every product (1 in the unweighted fit).
+        let r = r * wk;
         axpy3(&mut self.gtr[..dense], r.x, r.y, r.z, 0);
         for x in 0..dense {
             axpy3(
                 &mut self.gtg[x * l + x..x * l + dense],
-                gx[x],
-                gy[x],
-                gz[x],
+                wk * gx[x],
+                wk * gy[x],
+                wk * gz[x],
                 x,
             );
         }
         for (m, b) in blocks.iter().enumerate() {
-            let w = &b.d_weight;
+            let w = b.d_weight * wk;
             axpy3(&mut self.mtg[m * l..m * l + dense], w.x, w.y, w.z, 0);
         }
         if let Some((c, e)) = g.eta {
             debug_assert!(c >= dense && c < l, "an eta column past the dense ones");
+            let we = e * wk;
             for x in 0..dense {
-                self.gtg[x * l + c] += gx[x] * e.x + gy[x] * e.y + gz[x] * e.z;
+                self.gtg[x * l + c] += gx[x] * we.x + gy[x] * we.y + gz[x] * we.z;
             }
-            self.gtg[c * l + c] += e.norm_squared();
-            self.gtr[c] += e.dot(r);
+            self.gtg[c * l + c] += we.dot(&e);
+            self.gtr[c] += e.dot(&r);
             for (m, b) in blocks.iter().enumerate() {
-                self.mtg[m * l + c] += b.d_weight.dot(&e);
+                self.mtg[m * l + c] += b.d_weight.dot(&we);
             }
         }
     }

@@ -240,12 +240,14 @@ impl ReflectanceProblem<'_> {
             }
             let i = self.obs.rgb[k];
             cols[ic] = [f64::from(i[0]), f64::from(i[1]), f64::from(i[2])];
+            let wk = self.obs.weight_of(k);
             for &Pair { r, s, channel } in pairs {
                 let (x, y) = (&cols[r as usize], &cols[s as usize]);
-                gram[r as usize * c + s as usize] += match channel {
-                    0..=2 => x[channel as usize] * y[channel as usize],
-                    _ => x[0] * y[0] + x[1] * y[1] + x[2] * y[2],
-                };
+                gram[r as usize * c + s as usize] += wk
+                    * match channel {
+                        0..=2 => x[channel as usize] * y[channel as usize],
+                        _ => x[0] * y[0] + x[1] * y[1] + x[2] * y[2],
+                    };
             }
         }
         let g = |r: usize, s: usize| {
@@ -342,7 +344,7 @@ impl ReflectanceProblem<'_> {
                     if bm.specular != Vector3::zeros() {
                         col += bm.specular * ((bm.rho * q).exp() * b);
                     }
-                    e[m] += col.norm_squared();
+                    e[m] += self.obs.weight_of(k) * col.norm_squared();
                 }
             }
         });

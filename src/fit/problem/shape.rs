@@ -510,9 +510,10 @@ impl<'a> ShapeProblem<'a> {
             }
             let eta_col = ctx.eta_col[obs.frames[f].height];
             g.set_globals(5, ctx.params, &blocks[..n], &oj, eta_col);
-            gram.add(&g, &blocks[..n], &oj.residual);
+            let wk = obs.weight_of(k);
+            gram.add(&g, &blocks[..n], &oj.residual, wk);
             for m in 0..n {
-                mtr[m] += blocks[m].d_weight.dot(&oj.residual);
+                mtr[m] += wk * blocks[m].d_weight.dot(&oj.residual);
             }
         }
         gram.symmetrize();
