@@ -702,7 +702,7 @@ fn all_checksums(dir: &Path) -> BTreeMap<(usize, usize), String> {
 }
 
 #[test]
-fn a_bracketed_capture_takes_every_exposure_in_one_settle_and_fits_as_its_reference() {
+fn a_bracketed_capture_takes_every_exposure_in_one_settle_and_fits_every_exposure() {
     let _pty = pty_lock();
     let root = temp_dir("bracket");
     let exposures = [1.0, 0.25, 4.0];
@@ -806,7 +806,9 @@ fn a_bracketed_capture_takes_every_exposure_in_one_settle_and_fits_as_its_refere
         "{text}"
     );
 
-    // The fit reads the reference exposure: the same fit as the single-exposure session.
+    // The fit fuses every unsaturated exposure (fit::io::load::fuse): it keeps what the
+    // reference exposure clips, and its RMS is noise-weighted, so the 4-s exposure's precise
+    // samples (weight 16) count for more than the reference's.
     let options = btfrig::fit::FitOptions {
         estimate: btfrig::fit::Estimate::Reflectance,
         ..btfrig::fit::FitOptions::default()
@@ -822,7 +824,14 @@ fn a_bracketed_capture_takes_every_exposure_in_one_settle_and_fits_as_its_refere
         .expect("fit")
     };
     let (a, b) = (fit(&session, "fit-bracket"), fit(&single_dir, "fit-single"));
-    assert_eq!((a.residuals, a.rms), (b.residuals, b.rms));
+    assert!(
+        a.counts.saturated_observations < b.counts.saturated_observations
+            && a.residuals > b.residuals,
+        "bracket {:?} vs single {:?}",
+        a.counts,
+        b.counts
+    );
+    assert!(a.rms.is_finite() && a.termination == btfrig::fit::Termination::Converged);
     // report.json says which exposures the session has, the reference first.
     assert_eq!(a.exposures_s, exposures.to_vec());
     assert_eq!(b.exposures_s, vec![exposures[0]]);

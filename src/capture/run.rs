@@ -674,6 +674,8 @@ fn lab_manifest(config: &Config, plan: &Plan) -> Result<Manifest, CaptureError> 
             saturation: Some(c.saturation_level),
             exposure_s: Some(c.reference_exposure()),
             exposures_s: recorded_bracket(&c.exposures_s),
+            read_noise: Some(c.read_noise),
+            shot_noise: Some(c.shot_noise),
         },
         rig: Some(RigRecord::from_geometry(&config.rig.geometry)),
         object: Some(crate::session::format::ObjectRecord::from_config(

@@ -179,6 +179,12 @@ pub struct CameraConfig {
     /// is accepted for `exposures_s = [X]`. The synthetic backend scales radiance by each.
     #[serde(alias = "exposure_s", deserialize_with = "one_or_many")]
     pub exposures_s: Vec<f64>,
+    /// Read noise of one exposure: its standard deviation in 8-bit units of the raw value.
+    /// With `shot_noise` it weighs a bracket's exposures in the fit (only their ratio matters).
+    pub read_noise: f64,
+    /// Photon (shot) noise: the variance added per 8-bit unit of raw signal (0: read noise
+    /// only, as the synthetic camera has).
+    pub shot_noise: f64,
     /// Image width in pixels.
     pub width: u32,
     /// Image height in pixels.
@@ -216,6 +222,8 @@ impl Default for CameraConfig {
             response: Response::Linear,
             saturation_level: 255,
             exposures_s: vec![1.0],
+            read_noise: 2.0,
+            shot_noise: 0.0,
             width: 640,
             height: 480,
             fx: 1300.0,

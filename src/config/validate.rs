@@ -203,6 +203,13 @@ impl Config {
             ));
         }
         check_exposures(c)?;
+        positive("camera.read_noise", c.read_noise)?;
+        if !(c.shot_noise.is_finite() && c.shot_noise >= 0.0) {
+            return Err(ValidationError::new(
+                "camera.shot_noise",
+                format!("must be finite and >= 0, found {}", c.shot_noise),
+            ));
+        }
         positive_int("camera.width", c.width as u64)?;
         positive_int("camera.height", c.height as u64)?;
         crate::session::format::check_image_size(c.width, c.height)

@@ -82,9 +82,13 @@ pub struct Observations {
     pub frame_of: Vec<u16>,
     /// Linear RGB of each observation in 8-bit units (16-bit and float frames are rescaled).
     pub rgb: Vec<[f32; 3]>,
-    /// Weight of each observation in the objective `sum w_k |r_k|²` (the robust loss's IRLS
-    /// weights, [`crate::fit::robust`]); empty: every weight is 1.
+    /// The robust loss's IRLS weight of each observation ([`crate::fit::robust`]); empty:
+    /// every weight is 1.
     pub weight: Vec<f32>,
+    /// The noise weight of each observation: its precision relative to one reference exposure
+    /// with read noise only (a bracket fused into one observation has more,
+    /// [`crate::fit::io::load`]); empty: every precision is 1.
+    pub precision: Vec<f32>,
     /// What was excluded.
     pub counts: Counts,
 }
@@ -105,10 +109,17 @@ impl Observations {
         self.frame_of.is_empty()
     }
 
-    /// Weight of observation `k` ([`Observations::weight`]).
+    /// Weight of observation `k` in the objective `sum_k weight_of(k) |r_k|²`: its precision
+    /// times its IRLS weight.
     #[inline]
     pub fn weight_of(&self, k: usize) -> f64 {
-        self.weight.get(k).map_or(1.0, |&w| f64::from(w))
+        self.precision.get(k).map_or(1.0, |&w| f64::from(w))
+            * self.weight.get(k).map_or(1.0, |&w| f64::from(w))
+    }
+
+    /// Whether any observation's weight may differ from 1.
+    pub fn is_weighted(&self) -> bool {
+        !(self.weight.is_empty() && self.precision.is_empty())
     }
 
     /// Observation index range of pixel `p`.
@@ -131,7 +142,9 @@ impl Observations {
         out.frame_of.clear();
         out.rgb.clear();
         out.weight.clear();
+        out.precision.clear();
         let weighted = !self.weight.is_empty();
+        let precise = !self.precision.is_empty();
         let mut emptied = 0;
         for (p, px) in self.pixels.iter().enumerate() {
             if !keep_pixel(p) {
@@ -143,6 +156,9 @@ impl Observations {
                 out.rgb.push(self.rgb[k]);
                 if weighted {
                     out.weight.push(self.weight[k]);
+                }
+                if precise {
+                    out.precision.push(self.precision[k]);
                 }
             }
             if drop_empty && out.frame_of.len() == before {
@@ -289,6 +305,16 @@ impl Selection {
     /// The second step: `samples[f][k]` is the linear RGB (8-bit units) of pixel
     /// `frame_pixels(f)[k]` in frame `f`, `None` if saturated. Panics if the shapes disagree.
     pub fn assemble(self, samples: Vec<Vec<Option<[f32; 3]>>>) -> Observations {
+        self.assemble_with_precision(samples, None)
+    }
+
+    /// [`Selection::assemble`] with each sample's precision (`precision[f][k]`, like
+    /// `samples`; see [`Observations::precision`]).
+    pub fn assemble_with_precision(
+        self,
+        samples: Vec<Vec<Option<[f32; 3]>>>,
+        precision: Option<Vec<Vec<f32>>>,
+    ) -> Observations {
         assert_eq!(
             samples.len(),
             self.frames.len(),
@@ -331,15 +357,23 @@ impl Selection {
         let mut cursor: Vec<u32> = offsets[..pixels.len()].to_vec();
         let mut frame_of = vec![0u16; total];
         let mut rgb = vec![[0f32; 3]; total];
+        let mut prec = if precision.is_some() {
+            vec![1f32; total]
+        } else {
+            Vec::new()
+        };
         // Frames in order, so each pixel's list is sorted by frame.
         for (f, s) in samples.iter().enumerate() {
-            for (&p, v) in self.by_frame[f].iter().zip(s) {
+            for (i, (&p, v)) in self.by_frame[f].iter().zip(s).enumerate() {
                 if let Some(v) = v {
                     let q = new_index[p as usize] as usize;
                     let k = cursor[q] as usize;
                     cursor[q] += 1;
                     frame_of[k] = f as u16;
                     rgb[k] = *v;
+                    if let Some(pr) = &precision {
+                        prec[k] = pr[f][i];
+                    }
                 }
             }
         }
@@ -354,6 +388,7 @@ impl Selection {
             frame_of,
             rgb,
             weight: Vec::new(),
+            precision: prec,
             counts,
         }
     }

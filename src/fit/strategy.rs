@@ -155,6 +155,9 @@ pub struct Fitted {
     pub normal: Option<GlobalsNormal>,
     /// `full` with a robust loss: how IRLS ended.
     pub robust: Option<RobustFit>,
+    /// A robust fit: the robust objective's RMS (the summary's is then without the IRLS
+    /// weights).
+    pub rms_weighted: Option<f64>,
 }
 
 /// How a robust fit's IRLS ended ([`crate::fit::robust`]).
@@ -170,8 +173,6 @@ pub struct RobustFit {
     pub mean_weight: f64,
     /// Reweightings made (one per selection round after the first).
     pub reweightings: usize,
-    /// The RMS of the weighted objective at the end (the report's `rms` is the plain one).
-    pub rms_weighted: Option<f64>,
 }
 
 /// Whether a stage's end stops the whole fit (cancel, time limit, budget, failure).
@@ -226,7 +227,7 @@ pub fn fit(
 ) -> Result<Fitted, FitError> {
     options.validate()?;
     let solver = options.solver_options();
-    match options.estimate {
+    let fitted = match options.estimate {
         Estimate::Reflectance => {
             let lit = unshadowed(input.observations, input.maps, options);
             let obs = &lit;
@@ -243,11 +244,36 @@ pub fn fit(
                 as_commanded: None,
                 normal: None,
                 robust: None,
+                rms_weighted: None,
             })
         }
         Estimate::Calibration => calibration(input, options, &solver, rec, control),
         Estimate::Full | Estimate::Auto => full(input, options, &solver, rec, control),
+    }?;
+    Ok(plain(fitted))
+}
+
+/// A fit with a robust loss reports the RMS without its IRLS weights over the final
+/// observations (still weighted by their noise: fused exposures' residuals are whitened to one
+/// reference exposure, where a plain RMS would be dominated by the short exposures' noise),
+/// the robust objective's beside it, and hands on observations without the IRLS weights (what
+/// the report's comparisons and images evaluate).
+fn plain(mut fitted: Fitted) -> Fitted {
+    let obs = &mut fitted.observations;
+    if !obs.weight.is_empty() {
+        let summary = &mut fitted.summary;
+        fitted.rms_weighted = Some(summary.rms);
+        let e2 = robust::squared_residuals(obs, &fitted.solution);
+        let cost: f64 = e2
+            .iter()
+            .enumerate()
+            .map(|(k, v)| v * obs.precision.get(k).map_or(1.0, |&p| f64::from(p)))
+            .sum();
+        summary.cost = cost;
+        summary.rms = (cost / summary.residuals.max(1) as f64).sqrt();
+        obs.weight.clear();
     }
+    fitted
 }
 
 /// The reflectance fit over `obs` with its lights and geometry.
@@ -357,6 +383,7 @@ fn calibration(
         as_commanded: Some(as_commanded),
         normal: None,
         robust: None,
+        rms_weighted: None,
     })
 }
 
@@ -488,7 +515,11 @@ fn full(
         let mut at = at;
         let mut settled = true;
         if options.robust != Loss::None {
-            let e2 = robust::squared_residuals(&at, &solution);
+            // Whitened by the noise weights, so the scale is in one reference exposure's units.
+            let mut e2 = robust::squared_residuals(&at, &solution);
+            for (k, v) in e2.iter_mut().enumerate() {
+                *v *= at.precision.get(k).map_or(1.0, |&p| f64::from(p));
+            }
             if let Some(rw) = robust::reweight(options.robust, &e2) {
                 let change = robust::change(&at.weight, &rw.weights);
                 settled = change < robust::SETTLED;
@@ -505,7 +536,6 @@ fn full(
                     downweighted: rw.downweighted,
                     mean_weight: rw.mean_weight,
                     reweightings: robust_fit.map_or(1, |r: RobustFit| r.reweightings + 1),
-                    rms_weighted: None,
                 });
                 at.weight = rw.weights;
             }
@@ -540,7 +570,7 @@ fn full(
         current = next;
         lights_of_current = calibration;
     }
-    let Some(mut observations) = fitted_obs else {
+    let Some(observations) = fitted_obs else {
         // Stopped before a shape round: the reflectance start is the result.
         let groups = vec!["reflection", "weights"];
         return Ok(Fitted {
@@ -555,19 +585,9 @@ fn full(
             as_commanded: None,
             normal: None,
             robust: None,
+            rms_weighted: None,
         });
     };
-    // The report's RMS is the plain one over the final observations; the weighted objective's
-    // goes beside it.
-    if let Some(r) = robust_fit.as_mut() {
-        if !observations.weight.is_empty() {
-            r.rms_weighted = Some((outcome.cost / outcome.residuals as f64).sqrt());
-            outcome.cost = robust::squared_residuals(&observations, &solution)
-                .iter()
-                .sum();
-        }
-        observations.weight.clear();
-    }
     Ok(Fitted {
         solution,
         summary: Summary::assemble(method, outcome, rec),
@@ -591,5 +611,6 @@ fn full(
         as_commanded: Some(as_commanded),
         normal,
         robust: robust_fit,
+        rms_weighted: None,
     })
 }

@@ -885,3 +885,66 @@ fn fit_options_from_json_deny_unknown_fields() {
         .to_string()
         .contains("specular_bases"));
 }
+
+/// A glossy small vase (exact calibration and range) whose highlights saturate at its
+/// reference exposure (3 s: radiance x3 in 8 bits), captured once with that exposure alone and
+/// once bracketed `[3, 0.75, 0.1875]`: the bracket's unsaturated exposures are fused
+/// (`fit::io::load::fuse`) into the observations the single exposure loses, and its `s` and
+/// `rho` come within 2% of the truth. The single exposure's errors are printed (the note of
+/// the HDR issue quotes them); on btfrig's own model they stay small, because the samples left
+/// around a clipped highlight still pin an exact lobe.
+#[test]
+fn a_bracket_recovers_the_highlights_a_single_exposure_clips() {
+    let fit = |exposures: Vec<f64>, name: &str| {
+        let dir = scratch(name);
+        let mut config = small_vase_config(CalibrationError::None);
+        config.camera.exposures_s = exposures;
+        let scene = Scene::from_config(&config);
+        write_session(&scene, &config, &dir).expect("synthetic session");
+        let options = FitOptions {
+            estimate: Estimate::Reflectance,
+            images: false,
+            ..FitOptions::default()
+        };
+        let out = scratch(&format!("{name}-fit"));
+        fit_session(&dir, &out, &options, &|_| {}, &Cancel::new()).expect("fit")
+    };
+    let single = fit(vec![3.0], "glossy-single");
+    let bracket = fit(vec![3.0, 0.75, 0.1875], "glossy-bracket");
+    let (ts, tb) = (
+        single.truth.as_ref().expect("truth"),
+        bracket.truth.as_ref().expect("truth"),
+    );
+    println!(
+        "single: rho {:?} s {:?}, {} saturated, {} observations; bracket: rho {:?} s {:?}, {} \
+         saturated, {} observations, rms {}",
+        ts.rho_relative_error,
+        ts.s_relative_error,
+        single.counts.saturated_observations,
+        single.counts.observations,
+        tb.rho_relative_error,
+        tb.s_relative_error,
+        bracket.counts.saturated_observations,
+        bracket.counts.observations,
+        bracket.rms
+    );
+    assert!(
+        single.counts.saturated_observations > 1000,
+        "the reference exposure clips: {:?}",
+        single.counts
+    );
+    assert!(
+        bracket.counts.saturated_observations < single.counts.saturated_observations / 20,
+        "the bracket keeps what the reference clips: {:?}",
+        bracket.counts
+    );
+    assert!(tb.rho_relative_error[0] < 0.02, "{tb:?}");
+    assert!(tb.s_relative_error[0] < 0.02, "{tb:?}");
+    // Noise-weighted, the RMS is the reference exposure's noise (sigma 2, quantised).
+    assert!(
+        (bracket.rms / tb.expected_rms_at_truth - 1.0).abs() < 0.05,
+        "rms {} vs {}",
+        bracket.rms,
+        tb.expected_rms_at_truth
+    );
+}

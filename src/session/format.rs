@@ -95,6 +95,13 @@ pub struct CameraRecord {
     /// absent for a single exposure).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub exposures_s: Option<Vec<f64>>,
+    /// Read noise of one exposure (standard deviation, 8-bit units of the raw value); with
+    /// `shot_noise` it weighs a bracket's exposures in the fit. Absent: read noise only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub read_noise: Option<f64>,
+    /// Variance per 8-bit unit of raw signal (photon noise); absent: 0.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shot_noise: Option<f64>,
 }
 
 /// A further exposure of a bracketed frame (version 2), taken in the same settle with the same

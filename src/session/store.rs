@@ -454,6 +454,8 @@ mod tests {
                 saturation: None,
                 exposure_s: None,
                 exposures_s: None,
+                read_noise: None,
+                shot_noise: None,
             },
             rig: None,
             object: None,

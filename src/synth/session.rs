@@ -426,6 +426,8 @@ pub fn session_manifest(
             saturation: Some(u32::from(SATURATION)),
             exposure_s: Some(config.camera.reference_exposure()),
             exposures_s: recorded_bracket(&config.camera.exposures_s),
+            read_noise: Some(scene.sigma),
+            shot_noise: Some(0.0),
         },
         rig: Some(RigRecord::from_geometry(g)),
         object: Some(ObjectRecord::from_config(&config.object)),

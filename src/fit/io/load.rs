@@ -9,10 +9,11 @@
 //! Frames with an occlusion flag are skipped (the bulb or the arm is in the object region):
 //! see [`is_occlusion_flag`].
 //!
-//! Exposures: each frame's `file` (its reference exposure; a bracket's further exposures are
-//! not read) is put on the scale of the session's reference exposure `camera.exposure_s`: a
-//! frame recorded with another `exposure_s` has its linear samples multiplied by
-//! [`exposure_gain`]. Saturation is judged on the stored values, before the scaling.
+//! Exposures: every exposure of a frame (its `file` and its `bracket`) is put on the scale of
+//! the session's reference exposure `camera.exposure_s` (linear samples multiplied by
+//! [`exposure_gain`]), and the unsaturated ones are fused into one observation weighted by
+//! their noise ([`fuse`], [`Noise`]): its precision goes to `Observations::precision`.
+//! Saturation is judged per exposure on the stored values, before the scaling.
 
 use std::path::{Path, PathBuf};
 
@@ -190,7 +191,15 @@ pub fn load_session_holding_out(
     let selection = Selection::new(&maps, frames);
 
     // Decode and check every frame; all must share one bit depth (the manifest's if given).
-    let decoded: Vec<(usize, u8, FrameSamples)> = records
+    let noise = Noise::of(&manifest);
+    // Noise weights only where they can differ from 1: a bracket, a frame taken at another
+    // exposure than the reference, or photon noise.
+    let weighed = noise.shot > 0.0
+        || records
+            .iter()
+            .any(|r| !r.bracket.is_empty() || exposure_gain(&manifest, r) != 1.0);
+    type Decoded = (usize, u8, FrameSamples, Option<Vec<f32>>);
+    let decoded: Vec<Decoded> = records
         .par_iter()
         .enumerate()
         .map(|(f, record)| {
@@ -215,17 +224,51 @@ pub fn load_session_holding_out(
                     }
                 })?;
             let gain = exposure_gain(&manifest, record);
-            if gain != 1.0 {
-                for rgb in samples.iter_mut().flatten() {
-                    *rgb = rgb.map(|x| (f64::from(x) * gain) as f32);
+            scale(&mut samples, gain);
+            let mut exposures = vec![(samples, gain)];
+            for b in &record.bracket {
+                let rec = FrameRecord {
+                    file: b.file.clone(),
+                    sha256: b.sha256.clone(),
+                    exposure_s: Some(b.exposure_s),
+                    bracket: Vec::new(),
+                    ..(*record).clone()
+                };
+                let frame = read_frame(dir, &rec, cam.width, cam.height)?;
+                if frame.bit_depth() != depth {
+                    return Err(FitError::Frame {
+                        file: dir.join(&b.file),
+                        why: format!(
+                            "is {}-bit, its frame's {} is {depth}-bit",
+                            frame.bit_depth(),
+                            record.file
+                        ),
+                    });
                 }
+                let mut s = sample_frame(&selection, f, frame.raw(), &encoding).map_err(|nf| {
+                    FitError::FramePixel {
+                        file: dir.join(&b.file),
+                        u: nf.u,
+                        v: nf.v,
+                        why: "sample is NaN or infinite".into(),
+                    }
+                })?;
+                let g = exposure_gain(&manifest, &rec);
+                scale(&mut s, g);
+                exposures.push((s, g));
             }
+            let (samples, precision) = if weighed {
+                let (s, p) = fuse(&exposures, &noise);
+                (s, Some(p))
+            } else {
+                (exposures.swap_remove(0).0, None)
+            };
             frame_done();
-            Ok((f, depth, samples))
+            Ok((f, depth, samples, precision))
         })
         .collect::<Result<_, FitError>>()?;
     let depth = decoded[0].1;
-    if let Some((f, d, _)) = decoded.iter().find(|(_, d, _)| *d != depth) {
+    if let Some((f, d, _, _)) = decoded.iter().find(|(_, d, _, _)| *d != depth) {
         return Err(FitError::Frame {
             file: dir.join(&records[*f].file),
             why: format!(
@@ -235,8 +278,10 @@ pub fn load_session_holding_out(
         });
     }
     let encoding = encoding_for(&manifest, depth);
-    let samples = decoded.into_iter().map(|(_, _, s)| s).collect();
-    let observations = selection.assemble(samples);
+    let (samples, precision): (Vec<FrameSamples>, Vec<Option<Vec<f32>>>) =
+        decoded.into_iter().map(|(_, _, s, p)| (s, p)).unzip();
+    let precision = weighed.then(|| precision.into_iter().flatten().collect());
+    let observations = selection.assemble_with_precision(samples, precision);
     if observations.is_empty() {
         return Err(FitError::Data(format!(
             "{}: no usable observation: {}",
@@ -254,6 +299,68 @@ pub fn load_session_holding_out(
         start,
         held_out,
     })
+}
+
+/// Multiply every unsaturated sample by `gain` (onto the reference exposure's scale).
+fn scale(samples: &mut FrameSamples, gain: f64) {
+    if gain != 1.0 {
+        for rgb in samples.iter_mut().flatten() {
+            *rgb = rgb.map(|x| (f64::from(x) * gain) as f32);
+        }
+    }
+}
+
+/// The camera's noise model (`camera.read_noise`, `camera.shot_noise`): a raw value `v` (8-bit
+/// units of its own exposure) has variance `read² + shot v`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Noise {
+    /// Read noise, standard deviation.
+    pub read: f64,
+    /// Variance per unit of raw signal.
+    pub shot: f64,
+}
+
+impl Noise {
+    /// As the session records it (read noise only when it does not).
+    pub fn of(manifest: &Manifest) -> Noise {
+        let cam = &manifest.camera;
+        Noise {
+            read: cam.read_noise.filter(|r| *r > 0.0).unwrap_or(1.0),
+            shot: cam.shot_noise.filter(|s| *s >= 0.0).unwrap_or(0.0),
+        }
+    }
+}
+
+/// One observation per pixel from a frame's exposures (each `(samples, gain)`, on the
+/// reference scale, `None` where saturated): the inverse-variance mean of its unsaturated
+/// exposures, and its precision relative to one reference exposure with read noise only. A
+/// sample `x = g v` of raw value `v` has variance `g² (read² + shot v)`, so weight
+/// `read² / (g² (read² + shot v))`: a short exposure (`g > 1`) counts for less, a long one for
+/// more, and the fused residual's weighted square is, up to a constant, the sum of the
+/// exposures' own. Saturated in every exposure: `None` (excluded, as a single exposure's).
+pub fn fuse(exposures: &[(FrameSamples, f64)], noise: &Noise) -> (FrameSamples, Vec<f32>) {
+    let n = exposures.first().map_or(0, |(s, _)| s.len());
+    let r2 = noise.read * noise.read;
+    (0..n)
+        .map(|i| {
+            let (mut sum, mut total) = ([0.0f64; 3], 0.0f64);
+            for (samples, g) in exposures {
+                if let Some(x) = samples[i] {
+                    let raw = x.iter().map(|&c| f64::from(c)).sum::<f64>() / (3.0 * g);
+                    let w = r2 / (g * g * (r2 + noise.shot * raw.max(0.0)));
+                    for (acc, &c) in sum.iter_mut().zip(&x) {
+                        *acc += w * f64::from(c);
+                    }
+                    total += w;
+                }
+            }
+            if total > 0.0 {
+                (Some(sum.map(|v| (v / total) as f32)), total as f32)
+            } else {
+                (None, 0.0)
+            }
+        })
+        .unzip()
 }
 
 /// The factor that puts frame `f`'s linear samples on the scale of the session's reference
@@ -447,5 +554,45 @@ pub fn no_observation_cause(c: &crate::fit::observations::Counts) -> String {
         )
     } else {
         format!("the {} mask pixels have no observation", c.mask_pixels)
+    }
+}
+
+#[cfg(test)]
+mod fuse_tests {
+    use super::*;
+
+    /// Read noise only: each exposure weighs `1 / g²`; the fused value is their weighted mean;
+    /// a saturated exposure drops out; saturated in all, the observation is gone.
+    #[test]
+    fn exposures_fuse_by_inverse_variance() {
+        let noise = Noise {
+            read: 2.0,
+            shot: 0.0,
+        };
+        let reference = vec![Some([100.0f32; 3]), None, None];
+        let short = vec![Some([104.0f32; 3]), Some([300.0f32; 3]), None];
+        let (fused, precision) = fuse(&[(reference, 1.0), (short, 4.0)], &noise);
+        let w = 1.0 / 16.0;
+        let mean = (100.0 + w * 104.0) / (1.0 + w);
+        assert!((f64::from(fused[0].expect("fused")[0]) - mean).abs() < 1e-4);
+        assert!((f64::from(precision[0]) - (1.0 + w)).abs() < 1e-6);
+        assert_eq!(fused[1], Some([300.0; 3]));
+        assert!((f64::from(precision[1]) - w).abs() < 1e-6);
+        assert_eq!((fused[2], precision[2]), (None, 0.0));
+    }
+
+    /// Photon noise weighs a bright sample less than a dark one of the same exposure.
+    #[test]
+    fn shot_noise_weighs_bright_samples_less() {
+        let noise = Noise {
+            read: 2.0,
+            shot: 1.0,
+        };
+        let (_, p) = fuse(
+            &[(vec![Some([10.0f32; 3]), Some([200.0f32; 3])], 1.0)],
+            &noise,
+        );
+        assert!((f64::from(p[0]) - 4.0 / 14.0).abs() < 1e-6, "{p:?}");
+        assert!((f64::from(p[1]) - 4.0 / 204.0).abs() < 1e-6, "{p:?}");
     }
 }

@@ -108,10 +108,13 @@ pub struct Report {
     /// A session without a range map: how the shape was started from the images.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub initial_shape: Option<crate::fit::start::Start>,
-    /// `--robust huber|cauchy`: the loss, its last scale and reweighting (`rms` above is the
-    /// plain RMS over the final observations, `rms_weighted` the objective's).
+    /// `--robust huber|cauchy`: the loss, its last scale and reweighting.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub robust: Option<crate::fit::strategy::RobustFit>,
+    /// A robust fit: the robust objective's RMS (`rms` is then without the IRLS weights; over
+    /// fused exposures it is always noise-weighted, in one reference exposure's 8-bit units).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub rms_weighted: Option<f64>,
 }
 
 /// `report.json`'s `calibration_standard_error` (see `fit::problem::covariance`): standard

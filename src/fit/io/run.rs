@@ -180,6 +180,7 @@ pub fn fit_session_keeping_start(
         holdout: holdout_of(&loaded, options),
         initial_shape: loaded.start.clone(),
         robust: fitted.robust,
+        rms_weighted: fitted.rms_weighted,
     };
     super::report::write(&report, out)?;
     Ok((report, fitted.as_commanded))
