@@ -3,6 +3,7 @@
 //! See ARCHITECTURE.md for the map of modules and their invariants.
 
 pub mod camera;
+pub mod bench;
 pub mod capture;
 pub mod config;
 pub mod doctor;

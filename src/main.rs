@@ -60,6 +60,10 @@ enum Command {
     Render(cmd::render::RenderArgs),
     /// Export a fit: glTF 2.0 (mesh and PBR textures), PLY points, or PNG maps.
     Export(cmd::render::ExportArgs),
+    /// Speed against error: each solver (ours, the paper's BDCG and alternation) on synthetic
+    /// scenes of several sizes; bench.json, a table and PNG + SVG plots in --out.
+    #[command(long_about = cmd::bench::BENCH_HELP)]
+    Bench(cmd::bench::BenchArgs),
     /// Benchmark both reflectance solvers on a synthetic scene (or a given session).
     #[command(hide = true)]
     FitBench(FitBenchArgs),
@@ -331,6 +335,7 @@ fn main() -> anyhow::Result<()> {
         Command::Render(args) => cmd::render::render(args),
         Command::Export(args) => cmd::render::export(args),
         Command::FitBench(args) => fit_bench(args),
+        Command::Bench(args) => cmd::bench::bench(args),
         Command::Doctor { config } => doctor(config),
     }
 }

@@ -322,12 +322,43 @@ async fn dashboard_renders_in_headless_chromium() {
         "{dom}"
     );
     assert!(dom.contains("held-out rms "), "the evidence of #2: {dom}");
-    // Its speed-against-error curve: the report's (seconds, rms) history as a line.
+    // Its speed-against-error curve: the report's (seconds, rms) history as a line with a
+    // point per iteration record, its axes labelled with their units.
     assert!(
         dom.contains("<polyline") && text_of(&dom, "curve").is_empty(),
         "curve drawn:\n{dom}"
     );
-    assert!(dom.contains(" s</div>") && dom.contains(": rms "), "{dom}");
+    let parsed = serde_json::from_str::<serde_json::Value>(&report).expect("report");
+    let records = parsed["history"].as_array().expect("history").len();
+    assert!(records >= 3, "a fit of several iterations: {report}");
+    let curve = &dom[dom.find("<polyline").expect("polyline")..];
+    let curve = &curve[..curve.find("</svg>").expect("the curve's svg ends")];
+    let points = curve
+        .split("points=\"")
+        .nth(1)
+        .and_then(|p| p.split('"').next())
+        .expect("polyline points");
+    assert_eq!(
+        points.split_whitespace().count(),
+        records,
+        "one point per iteration record: {curve}"
+    );
+    assert!(
+        points
+            .split_whitespace()
+            .all(|xy| xy.split(',').all(|c| c.parse::<f64>().is_ok_and(f64::is_finite))),
+        "{points}"
+    );
+    assert_eq!(curve.matches("<circle").count(), records, "{curve}");
+    assert!(
+        dom.contains("wall time of the solve (s)") && dom.contains("RMS (8-bit units)"),
+        "axis titles with units: {dom}"
+    );
+    assert!(
+        dom.contains(&format!("in {} iterations over ", parsed["iterations"]))
+            && dom.contains(": rms "),
+        "{dom}"
+    );
 
     // The page at a desktop and a phone width, and the whole page with the figures further
     // down in a tall window.

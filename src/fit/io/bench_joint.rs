@@ -10,19 +10,21 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
-use super::load::load_session;
+use super::load::{load_session, Loaded};
 use crate::fit::linear::SolveStatus;
 use crate::fit::minimize::bdcg::solve_bdcg;
 use crate::fit::minimize::{
-    solve_reflectance, solve_shape, Control, IterationRecord, Recorder, Silent, Summary,
+    solve_reflectance, solve_shape, Control, IterationRecord, Outcome, Recorder, ShapeSolution,
+    Silent, Solution, Summary,
 };
-use crate::fit::observations::{retain_usable, smoothed, with_geometry};
+use crate::fit::observations::{retain_usable, smoothed, with_geometry, Observations, ShapeMaps};
 use crate::fit::options::{Method, Options, SolverKind};
 use crate::fit::problem::{
     interior, BasisSet, RangePrior, ReflectanceProblem, ShadingTable, ShapeProblem, Weights,
 };
 use crate::fit::strategy::{IMAGE_SIGMA, RANGE_SIGMA_MM, SMOOTHING_PASSES};
 use crate::fit::FitError;
+use crate::geometry::Calibration;
 
 /// BDCG runs at most this many times the LM's time to its target.
 pub const BDCG_TIME_FACTOR: f64 = 20.0;
@@ -82,7 +84,8 @@ pub struct JointBenchReport {
     pub peak_memory_mb: f64,
 }
 
-fn seconds_to(history: &[IterationRecord], target: f64) -> f64 {
+/// Seconds of the first record at or below `target` RMS (NaN: never).
+pub fn seconds_to(history: &[IterationRecord], target: f64) -> f64 {
     history
         .iter()
         .find(|r| r.rms <= target)
@@ -101,43 +104,130 @@ pub fn peak_memory_mb() -> f64 {
         .map_or(f64::NAN, |kb| kb / 1024.0)
 }
 
+/// What both joint solvers start from, as `fit --estimate full` makes it: the interior pixels
+/// with the range map smoothed inside the mask ([`SMOOTHING_PASSES`]) and the observations
+/// still usable under it, the lights as commanded. `btfrig bench` starts every solver here.
+pub struct JointStart {
+    /// The observations of the start.
+    pub observations: Observations,
+    /// The smoothed range map (the start shape).
+    pub start: ShapeMaps,
+    /// Mask and range map as recorded (the range prior's measurement).
+    pub recorded: ShapeMaps,
+    /// The calibration in force (the lights as commanded).
+    pub in_force: Calibration,
+}
+
+/// The shape problem of a [`JointStart`] with its start distances and range prior.
+pub struct JointProblem<'a> {
+    /// The problem.
+    pub problem: ShapeProblem<'a>,
+    /// The start distances.
+    pub lambda0: Vec<f64>,
+    /// The range map as a weak measurement.
+    pub prior: RangePrior,
+}
+
+impl JointStart {
+    /// The start of `loaded`.
+    pub fn new(loaded: &Loaded) -> JointStart {
+        let start = smoothed(&loaded.maps, SMOOTHING_PASSES);
+        let observations =
+            retain_usable(&with_geometry(&interior(&loaded.observations), &start)).0;
+        JointStart {
+            observations,
+            start,
+            recorded: loaded.maps.clone(),
+            in_force: loaded.manifest.calibration,
+        }
+    }
+
+    /// The reflectance fit (`options.solver`, one specular basis) with the shape and lights of
+    /// the start, as one stage of `rec`.
+    pub fn reflectance(
+        &self,
+        options: &Options,
+        rec: &mut Recorder<'_>,
+        control: &Control,
+    ) -> Result<(Solution, Outcome), FitError> {
+        let shading = ShadingTable::new(&self.observations);
+        let problem = ReflectanceProblem {
+            obs: &self.observations,
+            shading: &shading,
+        };
+        solve_reflectance(&problem, &BasisSet::generic(1), options, rec, control)
+    }
+
+    /// The shape problem over the start's observations.
+    pub fn problem(&self) -> Result<JointProblem<'_>, FitError> {
+        let problem = ShapeProblem::new(&self.observations, &self.start, &self.in_force)?;
+        let lambda0 = problem.lambda_from(&self.start)?;
+        let prior = RangePrior::new(
+            problem.lambda_from(&self.recorded)?,
+            IMAGE_SIGMA,
+            RANGE_SIGMA_MM,
+        );
+        Ok(JointProblem {
+            problem,
+            lambda0,
+            prior,
+        })
+    }
+}
+
+impl JointProblem<'_> {
+    /// The paper's BDCG from `set` and the lights in force, as one stage of `rec`, stopped only
+    /// by convergence to zero decrease or by `limit` (from now): a benchmark lets it run.
+    pub fn bdcg(
+        &self,
+        set: &BasisSet,
+        in_force: &Calibration,
+        options: &Options,
+        limit: Duration,
+        rec: &mut Recorder<'_>,
+    ) -> Result<(ShapeSolution, Outcome), FitError> {
+        solve_bdcg(
+            &self.problem,
+            set,
+            in_force,
+            &self.lambda0,
+            Some(&self.prior),
+            &Options {
+                max_iterations: usize::MAX,
+                function_tolerance: 0.0,
+                ..options.clone()
+            },
+            rec,
+            &Control::unlimited().with_time_limit(Some(limit)),
+        )
+    }
+}
+
 /// Run the benchmark on `session` (which needs a range map; synthetic sessions with range
 /// noise and calibration error are the point).
 pub fn bench_joint(session: &Path, max_iterations: usize) -> Result<JointBenchReport, FitError> {
     let setup = Instant::now();
     let loaded = load_session(session, &|| {})?;
     // The start `fit` uses: interior pixels with the smoothed range map's geometry.
-    let start = smoothed(&loaded.maps, SMOOTHING_PASSES);
-    let obs = retain_usable(&with_geometry(&interior(&loaded.observations), &start)).0;
-    let in_force = loaded.manifest.calibration;
+    let joint = JointStart::new(&loaded);
+    let in_force = joint.in_force;
     let options = Options {
         max_iterations,
         ..Options::default()
     };
     let unlimited = Control::unlimited();
-    let shading = ShadingTable::new(&obs);
-    let problem = ReflectanceProblem {
-        obs: &obs,
-        shading: &shading,
-    };
     let mut silent = Silent;
     let mut rec = Recorder::new(&mut silent);
     let start_options = Options {
         solver: SolverKind::VarPro,
         ..options.clone()
     };
-    let (refl, _) = solve_reflectance(
-        &problem,
-        &BasisSet::generic(1),
-        &start_options,
-        &mut rec,
-        &unlimited,
-    )?;
-    let relit = obs;
-    let sp = ShapeProblem::new(&relit, &start, &in_force)?;
-    let lambda0 = sp.lambda_from(&start)?;
-    let prior = RangePrior::new(sp.lambda_from(&loaded.maps)?, IMAGE_SIGMA, RANGE_SIGMA_MM);
+    let (refl, _) = joint.reflectance(&start_options, &mut rec, &unlimited)?;
+    let relit = &joint.observations;
+    let jp = joint.problem()?;
+    let (sp, lambda0, prior) = (&jp.problem, &jp.lambda0, &jp.prior);
     let setup_seconds = setup.elapsed().as_secs_f64();
+
     let eval_pass_seconds = {
         let (np, n) = (relit.pixel_count(), refl.set.len());
         let anchored = refl.set.anchored();
@@ -149,7 +239,7 @@ pub fn bench_joint(session: &Path, max_iterations: usize) -> Result<JointBenchRe
                 sp.pass(
                     &anchored,
                     &in_force,
-                    &lambda0,
+                    lambda0,
                     value,
                     &refl.weights,
                     &mut w,
@@ -164,11 +254,11 @@ pub fn bench_joint(session: &Path, max_iterations: usize) -> Result<JointBenchRe
     let mut silent = Silent;
     let mut rec = Recorder::new(&mut silent);
     let (lm_sol, outcome) = solve_shape(
-        &sp,
+        sp,
         &refl.set,
         &in_force,
-        &lambda0,
-        Some(&prior),
+        lambda0,
+        Some(prior),
         &options,
         &mut rec,
         &unlimited,
@@ -179,19 +269,12 @@ pub fn bench_joint(session: &Path, max_iterations: usize) -> Result<JointBenchRe
     let limit = BDCG_TIME_FACTOR * lm_to_target.max(lm.wall_seconds.min(1.0));
     let mut silent = Silent;
     let mut rec = Recorder::new(&mut silent);
-    let (_, outcome) = solve_bdcg(
-        &sp,
+    let (_, outcome) = jp.bdcg(
         &refl.set,
         &in_force,
-        &lambda0,
-        Some(&prior),
-        &Options {
-            max_iterations: usize::MAX,
-            function_tolerance: 0.0,
-            ..options
-        },
+        &options,
+        Duration::from_secs_f64(limit),
         &mut rec,
-        &Control::unlimited().with_time_limit(Some(Duration::from_secs_f64(limit))),
     )?;
     let bd = Summary::assemble(Method::Bdcg, outcome, &rec);
     let bd_to_target = seconds_to(&bd.history, target);

@@ -47,6 +47,9 @@ pub struct IterationRecord {
     pub rms: f64,
     /// Stage of the fit the record belongs to (0: the first).
     pub stage: usize,
+    /// Evaluation passes over the observations so far in the whole fit (the machine-free
+    /// clock of `btfrig bench`).
+    pub passes: usize,
 }
 
 /// Receives one record per iteration (for logs and progress bars).
@@ -172,6 +175,7 @@ impl<'o> Recorder<'o> {
             seconds: self.seconds(),
             rms: self.rms(cost),
             stage: self.stage.unwrap_or(0),
+            passes: self.passes,
         };
         self.history.push(r);
         self.observer.iteration(&r);
