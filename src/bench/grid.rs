@@ -39,7 +39,7 @@ pub enum Frames {
     /// The default plan: heights 1, 2, 3 x 35 angles less 3 occluding: 102 (the paper's 4.2).
     Paper102,
     /// Every height 0..5 x 54 angles (-132.5..132.5 in 5 degree steps): 324, the paper's 4.3
-    /// (6 heights x 54 positions).
+    /// (6 heights x 54 positions), the 4 occluding ones included.
     All324,
     /// The test grid: heights 2 and 3 x 6 angles: 12.
     Tiny12,
@@ -118,6 +118,20 @@ impl SceneSpec {
         plan.heights = heights.to_vec();
         (plan.start_deg, plan.stop_deg, plan.step_deg) = (start, stop, step);
         config.validate()?;
+        if self.frames == Frames::All324 {
+            // The paper's 6 x 54 whole: the 4 positions of height 1 whose bulb passes in front
+            // of the object are taken too (a synthetic frame does not show the bulb).
+            let skipped = crate::rig::plan::Plan::from_config(&config)
+                .map_err(crate::synth::SynthError::from)?
+                .skipped;
+            config.plan.force_include = skipped
+                .iter()
+                .map(|s| crate::config::PositionRef {
+                    height: s.height,
+                    angle_deg: s.angle_deg,
+                })
+                .collect();
+        }
         Ok(config)
     }
 }

@@ -43,10 +43,15 @@ pub struct BenchArgs {
     /// The short grid (3 small scenes, under 2 minutes) instead of the full one.
     #[arg(long)]
     quick: bool,
+    /// The test's grid (two ~1k-pixel scenes, seconds): to try the machinery.
+    #[arg(long, hide = true, conflicts_with = "quick")]
+    tiny: bool,
 }
 
 pub fn bench(args: BenchArgs) -> anyhow::Result<()> {
-    let grid = if args.quick {
+    let grid = if args.tiny {
+        Grid::tiny()
+    } else if args.quick {
         Grid::quick()
     } else {
         Grid::full()
