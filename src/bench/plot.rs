@@ -235,9 +235,10 @@ impl Figure for Curves<'_> {
                 .y_desc(self.y.label())
                 .x_label_formatter(&|v| short(*v))
                 .y_label_formatter(&|v| short(*v))
+                .y_labels(40)
                 .label_style((FONT, 13))
                 .axis_desc_style((FONT, 14))
-                .light_line_style(RGBColor(235, 235, 235))
+                .light_line_style(RGBColor(242, 242, 242))
                 .draw()
                 .map_err(|e| e.to_string())?;
             for (k, solver) in SOLVERS.iter().enumerate() {
@@ -266,10 +267,10 @@ impl Figure for Curves<'_> {
             }
             chart
                 .configure_series_labels()
-                .position(SeriesLabelPosition::UpperRight)
+                .position(SeriesLabelPosition::LowerRight)
                 .background_style(WHITE.mix(0.85))
                 .border_style(RGBColor(150, 150, 150))
-                .label_font((FONT, 12))
+                .label_font((FONT, 13))
                 .draw()
                 .map_err(|e| e.to_string())?;
         }
@@ -310,9 +311,10 @@ impl Figure for Growth<'_> {
             .y_desc("seconds to within 1% of the final RMS (log)")
             .x_label_formatter(&|v| format!("{v:.1e}"))
             .y_label_formatter(&|v| short(*v))
+            .y_labels(40)
             .label_style((FONT, 14))
             .axis_desc_style((FONT, 15))
-            .light_line_style(RGBColor(235, 235, 235))
+            .light_line_style(RGBColor(242, 242, 242))
             .draw()
             .map_err(|e| e.to_string())?;
         for (k, solver) in SOLVERS.iter().enumerate() {

@@ -51,7 +51,7 @@ impl Solver {
     pub fn label(self) -> &'static str {
         match self {
             Solver::Ours => "ours (VarPro + LM-PCG, full fit)",
-            Solver::Bdcg => "paper's BDCG (joint)",
+            Solver::Bdcg => "paper's BDCG (all parameters)",
             Solver::Alternation => "paper's alternation (reflectance only)",
         }
     }
