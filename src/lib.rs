@@ -2,8 +2,8 @@
 //!
 //! See ARCHITECTURE.md for the map of modules and their invariants.
 
-pub mod camera;
 pub mod bench;
+pub mod camera;
 pub mod capture;
 pub mod config;
 pub mod doctor;

@@ -214,9 +214,13 @@ impl Grid {
         use Pixels::*;
         Grid {
             name: "quick",
-            scenes: [(Small5k, Sparse34), (Small5k, Paper102), (Paper35k, Sparse34)]
-                .map(|(p, f)| SceneSpec::new(p, f))
-                .to_vec(),
+            scenes: [
+                (Small5k, Sparse34),
+                (Small5k, Paper102),
+                (Paper35k, Sparse34),
+            ]
+            .map(|(p, f)| SceneSpec::new(p, f))
+            .to_vec(),
             time_limit: TimeLimit {
                 factor: 2.0,
                 min_seconds: 2.0,

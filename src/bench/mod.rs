@@ -258,8 +258,15 @@ mod tests {
                 let mut it = runs
                     .iter()
                     .filter(|r| r["scene"] == spec.name.as_str() && r["solver"] == s.name());
-                let r = it.next().unwrap_or_else(|| panic!("{} {}", spec.name, s.name()));
-                assert!(it.next().is_none(), "one run of {} on {}", s.name(), spec.name);
+                let r = it
+                    .next()
+                    .unwrap_or_else(|| panic!("{} {}", spec.name, s.name()));
+                assert!(
+                    it.next().is_none(),
+                    "one run of {} on {}",
+                    s.name(),
+                    spec.name
+                );
                 r
             };
             for s in SOLVERS {
@@ -280,7 +287,10 @@ mod tests {
                 ] {
                     finite(r, key);
                 }
-                assert!(finite(r, "pixels") > 500.0 && finite(r, "passes") > 0.0, "{r}");
+                assert!(
+                    finite(r, "pixels") > 500.0 && finite(r, "passes") > 0.0,
+                    "{r}"
+                );
                 assert!(finite(r, "rms") < finite(r, "rms_initial"), "{r}");
                 let curve = r["curve"].as_array().expect("curve");
                 assert!(curve.len() >= 2, "{r}");
@@ -349,7 +359,10 @@ mod tests {
                 assert!(img.width() >= 500 && share > 0.01, "{name}: {share}");
             } else {
                 let svg = String::from_utf8(bytes).expect("utf-8");
-                assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"), "{name}");
+                assert!(
+                    svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"),
+                    "{name}"
+                );
                 assert!(svg.contains("<polyline") || svg.contains("<path"), "{name}");
                 assert!(svg.contains("ours (VarPro + LM-PCG"), "{name}: legend");
             }

@@ -124,7 +124,11 @@ pub fn draw_all(report: &BenchReport, out: &Path) -> Result<Vec<String>, BenchEr
     for (stem, x, y) in [
         ("rms_vs_seconds", XAxis::Seconds, YAxis::Rms),
         ("rms_vs_passes", XAxis::Passes, YAxis::Rms),
-        ("normal_error_vs_seconds", XAxis::Seconds, YAxis::NormalError),
+        (
+            "normal_error_vs_seconds",
+            XAxis::Seconds,
+            YAxis::NormalError,
+        ),
         ("light_error_vs_seconds", XAxis::Seconds, YAxis::LightError),
     ] {
         files.extend(write_both(&Curves { report, x, y }, out, stem)?);
@@ -151,7 +155,9 @@ fn short(v: f64) -> String {
 fn log_range(values: impl Iterator<Item = f64>, pad: f64) -> (f64, f64) {
     let (lo, hi) = values
         .filter(|v| v.is_finite() && *v > 0.0)
-        .fold((f64::INFINITY, 0.0f64), |(lo, hi), v| (lo.min(v), hi.max(v)));
+        .fold((f64::INFINITY, 0.0f64), |(lo, hi), v| {
+            (lo.min(v), hi.max(v))
+        });
     if !lo.is_finite() {
         return (1.0, 10.0);
     }
@@ -195,9 +201,7 @@ impl Figure for Curves<'_> {
             self.report.grid.name,
             self.report.threads
         );
-        let area = root
-            .titled(&title, (FONT, 22))
-            .map_err(|e| e.to_string())?;
+        let area = root.titled(&title, (FONT, 22)).map_err(|e| e.to_string())?;
         let panels = area.split_evenly(self.grid());
         for (scene, panel) in self.report.scenes.iter().zip(&panels) {
             let runs: Vec<_> = self.report.runs_of(&scene.name).collect();
@@ -289,7 +293,12 @@ impl Figure for Growth<'_> {
     }
 
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), String> {
-        let sizes = || self.report.runs.iter().map(|r| (r.pixels * r.frames) as f64);
+        let sizes = || {
+            self.report
+                .runs
+                .iter()
+                .map(|r| (r.pixels * r.frames) as f64)
+        };
         let (x_lo, x_hi) = log_range(sizes(), 1.6);
         let (y_lo, y_hi) = log_range(self.report.runs.iter().map(|r| r.seconds_to_1pct), 1.6);
         let mut chart = ChartBuilder::on(root)
@@ -318,7 +327,12 @@ impl Figure for Growth<'_> {
             .draw()
             .map_err(|e| e.to_string())?;
         for (k, solver) in SOLVERS.iter().enumerate() {
-            let Some(s) = self.report.scaling.iter().find(|s| s.solver == solver.name()) else {
+            let Some(s) = self
+                .report
+                .scaling
+                .iter()
+                .find(|s| s.solver == solver.name())
+            else {
                 continue;
             };
             let colour = COLOURS[k];
@@ -331,7 +345,11 @@ impl Figure for Growth<'_> {
                 }
             };
             let label = if s.law.exponent.is_finite() {
-                format!("{}: t ∝ (pixels x frames)^{:.2}", solver.label(), s.law.exponent)
+                format!(
+                    "{}: t ∝ (pixels x frames)^{:.2}",
+                    solver.label(),
+                    s.law.exponent
+                )
             } else {
                 format!("{}: too few points for an exponent", solver.label())
             };

@@ -168,7 +168,10 @@ pub fn run_scene(
     let load_seconds = t.elapsed().as_secs_f64();
     let joint = JointStart::new(&loaded);
     let rel = loaded.manifest.truth.as_deref().ok_or_else(|| {
-        FitError::Data(format!("{}: the session has no ground truth", dir.display()))
+        FitError::Data(format!(
+            "{}: the session has no ground truth",
+            dir.display()
+        ))
     })?;
     let obs = &loaded.observations;
     let truth = read_truth(dir, rel, obs.width, obs.height)?;
@@ -199,7 +202,10 @@ pub fn run_scene(
         curve,
         Some(seconds),
     ));
-    progress(&format!("{}: alternation (at most {seconds:.0} s)", spec.name));
+    progress(&format!(
+        "{}: alternation (at most {seconds:.0} s)",
+        spec.name
+    ));
     let (summary, curve) = alternation(&joint, limit, &scorer)?;
     runs.push(RunReport::of(
         Solver::Alternation,

@@ -344,9 +344,9 @@ async fn dashboard_renders_in_headless_chromium() {
         "one point per iteration record: {curve}"
     );
     assert!(
-        points
-            .split_whitespace()
-            .all(|xy| xy.split(',').all(|c| c.parse::<f64>().is_ok_and(f64::is_finite))),
+        points.split_whitespace().all(|xy| xy
+            .split(',')
+            .all(|c| c.parse::<f64>().is_ok_and(f64::is_finite))),
         "{points}"
     );
     assert_eq!(curve.matches("<circle").count(), records, "{curve}");

@@ -132,8 +132,7 @@ impl JointStart {
     /// The start of `loaded`.
     pub fn new(loaded: &Loaded) -> JointStart {
         let start = smoothed(&loaded.maps, SMOOTHING_PASSES);
-        let observations =
-            retain_usable(&with_geometry(&interior(&loaded.observations), &start)).0;
+        let observations = retain_usable(&with_geometry(&interior(&loaded.observations), &start)).0;
         JointStart {
             observations,
             start,
