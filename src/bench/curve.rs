@@ -23,7 +23,8 @@ pub struct CurvePoint {
     pub stage: usize,
     /// Wall seconds since the solve began.
     pub seconds: f64,
-    /// Evaluation passes over the observations so far.
+    /// Evaluation passes over the observations so far (within a stage spread over its
+    /// records, [`spread_passes`]).
     pub passes: usize,
     /// RMS (8-bit units) of the stage's objective.
     pub rms: f64,
@@ -151,5 +152,57 @@ impl TruthCurve {
                 }
             })
             .collect()
+    }
+}
+
+/// Spread each stage's evaluation passes over its records, in proportion to the records'
+/// order: the minimisers count a stage's passes once, at its end, so a record carries the
+/// count of the stages before it. `total` is the whole solve's. An approximation within a
+/// stage (exact at every stage's end); counting per iteration in `fit::minimize` would make it
+/// exact.
+pub fn spread_passes(curve: &mut [CurvePoint], total: usize) {
+    let mut a = 0;
+    while a < curve.len() {
+        let stage = curve[a].stage;
+        let b = (a..curve.len())
+            .find(|&i| curve[i].stage != stage)
+            .unwrap_or(curve.len());
+        let (p0, p1) = (
+            curve[a].passes as f64,
+            curve.get(b).map_or(total, |p| p.passes) as f64,
+        );
+        let n = (b - a) as f64;
+        for (k, p) in curve[a..b].iter_mut().enumerate() {
+            p.passes = (p0 + (p1 - p0) * (k + 1) as f64 / n).round() as usize;
+        }
+        a = b;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn point(stage: usize, passes: usize) -> CurvePoint {
+        CurvePoint {
+            iteration: 0,
+            stage,
+            seconds: 0.0,
+            passes,
+            rms: 1.0,
+            normal_error_deg: 0.0,
+            light_error_mm: 0.0,
+        }
+    }
+
+    #[test]
+    fn spreads_each_stage_up_to_the_next_stages_count() {
+        // Stage 0: 4 records, 8 passes (counted when stage 1 began); stage 1: 2 records, 6 more.
+        let mut c: Vec<_> = [(0, 0), (0, 0), (0, 0), (0, 0), (1, 8), (1, 8)]
+            .map(|(s, p)| point(s, p))
+            .to_vec();
+        spread_passes(&mut c, 14);
+        let got: Vec<usize> = c.iter().map(|p| p.passes).collect();
+        assert_eq!(got, [2, 4, 6, 8, 11, 14]);
     }
 }

@@ -124,9 +124,10 @@ impl RunReport {
         solver: Solver,
         scene: &SceneReport,
         summary: &Summary,
-        curve: Vec<CurvePoint>,
+        mut curve: Vec<CurvePoint>,
         limit: Option<f64>,
     ) -> RunReport {
+        super::curve::spread_passes(&mut curve, summary.passes);
         let last = curve.last();
         RunReport {
             solver: solver.name(),
