@@ -28,16 +28,21 @@ use super::minimize::{
 use super::observations::{retain_usable, smoothed, with_geometry, Observations, ShapeMaps};
 use super::options::{Estimate, FitOptions, Method, Options};
 use super::problem::{
-    interior, BasisSet, CalibrationProblem, RangePrior, ReflectanceProblem, ShadingTable,
-    ShapeProblem,
+    interior, BasisSet, CalibrationProblem, GlobalsNormal, RangePrior, ReflectanceProblem,
+    ShadingTable, ShapeProblem,
 };
+use super::robust::{self, Loss};
 use super::shadows::drop_shadowed;
 use super::FitError;
 use crate::geometry::Calibration;
+use serde::Serialize;
 
 /// Selection rounds of the shape fit at most (measured at paper size: round 1 drops ~100,000
 /// of 6.8 M observations, round 2 ~30,000, round 3 ~1,000).
 pub const ROUNDS: usize = 3;
+/// Selection rounds of a shape fit with a robust loss at most (each after the first is one
+/// IRLS reweighting).
+pub const ROBUST_ROUNDS: usize = 5;
 /// Selection rounds of the calibration fit at most.
 pub const CALIBRATION_ROUNDS: usize = 2;
 /// Noise of one image channel the range prior is weighed against (8-bit units).
@@ -48,13 +53,17 @@ pub const RANGE_SIGMA_MM: f64 = 1.0;
 /// Passes of [`smoothed`] over the range map before a shape fit starts from it.
 pub const SMOOTHING_PASSES: usize = 3;
 /// The relative decrease at which the reflectance fit that starts a calibration or shape fit
-/// stops: its θ is refined with everything else next, so its tail is wasted work.
-pub const START_TOLERANCE: f64 = 1e-4;
-/// The relative decrease at which a shape round that is not the last stops: the next round
-/// re-selects the observations and fits again from its end, so its tail is wasted work. The
-/// last round runs to the fit's own tolerance; a loose round that drops nothing is followed by
-/// a tight one on the same observations (docs/estimator.md, "Selection rounds").
-pub const ROUND_TOLERANCE: f64 = 1e-4;
+/// stops (also on the extrapolated decrease): its θ is refined with everything else next, so
+/// its tail is wasted work. Under the commanded lights and the raw range normals its steps buy
+/// little (the paper vase: 10.95 to 10.48 in five iterations, which the shape fit's first step
+/// makes irrelevant), so it mostly stops at its first step (docs/estimator.md, "Loose stages").
+pub const START_TOLERANCE: f64 = 3e-2;
+/// The relative decrease at which a shape round that is not the last stops (also on the
+/// extrapolated decrease): the next round re-selects the observations and fits again from its
+/// end, so its tail is wasted work. The last round runs to the fit's own tolerance; a loose
+/// round that drops nothing is followed by a tight one on the same observations
+/// (docs/estimator.md, "Selection rounds" and "Loose stages").
+pub const ROUND_TOLERANCE: f64 = 1e-2;
 /// A re-selection that drops less than this share of a round's observations changes the
 /// problem too little for another loose round: the next round is the last, run to the fit's
 /// tolerance (the paper vase's first re-selection drops 1.7%, its second 0.05%; a third round
@@ -141,6 +150,28 @@ pub struct Fitted {
     pub shape: Option<ShapeFit>,
     /// `calibration` and `full`: the reflectance-only model with the lights as commanded.
     pub as_commanded: Option<AsCommanded>,
+    /// `full`: the globals' normal matrix at the final point over [`Fitted::observations`]
+    /// when the last shape round left one (the standard errors are computed from it).
+    pub normal: Option<GlobalsNormal>,
+    /// `full` with a robust loss: how IRLS ended.
+    pub robust: Option<RobustFit>,
+}
+
+/// How a robust fit's IRLS ended ([`crate::fit::robust`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct RobustFit {
+    /// The loss.
+    pub loss: Loss,
+    /// The robust scale of the last reweighting (8-bit units per channel).
+    pub sigma: f64,
+    /// Observations weighted below 1 by it (Cauchy: every one).
+    pub downweighted: usize,
+    /// Their mean weight.
+    pub mean_weight: f64,
+    /// Reweightings made (one per selection round after the first).
+    pub reweightings: usize,
+    /// The RMS of the weighted objective at the end (the report's `rms` is the plain one).
+    pub rms_weighted: Option<f64>,
 }
 
 /// Whether a stage's end stops the whole fit (cancel, time limit, budget, failure).
@@ -164,6 +195,16 @@ fn stage_options(options: &Options, rec: &Recorder<'_>, tolerance: f64) -> Optio
         function_tolerance: tolerance,
         ..options.clone()
     })
+}
+
+/// The options of a stage whose tail the next stage redoes (a reflectance start, a loose
+/// shape round): at `tolerance`, stopping on the extrapolated decrease too.
+fn loose(options: &Options, tolerance: f64) -> Options {
+    Options {
+        function_tolerance: options.function_tolerance.max(tolerance),
+        extrapolated_stop: true,
+        ..options.clone()
+    }
 }
 
 /// The outcome of a stage that could not run because the budget was spent.
@@ -200,6 +241,8 @@ pub fn fit(
                 observations: obs.clone(),
                 shape: None,
                 as_commanded: None,
+                normal: None,
+                robust: None,
             })
         }
         Estimate::Calibration => calibration(input, options, &solver, rec, control),
@@ -237,12 +280,7 @@ fn start(
     rec: &mut Recorder<'_>,
     control: &Control,
 ) -> Result<(Solution, Outcome), FitError> {
-    let tolerance = solver.function_tolerance.max(START_TOLERANCE);
-    let start = Options {
-        function_tolerance: tolerance,
-        ..solver.clone()
-    };
-    reflectance(obs, options, &start, rec, control)
+    reflectance(obs, options, &loose(solver, START_TOLERANCE), rec, control)
 }
 
 /// `obs` less its observations in cast shadows of the recorded shape, with `options.shadows`.
@@ -317,6 +355,8 @@ fn calibration(
         observations: current,
         shape: None,
         as_commanded: Some(as_commanded),
+        normal: None,
+        robust: None,
     })
 }
 
@@ -355,9 +395,11 @@ fn full(
     let mut nodes = Vec::new();
     let mut reference = None;
     let mut fitted_obs = None;
+    let mut normal = None;
+    let mut robust_fit: Option<RobustFit> = None;
     let start_stopped = interrupted(&outcome);
     let tight = solver.function_tolerance;
-    let loose = tight.max(ROUND_TOLERANCE);
+    let loose_round = loose(solver, ROUND_TOLERANCE);
     let mut round = 0;
     let mut damping: Option<f64> = None;
     // Whether the current round is the last: a round that drops nothing is final only once it
@@ -368,8 +410,12 @@ fn full(
             break;
         }
         round += 1;
-        let tolerance = if last { tight } else { loose };
-        let Some(mut stage) = stage_options(solver, rec, tolerance) else {
+        let (stage_solver, tolerance) = if last {
+            (solver, tight)
+        } else {
+            (&loose_round, loose_round.function_tolerance)
+        };
+        let Some(mut stage) = stage_options(stage_solver, rec, tolerance) else {
             outcome = budget_spent(solver, outcome.cost, &outcome);
             break;
         };
@@ -390,7 +436,7 @@ fn full(
             )),
             Anchor::NearestPoint(_) => None,
         };
-        let (ss, o) = solve_shape(
+        let (mut ss, o) = solve_shape(
             &sp,
             &solution.set,
             &calibration,
@@ -410,6 +456,12 @@ fn full(
         );
         method = Method::LmPcg;
         outcome = o;
+        // The nearest-point anchor rescales the point below: its normal matrix is not the
+        // final point's.
+        normal = ss
+            .final_normal
+            .take()
+            .filter(|_| matches!(input.anchor, Anchor::Range));
         damping = Some(ss.damping);
         calibration = ss.calibration;
         let mut lambda = ss.lambda;
@@ -428,11 +480,38 @@ fn full(
             FitError::Data("the fitted shape has a pixel without a normal".into())
         })?;
         solution = ss.solution;
-        let (mut next, mut dropped) = retain_usable(&at);
-        fitted_obs = Some(at);
         if stops(&outcome) || last {
+            fitted_obs = Some(at);
             break;
         }
+        // IRLS: the next round weighs each observation by its residual at this round's end.
+        let mut at = at;
+        let mut settled = true;
+        if options.robust != Loss::None {
+            let e2 = robust::squared_residuals(&at, &solution);
+            if let Some(rw) = robust::reweight(options.robust, &e2) {
+                let change = robust::change(&at.weight, &rw.weights);
+                settled = change < robust::SETTLED;
+                tracing::info!(
+                    round,
+                    sigma = rw.sigma,
+                    downweighted = rw.downweighted,
+                    change,
+                    "robust weights"
+                );
+                robust_fit = Some(RobustFit {
+                    loss: options.robust,
+                    sigma: rw.sigma,
+                    downweighted: rw.downweighted,
+                    mean_weight: rw.mean_weight,
+                    reweightings: robust_fit.map_or(1, |r: RobustFit| r.reweightings + 1),
+                    rms_weighted: None,
+                });
+                at.weight = rw.weights;
+            }
+        }
+        let (mut next, mut dropped) = retain_usable(&at);
+        fitted_obs = Some(at);
         // Shadows are re-tested once, on the first fitted shape: later rounds move the shape
         // by hundredths of a millimetre (the paper vase's second test dropped 0.02%), at
         // ~1.3 s a test.
@@ -446,16 +525,22 @@ fn full(
             dropped,
             "observations re-selected under the fitted shape"
         );
-        if dropped == 0 && tolerance <= tight {
+        if dropped == 0 && tolerance <= tight && settled {
             break;
         }
         // Few dropped: the next round is the last, to the tight tolerance (nothing dropped: the
-        // same observations once more).
-        last = (dropped as f64) < LAST_ROUND_DROP * current.len() as f64 || round + 1 >= ROUNDS;
+        // same observations once more); with a robust loss, once the weights have settled too.
+        let rounds = if options.robust == Loss::None {
+            ROUNDS
+        } else {
+            ROBUST_ROUNDS
+        };
+        last = ((dropped as f64) < LAST_ROUND_DROP * current.len() as f64 && settled)
+            || round + 1 >= rounds;
         current = next;
         lights_of_current = calibration;
     }
-    let Some(observations) = fitted_obs else {
+    let Some(mut observations) = fitted_obs else {
         // Stopped before a shape round: the reflectance start is the result.
         let groups = vec!["reflection", "weights"];
         return Ok(Fitted {
@@ -468,8 +553,21 @@ fn full(
             observations: current,
             shape: None,
             as_commanded: None,
+            normal: None,
+            robust: None,
         });
     };
+    // The report's RMS is the plain one over the final observations; the weighted objective's
+    // goes beside it.
+    if let Some(r) = robust_fit.as_mut() {
+        if !observations.weight.is_empty() {
+            r.rms_weighted = Some((outcome.cost / outcome.residuals as f64).sqrt());
+            outcome.cost = robust::squared_residuals(&observations, &solution)
+                .iter()
+                .sum();
+        }
+        observations.weight.clear();
+    }
     Ok(Fitted {
         solution,
         summary: Summary::assemble(method, outcome, rec),
@@ -491,5 +589,7 @@ fn full(
             fitted: shape,
         }),
         as_commanded: Some(as_commanded),
+        normal,
+        robust: robust_fit,
     })
 }

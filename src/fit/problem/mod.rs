@@ -19,9 +19,12 @@ pub mod shape;
 
 pub use bases::{BasisSet, Free, MAX_COLUMNS};
 pub use calibration::CalibrationProblem;
-pub use covariance::CalibrationErrors;
+pub use covariance::{CalibrationErrors, GlobalsNormal};
 pub use globals::{CalibrationBlock, MAX_K};
 pub use pixel::NormalEquations;
 pub use prior::RangePrior;
 pub use reflectance::{predict_fast, Mode, PassResult, ReflectanceProblem, ShadingTable};
 pub use shape::{interior, Reuse, ShapePass, ShapeProblem, Weights};
+
+#[cfg(test)]
+mod weighted_tests;
