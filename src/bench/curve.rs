@@ -81,6 +81,7 @@ impl TruthCurve {
             offsets: vec![0; pixels.pixels.len() + 1],
             frame_of: Vec::new(),
             rgb: Vec::new(),
+            weight: Vec::new(),
             counts: pixels.counts,
         };
         Ok(TruthCurve {
