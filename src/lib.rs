@@ -2,6 +2,7 @@
 //!
 //! See ARCHITECTURE.md for the map of modules and their invariants.
 
+pub mod bench;
 pub mod camera;
 pub mod capture;
 pub mod config;
