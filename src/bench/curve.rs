@@ -82,6 +82,7 @@ impl TruthCurve {
             frame_of: Vec::new(),
             rgb: Vec::new(),
             weight: Vec::new(),
+            precision: Vec::new(),
             counts: pixels.counts,
         };
         Ok(TruthCurve {
