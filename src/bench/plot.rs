@@ -169,6 +169,25 @@ fn log_range(values: impl Iterator<Item = f64>, pad: f64) -> (f64, f64) {
     (lo / pad, hi * pad)
 }
 
+/// Tick values for a log axis over `[lo, hi]`: 1, 2 and 5 times the powers of ten inside it,
+/// or 1, 1.5, 2, 3, 5 and 7 times them when that gives fewer than four (plotters' own log ticks label
+/// only the decades, so a range under a decade had one label or none).
+fn log_ticks(lo: f64, hi: f64) -> Vec<f64> {
+    let ticks = |multiples: &[f64]| -> Vec<f64> {
+        let (a, b) = (lo.log10().floor() as i32, hi.log10().ceil() as i32);
+        (a..=b)
+            .flat_map(|e| multiples.iter().map(move |m| m * 10f64.powi(e)))
+            .filter(|v| *v >= lo && *v <= hi)
+            .collect()
+    };
+    let coarse = ticks(&[1.0, 2.0, 5.0]);
+    if coarse.len() >= 4 {
+        coarse
+    } else {
+        ticks(&[1.0, 1.5, 2.0, 3.0, 5.0, 7.0])
+    }
+}
+
 /// One panel per scene, one curve per solver.
 struct Curves<'a> {
     report: &'a BenchReport,
@@ -231,7 +250,12 @@ impl Figure for Curves<'_> {
                 .margin(12)
                 .x_label_area_size(42)
                 .y_label_area_size(62)
-                .build_cartesian_2d(0.0..x_max, (y_lo..y_hi).log_scale())
+                .build_cartesian_2d(
+                    0.0..x_max,
+                    (y_lo..y_hi)
+                        .log_scale()
+                        .with_key_points(log_ticks(y_lo, y_hi)),
+                )
                 .map_err(|e| e.to_string())?;
             chart
                 .configure_mesh()
@@ -312,7 +336,14 @@ impl Figure for Growth<'_> {
             .margin(16)
             .x_label_area_size(48)
             .y_label_area_size(70)
-            .build_cartesian_2d((x_lo..x_hi).log_scale(), (y_lo..y_hi).log_scale())
+            .build_cartesian_2d(
+                (x_lo..x_hi)
+                    .log_scale()
+                    .with_key_points(log_ticks(x_lo, x_hi)),
+                (y_lo..y_hi)
+                    .log_scale()
+                    .with_key_points(log_ticks(y_lo, y_hi)),
+            )
             .map_err(|e| e.to_string())?;
         chart
             .configure_mesh()
@@ -379,5 +410,21 @@ impl Figure for Growth<'_> {
             .draw()
             .map_err(|e| e.to_string())?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::log_ticks;
+
+    #[test]
+    fn log_ticks_label_ranges_under_a_decade() {
+        assert_eq!(log_ticks(1.5, 12.0), vec![1.5, 2.0, 3.0, 5.0, 7.0, 10.0]);
+        let wide = log_ticks(0.1, 100.0);
+        assert_eq!(wide.len(), 10, "{wide:?}");
+        assert!(
+            (wide[1] - 0.2).abs() < 1e-12 && (wide[9] - 100.0).abs() < 1e-9,
+            "{wide:?}"
+        );
     }
 }
