@@ -83,6 +83,8 @@ impl TruthCurve {
             rgb: Vec::new(),
             weight: Vec::new(),
             precision: Vec::new(),
+            censored: Vec::new(),
+            bound: Vec::new(),
             counts: pixels.counts,
         };
         Ok(TruthCurve {

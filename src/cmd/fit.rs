@@ -255,6 +255,13 @@ pub struct FitOptionArgs {
     /// for almost nothing. Costs one to three more shape rounds. `estimate full` only.
     #[arg(long, value_enum, default_value = "none")]
     pub robust: RobustArg,
+    /// What a saturated sample becomes. `exclude` leaves it out (the paper's rule: on a glossy
+    /// object the highlights then come out too dark); `censored` keeps it as a lower bound, a
+    /// one-sided residual that counts only while the model is below the saturation level
+    /// (re-selected after every round). A bracketed capture (`[camera] exposures_s`) needs
+    /// neither for the samples one of its exposures has unsaturated.
+    #[arg(long, value_enum, default_value = "exclude")]
+    pub saturation: SaturationArg,
 }
 
 impl FitOptionArgs {
@@ -284,6 +291,10 @@ impl FitOptionArgs {
                 RobustArg::Huber => btfrig::fit::robust::Loss::Huber,
                 RobustArg::Cauchy => btfrig::fit::robust::Loss::Cauchy,
             },
+            saturation: match self.saturation {
+                SaturationArg::Exclude => btfrig::fit::censor::Saturation::Exclude,
+                SaturationArg::Censored => btfrig::fit::censor::Saturation::Censored,
+            },
             ..FitOptions::default()
         };
         if let Some(n) = self.max_iterations {
@@ -310,6 +321,13 @@ pub enum RobustArg {
     None,
     Huber,
     Cauchy,
+}
+
+/// `--saturation`.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum SaturationArg {
+    Exclude,
+    Censored,
 }
 
 /// `--falloff`.

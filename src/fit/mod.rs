@@ -16,6 +16,7 @@
 //! Architecture Invariant: only [`io`] touches files; nothing in `fit` knows tokio; no import
 //! points upwards (options <- problem <- minimize <- strategy <- io).
 
+pub mod censor;
 pub mod fixture;
 pub mod gauge;
 pub mod holdout;

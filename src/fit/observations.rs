@@ -5,7 +5,8 @@
 //! Built in two pure steps so that a session on disk ([`super::load`]) and an in-memory scene
 //! ([`super::fixture`]) go through the same code: [`Selection::new`] picks the pixels and, with
 //! the COMMANDED lights, the usable `(pixel, frame)` pairs ([`crate::model::usable`]); then
-//! [`Selection::assemble`] takes one sample per selected pair (a saturated sample is `None`).
+//! [`Selection::assemble`] takes one sample per selected pair (a saturated sample is `None`,
+//! or kept with its saturated channels as lower bounds: [`Observations::censored`]).
 //! Pixels with no range, no normal or no unsaturated usable observation are excluded and counted.
 
 use nalgebra::Vector3;
@@ -56,6 +57,9 @@ pub struct Counts {
     pub unusable_observations: usize,
     /// Usable observations left out because a channel was at or above saturation.
     pub saturated_observations: usize,
+    /// Saturated observations kept as lower bounds (`fit --saturation censored`,
+    /// [`crate::fit::censor`]); they are among `observations`, not `saturated_observations`.
+    pub censored_observations: usize,
     /// Usable observations left out because the object hides their lamp (a cast shadow of the
     /// fitted shape, [`crate::fit::shadows`]).
     pub shadowed_observations: usize,
@@ -89,6 +93,12 @@ pub struct Observations {
     /// with read noise only (a bracket fused into one observation has more,
     /// [`crate::fit::io::load`]); empty: every precision is 1.
     pub precision: Vec<f32>,
+    /// Which channels of each observation are lower bounds ([`crate::fit::censor`], `fit
+    /// --saturation censored`): bit `c` for a saturated channel `c`. Empty: nothing is censored.
+    pub censored: Vec<u8>,
+    /// The lower bound (the saturation level) of each censored channel; `rgb` holds its current
+    /// target there, `max(bound, model)` at the last re-targeting. Empty with `censored`.
+    pub bound: Vec<[f32; 3]>,
     /// What was excluded.
     pub counts: Counts,
 }
@@ -143,8 +153,11 @@ impl Observations {
         out.rgb.clear();
         out.weight.clear();
         out.precision.clear();
+        out.censored.clear();
+        out.bound.clear();
         let weighted = !self.weight.is_empty();
         let precise = !self.precision.is_empty();
+        let censored = !self.censored.is_empty();
         let mut emptied = 0;
         for (p, px) in self.pixels.iter().enumerate() {
             if !keep_pixel(p) {
@@ -159,6 +172,10 @@ impl Observations {
                 }
                 if precise {
                     out.precision.push(self.precision[k]);
+                }
+                if censored {
+                    out.censored.push(self.censored[k]);
+                    out.bound.push(self.bound[k]);
                 }
             }
             if drop_empty && out.frame_of.len() == before {
@@ -305,15 +322,17 @@ impl Selection {
     /// The second step: `samples[f][k]` is the linear RGB (8-bit units) of pixel
     /// `frame_pixels(f)[k]` in frame `f`, `None` if saturated. Panics if the shapes disagree.
     pub fn assemble(self, samples: Vec<Vec<Option<[f32; 3]>>>) -> Observations {
-        self.assemble_with_precision(samples, None)
+        self.assemble_with(samples, None, None)
     }
 
     /// [`Selection::assemble`] with each sample's precision (`precision[f][k]`, like
-    /// `samples`; see [`Observations::precision`]).
-    pub fn assemble_with_precision(
+    /// `samples`; see [`Observations::precision`]) and its censored channels (`censored[f][k]`,
+    /// see [`Observations::censored`]; a sample with one counts as saturated too).
+    pub fn assemble_with(
         self,
         samples: Vec<Vec<Option<[f32; 3]>>>,
         precision: Option<Vec<Vec<f32>>>,
+        censored: Option<Vec<Vec<u8>>>,
     ) -> Observations {
         assert_eq!(
             samples.len(),
@@ -326,26 +345,33 @@ impl Selection {
         );
         let np = self.pixels.len();
         let mut count = vec![0u32; np];
+        // Samples that are not bounds: a pixel without one is excluded, bounds and all (its
+        // weights would be held by bounds alone, which allow any value above them).
+        let mut exact = vec![0u32; np];
         let mut counts = self.counts;
+        let is_bound = |f: usize, i: usize| censored.as_ref().is_some_and(|c| c[f][i] != 0);
         for (f, s) in samples.iter().enumerate() {
             assert_eq!(
                 s.len(),
                 self.by_frame[f].len(),
                 "one sample per selected pixel"
             );
-            for (&p, v) in self.by_frame[f].iter().zip(s) {
+            for (i, (&p, v)) in self.by_frame[f].iter().zip(s).enumerate() {
                 match v {
                     Some(_) => count[p as usize] += 1,
                     None => counts.saturated_observations += 1,
                 }
+                if v.is_some() && !is_bound(f, i) {
+                    exact[p as usize] += 1;
+                }
             }
         }
-        // Renumber the pixels that keep at least one observation.
+        // Renumber the pixels that keep at least one exact observation.
         let mut new_index = vec![u32::MAX; np];
         let mut pixels = Vec::new();
         let mut offsets = vec![0u32];
         for p in 0..np {
-            if count[p] > 0 {
+            if exact[p] > 0 {
                 new_index[p] = pixels.len() as u32;
                 pixels.push(self.pixels[p]);
                 offsets.push(offsets[offsets.len() - 1] + count[p]);
@@ -362,10 +388,24 @@ impl Selection {
         } else {
             Vec::new()
         };
+        let (mut bounds, mut bound, mut weight) = if censored.is_some() {
+            (vec![0u8; total], vec![[0f32; 3]; total], vec![1f32; total])
+        } else {
+            (Vec::new(), Vec::new(), Vec::new())
+        };
         // Frames in order, so each pixel's list is sorted by frame.
         for (f, s) in samples.iter().enumerate() {
             for (i, (&p, v)) in self.by_frame[f].iter().zip(s).enumerate() {
+                if new_index[p as usize] == u32::MAX {
+                    if is_bound(f, i) {
+                        counts.saturated_observations += 1;
+                    }
+                    continue;
+                }
                 if let Some(v) = v {
+                    if is_bound(f, i) {
+                        counts.censored_observations += 1;
+                    }
                     let q = new_index[p as usize] as usize;
                     let k = cursor[q] as usize;
                     cursor[q] += 1;
@@ -373,6 +413,14 @@ impl Selection {
                     rgb[k] = *v;
                     if let Some(pr) = &precision {
                         prec[k] = pr[f][i];
+                    }
+                    if let Some(c) = &censored {
+                        bounds[k] = c[f][i];
+                        bound[k] = *v;
+                        // Held out of the first round ([`crate::fit::censor`]).
+                        if c[f][i] != 0 {
+                            weight[k] = 0.0;
+                        }
                     }
                 }
             }
@@ -387,8 +435,10 @@ impl Selection {
             offsets,
             frame_of,
             rgb,
-            weight: Vec::new(),
+            weight,
             precision: prec,
+            censored: bounds,
+            bound,
             counts,
         }
     }
@@ -578,6 +628,44 @@ pub fn sample_frame(
             Ok(Some(vals.map(|x| encoding.linear(x) as f32)))
         })
         .collect()
+}
+
+/// One frame's samples of its selected pixels (`None`: saturated, excluded).
+pub type FrameSamples = Vec<Option<[f32; 3]>>;
+
+/// [`sample_frame`] keeping the saturated samples as lower bounds: each sample's censored
+/// channels beside it ([`Observations::censored`]'s low bits), whose value is the linear
+/// saturation level.
+pub fn sample_frame_censored(
+    selection: &Selection,
+    f: usize,
+    raw: RawPixels<'_>,
+    encoding: &Encoding,
+) -> Result<(FrameSamples, Vec<u8>), NonFinite> {
+    let w = selection.width as usize;
+    let bound = encoding.linear(encoding.saturation) as f32;
+    selection.by_frame[f]
+        .iter()
+        .map(|&p| {
+            let px = &selection.pixels[p as usize];
+            let k = 3 * (px.v as usize * w + px.u as usize);
+            let vals = [raw.get(k), raw.get(k + 1), raw.get(k + 2)];
+            if vals.iter().any(|x| !x.is_finite()) {
+                return Err(NonFinite { u: px.u, v: px.v });
+            }
+            let mut mask = 0u8;
+            let rgb = std::array::from_fn(|c| {
+                if vals[c] >= encoding.saturation {
+                    mask |= 1 << c;
+                    bound
+                } else {
+                    encoding.linear(vals[c]) as f32
+                }
+            });
+            Ok((Some(rgb), mask))
+        })
+        .collect::<Result<Vec<_>, _>>()
+        .map(|v| v.into_iter().unzip())
 }
 
 /// The lights of a frame list as a vector (for kernels that index by frame).

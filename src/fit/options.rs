@@ -191,6 +191,9 @@ pub struct FitOptions {
     /// The loss of a `full` fit: least squares (`none`) or a robust loss by IRLS, one
     /// reweighting per selection round ([`crate::fit::robust`]).
     pub robust: super::robust::Loss,
+    /// What a saturated sample becomes: excluded (the paper's rule) or a lower bound, a
+    /// one-sided residual ([`crate::fit::censor`]).
+    pub saturation: super::censor::Saturation,
     /// Instead of a count: hold out every k-th of the usable frames (`floor(N / k)` frames,
     /// spread the same way; 0: none). The calibration loop's default (`[calibration_acceptance]
     /// holdout_every`), so that a refined calibration is judged on frames the fit never saw.
@@ -212,6 +215,7 @@ impl Default for FitOptions {
             falloff: None,
             shadows: true,
             robust: super::robust::Loss::None,
+            saturation: super::censor::Saturation::Exclude,
             holdout_every: 0,
         }
     }

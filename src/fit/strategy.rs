@@ -19,6 +19,7 @@
 //!
 //! The measurements behind each choice are in docs/estimator.md.
 
+use super::censor::{self, Retarget, CENSOR_ROUNDS};
 use super::gauge::{intensity_reference, scene_scale};
 use super::minimize::lm_pcg::solve_shape;
 use super::minimize::reflectance::solve_reflectance;
@@ -158,6 +159,39 @@ pub struct Fitted {
     /// A robust fit: the robust objective's RMS (the summary's is then without the IRLS
     /// weights).
     pub rms_weighted: Option<f64>,
+    /// Censored samples: how their re-selection ended.
+    pub censoring: Option<CensorFit>,
+}
+
+/// How the re-targeting of a fit's censored channels ended ([`crate::fit::censor`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct CensorFit {
+    /// Observations with a censored channel.
+    pub censored_observations: usize,
+    /// Their censored channels.
+    pub censored_channels: usize,
+    /// Of those, the ones the final model meets (at or above the bound).
+    pub satisfied_channels: usize,
+    /// The mean absolute change of their targets at the last re-targeting (8-bit units).
+    pub mean_shift: f64,
+    /// Re-targetings made (one per round).
+    pub retargetings: usize,
+    /// Whether the last re-targeting moved the targets by less than [`censor::SETTLED`].
+    pub settled: bool,
+}
+
+impl CensorFit {
+    /// `previous` updated by one re-targeting of `obs`, `None` when nothing is censored.
+    fn after(previous: Option<CensorFit>, obs: &Observations, r: Retarget) -> Option<CensorFit> {
+        (r.censored > 0).then(|| CensorFit {
+            censored_observations: obs.censored.iter().filter(|&&m| m != 0).count(),
+            censored_channels: r.censored,
+            satisfied_channels: r.satisfied,
+            mean_shift: r.mean_shift,
+            retargetings: previous.map_or(1, |p| p.retargetings + 1),
+            settled: r.settled(),
+        })
+    }
 }
 
 /// How a robust fit's IRLS ended ([`crate::fit::robust`]).
@@ -228,29 +262,16 @@ pub fn fit(
     options.validate()?;
     let solver = options.solver_options();
     let fitted = match options.estimate {
-        Estimate::Reflectance => {
-            let lit = unshadowed(input.observations, input.maps, options);
-            let obs = &lit;
-            let (solution, outcome) = reflectance(obs, options, &solver, rec, control)?;
-            Ok(Fitted {
-                solution,
-                summary: Summary::assemble(solver.solver.method(), outcome, rec),
-                calibration: input.in_force,
-                groups: vec!["reflection", "weights"],
-                rms_reflectance_only: None,
-                eta_reference_height: None,
-                observations: obs.clone(),
-                shape: None,
-                as_commanded: None,
-                normal: None,
-                robust: None,
-                rms_weighted: None,
-            })
-        }
+        Estimate::Reflectance => reflectance_only(input, options, &solver, rec, control),
         Estimate::Calibration => calibration(input, options, &solver, rec, control),
         Estimate::Full | Estimate::Auto => full(input, options, &solver, rec, control),
     }?;
-    Ok(plain(fitted))
+    // Censored observations are held out of the first round by an IRLS weight, not a loss.
+    Ok(if options.robust == Loss::None {
+        fitted
+    } else {
+        plain(fitted)
+    })
 }
 
 /// A fit with a robust loss reports the RMS without its IRLS weights over the final
@@ -276,10 +297,80 @@ fn plain(mut fitted: Fitted) -> Fitted {
     fitted
 }
 
-/// The reflectance fit over `obs` with its lights and geometry.
+/// `estimate reflectance`: the reflectance fit on every loaded observation, shape and lights
+/// as recorded; with censored samples, again from its end until their re-selection settles.
+fn reflectance_only(
+    input: &Input<'_>,
+    options: &FitOptions,
+    solver: &Options,
+    rec: &mut Recorder<'_>,
+    control: &Control,
+) -> Result<Fitted, FitError> {
+    let mut obs = unshadowed(input.observations, input.maps, options);
+    let set = BasisSet::generic(options.specular_bases);
+    let (mut solution, mut outcome) = reflectance_from(&obs, &set, solver, rec, control)?;
+    let mut censoring = None;
+    loop {
+        let targets = censor::settle(&mut obs, &solution);
+        censoring = CensorFit::after(censoring, &obs, targets);
+        let rounds = censoring.map_or(0, |c| c.retargetings);
+        log_retarget(rounds, &outcome, &targets);
+        if stops(&outcome) || targets.settled() || rounds >= CENSOR_ROUNDS {
+            break;
+        }
+        let Some(stage) = stage_options(solver, rec, solver.function_tolerance) else {
+            outcome = budget_spent(solver, outcome.cost, &outcome);
+            break;
+        };
+        (solution, outcome) = reflectance_from(&obs, &solution.set, &stage, rec, control)?;
+    }
+    Ok(Fitted {
+        solution,
+        summary: Summary::assemble(solver.solver.method(), outcome, rec),
+        calibration: input.in_force,
+        groups: vec!["reflection", "weights"],
+        rms_reflectance_only: None,
+        eta_reference_height: None,
+        observations: obs,
+        shape: None,
+        as_commanded: None,
+        normal: None,
+        robust: None,
+        rms_weighted: None,
+        censoring,
+    })
+}
+
+/// Log one re-targeting of the censored channels (none: nothing).
+fn log_retarget(round: usize, outcome: &Outcome, targets: &Retarget) {
+    if targets.censored > 0 {
+        tracing::info!(
+            round,
+            rms = (outcome.cost / outcome.residuals.max(1) as f64).sqrt(),
+            satisfied = targets.satisfied,
+            censored = targets.censored,
+            shift = targets.mean_shift,
+            "censored channels re-targeted"
+        );
+    }
+}
+
+/// The reflectance fit over `obs` with its lights and geometry, from the generic bases.
 fn reflectance(
     obs: &Observations,
     options: &FitOptions,
+    solver: &Options,
+    rec: &mut Recorder<'_>,
+    control: &Control,
+) -> Result<(Solution, Outcome), FitError> {
+    let set = BasisSet::generic(options.specular_bases);
+    reflectance_from(obs, &set, solver, rec, control)
+}
+
+/// The reflectance fit over `obs` with its lights and geometry, from `set`.
+fn reflectance_from(
+    obs: &Observations,
+    set: &BasisSet,
     solver: &Options,
     rec: &mut Recorder<'_>,
     control: &Control,
@@ -289,13 +380,7 @@ fn reflectance(
         obs,
         shading: &shading,
     };
-    solve_reflectance(
-        &problem,
-        &BasisSet::generic(options.specular_bases),
-        solver,
-        rec,
-        control,
-    )
+    solve_reflectance(&problem, set, solver, rec, control)
 }
 
 /// The reflectance start of a calibration or shape fit (tolerance [`START_TOLERANCE`]).
@@ -343,7 +428,13 @@ fn calibration(
     let reference = intensity_reference(&obs.frames.iter().map(|f| f.height).collect::<Vec<_>>())
         .map(|(r, _)| r);
     let start_stopped = interrupted(&outcome);
-    for round in 1..=CALIBRATION_ROUNDS {
+    let mut censoring = None;
+    let rounds = if obs.censored.is_empty() {
+        CALIBRATION_ROUNDS
+    } else {
+        CENSOR_ROUNDS
+    };
+    for round in 1..=rounds {
         if start_stopped {
             break;
         }
@@ -358,14 +449,21 @@ fn calibration(
         outcome = o;
         solution = fitted.solution;
         calibration = fitted.calibration;
-        let (next, dropped) = problem.reselect(&calibration);
+        let mut relit = problem.relit(&calibration);
+        let targets = censor::settle(&mut relit, &solution);
+        censoring = CensorFit::after(censoring, &relit, targets);
+        log_retarget(round, &outcome, &targets);
+        let (next, dropped) = if relit.censored.is_empty() {
+            problem.reselect(&calibration)
+        } else {
+            retain_usable(&relit)
+        };
         tracing::info!(
             round,
             dropped,
             "observations re-selected under the fitted lights"
         );
-        let relit = problem.relit(&calibration);
-        if stops(&outcome) || dropped == 0 || round == CALIBRATION_ROUNDS {
+        if stops(&outcome) || (dropped == 0 && targets.settled()) || round == rounds {
             current = relit;
             break;
         }
@@ -384,6 +482,7 @@ fn calibration(
         normal: None,
         robust: None,
         rms_weighted: None,
+        censoring,
     })
 }
 
@@ -424,6 +523,14 @@ fn full(
     let mut fitted_obs = None;
     let mut normal = None;
     let mut robust_fit: Option<RobustFit> = None;
+    let mut censoring = None;
+    let mut max_rounds = ROUNDS;
+    if options.robust != Loss::None {
+        max_rounds = max_rounds.max(ROBUST_ROUNDS);
+    }
+    if !current.censored.is_empty() {
+        max_rounds = max_rounds.max(CENSOR_ROUNDS);
+    }
     let start_stopped = interrupted(&outcome);
     let tight = solver.function_tolerance;
     let loose_round = loose(solver, ROUND_TOLERANCE);
@@ -507,14 +614,19 @@ fn full(
             FitError::Data("the fitted shape has a pixel without a normal".into())
         })?;
         solution = ss.solution;
-        if stops(&outcome) || last {
+        // Censored channels: re-targeted to this round's end. A last round whose targets
+        // moved is run again.
+        let mut at = at;
+        let targets = censor::settle(&mut at, &solution);
+        censoring = CensorFit::after(censoring, &at, targets);
+        log_retarget(round, &outcome, &targets);
+        if stops(&outcome) || (last && (targets.settled() || round >= max_rounds)) {
             fitted_obs = Some(at);
             break;
         }
+        let mut settled = targets.settled();
         // IRLS: the next round weighs each observation by its residual at this round's end.
-        let mut at = at;
-        let mut settled = true;
-        if options.robust != Loss::None {
+        if options.robust != Loss::None && !last {
             // Whitened by the noise weights, so the scale is in one reference exposure's units.
             let mut e2 = robust::squared_residuals(&at, &solution);
             for (k, v) in e2.iter_mut().enumerate() {
@@ -522,7 +634,7 @@ fn full(
             }
             if let Some(rw) = robust::reweight(options.robust, &e2) {
                 let change = robust::change(&at.weight, &rw.weights);
-                settled = change < robust::SETTLED;
+                settled &= change < robust::SETTLED;
                 tracing::info!(
                     round,
                     sigma = rw.sigma,
@@ -559,14 +671,11 @@ fn full(
             break;
         }
         // Few dropped: the next round is the last, to the tight tolerance (nothing dropped: the
-        // same observations once more); with a robust loss, once the weights have settled too.
-        let rounds = if options.robust == Loss::None {
-            ROUNDS
-        } else {
-            ROBUST_ROUNDS
-        };
-        last = ((dropped as f64) < LAST_ROUND_DROP * current.len() as f64 && settled)
-            || round + 1 >= rounds;
+        // same observations once more); with a robust loss or censored samples, once the
+        // weights and the released channels have settled too.
+        last = last
+            || ((dropped as f64) < LAST_ROUND_DROP * current.len() as f64 && settled)
+            || round + 1 >= max_rounds;
         current = next;
         lights_of_current = calibration;
     }
@@ -586,6 +695,7 @@ fn full(
             normal: None,
             robust: None,
             rms_weighted: None,
+            censoring: None,
         });
     };
     Ok(Fitted {
@@ -612,5 +722,6 @@ fn full(
         normal,
         robust: robust_fit,
         rms_weighted: None,
+        censoring,
     })
 }

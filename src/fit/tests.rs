@@ -4,12 +4,14 @@
 use std::path::{Path, PathBuf};
 use std::sync::{Mutex, OnceLock};
 
+use super::censor::Saturation;
 use super::fixture::{sphere, SphereSpec};
 use super::load::load_session;
 use super::minimize::reflectance::solve;
 use super::minimize::{Cancel, Control};
 use super::options::{Estimate, FitOptions, Options, SolverKind};
 use super::problem::{BasisSet, ReflectanceProblem, ShadingTable};
+use super::report::Report;
 use super::run::{fit_session, FitProgress};
 use super::FitError;
 use crate::config::{CalibrationError, Config, RangeNoiseKind, SceneKind};
@@ -200,13 +202,20 @@ fn calibration_loop_second_capture_uses_the_refined_calibration() {
 #[test]
 fn a_fit_that_lowers_its_rms_but_not_the_held_out_rms_is_rejected() {
     use crate::fit::holdout::HoldOut;
-    use crate::fit::load::load_session_holding_out;
+    use crate::fit::load::{load_session_with, LoadOptions};
     use crate::server::calibration::{history, in_force, open_store, record_fit};
     use crate::server::plausibility::Bounds;
     let dir = copy_of(small_vase_miscalibrated(), "spliced");
-    let held = load_session_holding_out(&dir, HoldOut::Every(8), None, &|| {})
-        .expect("load")
-        .held_out;
+    let held = load_session_with(
+        &dir,
+        &LoadOptions {
+            holdout: HoldOut::Every(8),
+            ..LoadOptions::default()
+        },
+        &|| {},
+    )
+    .expect("load")
+    .held_out;
     assert_eq!(held.len(), 12);
     let exact = Manifest::load(small_vase()).expect("exact session");
     edit_manifest(&dir, |m| {
@@ -887,15 +896,20 @@ fn fit_options_from_json_deny_unknown_fields() {
 }
 
 /// A glossy small vase (exact calibration and range) whose highlights saturate at its
-/// reference exposure (3 s: radiance x3 in 8 bits), captured once with that exposure alone and
-/// once bracketed `[3, 0.75, 0.1875]`: the bracket's unsaturated exposures are fused
-/// (`fit::io::load::fuse`) into the observations the single exposure loses, and its `s` and
-/// `rho` come within 2% of the truth. The single exposure's errors are printed (the note of
-/// the HDR issue quotes them); on btfrig's own model they stay small, because the samples left
-/// around a clipped highlight still pin an exact lobe.
+/// reference exposure (2 s: radiance x2 in 8 bits; 35% of the samples clip), fitted three ways:
+/// that exposure with the saturated samples excluded (the paper's rule), the same exposure with
+/// them censored (lower bounds, `fit::censor`), and bracketed `[2, 0.5, 0.125]`, whose
+/// unsaturated exposures are fused (`fit::io::load::fuse`) into the observations the single
+/// exposure loses. The errors of `s`, `rho` and the specular-only image against the truth are
+/// printed (the HDR issue's note quotes them). Expectations: censored within 5% and its
+/// objective minimised to the truth's level; bracketed within 2% and its highlights nearer
+/// the truth than the excluded fit's. On btfrig's own model the excluded fit is not clearly
+/// off (the samples left around a clipped highlight still pin an exact lobe), and the censored
+/// one's specular image is worse than it: a bound leaves the weights free above it
+/// (docs/estimator.md, "Saturated samples").
 #[test]
-fn a_bracket_recovers_the_highlights_a_single_exposure_clips() {
-    let fit = |exposures: Vec<f64>, name: &str| {
+fn a_bracket_or_censored_samples_recover_the_highlights_a_single_exposure_clips() {
+    let fit = |exposures: Vec<f64>, saturation: Saturation, name: &str| {
         let dir = scratch(name);
         let mut config = small_vase_config(CalibrationError::None);
         config.camera.exposures_s = exposures;
@@ -904,29 +918,61 @@ fn a_bracket_recovers_the_highlights_a_single_exposure_clips() {
         let options = FitOptions {
             estimate: Estimate::Reflectance,
             images: false,
+            saturation,
             ..FitOptions::default()
         };
         let out = scratch(&format!("{name}-fit"));
         fit_session(&dir, &out, &options, &|_| {}, &Cancel::new()).expect("fit")
     };
-    let single = fit(vec![3.0], "glossy-single");
-    let bracket = fit(vec![3.0, 0.75, 0.1875], "glossy-bracket");
-    let (ts, tb) = (
-        single.truth.as_ref().expect("truth"),
-        bracket.truth.as_ref().expect("truth"),
+    let single = fit(vec![2.0], Saturation::Exclude, "glossy-single");
+    let censored = fit(vec![2.0], Saturation::Censored, "glossy-censored");
+    let bracket = fit(
+        vec![3.0, 0.75, 0.1875],
+        Saturation::Exclude,
+        "glossy-bracket",
     );
-    println!(
-        "single: rho {:?} s {:?}, {} saturated, {} observations; bracket: rho {:?} s {:?}, {} \
-         saturated, {} observations, rms {}",
-        ts.rho_relative_error,
-        ts.s_relative_error,
-        single.counts.saturated_observations,
-        single.counts.observations,
-        tb.rho_relative_error,
-        tb.s_relative_error,
-        bracket.counts.saturated_observations,
-        bracket.counts.observations,
-        bracket.rms
+    let truth = |r: &Report| r.truth.clone().expect("truth");
+    let (ts, tc, tb) = (truth(&single), truth(&censored), truth(&bracket));
+    for (name, r, t) in [
+        ("excluded", &single, &ts),
+        ("censored", &censored, &tc),
+        ("bracket", &bracket, &tb),
+    ] {
+        println!(
+            "{name}: rho {:.4} s {:.4} specular image rms {:.3}; {} saturated, {} censored, {} \
+             observations, rms {:.4} (at truth {:.4}), {} iterations, censoring {:?}",
+            t.rho_relative_error[0],
+            t.s_relative_error[0],
+            t.specular_image_rms,
+            r.counts.saturated_observations,
+            r.counts.censored_observations,
+            r.counts.observations,
+            r.rms,
+            t.rms_at_truth,
+            r.iterations,
+            r.censoring
+        );
+    }
+    // Kept as bounds but for the pixels without an unsaturated sample.
+    assert!(
+        censored.counts.censored_observations > single.counts.saturated_observations / 2,
+        "the censored fit keeps what the excluded one drops: {:?}",
+        censored.counts
+    );
+    assert_eq!(
+        censored.counts.censored_observations + censored.counts.saturated_observations,
+        single.counts.saturated_observations
+    );
+    let c = censored.censoring.expect("censoring reported");
+    assert!(c.settled && c.satisfied_channels > 0, "{c:?}");
+    assert!(tc.rho_relative_error[0] < 0.05, "{tc:?}");
+    assert!(tc.s_relative_error[0] < 0.05, "{tc:?}");
+    // The censored objective is minimised at least as well as the truth meets it.
+    assert!(
+        censored.rms <= tc.rms_at_truth * 1.01,
+        "rms {} vs {} at the truth",
+        censored.rms,
+        tc.rms_at_truth
     );
     assert!(
         single.counts.saturated_observations > 1000,
@@ -940,6 +986,12 @@ fn a_bracket_recovers_the_highlights_a_single_exposure_clips() {
     );
     assert!(tb.rho_relative_error[0] < 0.02, "{tb:?}");
     assert!(tb.s_relative_error[0] < 0.02, "{tb:?}");
+    assert!(
+        tb.specular_image_rms < ts.specular_image_rms / 4.0,
+        "bracket {} vs excluded {}",
+        tb.specular_image_rms,
+        ts.specular_image_rms
+    );
     // Noise-weighted, the RMS is the reference exposure's noise (sigma 2, quantised).
     assert!(
         (bracket.rms / tb.expected_rms_at_truth - 1.0).abs() < 0.05,

@@ -20,9 +20,11 @@ use std::path::{Path, PathBuf};
 use nalgebra::{Matrix3x4, Vector3};
 use rayon::prelude::*;
 
+use crate::fit::censor::Saturation;
 use crate::fit::holdout::{choose, Candidate, HoldOut};
 use crate::fit::observations::{
-    sample_frame, Encoding, FrameInfo, Observations, RawPixels, Selection, ShapeMaps,
+    sample_frame, sample_frame_censored, Encoding, FrameInfo, FrameSamples, NonFinite,
+    Observations, RawPixels, Selection, ShapeMaps,
 };
 use crate::fit::FitError;
 use crate::geometry::{Calibration, Camera, Falloff};
@@ -30,9 +32,6 @@ use crate::model::Light;
 use crate::session::format::{FrameRecord, Manifest};
 use crate::session::npy::Array;
 use crate::session::store::verify_frame;
-
-/// One frame's samples of its selected pixels (`None`: saturated).
-type FrameSamples = Vec<Option<[f32; 3]>>;
 
 /// A loaded session, ready for [`super::problem::ShadingTable::new`].
 #[derive(Debug, Clone)]
@@ -101,22 +100,42 @@ impl Decoded {
 /// Load `dir`: manifest, mask, range and every frame (in parallel); `frame_done` is called once
 /// per frame read (for progress).
 pub fn load_session(dir: &Path, frame_done: &(dyn Fn() + Sync)) -> Result<Loaded, FitError> {
-    load_session_holding_out(dir, HoldOut::Frames(0), None, frame_done)
+    load_session_with(dir, &LoadOptions::default(), frame_done)
 }
 
-/// [`load_session`] with the frames `holdout` says kept out of the observations (and out of
-/// the start from the images), chosen by [`crate::fit::holdout::choose`] among the frames not
-/// flagged occluded; they are in [`Loaded::held_out`]. `falloff`, if
-/// given, replaces the fall-off model of the session's calibration in force (`fit --falloff`),
-/// for the start from the images too.
-pub fn load_session_holding_out(
+/// What [`load_session_with`] changes from the session as recorded.
+#[derive(Debug, Clone, Copy)]
+pub struct LoadOptions {
+    /// The frames kept out of the observations (`fit --holdout`).
+    pub holdout: HoldOut,
+    /// If given, replaces the fall-off model of the session's calibration in force
+    /// (`fit --falloff`), for the start from the images too.
+    pub falloff: Option<Falloff>,
+    /// What a saturated sample becomes (`fit --saturation`).
+    pub saturation: Saturation,
+}
+
+impl Default for LoadOptions {
+    fn default() -> LoadOptions {
+        LoadOptions {
+            holdout: HoldOut::Frames(0),
+            falloff: None,
+            saturation: Saturation::Exclude,
+        }
+    }
+}
+
+/// [`load_session`] as `options` say: the frames `options.holdout` says are kept out of the
+/// observations (and out of the start from the images), chosen by
+/// [`crate::fit::holdout::choose`] among the frames not flagged occluded, are in
+/// [`Loaded::held_out`].
+pub fn load_session_with(
     dir: &Path,
-    holdout: HoldOut,
-    falloff: Option<Falloff>,
+    options: &LoadOptions,
     frame_done: &(dyn Fn() + Sync),
 ) -> Result<Loaded, FitError> {
     let mut manifest = Manifest::load(dir)?;
-    if let Some(f) = falloff {
+    if let Some(f) = options.falloff {
         manifest.calibration.falloff = f;
     }
     let cam = &manifest.camera;
@@ -160,7 +179,7 @@ pub fn load_session_holding_out(
             angle_deg: f.angle_deg.unwrap_or(f64::NAN),
         })
         .collect();
-    let held = choose(&candidates, holdout.count(candidates.len()))?;
+    let held = choose(&candidates, options.holdout.count(candidates.len()))?;
     let held_out: Vec<FrameRecord> = held.iter().map(|&p| records[p].clone()).collect();
     let records: Vec<&FrameRecord> = (0..records.len())
         .filter(|p| held.binary_search(p).is_err())
@@ -198,8 +217,8 @@ pub fn load_session_holding_out(
         || records
             .iter()
             .any(|r| !r.bracket.is_empty() || exposure_gain(&manifest, r) != 1.0);
-    type Decoded = (usize, u8, FrameSamples, Option<Vec<f32>>);
-    let decoded: Vec<Decoded> = records
+    type Taken = (usize, u8, FrameSamples, Option<Vec<f32>>, Vec<u8>);
+    let decoded: Vec<Taken> = records
         .par_iter()
         .enumerate()
         .map(|(f, record)| {
@@ -214,18 +233,34 @@ pub fn load_session_holding_out(
                 }
             }
             let encoding = encoding_for(&manifest, depth);
-            let mut samples =
-                sample_frame(&selection, f, frame.raw(), &encoding).map_err(|nf| {
-                    FitError::FramePixel {
-                        file: dir.join(&record.file),
-                        u: nf.u,
-                        v: nf.v,
-                        why: "sample is NaN or infinite".into(),
+            let take = |frame: &Decoded, file: &str, gain: f64| -> Result<Exposure, FitError> {
+                let bad = |nf: NonFinite| FitError::FramePixel {
+                    file: dir.join(file),
+                    u: nf.u,
+                    v: nf.v,
+                    why: "sample is NaN or infinite".into(),
+                };
+                let (mut samples, censored) = match options.saturation {
+                    Saturation::Exclude => (
+                        sample_frame(&selection, f, frame.raw(), &encoding).map_err(bad)?,
+                        Vec::new(),
+                    ),
+                    Saturation::Censored => {
+                        sample_frame_censored(&selection, f, frame.raw(), &encoding).map_err(bad)?
                     }
-                })?;
-            let gain = exposure_gain(&manifest, record);
-            scale(&mut samples, gain);
-            let mut exposures = vec![(samples, gain)];
+                };
+                scale(&mut samples, gain);
+                Ok(Exposure {
+                    samples,
+                    censored,
+                    gain,
+                })
+            };
+            let mut exposures = vec![take(
+                &frame,
+                &record.file,
+                exposure_gain(&manifest, record),
+            )?];
             for b in &record.bracket {
                 let rec = FrameRecord {
                     file: b.file.clone(),
@@ -245,30 +280,21 @@ pub fn load_session_holding_out(
                         ),
                     });
                 }
-                let mut s = sample_frame(&selection, f, frame.raw(), &encoding).map_err(|nf| {
-                    FitError::FramePixel {
-                        file: dir.join(&b.file),
-                        u: nf.u,
-                        v: nf.v,
-                        why: "sample is NaN or infinite".into(),
-                    }
-                })?;
-                let g = exposure_gain(&manifest, &rec);
-                scale(&mut s, g);
-                exposures.push((s, g));
+                exposures.push(take(&frame, &b.file, exposure_gain(&manifest, &rec))?);
             }
-            let (samples, precision) = if weighed {
-                let (s, p) = fuse(&exposures, &noise);
-                (s, Some(p))
+            let (samples, precision, censored) = if weighed {
+                let (s, p, c) = fuse(&exposures, &noise);
+                (s, Some(p), c)
             } else {
-                (exposures.swap_remove(0).0, None)
+                let e = exposures.swap_remove(0);
+                (e.samples, None, e.censored)
             };
             frame_done();
-            Ok((f, depth, samples, precision))
+            Ok((f, depth, samples, precision, censored))
         })
         .collect::<Result<_, FitError>>()?;
     let depth = decoded[0].1;
-    if let Some((f, d, _, _)) = decoded.iter().find(|(_, d, _, _)| *d != depth) {
+    if let Some((f, d, ..)) = decoded.iter().find(|(_, d, ..)| *d != depth) {
         return Err(FitError::Frame {
             file: dir.join(&records[*f].file),
             why: format!(
@@ -278,10 +304,17 @@ pub fn load_session_holding_out(
         });
     }
     let encoding = encoding_for(&manifest, depth);
-    let (samples, precision): (Vec<FrameSamples>, Vec<Option<Vec<f32>>>) =
-        decoded.into_iter().map(|(_, _, s, p)| (s, p)).unzip();
-    let precision = weighed.then(|| precision.into_iter().flatten().collect());
-    let observations = selection.assemble_with_precision(samples, precision);
+    let mut samples = Vec::with_capacity(decoded.len());
+    let mut precision = Vec::with_capacity(decoded.len());
+    let mut censored = Vec::with_capacity(decoded.len());
+    for (_, _, s, p, c) in decoded {
+        samples.push(s);
+        precision.extend(p);
+        censored.push(c);
+    }
+    let precision = weighed.then_some(precision);
+    let censored = (options.saturation == Saturation::Censored).then_some(censored);
+    let observations = selection.assemble_with(samples, precision, censored);
     if observations.is_empty() {
         return Err(FitError::Data(format!(
             "{}: no usable observation: {}",
@@ -331,36 +364,64 @@ impl Noise {
     }
 }
 
-/// One observation per pixel from a frame's exposures (each `(samples, gain)`, on the
-/// reference scale, `None` where saturated): the inverse-variance mean of its unsaturated
-/// exposures, and its precision relative to one reference exposure with read noise only. A
-/// sample `x = g v` of raw value `v` has variance `g² (read² + shot v)`, so weight
-/// `read² / (g² (read² + shot v))`: a short exposure (`g > 1`) counts for less, a long one for
-/// more, and the fused residual's weighted square is, up to a constant, the sum of the
-/// exposures' own. Saturated in every exposure: `None` (excluded, as a single exposure's).
-pub fn fuse(exposures: &[(FrameSamples, f64)], noise: &Noise) -> (FrameSamples, Vec<f32>) {
-    let n = exposures.first().map_or(0, |(s, _)| s.len());
+/// One exposure of a frame, on the reference exposure's scale.
+#[derive(Debug, Clone)]
+pub struct Exposure {
+    /// Its samples (`None`: saturated, excluded).
+    pub samples: FrameSamples,
+    /// Each sample's censored channels ([`Observations::censored`]); empty: none.
+    pub censored: Vec<u8>,
+    /// The factor onto the reference scale ([`exposure_gain`]).
+    pub gain: f64,
+}
+
+/// One observation per pixel from a frame's exposures: the inverse-variance mean of its
+/// unsaturated exposures, its precision relative to one reference exposure with read noise
+/// only, and its censored channels. A sample `x = g v` of raw value `v` has variance
+/// `g² (read² + shot v)`, so weight `read² / (g² (read² + shot v))`: a short exposure (`g > 1`)
+/// counts for less, a long one for more, and the fused residual's weighted square is, up to a
+/// constant, the sum of the exposures' own. Saturated in every exposure: the shortest
+/// exposure's censored sample when they are kept (its bound is the highest), else `None`
+/// (excluded, as a single exposure's).
+pub fn fuse(exposures: &[Exposure], noise: &Noise) -> (FrameSamples, Vec<f32>, Vec<u8>) {
+    let n = exposures.first().map_or(0, |e| e.samples.len());
+    let keeps_bounds = exposures.iter().any(|e| !e.censored.is_empty());
     let r2 = noise.read * noise.read;
-    (0..n)
+    let weight = |x: &[f32; 3], g: f64| {
+        let raw = x.iter().map(|&c| f64::from(c)).sum::<f64>() / (3.0 * g);
+        r2 / (g * g * (r2 + noise.shot * raw.max(0.0)))
+    };
+    let mut censored = Vec::with_capacity(if keeps_bounds { n } else { 0 });
+    let (samples, precision) = (0..n)
         .map(|i| {
             let (mut sum, mut total) = ([0.0f64; 3], 0.0f64);
-            for (samples, g) in exposures {
-                if let Some(x) = samples[i] {
-                    let raw = x.iter().map(|&c| f64::from(c)).sum::<f64>() / (3.0 * g);
-                    let w = r2 / (g * g * (r2 + noise.shot * raw.max(0.0)));
-                    for (acc, &c) in sum.iter_mut().zip(&x) {
-                        *acc += w * f64::from(c);
+            let mut bound: Option<(&Exposure, [f32; 3])> = None;
+            for e in exposures {
+                let Some(x) = e.samples[i] else { continue };
+                if e.censored.get(i).is_some_and(|&m| m != 0) {
+                    if bound.is_none_or(|(b, _)| e.gain > b.gain) {
+                        bound = Some((e, x));
                     }
-                    total += w;
+                    continue;
                 }
+                let w = weight(&x, e.gain);
+                for (acc, &c) in sum.iter_mut().zip(&x) {
+                    *acc += w * f64::from(c);
+                }
+                total += w;
             }
-            if total > 0.0 {
-                (Some(sum.map(|v| (v / total) as f32)), total as f32)
-            } else {
-                (None, 0.0)
+            let (sample, precision, mask) = match bound {
+                _ if total > 0.0 => (Some(sum.map(|v| (v / total) as f32)), total as f32, 0),
+                Some((e, x)) => (Some(x), weight(&x, e.gain) as f32, e.censored[i]),
+                None => (None, 0.0, 0),
+            };
+            if keeps_bounds {
+                censored.push(mask);
             }
+            (sample, precision)
         })
-        .unzip()
+        .unzip();
+    (samples, precision, censored)
 }
 
 /// The factor that puts frame `f`'s linear samples on the scale of the session's reference
@@ -563,6 +624,41 @@ mod fuse_tests {
 
     /// Read noise only: each exposure weighs `1 / g²`; the fused value is their weighted mean;
     /// a saturated exposure drops out; saturated in all, the observation is gone.
+    fn plain(samples: FrameSamples, gain: f64) -> Exposure {
+        Exposure {
+            samples,
+            censored: Vec::new(),
+            gain,
+        }
+    }
+
+    /// Kept as bounds, a sample saturated in the reference exposure is fused from the
+    /// exposures that are not; one saturated in every exposure is the shortest exposure's
+    /// bound, with its censored channels and its precision.
+    #[test]
+    fn a_sample_saturated_in_every_exposure_is_the_shortest_ones_bound() {
+        let noise = Noise {
+            read: 2.0,
+            shot: 0.0,
+        };
+        let reference = Exposure {
+            samples: vec![Some([255.0, 80.0, 80.0]), Some([255.0, 255.0, 90.0])],
+            censored: vec![0b001, 0b011],
+            gain: 1.0,
+        };
+        let short = Exposure {
+            samples: vec![Some([400.0, 84.0, 84.0]), Some([1020.0, 1020.0, 92.0])],
+            censored: vec![0, 0b011],
+            gain: 4.0,
+        };
+        let (fused, precision, censored) = fuse(&[reference, short], &noise);
+        assert_eq!(censored, vec![0, 0b011]);
+        assert_eq!(fused[0], Some([400.0, 84.0, 84.0]));
+        assert!((f64::from(precision[0]) - 1.0 / 16.0).abs() < 1e-6);
+        assert_eq!(fused[1], Some([1020.0, 1020.0, 92.0]));
+        assert!((f64::from(precision[1]) - 1.0 / 16.0).abs() < 1e-6);
+    }
+
     #[test]
     fn exposures_fuse_by_inverse_variance() {
         let noise = Noise {
@@ -571,7 +667,9 @@ mod fuse_tests {
         };
         let reference = vec![Some([100.0f32; 3]), None, None];
         let short = vec![Some([104.0f32; 3]), Some([300.0f32; 3]), None];
-        let (fused, precision) = fuse(&[(reference, 1.0), (short, 4.0)], &noise);
+        let (fused, precision, censored) =
+            fuse(&[plain(reference, 1.0), plain(short, 4.0)], &noise);
+        assert!(censored.is_empty());
         let w = 1.0 / 16.0;
         let mean = (100.0 + w * 104.0) / (1.0 + w);
         assert!((f64::from(fused[0].expect("fused")[0]) - mean).abs() < 1e-4);
@@ -588,8 +686,8 @@ mod fuse_tests {
             read: 2.0,
             shot: 1.0,
         };
-        let (_, p) = fuse(
-            &[(vec![Some([10.0f32; 3]), Some([200.0f32; 3])], 1.0)],
+        let (_, p, _) = fuse(
+            &[plain(vec![Some([10.0f32; 3]), Some([200.0f32; 3])], 1.0)],
             &noise,
         );
         assert!((f64::from(p[0]) - 4.0 / 14.0).abs() < 1e-6, "{p:?}");

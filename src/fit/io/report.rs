@@ -115,6 +115,10 @@ pub struct Report {
     /// fused exposures it is always noise-weighted, in one reference exposure's 8-bit units).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub rms_weighted: Option<f64>,
+    /// `--saturation censored` with saturated samples: how the re-selection of the censored
+    /// channels ended.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub censoring: Option<crate::fit::strategy::CensorFit>,
 }
 
 /// `report.json`'s `calibration_standard_error` (see `fit::problem::covariance`): standard

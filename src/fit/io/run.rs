@@ -8,7 +8,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use super::images;
-use super::load::{load_session_holding_out, read_frame, Loaded};
+use super::load::{load_session_with, read_frame, LoadOptions, Loaded};
 use super::report::{bases_of, CalibrationStandardError, HeldOutFrame, Holdout, Report};
 use super::truth::{compare, read_truth, shape_errors, Truth};
 use crate::fit::minimize::{Cancel, Control, IterationRecord, Recorder, Solution, Termination};
@@ -49,7 +49,12 @@ pub fn fit_session_keeping_start(
 ) -> Result<(Report, Option<AsCommanded>), FitError> {
     let start = Instant::now();
     options.validate()?;
-    let loaded = load_session_holding_out(session, options.held_out(), options.falloff, &|| {})?;
+    let load = LoadOptions {
+        holdout: options.held_out(),
+        falloff: options.falloff,
+        saturation: options.saturation,
+    };
+    let loaded = load_session_with(session, &load, &|| {})?;
     let load_seconds = start.elapsed().as_secs_f64();
     let mut warnings: Vec<String> = loaded
         .skipped_frames
@@ -181,6 +186,7 @@ pub fn fit_session_keeping_start(
         initial_shape: loaded.start.clone(),
         robust: fitted.robust,
         rms_weighted: fitted.rms_weighted,
+        censoring: fitted.censoring,
     };
     super::report::write(&report, out)?;
     Ok((report, fitted.as_commanded))

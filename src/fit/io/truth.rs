@@ -10,13 +10,13 @@ use std::path::Path;
 use nalgebra::Vector3;
 use serde::Serialize;
 
-use crate::fit::gauge;
 use crate::fit::linear::SolveStatus;
 use crate::fit::observations::Observations;
 use crate::fit::problem::{BasisSet, Free, Mode, ReflectanceProblem, ShadingTable};
 use crate::fit::FitError;
+use crate::fit::{censor, gauge};
 use crate::geometry::Camera;
-use crate::model::{Basis, SurfacePoint};
+use crate::model::{predict, shading, Basis, SurfacePoint};
 use crate::session::npy::Array;
 use crate::synth::TruthManifest;
 
@@ -57,6 +57,9 @@ pub struct TruthReport {
     /// Median over pixels and RGB of `|w / k - w_true| / w_true` of the diffuse (albedo)
     /// weights (`k` as for `eta_error_max`).
     pub albedo_relative_error_median: f64,
+    /// The RMS of the specular-only image against the truth's over the fitted pixels under
+    /// every frame that lights them, saturated samples included (8-bit units per channel).
+    pub specular_image_rms: f64,
     /// Pixels compared.
     pub pixels: usize,
     /// `estimate full`: the shape's errors before and after the fit.
@@ -270,15 +273,17 @@ pub fn compare(
     weights: &[f64],
     rms: f64,
 ) -> TruthReport {
-    let true_obs = truth.true_observations(obs, camera);
+    let mut true_obs = truth.true_observations(obs, camera);
+    let mut tset = truth.basis_set();
+    let nt = tset.len();
+    let mut tw = truth.pixel_weights(obs);
+    // Censored channels count as the truth meets them.
+    censor::retarget_by(&mut true_obs, &tset, &tw);
     let shading = ShadingTable::new(&true_obs);
     let problem = ReflectanceProblem {
         obs: &true_obs,
         shading: &shading,
     };
-    let mut tset = truth.basis_set();
-    let nt = tset.len();
-    let mut tw = truth.pixel_weights(obs);
     let np = obs.pixel_count();
     let mut scratch = vec![0.0; tw.len()];
     let mut status = vec![SolveStatus::default(); np];
@@ -342,7 +347,51 @@ pub fn compare(
         rho_relative_error: rho_err,
         s_relative_error: s_err,
         albedo_relative_error_median: median(albedo),
+        specular_image_rms: specular_image_rms(&true_obs, &tset, &tw, obs, set, weights),
         pixels: np,
         shape: None,
     }
+}
+
+/// The RMS (8-bit units per channel) of the estimate's specular-only image (its specular
+/// bases under its lights and geometry) against the truth's (`true_obs`, `tset`, `tw`), over
+/// every frame that lights a pixel of `obs` under the truth, so saturated samples count whether
+/// the fit kept them or not: how well the highlights came out.
+/// The product of a weight and its basis colour is gauge-invariant, so both sides are in the
+/// data's units.
+fn specular_image_rms(
+    true_obs: &Observations,
+    tset: &BasisSet,
+    tw: &[f64],
+    obs: &Observations,
+    set: &BasisSet,
+    weights: &[f64],
+) -> f64 {
+    let specular_only = |s: &BasisSet| -> Vec<Basis> {
+        s.bases
+            .iter()
+            .map(|b| Basis {
+                diffuse: Vector3::zeros(),
+                ..*b
+            })
+            .collect()
+    };
+    let (fb, tb) = (specular_only(set), specular_only(tset));
+    let (n, nt) = (set.len(), tset.len());
+    let (mut sum, mut count) = (0.0, 0usize);
+    for p in 0..obs.pixel_count() {
+        let (w, wt) = (&weights[p * n..(p + 1) * n], &tw[p * nt..(p + 1) * nt]);
+        let (pt, tpt) = (&obs.pixels[p].point, &true_obs.pixels[p].point);
+        for (frame, true_frame) in obs.frames.iter().zip(&true_obs.frames) {
+            let (l, tl) = (&frame.light, &true_frame.light);
+            if !shading(&tpt.n, &tpt.x, &tpt.camera, &tl.position).usable() {
+                continue;
+            }
+            let fitted = predict(pt, l, &fb, w).rgb;
+            let truth = predict(tpt, tl, &tb, wt).rgb;
+            sum += (fitted - truth).norm_squared();
+            count += 3;
+        }
+    }
+    (sum / count.max(1) as f64).sqrt()
 }
