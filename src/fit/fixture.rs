@@ -6,7 +6,7 @@
 use nalgebra::Vector3;
 use rayon::prelude::*;
 
-use super::observations::{FrameInfo, Observations, Selection, ShapeMaps};
+use super::observations::{pixel_geometry, FrameInfo, Observations, Selection, ShapeMaps};
 use super::problem::BasisSet;
 use crate::geometry::{Camera, Falloff};
 use crate::model::{predict, Basis, Light};
@@ -35,6 +35,14 @@ pub struct SphereSpec {
     pub specular: usize,
     /// RNG seed.
     pub seed: u64,
+    /// The first glaze's `rho` instead of its default (-45).
+    pub rho: Option<f64>,
+    /// One albedo and one specular weight everywhere (a texture-less object).
+    pub uniform: bool,
+    /// Radiance factor before noise and clipping (an exposure: above 1 the highlights clip).
+    pub gain: f64,
+    /// `(height index, position)` of every lamp instead of the rings of `lamp_heights`.
+    pub lights: Option<Vec<(usize, Vector3<f64>)>>,
 }
 
 impl SphereSpec {
@@ -51,6 +59,10 @@ impl SphereSpec {
             sigma: 2.0,
             specular: 1,
             seed,
+            rho: None,
+            uniform: false,
+            gain: 1.0,
+            lights: None,
         }
     }
 
@@ -67,6 +79,10 @@ impl SphereSpec {
             sigma: 2.0,
             specular: 1,
             seed,
+            rho: None,
+            uniform: false,
+            gain: 1.0,
+            lights: None,
         }
     }
 }
@@ -88,20 +104,28 @@ pub struct Synthetic {
 
 /// True bases of the fixture: generic diffuse plus one or two glazes.
 pub fn truth_bases(specular: usize) -> BasisSet {
+    truth_bases_with(specular, None)
+}
+
+/// [`truth_bases`] with the first glaze's `rho` replaced by `rho`.
+fn truth_bases_with(specular: usize, rho: Option<f64>) -> BasisSet {
     let mut set = BasisSet::generic(specular);
     let glazes = [
         (Vector3::new(70.0, 75.0, 80.0), -45.0),
         (Vector3::new(90.0, 70.0, 55.0), -150.0),
     ];
     for k in 0..specular {
-        let (s, rho) = glazes[k % 2];
+        let (s, rho0) = glazes[k % 2];
+        let rho = if k == 0 { rho.unwrap_or(rho0) } else { rho0 };
         set.bases[3 + k] = Basis::specular(s, rho);
     }
     set
 }
 
-/// True weights at pixel `(u, v)` of an image `w x h` for `n` bases.
-fn truth_weight(u: u32, v: u32, w: u32, h: u32, specular: usize) -> Vec<f64> {
+/// True weights at pixel `(u, v)` of an image `w x h` for `n` bases (`uniform`: those of the
+/// image centre everywhere).
+fn truth_weight(u: u32, v: u32, w: u32, h: u32, specular: usize, uniform: bool) -> Vec<f64> {
+    let (u, v) = if uniform { (w / 2, h / 2) } else { (u, v) };
     const PALETTE: [[f64; 3]; 4] = [
         [180.0, 70.0, 50.0],
         [60.0, 150.0, 90.0],
@@ -122,6 +146,14 @@ fn truth_weight(u: u32, v: u32, w: u32, h: u32, specular: usize) -> Vec<f64> {
 
 /// Build the sphere problem.
 pub fn sphere(spec: &SphereSpec) -> Synthetic {
+    sphere_with_range(spec, |_| {})
+}
+
+/// The sphere problem as a range finder that records the exact distances edited by
+/// `damage` (holes, spikes) would give it: the pixels, their geometry and the usable
+/// observations come from the damaged map, the images from the true sphere.
+/// [`Synthetic::maps`] holds the damaged map.
+pub fn sphere_with_range(spec: &SphereSpec, damage: impl FnOnce(&mut Vec<f32>)) -> Synthetic {
     let (w, h) = (spec.width, spec.height);
     let camera = Camera::look_at(
         spec.focal,
@@ -151,33 +183,61 @@ pub fn sphere(spec: &SphereSpec) -> Synthetic {
             }
         }
     }
+    let exact = range.clone();
+    damage(&mut range);
     let maps = ShapeMaps {
         camera,
         mask,
         range,
     };
-    let mut frames = Vec::new();
-    for (hi, z) in spec.lamp_heights.iter().enumerate() {
-        for k in 0..spec.per_ring {
-            let t = if spec.per_ring > 1 {
-                k as f64 / (spec.per_ring - 1) as f64
-            } else {
-                0.5
-            };
-            let angle = (-170.0 + 340.0 * t).to_radians();
-            let pos = Vector3::new(600.0 * angle.cos(), 600.0 * angle.sin(), *z);
-            frames.push(FrameInfo {
-                index: frames.len(),
-                file: format!("frames/{:04}.png", frames.len()),
-                height: hi,
-                light: Light::fixed(pos, 1.0, Falloff::InverseSquare),
-            });
+    // The true surface point of each pixel, where the images come from.
+    let true_points = {
+        let exact_maps = ShapeMaps {
+            range: exact,
+            ..maps.clone()
+        };
+        let mut by_pixel = vec![None; (w * h) as usize];
+        for px in pixel_geometry(&exact_maps).0 {
+            by_pixel[(px.v * w + px.u) as usize] = Some(px.point);
         }
-    }
-    let truth = truth_bases(spec.specular);
+        by_pixel
+    };
+    let lights: Vec<(usize, Vector3<f64>)> = match &spec.lights {
+        Some(l) => l.clone(),
+        None => spec
+            .lamp_heights
+            .iter()
+            .enumerate()
+            .flat_map(|(hi, z)| {
+                (0..spec.per_ring).map(move |k| {
+                    let t = if spec.per_ring > 1 {
+                        k as f64 / (spec.per_ring - 1) as f64
+                    } else {
+                        0.5
+                    };
+                    let angle = (-170.0 + 340.0 * t).to_radians();
+                    (
+                        hi,
+                        Vector3::new(600.0 * angle.cos(), 600.0 * angle.sin(), *z),
+                    )
+                })
+            })
+            .collect(),
+    };
+    let frames: Vec<FrameInfo> = lights
+        .iter()
+        .enumerate()
+        .map(|(i, &(height, pos))| FrameInfo {
+            index: i,
+            file: format!("frames/{i:04}.png"),
+            height,
+            light: Light::fixed(pos, 1.0, Falloff::InverseSquare),
+        })
+        .collect();
+    let truth = truth_bases_with(spec.specular, spec.rho);
     let selection = Selection::new(&maps, frames);
     let n = truth.len();
-    let weights_of = |u: u32, v: u32| truth_weight(u, v, w, h, spec.specular);
+    let weights_of = |u: u32, v: u32| truth_weight(u, v, w, h, spec.specular, spec.uniform);
     let samples: Vec<Vec<Option<[f32; 3]>>> = (0..selection.frames().len())
         .into_par_iter()
         .map(|f| {
@@ -190,7 +250,16 @@ pub fn sphere(spec: &SphereSpec) -> Synthetic {
                 .map(|&p| {
                     let px = &selection.pixels()[p as usize];
                     let wt = weights_of(px.u, px.v);
-                    let rgb = predict(&px.point, &light, &truth.bases, &wt).rgb;
+                    // A pixel the damaged map invented (none here: damage only removes or
+                    // moves) would render at its recorded point.
+                    let point = true_points[(px.v * w + px.u) as usize].unwrap_or(px.point);
+                    let at = predict(&point, &light, &truth.bases, &wt);
+                    // Light from behind the true surface reaches nothing.
+                    let rgb = if at.shading.cos_beta > 0.0 {
+                        at.rgb * spec.gain
+                    } else {
+                        Vector3::zeros()
+                    };
                     let noisy = rgb.map(|x| x + spec.sigma * rng.gaussian());
                     if noisy.iter().any(|&x| x >= 255.0) {
                         None

@@ -70,4 +70,6 @@ pub enum FitError {
 }
 
 #[cfg(test)]
+mod hard_cases;
+#[cfg(test)]
 mod tests;
