@@ -5,9 +5,9 @@
 //! under a finite budget and must end within it). The scenes are tiny: the whole module runs
 //! in seconds in the debug profile.
 //!
-//! Cases also covered elsewhere are referenced from the test nearest to them. Three tests
-//! are `#[ignore]`d with the change they need in a module this one may not touch (the eq 7
-//! ridge's scale, the loader's exposure gain, the LM loop's stop on unsolvable steps).
+//! Cases also covered elsewhere are referenced from the test nearest to them. One test is
+//! `#[ignore]`d with the change it needs (eq 7's ridge is in absolute units, so data scaled by
+//! 1e30 stop at their start: `values_beyond_f32_range_are_fitted_in_f64_or_named`).
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -846,10 +846,8 @@ fn values_beyond_f32_range_are_fitted_in_f64_or_named() {
 
 /// A frame whose recorded exposure (1e-40 s against the reference 1 s) makes its samples
 /// overflow f32 when put on the reference exposure's scale: an error naming the frame, not an
-/// infinite observation. Measured: no error; the fit converges (RMS 1.92 against 2.00 at the
-/// truth) and nothing names the frame.
+/// infinite observation (before the loader checked, the fit converged and nothing named it).
 #[test]
-#[ignore = "needs fit::io::load to reject a frame whose exposure gain makes a scaled sample non-finite, naming frames[i].exposure_s"]
 fn an_exposure_that_overflows_f32_is_named() {
     let dir = tiny_copy("overflowing-exposure");
     let mut m = crate::session::Manifest::load(&dir).expect("manifest");
@@ -972,11 +970,9 @@ fn four_frames_only() {
 }
 
 /// NaN handed to the strategy past the loader (a caller that skips its checks) must stop with
-/// `NumericalFailure` naming the non-finite cost, never a result. Measured: eq 7 keeps the
-/// cost finite, the loop finds no solvable damped step and reports `Converged` ("no damped
-/// step could be solved"): a silent stop.
+/// `NumericalFailure` naming the cause, never a result. Eq 7's cost clamp keeps the cost
+/// finite, so the loop finds no solvable damped step; it used to report that as `Converged`.
 #[test]
-#[ignore = "needs fit::minimize::lm to report NumericalFailure when no damped step could ever be solved, and the reflectance pass to return a non-finite cost for a non-finite sample"]
 fn nan_past_the_loader_is_a_numerical_failure() {
     let mut s = sphere(&tiny(30));
     let k = s.observations.range(s.observations.pixel_count() / 2).start;

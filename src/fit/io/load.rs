@@ -250,6 +250,16 @@ pub fn load_session_with(
                     }
                 };
                 scale(&mut samples, gain);
+                if let Some(x) = samples.iter().flatten().flatten().find(|x| !x.is_finite()) {
+                    return Err(FitError::Frame {
+                        file: dir.join(file),
+                        why: format!(
+                            "its exposure puts a sample at {x} on the reference exposure's scale \
+                             (gain {gain:e} = camera.exposure_s / its exposure_s): check the \
+                             recorded exposures"
+                        ),
+                    });
+                }
                 Ok(Exposure {
                     samples,
                     censored,

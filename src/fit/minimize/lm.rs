@@ -134,6 +134,8 @@ pub fn minimize(
         // One iteration: damp until a step lowers the objective.
         let mut decrease = None;
         let mut why_none = String::new();
+        // Whether any damping gave a step: none at all is a failure, not convergence.
+        let mut solved = false;
         for _ in 0..MAX_REJECTIONS {
             if let Some(stop) = control.stop() {
                 return end(
@@ -149,6 +151,7 @@ pub fn minimize(
                 (mu, nu) = (mu * nu, nu * 2.0);
                 continue;
             };
+            solved = true;
             // NaN counts as no decrease.
             let decreases = predicted > tol * cost;
             if !decreases {
@@ -186,6 +189,12 @@ pub fn minimize(
                     cost,
                     mu,
                 );
+            }
+            if !solved {
+                let why = "no damped step could be solved at any damping: the normal equations \
+                           are not finite or not positive definite"
+                    .to_string();
+                return end(Termination::NumericalFailure, why, iterations, cost, mu);
             }
             return end(Termination::Converged, why_none, iterations, cost, mu);
         };
