@@ -285,7 +285,7 @@ async fn dashboard_renders_in_headless_chromium() {
     );
     let session = text_of(&dom, "exposures");
     assert!(
-        session.starts_with("Session: exposures: 1 s (reference, fitted), 0.5 s;")
+        session.starts_with("Session: exposures: 1 s (reference), 0.5 s, fused in the fit;")
             && session.contains(" images"),
         "{session}"
     );
