@@ -3,7 +3,7 @@
 //!
 //! | gauge | invariance | fixed by |
 //! |---|---|---|
-//! | colour | `(c s_m, c d_m, w_m / c)` for one basis `m` | during a solve, the colour's largest channel is held ([`BasisSet::anchored`]); after it, [`colour`]: the median weight of each basis with a free colour over the pixels where it is active is 1 |
+//! | colour | `(c s_m, c d_m, w_m / c)` for one basis `m` (`c` of either sign) | during a solve, the colour's largest channel is held ([`BasisSet::anchored`]); after it, [`colour`]: the median weight of each basis with a free colour over the pixels where it is active is +1 (so its colour is positive where most of its weights were negative) |
 //! | intensity | `(c eta_h for every h, w / c)` | [`intensity_reference`]: `eta` of the height with most frames is held at its value in force; only ratios are measured |
 //! | unused heights | `eta_h` of a height with no frame | held at its value ([`intensity_reference`] leaves it out of the free heights) |
 //! | scene scale | `lambda -> c lambda`, `Q -> c Q` (`q -> sqrt(c) q`), `t -> c t + (1 - c) v` about the camera centre `v`; with inverse-square fall-off every lamp is then `c` times further from its points, so also `eta_h -> c² eta_h` for every `h` | without a range prior, after every accepted shape step, [`scene_scale`] puts the mean `lambda` back to the range map's; with one, the range data's absolute scale fixes it (the prior is not invariant) and the rule is not applied; a start from the images (no range data, no prior) is re-scaled after every shape round so that the nearest fitted point keeps the configured object's distance ([`crate::fit::strategy::Anchor`]) |
@@ -59,7 +59,10 @@ pub fn intensity_reference(heights: &[usize]) -> Option<(usize, Vec<usize>)> {
 
 /// The colour gauge's scale of one basis: the median of its weights `w` over the pixels where
 /// it is active, `energy >= 0.1 q95(energy)` (`energy` its column energy per pixel, q95 the
-/// 95th percentile); `None` if undefined.
+/// 95th percentile); `None` if undefined. A negative median is a scale too: dividing by it
+/// makes the weights' median +1 and flips the colour's sign, so a basis whose weights are
+/// mostly negative ends with a positive colour (measured before: a paper-size fit's specular
+/// colour at -39 with 98% of its weights negative).
 pub fn colour_scale(weights: &[f64], energy: &[f64]) -> Option<f64> {
     let mut e: Vec<f64> = energy.iter().copied().filter(|x| x.is_finite()).collect();
     if e.is_empty() {
@@ -81,7 +84,7 @@ pub fn colour_scale(weights: &[f64], energy: &[f64]) -> Option<f64> {
     }
     active.sort_by(f64::total_cmp);
     let med = active[active.len() / 2];
-    (med > 0.0).then_some(med)
+    (med != 0.0).then_some(med)
 }
 
 /// Apply the colour gauge to every basis with a free colour; `energy` is the per-pixel,
@@ -127,6 +130,44 @@ pub fn scene_scale(centre: &Vector3<f64>, mean0: f64, lambda: &mut [f64], calib:
         for e in &mut calib.eta {
             *e *= c * c;
         }
+    }
+}
+
+#[cfg(test)]
+mod sign_tests {
+    use super::*;
+
+    /// A specular basis fitted with a negative colour and mostly negative weights ends with a
+    /// positive colour and a median weight of +1; every product `w s` is unchanged.
+    #[test]
+    fn a_negative_colour_is_flipped_with_its_weights() {
+        let mut set = BasisSet::generic(1);
+        set.bases[3].specular = Vector3::new(-39.0, -38.0, -37.0);
+        let n = set.len();
+        let mut weights = Vec::new();
+        let mut energy = Vec::new();
+        for p in 0..50 {
+            let w = if p % 10 == 0 {
+                0.5
+            } else {
+                -2.0 - 0.01 * p as f64
+            };
+            weights.extend([100.0, 90.0, 80.0, w]);
+            energy.extend([1.0, 1.0, 1.0, 1.0]);
+        }
+        let before: Vec<f64> = (0..50).map(|p| weights[p * n + 3] * -39.0).collect();
+        colour(&mut set, &mut weights, &energy);
+        let s = set.bases[3].specular;
+        assert!(s.iter().all(|&c| c > 0.0), "{s:?}");
+        let w3: Vec<f64> = (0..50).map(|p| weights[p * n + 3]).collect();
+        for (p, b) in before.iter().enumerate() {
+            assert!((w3[p] * s.x - b).abs() < 1e-9 * b.abs(), "pixel {p}");
+        }
+        // The old median weight is now +1, and the old majority is positive.
+        assert!(w3.iter().any(|&x| (x - 1.0).abs() < 1e-12), "{w3:?}");
+        assert_eq!(w3.iter().filter(|&&x| x > 0.0).count(), 45);
+        // Diffuse bases (colour held) are left alone.
+        assert_eq!(weights[0], 100.0);
     }
 }
 

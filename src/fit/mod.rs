@@ -27,6 +27,7 @@ pub mod observations;
 pub mod options;
 pub mod problem;
 pub mod robust;
+pub mod sanity;
 pub mod shadows;
 pub mod start;
 pub mod strategy;

@@ -115,6 +115,8 @@ pub struct Report {
     /// fused exposures it is always noise-weighted, in one reference exposure's 8-bit units).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub rms_weighted: Option<f64>,
+    /// Pixels whose specular weight stands out from its neighbourhood's ([`crate::fit::sanity`]).
+    pub weight_outliers: crate::fit::sanity::WeightOutliers,
     /// `--saturation censored` with saturated samples: how the re-selection of the censored
     /// channels ended.
     #[serde(skip_serializing_if = "Option::is_none")]

@@ -147,6 +147,10 @@ pub fn fit_session_keeping_start(
     } else {
         Vec::new()
     };
+    // Flagged, not warned: a few weights fitted to noise where a lobe is barely seen are
+    // ordinary (the paper vase: 84 of 33,812 pixels).
+    let weight_outliers =
+        crate::fit::sanity::weight_outliers(obs, &solution.set, &solution.weights);
     let report = Report {
         session: session.display().to_string(),
         solver: summary.method.name(),
@@ -187,6 +191,7 @@ pub fn fit_session_keeping_start(
         robust: fitted.robust,
         rms_weighted: fitted.rms_weighted,
         censoring: fitted.censoring,
+        weight_outliers,
     };
     super::report::write(&report, out)?;
     Ok((report, fitted.as_commanded))
