@@ -200,8 +200,9 @@ struct DemoArgs {
     /// Simulated rig's time compression.
     #[arg(long, value_name = "K", default_value_t = 50.0)]
     speedup: f64,
-    /// Bracket every position: exposures of 1 s (the reference, which the fit reads), 0.25 s
-    /// and 4 s, taken with the lamp lit in one settle (`[camera] exposures_s`).
+    /// Bracket every position: exposures of 1 s (the reference, whose scale the fit works in),
+    /// 0.25 s and 4 s, taken with the lamp lit in one settle (`[camera] exposures_s`); the fit
+    /// fuses every unsaturated one, weighted by its noise.
     #[arg(long)]
     hdr: bool,
 }

@@ -260,8 +260,8 @@ fn one_or_many<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Er
 }
 
 impl CameraConfig {
-    /// The reference exposure (s): the first of `exposures_s`, the one the fit reads
-    /// (`frames[].file`); 1 s if the list is empty (which `validate` rejects).
+    /// The reference exposure (s): the first of `exposures_s` (`frames[].file`), whose scale
+    /// the fit works in; 1 s if the list is empty (which `validate` rejects).
     pub fn reference_exposure(&self) -> f64 {
         self.exposures_s.first().copied().unwrap_or(1.0)
     }

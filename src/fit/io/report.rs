@@ -99,7 +99,8 @@ pub struct Report {
     /// Frames not fitted because an occlusion flag marks them, each with its flags.
     pub skipped_frames: Vec<SkippedFrame>,
     /// The exposures the session recorded per position (seconds; the first is the reference
-    /// exposure, the one the fit reads); empty when the session records none.
+    /// exposure, whose scale the fit works in; every unsaturated one is fused); empty when the
+    /// session records none.
     pub exposures_s: Vec<f64>,
     /// `--holdout K`: the frames kept out of the fit and, once compared
     /// ([`crate::relight::holdout`]), the fitted model's error under their lamps.
