@@ -69,6 +69,45 @@ fn run_fit(
     Ok(report)
 }
 
+/// `--estimate auto`'s candidates as a table, and its choice.
+fn selection_table(m: &btfrig::fit::select::ModelSelection) -> String {
+    let mut text = format!(
+        "model selection ({} frames held out of the candidates, tolerance {:.0}%, {:.1} s):\n  \
+         #  stage   groups                        spec  terms                                  \
+         held-out  params     rms     secs\n",
+        m.held_out_frames.len(),
+        m.tolerance * 100.0,
+        m.seconds
+    );
+    for (i, c) in m.candidates.iter().enumerate() {
+        let groups: Vec<&str> = c
+            .groups
+            .iter()
+            .copied()
+            .filter(|g| !matches!(*g, "reflection" | "weights"))
+            .collect();
+        let groups = if groups.is_empty() {
+            "reflectance".to_string()
+        } else {
+            groups.join(",")
+        };
+        let mark = if m.chosen.index == Some(i) { '*' } else { ' ' };
+        text.push_str(&format!(
+            "{mark}{i:>2}  {:<7} {:<29} {:>4}  {:<38} {:>8}  {:>6}  {:>6.3}  {:>6.1}\n",
+            c.stage,
+            groups,
+            c.specular_bases,
+            c.terms.join(","),
+            c.heldout_rms.map_or("-".into(), |r| format!("{r:.3}")),
+            c.parameters,
+            c.rms,
+            c.seconds
+        ));
+    }
+    text.push_str(&format!("chosen: {}\n", m.chosen.why));
+    text
+}
+
 /// The lines `btfrig fit` and `btfrig demo` print about a report.
 fn summary(report: &btfrig::fit::report::Report, out: &Path) -> String {
     let mut text = format!(
@@ -84,6 +123,9 @@ fn summary(report: &btfrig::fit::report::Report, out: &Path) -> String {
         report.iterations,
         report.wall_seconds
     );
+    if let Some(m) = &report.model_selection {
+        text.push_str(&selection_table(m));
+    }
     if let Some(before) = report.rms_reflectance_only {
         let c = &report.calibration;
         text.push_str(&format!(
@@ -205,7 +247,12 @@ pub struct FitOptionArgs {
     /// Parameter groups: `full` fits reflectance, shape (a distance along every pixel's ray,
     /// starting from the range map) and the rig calibration (q, t, eta) together; `reflectance`
     /// holds shape and lights as recorded; `calibration` fits the rig calibration with the
-    /// shape held (for an object of exactly known shape); `auto` (the default) is `full`. The
+    /// shape held (for an object of exactly known shape); `auto` (the default) chooses the
+    /// parameter groups, the number of specular bases (0 to 3; `--specular-bases` is then
+    /// ignored), the fall-off law (unless `--falloff` names one) and the saturation rule by
+    /// fitting candidates without every fifth frame and keeping the simplest that predicts
+    /// those frames within 1% of the best, then fits it on every frame; report.json
+    /// `model_selection` lists the candidates (docs/estimator.md, "Model selection"). The
     /// shape starts from the session's range map or, without `range.npy`, from the images
     /// (photometric stereo; docs/session-format.md).
     #[arg(long, value_enum, default_value = "auto")]
@@ -259,8 +306,10 @@ pub struct FitOptionArgs {
     /// object the highlights then come out too dark); `censored` keeps it as a lower bound, a
     /// one-sided residual that counts only while the model is below the saturation level
     /// (re-selected after every round). A bracketed capture (`[camera] exposures_s`) needs
-    /// neither for the samples one of its exposures has unsaturated.
-    #[arg(long, value_enum, default_value = "exclude")]
+    /// neither for the samples one of its exposures has unsaturated. `auto` (the default):
+    /// under `--estimate auto`, whichever of the two predicts the held-out frames better;
+    /// `exclude` under any other estimate.
+    #[arg(long, value_enum, default_value = "auto")]
     pub saturation: SaturationArg,
 }
 
@@ -292,6 +341,7 @@ impl FitOptionArgs {
                 RobustArg::Cauchy => btfrig::fit::robust::Loss::Cauchy,
             },
             saturation: match self.saturation {
+                SaturationArg::Auto => btfrig::fit::censor::Saturation::Auto,
                 SaturationArg::Exclude => btfrig::fit::censor::Saturation::Exclude,
                 SaturationArg::Censored => btfrig::fit::censor::Saturation::Censored,
             },
@@ -326,6 +376,7 @@ pub enum RobustArg {
 /// `--saturation`.
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
 pub enum SaturationArg {
+    Auto,
     Exclude,
     Censored,
 }

@@ -43,8 +43,11 @@ pub const SETTLED: f64 = 0.01;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Saturation {
-    /// Left out (the paper's rule).
+    /// Under `--estimate auto`, whichever predicts the held-out frames better
+    /// ([`crate::fit::select`]); `exclude` under any other estimate.
     #[default]
+    Auto,
+    /// Left out (the paper's rule).
     Exclude,
     /// Kept as a lower bound.
     Censored,
@@ -54,6 +57,7 @@ impl Saturation {
     /// Its name as the CLI and report spell it.
     pub fn name(self) -> &'static str {
         match self {
+            Saturation::Auto => "auto",
             Saturation::Exclude => "exclude",
             Saturation::Censored => "censored",
         }

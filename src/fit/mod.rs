@@ -10,11 +10,12 @@
 //! | minimisers | [`minimize`] | the one LM loop and its methods, BDCG, cancellation, summaries |
 //! | start | [`start`] | the initial shape without range data: photometric stereo, normals integrated to distances |
 //! | strategy | [`strategy`] | the stages of each `--estimate`, selection rounds, the iteration budget |
+//! | selection | [`select`] | `--estimate auto`: candidates fitted without every fifth frame, the simplest that predicts it as well as the best |
 //! | options | [`options`] | what a user asks for, validated; method names |
 //! | I/O | [`io`] | loading, truth comparison, report, images, `fit_session`, benchmarks |
 //!
 //! Architecture Invariant: only [`io`] touches files; nothing in `fit` knows tokio; no import
-//! points upwards (options <- problem <- minimize <- strategy <- io).
+//! points upwards (options <- problem <- minimize <- strategy <- select <- io).
 
 pub mod censor;
 pub mod fixture;
@@ -28,6 +29,7 @@ pub mod options;
 pub mod problem;
 pub mod robust;
 pub mod sanity;
+pub mod select;
 pub mod shadows;
 pub mod start;
 pub mod strategy;

@@ -215,7 +215,7 @@ impl Default for FitOptions {
             falloff: None,
             shadows: true,
             robust: super::robust::Loss::None,
-            saturation: super::censor::Saturation::Exclude,
+            saturation: super::censor::Saturation::Auto,
             holdout_every: 0,
         }
     }
@@ -245,10 +245,10 @@ impl FitOptions {
     /// Every field in range; the bad field named otherwise.
     pub fn validate(&self) -> Result<(), FitError> {
         self.solver_options().validate()?;
-        if !(1..=MAX_BASES - 3).contains(&self.specular_bases) {
+        if !(0..=MAX_BASES - 3).contains(&self.specular_bases) {
             return Err(FitError::Options {
                 field: "specular_bases".into(),
-                why: format!("must be 1..={}", MAX_BASES - 3),
+                why: format!("must be 0..={}", MAX_BASES - 3),
             });
         }
         if self.holdout_every == 1 {

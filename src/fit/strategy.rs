@@ -209,6 +209,21 @@ pub struct RobustFit {
     pub reweightings: usize,
 }
 
+/// The groups a calibration (`shape`: or shape) fit frees over `frames`: the intensities only
+/// where a second lamp height has frames (one height's `eta` is the intensity gauge).
+fn calibration_groups(frames: &[super::observations::FrameInfo], shape: bool) -> Vec<&'static str> {
+    let heights: Vec<usize> = frames.iter().map(|f| f.height).collect();
+    let mut groups = vec!["reflection", "weights"];
+    if shape {
+        groups.push("shape");
+    }
+    groups.push("light_position");
+    if intensity_reference(&heights).is_some_and(|(_, free)| !free.is_empty()) {
+        groups.push("light_intensity");
+    }
+    groups
+}
+
 /// Whether a stage's end stops the whole fit (cancel, time limit, budget, failure).
 fn stops(outcome: &Outcome) -> bool {
     outcome.termination != Termination::Converged
@@ -473,7 +488,7 @@ fn calibration(
         solution,
         summary: Summary::assemble(method, outcome, rec),
         calibration,
-        groups: vec!["reflection", "weights", "light_position", "light_intensity"],
+        groups: calibration_groups(&obs.frames, false),
         rms_reflectance_only,
         eta_reference_height: reference,
         observations: current,
@@ -702,13 +717,7 @@ fn full(
         solution,
         summary: Summary::assemble(method, outcome, rec),
         calibration,
-        groups: vec![
-            "reflection",
-            "weights",
-            "shape",
-            "light_position",
-            "light_intensity",
-        ],
+        groups: calibration_groups(&observations.frames, true),
         rms_reflectance_only,
         eta_reference_height: reference,
         observations,

@@ -111,7 +111,8 @@ pub struct LoadOptions {
     /// If given, replaces the fall-off model of the session's calibration in force
     /// (`fit --falloff`), for the start from the images too.
     pub falloff: Option<Falloff>,
-    /// What a saturated sample becomes (`fit --saturation`).
+    /// What a saturated sample becomes (`fit --saturation`): only `Censored` keeps the
+    /// bounds (`Auto` is the caller's to resolve; here it excludes).
     pub saturation: Saturation,
 }
 
@@ -241,7 +242,7 @@ pub fn load_session_with(
                     why: "sample is NaN or infinite".into(),
                 };
                 let (mut samples, censored) = match options.saturation {
-                    Saturation::Exclude => (
+                    Saturation::Exclude | Saturation::Auto => (
                         sample_frame(&selection, f, frame.raw(), &encoding).map_err(bad)?,
                         Vec::new(),
                     ),

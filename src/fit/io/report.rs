@@ -118,6 +118,9 @@ pub struct Report {
     pub rms_weighted: Option<f64>,
     /// Pixels whose specular weight stands out from its neighbourhood's ([`crate::fit::sanity`]).
     pub weight_outliers: crate::fit::sanity::WeightOutliers,
+    /// `--estimate auto`: the candidates, their held-out RMS, and which was fitted on every
+    /// frame and why ([`crate::fit::select`]); `null` for any other estimate.
+    pub model_selection: Option<crate::fit::select::ModelSelection>,
     /// `--saturation censored` with saturated samples: how the re-selection of the censored
     /// channels ended.
     #[serde(skip_serializing_if = "Option::is_none")]

@@ -11,10 +11,12 @@ use super::images;
 use super::load::{load_session_with, read_frame, LoadOptions, Loaded};
 use super::report::{bases_of, CalibrationStandardError, HeldOutFrame, Holdout, Report};
 use super::truth::{compare, read_truth, shape_errors, Truth};
+use crate::fit::censor::Saturation;
 use crate::fit::minimize::{Cancel, Control, IterationRecord, Recorder, Solution, Termination};
 use crate::fit::observations::{Observations, ShapeMaps};
 use crate::fit::problem::ShadingTable;
 use crate::fit::problem::{CalibrationProblem, GlobalsNormal};
+use crate::fit::select;
 use crate::fit::strategy::{self, Anchor, AsCommanded, Input, ShapeFit};
 use crate::fit::FitError;
 use crate::session::npy::Array;
@@ -49,10 +51,16 @@ pub fn fit_session_keeping_start(
 ) -> Result<(Report, Option<AsCommanded>), FitError> {
     let start = Instant::now();
     options.validate()?;
+    // `--estimate auto` keeps the bounds of saturated samples, so that censoring them can be
+    // one of its candidates.
+    let saturation = match (options.estimate, options.saturation) {
+        (Estimate::Auto, Saturation::Auto) => Saturation::Censored,
+        (_, s) => s,
+    };
     let load = LoadOptions {
         holdout: options.held_out(),
         falloff: options.falloff,
-        saturation: options.saturation,
+        saturation,
     };
     let loaded = load_session_with(session, &load, &|| {})?;
     let load_seconds = start.elapsed().as_secs_f64();
@@ -78,9 +86,15 @@ pub fn fit_session_keeping_start(
         },
     };
     let mut observer = |r: &IterationRecord| progress(r);
-    let mut rec = Recorder::new(&mut observer);
     let control = Control::new(cancel.clone());
-    let fitted = strategy::fit(&input, options, &mut rec, &control)?;
+    let (fitted, model_selection, in_force) = if options.estimate == Estimate::Auto {
+        let s = select::fit(&input, options, &mut observer, &control)?;
+        (s.fitted, Some(s.selection), s.in_force)
+    } else {
+        let mut rec = Recorder::new(&mut observer);
+        let fitted = strategy::fit(&input, options, &mut rec, &control)?;
+        (fitted, None, input.in_force)
+    };
     let summary = &fitted.summary;
     let obs = &fitted.observations;
     let solution = &fitted.solution;
@@ -172,7 +186,7 @@ pub fn fit_session_keeping_start(
         history: summary.history.clone(),
         bases: bases_of(&solution.set),
         calibration: fitted.calibration,
-        calibration_in_force: loaded.manifest.calibration,
+        calibration_in_force: in_force,
         eta_reference_height: fitted.eta_reference_height,
         frames: obs.frames.len(),
         frames_per_height: std::array::from_fn(|h| {
@@ -192,6 +206,7 @@ pub fn fit_session_keeping_start(
         rms_weighted: fitted.rms_weighted,
         censoring: fitted.censoring,
         weight_outliers,
+        model_selection,
     };
     super::report::write(&report, out)?;
     Ok((report, fitted.as_commanded))

@@ -1,0 +1,890 @@
+//! `--estimate auto`: fit only what the scene needs, chosen on frames the candidates never saw.
+//!
+//! Every [`SELECT_EVERY`]-th frame (spread over heights and angles, [`holdout::choose`]) is
+//! kept out of the candidates' fits; each candidate predicts those frames' samples with its own
+//! bases, weights, shape and lights (and cast shadows), and the simplest candidate whose
+//! held-out RMS is within [`TOLERANCE`] of the best wins. "Simplest": fewest parameters, then
+//! fewest terms beyond the session's own (another fall-off, censored samples), then the lower
+//! BIC of its own fit (`n ln(E/n) + k ln n`). Three stages, each from the previous one's
+//! choice:
+//!
+//! 1. **Groups**: `reflectance` (shape and lights as recorded), `calibration` (light positions
+//!    and intensities, shape held) and `full` (also the shape), at `--specular-bases`, the
+//!    session's fall-off and exclusion. Bases screened under lights 2 cm off would choose for
+//!    the calibration error, so the geometry comes first.
+//! 2. **Bases** (a screen: reflectance fits with the winner's shape and lights held): 0, 1,
+//!    2, ... specular bases, stopping when one more improves the held-out RMS by less than the
+//!    tolerance (at most [`MAX_SPECULAR`]).
+//! 3. **Terms** (the same screen): the other fall-off law (inverse-square or none), unless
+//!    `--falloff` names one; with saturated samples and `--saturation auto`, censored bounds
+//!    instead of exclusion. (The screen holds lights fitted under the session's law, which
+//!    favours it; a law that is clearly wrong still shows.)
+//!
+//! The winning groups with the screen's bases and terms are then fitted again on every frame (the caller's [`Recorder`] sees only that
+//! fit). Candidates are compared on the held-out samples of interior pixels (central normals:
+//! a `full` fit drops the rim) that every one of them predicts with determined weights under a
+//! usable geometry; a held-out sample saturated in its frame counts as its one-sided
+//! residual `min(0, m - bound)` when the session keeps bounds. Cast shadows and the robust loss
+//! are not candidates: they follow the options (docs/estimator.md, "Model selection").
+//! Pure: no I/O.
+
+use rayon::prelude::*;
+use serde::Serialize;
+use std::time::Instant;
+
+use super::censor::Saturation;
+use super::holdout::{self, Candidate as Frame};
+use super::minimize::{Control, Observer, Recorder, Termination};
+use super::observations::{retain_usable, with_geometry, Observations, ShapeMaps};
+use super::options::{Estimate, FitOptions};
+use super::problem::CalibrationProblem;
+use super::robust::Loss;
+use super::shadows::ShadowTest;
+use super::strategy::{self, Fitted, Input};
+use super::FitError;
+use crate::geometry::{Calibration, Falloff};
+use crate::model::{predict, Stencil};
+
+/// One frame in this many is held out of the candidates' fits.
+pub const SELECT_EVERY: usize = 5;
+/// Sessions with fewer usable frames are fitted `full` without a selection (two held-out
+/// frames are too few to tell models apart).
+pub const MIN_FRAMES: usize = 2 * SELECT_EVERY;
+/// A candidate within this fraction of the best held-out RMS counts as good as the best. The
+/// held-out RMS of ~10^5 residuals has a sampling error near 0.3%; 1% is a difference a
+/// person would see in a difference image.
+pub const TOLERANCE: f64 = 0.01;
+/// The most specular bases the screen tries.
+pub const MAX_SPECULAR: usize = 3;
+
+/// report.json `model_selection`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ModelSelection {
+    /// The candidate fitted on every frame, and why.
+    pub chosen: Chosen,
+    /// [`TOLERANCE`].
+    pub tolerance: f64,
+    /// Plan indices of the frames held out of the candidates (not of the final fit).
+    pub held_out_frames: Vec<usize>,
+    /// Every candidate, in the order fitted.
+    pub candidates: Vec<CandidateReport>,
+    /// Wall time of the candidates (the final fit not included).
+    pub seconds: f64,
+}
+
+/// The chosen candidate.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Chosen {
+    /// Index into `candidates` (`None`: no selection was made, see `why`).
+    pub index: Option<usize>,
+    /// Its free parameter groups.
+    pub groups: Vec<&'static str>,
+    /// The estimate they are.
+    pub estimate: Estimate,
+    /// Its specular bases.
+    pub specular_bases: usize,
+    /// Its model terms.
+    pub terms: Vec<String>,
+    /// Why, in a sentence.
+    pub why: String,
+}
+
+/// One candidate.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct CandidateReport {
+    /// `bases`, `terms` or `groups`.
+    pub stage: &'static str,
+    /// Its free parameter groups.
+    pub groups: Vec<&'static str>,
+    /// Specular bases.
+    pub specular_bases: usize,
+    /// Model terms: `falloff:<law>`, `saturation:<rule>`, `shadows`, `robust:<loss>`.
+    pub terms: Vec<String>,
+    /// RMS over the held-out samples the candidates of its stage all predict (8-bit units).
+    pub heldout_rms: Option<f64>,
+    /// Those samples.
+    pub heldout_observations: usize,
+    /// Free parameters of its fit.
+    pub parameters: usize,
+    /// Its fit's RMS (over the frames it fitted).
+    pub rms: f64,
+    /// `n ln(E/n) + k ln n` of its fit (`n` residuals, `k` parameters).
+    pub bic: f64,
+    /// How its fit ended.
+    pub termination: Termination,
+    /// Wall seconds of its fit and held-out prediction.
+    pub seconds: f64,
+}
+
+/// What [`fit`] hands back: the final fit, the selection and the calibration in force it
+/// assumed (the session's, with the chosen fall-off).
+pub struct Selected {
+    /// The chosen candidate fitted on every frame.
+    pub fitted: Fitted,
+    /// How it was chosen.
+    pub selection: ModelSelection,
+    /// The calibration in force under the chosen fall-off.
+    pub in_force: Calibration,
+}
+
+/// What a candidate is.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Spec {
+    estimate: Estimate,
+    specular_bases: usize,
+    falloff: Falloff,
+    censored: bool,
+}
+
+/// A fitted candidate.
+struct Trial {
+    spec: Spec,
+    fitted: Fitted,
+    /// Weighted squared residual norm of every held-out sample (NaN: its pixel not fitted).
+    errors: Vec<f64>,
+    /// Which held-out samples have a saturated channel (empty: none has).
+    censored: std::sync::Arc<Vec<bool>>,
+    seconds: f64,
+}
+
+impl Trial {
+    /// Whether held-out sample `k` has a saturated channel.
+    fn censored_sample(&self, k: usize) -> bool {
+        self.censored.get(k).copied().unwrap_or(false)
+    }
+}
+
+/// The session's data split for the selection.
+struct Split<'a> {
+    input: &'a Input<'a>,
+    options: &'a FitOptions,
+    /// The observations of the fitted frames.
+    training: Observations,
+    /// The held-out frames' observations.
+    validation: Observations,
+    /// The fall-off the session's lights were loaded with.
+    falloff: Falloff,
+    held_out: Vec<usize>,
+    /// Which held-out samples have a saturated channel.
+    censored: std::sync::Arc<Vec<bool>>,
+}
+
+/// Fit `input` as `--estimate auto` chooses (see the module docs); `observer` sees the final
+/// fit's iterations and every candidate's.
+pub fn fit(
+    input: &Input<'_>,
+    options: &FitOptions,
+    observer: &mut dyn Observer,
+    control: &Control,
+) -> Result<Selected, FitError> {
+    let started = Instant::now();
+    let frames = used_frames(input.observations);
+    let falloff = input.in_force.falloff;
+    if frames.len() < MIN_FRAMES {
+        let why = format!(
+            "{} usable frames, fewer than {MIN_FRAMES}: too few to hold any out, so `full` \
+             with the options as given",
+            frames.len()
+        );
+        return final_fit(input, options, observer, control, why, started);
+    }
+    let positions = holdout::choose(&frames, frames.len() / SELECT_EVERY)?;
+    let held: Vec<usize> = positions.iter().map(|&i| frames[i].index).collect();
+    let split = Split::new(input, options, falloff, &held);
+    let mut run = Run {
+        split: &split,
+        trials: Vec::new(),
+        stages: Vec::new(),
+        observer,
+        control,
+    };
+    match run.stages() {
+        Ok(chosen) => run.finish(chosen, started),
+        Err(Stop::Failed(e)) => Err(e),
+        Err(Stop::Cancelled) => run.cancelled(started),
+    }
+}
+
+/// Why the stages ended early.
+enum Stop {
+    Failed(FitError),
+    Cancelled,
+}
+
+impl From<FitError> for Stop {
+    fn from(e: FitError) -> Stop {
+        Stop::Failed(e)
+    }
+}
+
+/// The candidates fitted so far.
+struct Run<'s, 'a, 'o> {
+    split: &'s Split<'a>,
+    trials: Vec<Trial>,
+    /// Each stage's name and its candidates (indices into `trials`; the first is the previous
+    /// stage's choice when the stage starts from one).
+    stages: Vec<(&'static str, Vec<usize>)>,
+    observer: &'o mut dyn Observer,
+    control: &'s Control,
+}
+
+impl Run<'_, '_, '_> {
+    /// Fit `spec` on `geometry`, keep it, and return its index.
+    fn trial(&mut self, spec: Spec, geometry: &Geometry) -> Result<usize, Stop> {
+        let t = self
+            .split
+            .trial(spec, geometry, &mut *self.observer, self.control)?;
+        let cancelled = t.fitted.summary.termination == Termination::Cancelled;
+        self.trials.push(t);
+        if cancelled {
+            return Err(Stop::Cancelled);
+        }
+        Ok(self.trials.len() - 1)
+    }
+
+    /// The simplest of `among` that predicts as well as the best.
+    fn pick(&self, among: &[usize]) -> usize {
+        pick(&self.trials, among, self.split.falloff)
+    }
+
+    /// The three stages; the chosen trial.
+    fn stages(&mut self) -> Result<usize, Stop> {
+        let split = self.split;
+        let recorded = split.recorded();
+        // 1. Groups, at the options' specular bases, exclusion and the session's fall-off.
+        let first = Spec {
+            estimate: Estimate::Reflectance,
+            specular_bases: split.options.specular_bases,
+            falloff: split.falloff,
+            censored: false,
+        };
+        let mut groups = Vec::new();
+        for estimate in [Estimate::Reflectance, Estimate::Calibration, Estimate::Full] {
+            groups.push(self.trial(Spec { estimate, ..first }, &recorded)?);
+        }
+        let winner = self.pick(&groups);
+        self.stages.push(("groups", groups));
+        // 2. Bases, screened by reflectance fits in the winner's geometry.
+        let geometry = split.geometry_of(&self.trials[winner])?;
+        let screen = Spec {
+            estimate: Estimate::Reflectance,
+            ..first
+        };
+        let mut bases = Vec::new();
+        for b in 0..=MAX_SPECULAR {
+            bases.push(self.trial(
+                Spec {
+                    specular_bases: b,
+                    ..screen
+                },
+                &geometry,
+            )?);
+            let rms = common_rms(&self.trials, &bases);
+            if let [.., (Some(before), _), (now, _)] = rms[..] {
+                if b >= 1 && now.is_none_or(|n| n > before * (1.0 - TOLERANCE)) {
+                    break;
+                }
+            }
+        }
+        let mut best = self.pick(&bases);
+        self.stages.push(("bases", bases));
+        // 3. Terms, the same screen.
+        let mut terms = vec![best];
+        if split.options.falloff.is_none() {
+            let other = match split.falloff {
+                Falloff::InverseSquare => Falloff::None,
+                Falloff::None => Falloff::InverseSquare,
+            };
+            let spec = Spec {
+                falloff: other,
+                ..self.trials[best].spec
+            };
+            terms.push(self.trial(spec, &geometry)?);
+            best = self.pick(&terms);
+        }
+        if split.censorable() {
+            let spec = Spec {
+                censored: true,
+                ..self.trials[best].spec
+            };
+            let t = self.trial(spec, &geometry)?;
+            terms.push(t);
+            best = self.pick(&[best, t]);
+        }
+        self.stages.push(("terms", terms));
+        Ok(best)
+    }
+
+    /// The chosen model: the winning groups' estimate with the screen's bases and terms, fitted
+    /// on every frame.
+    fn finish(self, chosen: usize, started: Instant) -> Result<Selected, FitError> {
+        let split = self.split;
+        let groups = &self.stages[0].1;
+        let winner = self.pick(groups);
+        let spec = Spec {
+            estimate: self.trials[winner].spec.estimate,
+            ..self.trials[chosen].spec
+        };
+        let why = why(&self.trials, &self.stages, winner, chosen);
+        let selection = ModelSelection {
+            chosen: Chosen {
+                index: Some(chosen),
+                groups: self.trials[winner].fitted.groups.clone(),
+                estimate: spec.estimate,
+                specular_bases: spec.specular_bases,
+                terms: split.terms(&spec),
+                why,
+            },
+            tolerance: TOLERANCE,
+            held_out_frames: split.held_out.clone(),
+            candidates: reports(split, &self.trials, &self.stages),
+            seconds: started.elapsed().as_secs_f64(),
+        };
+        drop(self.trials);
+        let (observations, in_force) = split.prepared(split.input.observations, &spec);
+        let chosen_input = Input {
+            observations: &observations,
+            in_force,
+            ..*split.input
+        };
+        let options = split.options_of(&spec);
+        let mut rec = Recorder::new(self.observer);
+        let fitted = strategy::fit(&chosen_input, &options, &mut rec, self.control)?;
+        Ok(Selected {
+            fitted,
+            selection,
+            in_force,
+        })
+    }
+
+    /// A candidate was cancelled: its fit is the result, marked so.
+    fn cancelled(mut self, started: Instant) -> Result<Selected, FitError> {
+        let index = self.trials.len() - 1;
+        self.stages.push(("cancelled", vec![index]));
+        let candidates = reports(self.split, &self.trials, &self.stages);
+        let Some(last) = self.trials.pop() else {
+            unreachable!("the cancelled trial was kept")
+        };
+        let spec = last.spec;
+        let (_, in_force) = self.split.prepared(self.split.input.observations, &spec);
+        Ok(Selected {
+            selection: ModelSelection {
+                chosen: Chosen {
+                    index: None,
+                    groups: last.fitted.groups.clone(),
+                    estimate: spec.estimate,
+                    specular_bases: spec.specular_bases,
+                    terms: self.split.terms(&spec),
+                    why: "cancelled during the selection: the result is the candidate that was \
+                          being fitted, on the frames it saw"
+                        .into(),
+                },
+                tolerance: TOLERANCE,
+                held_out_frames: self.split.held_out.clone(),
+                candidates,
+                seconds: started.elapsed().as_secs_f64(),
+            },
+            fitted: last.fitted,
+            in_force,
+        })
+    }
+}
+
+/// The observations, shape and lights a candidate starts from (a screen's reflectance fits
+/// hold them).
+struct Geometry {
+    /// The training observations under that shape and those lights, every sample kept
+    /// (censored ones too) that is still usable.
+    observations: Observations,
+    /// The shape (its cast shadows).
+    maps: ShapeMaps,
+    /// The lights.
+    calibration: Calibration,
+}
+
+/// No selection (too few frames): `full` with the options as given.
+fn final_fit(
+    input: &Input<'_>,
+    options: &FitOptions,
+    observer: &mut dyn Observer,
+    control: &Control,
+    why: String,
+    started: Instant,
+) -> Result<Selected, FitError> {
+    let options = FitOptions {
+        estimate: Estimate::Full,
+        saturation: concrete(options.saturation),
+        ..options.clone()
+    };
+    let observations = if options.saturation == Saturation::Censored {
+        input.observations.clone()
+    } else {
+        excluding_censored(input.observations)
+    };
+    let plain = Input {
+        observations: &observations,
+        ..*input
+    };
+    let mut rec = Recorder::new(observer);
+    let fitted = strategy::fit(&plain, &options, &mut rec, control)?;
+    let terms = terms_of(&options, input.in_force.falloff);
+    Ok(Selected {
+        selection: ModelSelection {
+            chosen: Chosen {
+                index: None,
+                groups: fitted.groups.clone(),
+                estimate: Estimate::Full,
+                specular_bases: options.specular_bases,
+                terms,
+                why,
+            },
+            tolerance: TOLERANCE,
+            held_out_frames: Vec::new(),
+            candidates: Vec::new(),
+            seconds: started.elapsed().as_secs_f64(),
+        },
+        fitted,
+        in_force: input.in_force,
+    })
+}
+
+impl<'a> Split<'a> {
+    fn new(
+        input: &'a Input<'a>,
+        options: &'a FitOptions,
+        falloff: Falloff,
+        held: &[usize],
+    ) -> Split<'a> {
+        let obs = input.observations;
+        let out: Vec<bool> = obs.frames.iter().map(|f| held.contains(&f.index)).collect();
+        let frame_out = |k: usize| out[obs.frame_of[k] as usize];
+        let (training, _) = obs.filtered(|_| true, |_, k| !frame_out(k), true);
+        let (validation, _) = obs.filtered(|_| true, |_, k| frame_out(k), true);
+        let censored = std::sync::Arc::new(validation.censored.iter().map(|&m| m != 0).collect());
+        Split {
+            censored,
+            input,
+            options,
+            training: counted(training),
+            validation,
+            falloff,
+            held_out: held.to_vec(),
+        }
+    }
+
+    /// Whether the session keeps saturated samples as bounds (so censoring is a candidate).
+    fn censorable(&self) -> bool {
+        self.options.saturation == Saturation::Auto
+            && self.training.censored.iter().any(|&m| m != 0)
+    }
+
+    /// `obs` and the calibration in force as `spec` has them: its fall-off on every light,
+    /// censored samples dropped unless it keeps them.
+    fn prepared(&self, obs: &Observations, spec: &Spec) -> (Observations, Calibration) {
+        let mut out = if spec.censored {
+            obs.clone()
+        } else {
+            excluding_censored(obs)
+        };
+        for f in &mut out.frames {
+            f.light.falloff = spec.falloff;
+        }
+        let in_force = Calibration {
+            falloff: spec.falloff,
+            ..self.input.in_force
+        };
+        (out, in_force)
+    }
+
+    /// The options of `spec`'s fit.
+    fn options_of(&self, spec: &Spec) -> FitOptions {
+        FitOptions {
+            estimate: spec.estimate,
+            specular_bases: spec.specular_bases,
+            falloff: Some(spec.falloff),
+            saturation: if spec.censored {
+                Saturation::Censored
+            } else {
+                Saturation::Exclude
+            },
+            holdout: 0,
+            holdout_every: 0,
+            ..self.options.clone()
+        }
+    }
+
+    /// `spec`'s terms as the report spells them.
+    fn terms(&self, spec: &Spec) -> Vec<String> {
+        terms_of(&self.options_of(spec), spec.falloff)
+    }
+
+    /// The training frames as recorded: shape and lights.
+    fn recorded(&self) -> Geometry {
+        Geometry {
+            observations: self.training.clone(),
+            maps: self.input.maps.clone(),
+            calibration: self.input.in_force,
+        }
+    }
+
+    /// The training frames in the shape and lights `t` fitted.
+    fn geometry_of(&self, t: &Trial) -> Result<Geometry, FitError> {
+        if t.spec.estimate == Estimate::Reflectance {
+            return Ok(self.recorded());
+        }
+        let maps = t
+            .fitted
+            .shape
+            .as_ref()
+            .map_or(self.input.maps, |s| &s.fitted);
+        let shaped = with_geometry(&self.training, maps);
+        let relit =
+            CalibrationProblem::new(&shaped, &self.input.in_force)?.relit(&t.fitted.calibration);
+        let (observations, _) = retain_usable(&relit);
+        Ok(Geometry {
+            observations,
+            maps: maps.clone(),
+            calibration: t.fitted.calibration,
+        })
+    }
+
+    /// Fit `spec` on the training frames in `geometry` and predict the held-out ones.
+    fn trial(
+        &self,
+        spec: Spec,
+        geometry: &Geometry,
+        observer: &mut dyn Observer,
+        control: &Control,
+    ) -> Result<Trial, FitError> {
+        let started = Instant::now();
+        let (observations, _) = self.prepared(&geometry.observations, &spec);
+        let input = Input {
+            observations: &observations,
+            maps: &geometry.maps,
+            in_force: Calibration {
+                falloff: spec.falloff,
+                ..geometry.calibration
+            },
+            anchor: self.input.anchor,
+        };
+        let options = self.options_of(&spec);
+        let mut rec = Recorder::new(observer);
+        let fitted = strategy::fit(&input, &options, &mut rec, control)?;
+        let maps = fitted.shape.as_ref().map_or(&geometry.maps, |s| &s.fitted);
+        let errors = heldout_errors(&self.validation, &fitted, maps, options.shadows);
+        let seconds = started.elapsed().as_secs_f64();
+        tracing::info!(
+            estimate = ?spec.estimate,
+            specular_bases = spec.specular_bases,
+            falloff = spec.falloff.name(),
+            censored = spec.censored,
+            rms = fitted.summary.rms,
+            seconds,
+            "model selection: candidate fitted"
+        );
+        Ok(Trial {
+            spec,
+            fitted,
+            errors,
+            censored: self.censored.clone(),
+            seconds,
+        })
+    }
+}
+
+/// `obs` with its counts brought up to date after a filter.
+fn counted(mut obs: Observations) -> Observations {
+    obs.counts.observations = obs.len();
+    obs.counts.pixels = obs.pixel_count();
+    obs
+}
+
+/// `obs` less its censored samples (the exclusion rule), counted as saturated.
+fn excluding_censored(obs: &Observations) -> Observations {
+    if obs.censored.is_empty() {
+        return obs.clone();
+    }
+    let (mut out, emptied) = obs.filtered(|_| true, |_, k| obs.censored[k] == 0, true);
+    let dropped = obs.len() - out.len();
+    out.censored.clear();
+    out.bound.clear();
+    out.counts.saturated_observations += dropped;
+    out.counts.censored_observations = 0;
+    out.counts.excluded_no_observations += emptied;
+    counted(out)
+}
+
+/// A rule that names no rule: `auto` is exclusion outside the selection.
+fn concrete(s: Saturation) -> Saturation {
+    match s {
+        Saturation::Auto => Saturation::Exclude,
+        s => s,
+    }
+}
+
+/// The terms of a fit with `options` and lights of `falloff`.
+fn terms_of(options: &FitOptions, falloff: Falloff) -> Vec<String> {
+    let mut terms = vec![
+        format!("falloff:{}", falloff.name()),
+        format!("saturation:{}", concrete(options.saturation).name()),
+    ];
+    if options.shadows {
+        terms.push("shadows".into());
+    }
+    if options.robust != Loss::None {
+        terms.push(format!("robust:{}", options.robust.name()));
+    }
+    terms
+}
+
+/// The frames with at least one observation, as the hold-out choice sees them (the angle is
+/// the commanded lamp's azimuth: it orders the frames of a height as the sweep did).
+fn used_frames(obs: &Observations) -> Vec<Frame> {
+    let mut used = vec![false; obs.frames.len()];
+    for &f in &obs.frame_of {
+        used[f as usize] = true;
+    }
+    obs.frames
+        .iter()
+        .zip(used)
+        .filter(|(_, u)| *u)
+        .map(|(f, _)| Frame {
+            index: f.index,
+            height: f.height,
+            angle_deg: f.light.position.y.atan2(f.light.position.x).to_degrees(),
+        })
+        .collect()
+}
+
+/// Each held-out sample's weighted squared residual norm under `fitted` (its pixels' points,
+/// weights and lights; with `shadows`, a sample whose lamp `maps`' shape hides is predicted
+/// dark); NaN at a rim pixel (not [`Stencil::CENTRAL`]), where `fitted` has no such pixel, left its weights [`undetermined`], or has the
+/// sample unusable (unlit or grazing: its own fits drop those, [`crate::model::usable`]). A censored channel counts only when the model
+/// is below its bound.
+fn heldout_errors(
+    validation: &Observations,
+    fitted: &Fitted,
+    maps: &ShapeMaps,
+    shadows: bool,
+) -> Vec<f64> {
+    let obs = &fitted.observations;
+    let w = obs.width as usize;
+    let mut index = vec![u32::MAX; w * obs.height as usize];
+    for (q, px) in obs.pixels.iter().enumerate() {
+        index[px.v as usize * w + px.u as usize] = q as u32;
+    }
+    let test = shadows.then(|| ShadowTest::new(maps)).flatten();
+    let n = fitted.solution.set.len();
+    let bases = &fitted.solution.set.bases;
+    (0..validation.pixel_count())
+        .into_par_iter()
+        .flat_map_iter(|p| {
+            let px = validation.pixels[p];
+            // Rim pixels (one-sided normals, grazing views, a few samples each) are judged by
+            // no candidate: `full` does not fit them, and their weights extrapolate.
+            let rim = px.stencil != Stencil::CENTRAL;
+            let q = if rim {
+                u32::MAX
+            } else {
+                index[px.v as usize * w + px.u as usize]
+            };
+            let test = test.as_ref();
+            validation.range(p).map(move |k| {
+                let q = q as usize;
+                if q == u32::MAX as usize || undetermined(fitted, q) {
+                    return f64::NAN;
+                }
+                let point = obs.pixels[q].point;
+                let light = &obs.frames[validation.frame_of[k] as usize].light;
+                let dark = test.is_some_and(|t| t.shadowed(&point.x, &light.position));
+                let at = predict(&point, light, bases, &fitted.solution.weights[q * n..][..n]);
+                if !at.shading.usable() {
+                    return f64::NAN;
+                }
+                let m = if dark {
+                    nalgebra::Vector3::zeros()
+                } else {
+                    at.rgb
+                };
+                let mask = validation.censored.get(k).copied().unwrap_or(0);
+                let target = if mask == 0 {
+                    validation.rgb[k]
+                } else {
+                    validation.bound[k]
+                };
+                let e: f64 = (0..3)
+                    .map(|c| {
+                        let r = m[c] - f64::from(target[c]);
+                        if mask & (1 << c) != 0 {
+                            r.min(0.0).powi(2)
+                        } else {
+                            r * r
+                        }
+                    })
+                    .sum();
+                e * validation.precision.get(k).map_or(1.0, |&x| f64::from(x))
+            })
+        })
+        .collect()
+}
+
+/// Whether `fitted` left a weight of pixel `q` undetermined (eq 7 held or regularised a
+/// column): its prediction of a frame whose lobe its training frames did not see is the
+/// prior's or the ridge's, not the data's.
+fn undetermined(fitted: &Fitted, q: usize) -> bool {
+    fitted
+        .solution
+        .status
+        .get(q)
+        .is_some_and(|s| s.is_held() || s.is_regularised())
+}
+
+/// The held-out RMS of each of `among` over the samples all of them predict, with their
+/// count (`None`: no such sample).
+fn common_rms(trials: &[Trial], among: &[usize]) -> Vec<(Option<f64>, usize)> {
+    let len = among.first().map_or(0, |&i| trials[i].errors.len());
+    // Saturated samples count only where the rule for them is being chosen.
+    let with_censored = among.iter().any(|&i| trials[i].spec.censored);
+    let common: Vec<bool> = (0..len)
+        .map(|k| {
+            (with_censored || !trials[among[0]].censored_sample(k))
+                && among.iter().all(|&i| trials[i].errors[k].is_finite())
+        })
+        .collect();
+    let count = common.iter().filter(|&&c| c).count();
+    among
+        .iter()
+        .map(|&i| {
+            let sum: f64 = trials[i]
+                .errors
+                .iter()
+                .zip(&common)
+                .filter(|(_, &c)| c)
+                .map(|(e, _)| e)
+                .sum();
+            (
+                (count > 0).then(|| (sum / (3 * count) as f64).sqrt()),
+                count,
+            )
+        })
+        .collect()
+}
+
+/// Terms beyond the session's own.
+fn extra_terms(spec: &Spec, session: Falloff) -> usize {
+    usize::from(spec.falloff != session) + usize::from(spec.censored)
+}
+
+/// The BIC of a trial's fit.
+fn bic(t: &Trial) -> f64 {
+    let s = &t.fitted.summary;
+    let n = s.residuals.max(1) as f64;
+    n * (s.cost.max(f64::MIN_POSITIVE) / n).ln() + s.parameters as f64 * n.ln()
+}
+
+/// The simplest of `among` within [`TOLERANCE`] of the best held-out RMS (see the module
+/// docs); the first when none could be scored.
+fn pick(trials: &[Trial], among: &[usize], session: Falloff) -> usize {
+    let rms = common_rms(trials, among);
+    let scored = |j: usize| {
+        let t = &trials[among[j]];
+        let ok = !matches!(t.fitted.summary.termination, Termination::NumericalFailure);
+        rms[j].0.filter(|r| ok && r.is_finite())
+    };
+    let best = (0..among.len())
+        .filter_map(scored)
+        .fold(f64::INFINITY, f64::min);
+    if !best.is_finite() {
+        return among[0];
+    }
+    let key = |j: usize| {
+        let t = &trials[among[j]];
+        (
+            t.fitted.summary.parameters,
+            extra_terms(&t.spec, session),
+            bic(t),
+        )
+    };
+    (0..among.len())
+        .filter(|&j| scored(j).is_some_and(|r| r <= best * (1.0 + TOLERANCE)))
+        .min_by(|&a, &b| {
+            let (ka, kb) = (key(a), key(b));
+            (ka.0, ka.1).cmp(&(kb.0, kb.1)).then(ka.2.total_cmp(&kb.2))
+        })
+        .map_or(among[0], |j| among[j])
+}
+
+/// The reason for the choice, in a sentence per stage.
+fn why(
+    trials: &[Trial],
+    stages: &[(&'static str, Vec<usize>)],
+    winner: usize,
+    chosen: usize,
+) -> String {
+    let one = |among: &[usize], chosen: usize| {
+        let rms = common_rms(trials, among);
+        let best = among
+            .iter()
+            .zip(&rms)
+            .filter_map(|(&i, r)| r.0.map(|r| (i, r)))
+            .min_by(|a, b| a.1.total_cmp(&b.1));
+        let mine = among
+            .iter()
+            .position(|&i| i == chosen)
+            .and_then(|j| rms[j].0);
+        match (best, mine) {
+            (Some((b, _)), Some(rc)) if b == chosen => {
+                format!("{chosen} predicts the held-out frames best ({rc:.3})")
+            }
+            (Some((b, rb)), Some(rc)) => format!(
+                "{chosen} ({rc:.3}) is within {:.0}% of the best, {b} ({rb:.3}), and simpler",
+                TOLERANCE * 100.0
+            ),
+            _ => format!("{chosen}, as no candidate predicted a held-out sample"),
+        }
+    };
+    let mut parts = Vec::new();
+    for (name, among) in stages {
+        let c = if *name == "groups" { winner } else { chosen };
+        if among.contains(&c) || *name == "groups" {
+            parts.push(format!("{name}: {}", one(among, c)));
+        }
+    }
+    parts.join("; ")
+}
+
+/// Every trial as the report lists it, its held-out RMS over its stage's common samples.
+fn reports(
+    split: &Split<'_>,
+    trials: &[Trial],
+    stages: &[(&'static str, Vec<usize>)],
+) -> Vec<CandidateReport> {
+    let mut out: Vec<Option<CandidateReport>> = vec![None; trials.len()];
+    for (stage, among) in stages {
+        let rms = common_rms(trials, among);
+        for (j, &i) in among.iter().enumerate() {
+            if out[i].is_some() {
+                continue; // a stage's start is reported with the stage that fitted it
+            }
+            let t = &trials[i];
+            let s = &t.fitted.summary;
+            out[i] = Some(CandidateReport {
+                stage,
+                groups: t.fitted.groups.clone(),
+                specular_bases: t.spec.specular_bases,
+                terms: split.terms(&t.spec),
+                heldout_rms: rms[j].0,
+                heldout_observations: rms[j].1,
+                parameters: s.parameters,
+                rms: s.rms,
+                bic: bic(t),
+                termination: s.termination,
+                seconds: t.seconds,
+            });
+        }
+    }
+    out.into_iter().flatten().collect()
+}
+
+#[cfg(test)]
+mod tests;
