@@ -2,7 +2,7 @@
 //!
 //! Every [`SELECT_EVERY`]-th frame (spread over heights and angles, [`holdout::choose`]) is
 //! kept out of the candidates' fits; each candidate predicts those frames' samples with its own
-//! bases, weights, shape and lights (and cast shadows), and the simplest candidate whose
+//! bases, weights, shape and lights, and the simplest candidate whose
 //! held-out RMS is within [`TOLERANCE`] of the best wins. "Simplest": fewest parameters, then
 //! fewest terms beyond the session's own (another fall-off, censored samples), then the lower
 //! BIC of its own fit (`n ln(E/n) + k ln n`). Three stages, each from the previous one's
@@ -23,7 +23,7 @@
 //! The winning groups with the screen's bases and terms are then fitted again on every frame (the caller's [`Recorder`] sees only that
 //! fit). Candidates are compared on the held-out samples of interior pixels (central normals:
 //! a `full` fit drops the rim) that every one of them predicts with determined weights under a
-//! usable geometry; a held-out sample saturated in its frame counts as its one-sided
+//! usable geometry and outside its cast shadows; a held-out sample saturated in its frame counts as its one-sided
 //! residual `min(0, m - bound)` when the session keeps bounds. Cast shadows and the robust loss
 //! are not candidates: they follow the options (docs/estimator.md, "Model selection").
 //! Pure: no I/O.
@@ -54,6 +54,10 @@ pub const MIN_FRAMES: usize = 2 * SELECT_EVERY;
 /// held-out RMS of ~10^5 residuals has a sampling error near 0.3%; 1% is a difference a
 /// person would see in a difference image.
 pub const TOLERANCE: f64 = 0.01;
+/// The relative decrease at which a candidate's fit stops (the final fit keeps the options'):
+/// what a candidate is for is its held-out RMS to about 1%, and the tail of a fit buys 1e-4
+/// of its RMS.
+pub const CANDIDATE_TOLERANCE: f64 = 1e-4;
 /// The most specular bases the screen tries.
 pub const MAX_SPECULAR: usize = 3;
 
@@ -548,6 +552,16 @@ impl<'a> Split<'a> {
         })
     }
 
+    /// The options of `spec`'s candidate fit: [`Split::options_of`] at
+    /// [`CANDIDATE_TOLERANCE`].
+    fn candidate_options(&self, spec: &Spec) -> FitOptions {
+        let options = self.options_of(spec);
+        FitOptions {
+            function_tolerance: options.function_tolerance.max(CANDIDATE_TOLERANCE),
+            ..options
+        }
+    }
+
     /// Fit `spec` on the training frames in `geometry` and predict the held-out ones.
     fn trial(
         &self,
@@ -567,7 +581,7 @@ impl<'a> Split<'a> {
             },
             anchor: self.input.anchor,
         };
-        let options = self.options_of(&spec);
+        let options = self.candidate_options(&spec);
         let mut rec = Recorder::new(observer);
         let fitted = strategy::fit(&input, &options, &mut rec, control)?;
         let maps = fitted.shape.as_ref().map_or(&geometry.maps, |s| &s.fitted);
@@ -657,8 +671,8 @@ fn used_frames(obs: &Observations) -> Vec<Frame> {
 }
 
 /// Each held-out sample's weighted squared residual norm under `fitted` (its pixels' points,
-/// weights and lights; with `shadows`, a sample whose lamp `maps`' shape hides is predicted
-/// dark); NaN at a rim pixel (not [`Stencil::CENTRAL`]), where `fitted` has no such pixel, left its weights [`undetermined`], or has the
+/// weights and lights); NaN where, with `shadows`, `maps`' shape hides its lamp (the fits drop
+/// such samples rather than model them), at a rim pixel (not [`Stencil::CENTRAL`]), where `fitted` has no such pixel, left its weights [`undetermined`], or has the
 /// sample unusable (unlit or grazing: its own fits drop those, [`crate::model::usable`]). A censored channel counts only when the model
 /// is below its bound.
 fn heldout_errors(
@@ -696,16 +710,15 @@ fn heldout_errors(
                 }
                 let point = obs.pixels[q].point;
                 let light = &obs.frames[validation.frame_of[k] as usize].light;
-                let dark = test.is_some_and(|t| t.shadowed(&point.x, &light.position));
+                // A cast shadow is dropped from the fits, not modelled as dark: judged neither.
+                if test.is_some_and(|t| t.shadowed(&point.x, &light.position)) {
+                    return f64::NAN;
+                }
                 let at = predict(&point, light, bases, &fitted.solution.weights[q * n..][..n]);
                 if !at.shading.usable() {
                     return f64::NAN;
                 }
-                let m = if dark {
-                    nalgebra::Vector3::zeros()
-                } else {
-                    at.rgb
-                };
+                let m = at.rgb;
                 let mask = validation.censored.get(k).copied().unwrap_or(0);
                 let target = if mask == 0 {
                     validation.rgb[k]
