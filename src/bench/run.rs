@@ -225,6 +225,7 @@ fn ours(loaded: &Loaded, scorer: &TruthCurve) -> Result<(Summary, Vec<CurvePoint
         maps: &loaded.maps,
         in_force: loaded.manifest.calibration,
         anchor: Anchor::Range,
+        warm: None,
     };
     let options = FitOptions {
         estimate: Estimate::Full,

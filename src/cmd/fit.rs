@@ -9,7 +9,7 @@ use super::progress::Progress;
 /// Fits a session with the default options (the demo); returns the summary.
 pub fn demo_fit(session: &Path, out: &Path) -> anyhow::Result<String> {
     use btfrig::fit::run::{Estimate, FitOptions};
-    // `auto`: everything the session supports (the joint fit where range data is present).
+    // `auto`: the model selection (`fit::select`): what the session's held-out frames support.
     let options = FitOptions {
         estimate: Estimate::Auto,
         ..FitOptions::default()
@@ -73,11 +73,12 @@ fn run_fit(
 fn selection_table(m: &btfrig::fit::select::ModelSelection) -> String {
     let mut text = format!(
         "model selection ({} frames held out of the candidates, tolerance {:.0}%, {:.1} s):\n  \
-         #  stage   groups                        spec  terms                                  \
-         held-out  params     rms     secs\n",
+         #  stage   {:<36} spec  {:<50} held-out   params     rms    secs\n",
         m.held_out_frames.len(),
         m.tolerance * 100.0,
-        m.seconds
+        m.seconds,
+        "groups",
+        "terms"
     );
     for (i, c) in m.candidates.iter().enumerate() {
         let groups: Vec<&str> = c
@@ -93,7 +94,7 @@ fn selection_table(m: &btfrig::fit::select::ModelSelection) -> String {
         };
         let mark = if m.chosen.index == Some(i) { '*' } else { ' ' };
         text.push_str(&format!(
-            "{mark}{i:>2}  {:<7} {:<29} {:>4}  {:<38} {:>8}  {:>6}  {:>6.3}  {:>6.1}\n",
+            "{mark}{i:>2}  {:<7} {:<36} {:>4}  {:<50} {:>8} {:>8} {:>7.3} {:>7.1}\n",
             c.stage,
             groups,
             c.specular_bases,

@@ -56,6 +56,7 @@ fn run(
         maps,
         in_force,
         anchor: Anchor::Range,
+        warm: None,
     };
     let mut silent = Silent;
     let mut rec = Recorder::new(&mut silent);

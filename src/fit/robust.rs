@@ -229,6 +229,7 @@ mod tests {
                 maps: &s.maps,
                 in_force,
                 anchor: Anchor::Range,
+                warm: None,
             };
             let mut silent = Silent;
             let mut rec = Recorder::new(&mut silent);

@@ -6,7 +6,7 @@
 //!   observation, shape and lights as recorded.
 //! - `calibration`: the reflectance fit as the start, then `calibration-lm` (shape held), then
 //!   once more on the observations still usable under the fitted lights if some are not.
-//! - `full` (= `auto`): on the interior pixels ([`interior`]) with the range map smoothed
+//! - `full`: on the interior pixels ([`interior`]) with the range map smoothed
 //!   inside the mask as the start ([`SMOOTHING_PASSES`]) and the observations still usable under
 //!   it; the reflectance fit with the lights as commanded (its RMS is the report's
 //!   `rms_reflectance_only`, the paper's 18.2 beside its 7.7), then `lm-pcg` on shape,
@@ -16,6 +16,8 @@
 //!   be biased, so each round drops those and fits again. The raw range map enters every round
 //!   as a weak measurement ([`RangePrior`], [`RANGE_SIGMA_MM`] against [`IMAGE_SIGMA`]); a
 //!   start made from the images (no `range.npy`, `fit::start`) is no measurement and does not.
+//!
+//! `auto` is chosen among these by [`crate::fit::select`]; here it runs as `full`.
 //!
 //! The measurements behind each choice are in docs/estimator.md.
 
@@ -82,6 +84,23 @@ pub struct Input<'a> {
     pub in_force: Calibration,
     /// What fixes the shape's absolute distances.
     pub anchor: Anchor,
+    /// `full`: start the shape rounds from an earlier fit of the same session instead of the
+    /// smoothed range map and the calibration in force (the model selection's candidate).
+    pub warm: Option<&'a WarmStart>,
+}
+
+/// Where an earlier fit of the same session ended: `full` starts its shape rounds there. The
+/// reflectance fit with the lights as commanded is still made from the recorded shape, so
+/// `rms_reflectance_only` and [`AsCommanded`] (the calibration loop's evidence) keep their
+/// meaning.
+#[derive(Debug, Clone)]
+pub struct WarmStart {
+    /// Its distances along the rays (the layout of `ShapeMaps::range`).
+    pub range: Vec<f32>,
+    /// Its calibration.
+    pub calibration: Calibration,
+    /// Its bases (the same count as the fit's).
+    pub bases: BasisSet,
 }
 
 /// What `maps.range` is, and so what fixes the scene scale of a shape fit.
@@ -533,6 +552,30 @@ fn full(
     let mut current = first;
     let mut lights_of_current = in_force;
     let mut shape = start_maps.clone();
+    // A warm start keeps the reflectance start, the result should no shape round run.
+    let mut reflectance_start = None;
+    if let Some(w) = input.warm.filter(|w| w.bases.len() == solution.set.len()) {
+        shape.range.clone_from(&w.range);
+        let relit = CalibrationProblem::new(&with_geometry(&before, &shape), &in_force)?
+            .relit(&w.calibration);
+        let mut warm = retain_usable(&relit).0;
+        if options.shadows {
+            warm = drop_shadowed(&warm, &shape).0;
+        }
+        (calibration, lights_of_current) = (w.calibration, w.calibration);
+        let warm_solution = Solution {
+            set: w.bases.clone(),
+            ..solution.clone()
+        };
+        reflectance_start = Some((
+            std::mem::replace(&mut solution, warm_solution),
+            std::mem::replace(&mut current, warm),
+        ));
+        tracing::info!(
+            observations = current.len(),
+            "shape rounds start where the chosen candidate ended"
+        );
+    }
     let mut nodes = Vec::new();
     let mut reference = None;
     let mut fitted_obs = None;
@@ -696,6 +739,9 @@ fn full(
     }
     let Some(observations) = fitted_obs else {
         // Stopped before a shape round: the reflectance start is the result.
+        if let Some((s, o)) = reflectance_start {
+            (solution, current, calibration) = (s, o, in_force);
+        }
         let groups = vec!["reflection", "weights"];
         return Ok(Fitted {
             solution,

@@ -402,6 +402,39 @@ fn small_vase_shape_fit_from_noisy_range_reaches_the_noise_floor() {
     );
     assert!(truth.rms_ratio <= 1.01, "{truth:?}");
     assert!(before >= 3.0 * report.rms, "{before} vs {}", report.rms);
+    // `auto` chose this: lamps ~20 mm off and a noisy range map need every group, one glaze
+    // one specular basis, and the fall-off it was rendered with.
+    let selection = report.model_selection.as_ref().expect("auto selects");
+    println!("model selection: {:?}", selection.chosen);
+    assert_eq!(selection.chosen.estimate, Estimate::Full, "{selection:?}");
+    assert_eq!(selection.chosen.specular_bases, 1, "{selection:?}");
+    assert!(selection
+        .chosen
+        .terms
+        .iter()
+        .any(|t| t == "falloff:inverse-square"));
+    assert!(selection.candidates.len() >= 6, "{selection:?}");
+    let json = std::fs::read_to_string(out.join("report.json")).expect("report.json");
+    let json: serde_json::Value = serde_json::from_str(&json).expect("json");
+    for key in ["chosen", "tolerance", "candidates"] {
+        assert!(
+            json["model_selection"].get(key).is_some(),
+            "model_selection.{key}"
+        );
+    }
+    for key in [
+        "groups",
+        "specular_bases",
+        "terms",
+        "heldout_rms",
+        "parameters",
+        "seconds",
+    ] {
+        assert!(
+            json["model_selection"]["candidates"][0].get(key).is_some(),
+            "{key}"
+        );
+    }
     assert!(shape.normal_error_deg_median_initial > 4.0, "{shape:?}");
     assert!(shape.normal_error_deg_median <= 0.25, "{shape:?}");
     assert!(shape.normal_error_deg_p90 <= 0.5, "{shape:?}");
@@ -880,12 +913,13 @@ fn fit_options_from_json_deny_unknown_fields() {
         serde_json::from_str(r#"{"solver": "alternation", "max_iterations": 5}"#).expect("valid");
     assert_eq!(o.solver, SolverKind::Alternation);
     assert_eq!(o.max_iterations, 5);
-    // Unset fields take the defaults: `auto` (= full) is what a scan's fit does unless told.
+    // Unset fields take the defaults: `auto` (the model selection) is what a scan's fit does
+    // unless told.
     assert_eq!(o.estimate, Estimate::Auto);
     let e = serde_json::from_str::<FitOptions>(r#"{"solvr": "varpro"}"#).expect_err("unknown");
     assert!(e.to_string().contains("solvr"), "{e}");
     let bad = FitOptions {
-        specular_bases: 0,
+        specular_bases: crate::fit::linear::MAX_BASES - 2,
         ..FitOptions::default()
     };
     assert!(bad

@@ -84,6 +84,7 @@ pub fn fit_session_keeping_start(
             None => Anchor::Range,
             Some(s) => Anchor::NearestPoint(s.scale.nearest_mm),
         },
+        warm: None,
     };
     let mut observer = |r: &IterationRecord| progress(r);
     let control = Control::new(cancel.clone());

@@ -49,9 +49,10 @@ pub struct TruthReport {
     /// Largest `|k eta_used - eta_true|` over the frames, `k` putting the estimate in the
     /// truth's intensity scale at the reference height (the gauge of `fit::joint`).
     pub eta_error_max: f64,
-    /// Per specular basis (in order): `|rho - rho_true| / |rho_true|`.
+    /// Per specular basis, paired with the truth's by lobe width (sharpest first):
+    /// `|rho - rho_true| / |rho_true|`.
     pub rho_relative_error: Vec<f64>,
-    /// Per specular basis: the largest channel's `|s / k - s_true| / s_true` (in the colour
+    /// Per specular basis (paired as `rho_relative_error`): the largest channel's `|s / k - s_true| / s_true` (in the colour
     /// gauge, `k` as for `eta_error_max`).
     pub s_relative_error: Vec<f64>,
     /// Median over pixels and RGB of `|w / k - w_true| / w_true` of the diffuse (albedo)
@@ -315,7 +316,12 @@ pub fn compare(
             .filter(|&m| s.bases[m].specular != Vector3::zeros())
             .collect()
     };
-    let (fs, ts) = (spec(set), spec(&tset));
+    // Paired by lobe width, sharpest first: a fit's bases come in no particular order.
+    let by_rho = |s: &BasisSet, mut m: Vec<usize>| {
+        m.sort_by(|&a, &b| s.bases[a].rho.total_cmp(&s.bases[b].rho));
+        m
+    };
+    let (fs, ts) = (by_rho(set, spec(set)), by_rho(&tset, spec(&tset)));
     let mut rho_err = Vec::new();
     let mut s_err = Vec::new();
     for (&m, &mt) in fs.iter().zip(&ts) {

@@ -20,8 +20,8 @@
 //!    instead of exclusion. (The screen holds lights fitted under the session's law, which
 //!    favours it; a law that is clearly wrong still shows.)
 //!
-//! The winning groups with the screen's bases and terms are then fitted again on every frame (the caller's [`Recorder`] sees only that
-//! fit). Candidates are compared on the held-out samples of interior pixels (central normals:
+//! The winning groups with the screen's bases and terms are then fitted again on every frame,
+//! a `full` fit from where its candidate ended ([`WarmStart`]). Candidates are compared on the held-out samples of interior pixels (central normals:
 //! a `full` fit drops the rim) that every one of them predicts with determined weights under a
 //! usable geometry and outside its cast shadows; a held-out sample saturated in its frame counts as its one-sided
 //! residual `min(0, m - bound)` when the session keeps bounds. Cast shadows and the robust loss
@@ -40,7 +40,7 @@ use super::options::{Estimate, FitOptions};
 use super::problem::CalibrationProblem;
 use super::robust::Loss;
 use super::shadows::ShadowTest;
-use super::strategy::{self, Fitted, Input};
+use super::strategy::{self, Fitted, Input, WarmStart};
 use super::FitError;
 use crate::geometry::{Calibration, Falloff};
 use crate::model::{predict, Stencil};
@@ -329,7 +329,7 @@ impl Run<'_, '_, '_> {
             estimate: self.trials[winner].spec.estimate,
             ..self.trials[chosen].spec
         };
-        let why = why(&self.trials, &self.stages, winner, chosen);
+        let why = why(&self.trials, &self.stages, winner, chosen, split.falloff);
         let selection = ModelSelection {
             chosen: Chosen {
                 index: Some(chosen),
@@ -344,11 +344,28 @@ impl Run<'_, '_, '_> {
             candidates: reports(split, &self.trials, &self.stages),
             seconds: started.elapsed().as_secs_f64(),
         };
+        // A `full` winner's shape and lights, with the screen's bases, start the final fit:
+        // its rounds then refine rather than repeat (`strategy::WarmStart`; the Mitsuba vase:
+        // 7 iterations instead of 12, the same RMS). Not under censoring: its re-targeting
+        // rounds cost the same either way, and warm they ended higher on the Mitsuba vase
+        // (3.399 against 3.078 cold).
+        let warm = match &self.trials[winner].fitted.shape {
+            Some(shape) if spec.estimate == Estimate::Full && !spec.censored => Some(WarmStart {
+                range: shape.fitted.range.clone(),
+                calibration: Calibration {
+                    falloff: spec.falloff,
+                    ..self.trials[winner].fitted.calibration
+                },
+                bases: self.trials[chosen].fitted.solution.set.clone(),
+            }),
+            _ => None,
+        };
         drop(self.trials);
         let (observations, in_force) = split.prepared(split.input.observations, &spec);
         let chosen_input = Input {
             observations: &observations,
             in_force,
+            warm: warm.as_ref(),
             ..*split.input
         };
         let options = split.options_of(&spec);
@@ -580,6 +597,7 @@ impl<'a> Split<'a> {
                 ..geometry.calibration
             },
             anchor: self.input.anchor,
+            warm: None,
         };
         let options = self.candidate_options(&spec);
         let mut rec = Recorder::new(observer);
@@ -827,43 +845,46 @@ fn pick(trials: &[Trial], among: &[usize], session: Falloff) -> usize {
         .map_or(among[0], |j| among[j])
 }
 
-/// The reason for the choice, in a sentence per stage.
+/// The reason for the choice, a clause per stage: every candidate's held-out RMS over that
+/// stage's common samples, and the one kept.
 fn why(
     trials: &[Trial],
     stages: &[(&'static str, Vec<usize>)],
     winner: usize,
     chosen: usize,
+    session: Falloff,
 ) -> String {
-    let one = |among: &[usize], chosen: usize| {
-        let rms = common_rms(trials, among);
-        let best = among
-            .iter()
-            .zip(&rms)
-            .filter_map(|(&i, r)| r.0.map(|r| (i, r)))
-            .min_by(|a, b| a.1.total_cmp(&b.1));
-        let mine = among
-            .iter()
-            .position(|&i| i == chosen)
-            .and_then(|j| rms[j].0);
-        match (best, mine) {
-            (Some((b, _)), Some(rc)) if b == chosen => {
-                format!("{chosen} predicts the held-out frames best ({rc:.3})")
-            }
-            (Some((b, rb)), Some(rc)) => format!(
-                "{chosen} ({rc:.3}) is within {:.0}% of the best, {b} ({rb:.3}), and simpler",
-                TOLERANCE * 100.0
-            ),
-            _ => format!("{chosen}, as no candidate predicted a held-out sample"),
-        }
-    };
     let mut parts = Vec::new();
     for (name, among) in stages {
-        let c = if *name == "groups" { winner } else { chosen };
-        if among.contains(&c) || *name == "groups" {
-            parts.push(format!("{name}: {}", one(among, c)));
-        }
+        let rms = common_rms(trials, among);
+        let kept = if *name == "groups" {
+            winner
+        } else {
+            pick(trials, among, session)
+        };
+        let scores: Vec<String> = among
+            .iter()
+            .zip(&rms)
+            .map(|(i, r)| match r.0 {
+                Some(r) => format!("{i}: {r:.3}"),
+                None => format!("{i}: -"),
+            })
+            .collect();
+        parts.push(format!(
+            "{name} ({}): {kept}{}",
+            scores.join(", "),
+            if *name == "groups" || kept != chosen {
+                ""
+            } else {
+                ", chosen"
+            }
+        ));
     }
-    parts.join("; ")
+    format!(
+        "held-out RMS per stage (the simplest within {:.0}% of the best kept): {}",
+        TOLERANCE * 100.0,
+        parts.join("; ")
+    )
 }
 
 /// Every trial as the report lists it, its held-out RMS over its stage's common samples.

@@ -33,6 +33,7 @@ fn select(obs: &Observations, s: &Synthetic, in_force: Calibration) -> Selected 
         maps: &s.maps,
         in_force,
         anchor: Anchor::Range,
+        warm: None,
     };
     let selected = fit(&input, &options, &mut Silent, &Control::unlimited()).expect("selection");
     let m = &selected.selection;
