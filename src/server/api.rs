@@ -180,7 +180,8 @@ async fn dashboard(State(ctx): State<Arc<Ctx>>) -> Html<String> {
 }
 
 /// The part of a fit's report.json the dashboard draws: the speed-against-error curve's
-/// `solver`, `history` and `note`, and the held-out comparisons' `holdout`; `None` when the
+/// `solver`, `history` and `note`, the held-out comparisons' `holdout` and `--estimate auto`'s
+/// `model_selection`; `None` when the
 /// report is missing or unreadable (the page then asks for it).
 fn curve_of(fit_dir: &std::path::Path) -> Option<Value> {
     let path = files::regular_file_in(fit_dir, "report.json")?;
@@ -190,6 +191,7 @@ fn curve_of(fit_dir: &std::path::Path) -> Option<Value> {
         "history": report.get("history"),
         "note": report.get("note"),
         "holdout": report.get("holdout"),
+        "model_selection": report.get("model_selection"),
     }))
 }
 

@@ -304,6 +304,18 @@ async fn dashboard_renders_in_headless_chromium() {
         "{summary}"
     );
     assert_eq!(dom.matches("<figcaption>frame ").count(), 2, "{dom}");
+    // `--estimate auto` (the scan's default): its candidates, the chosen one marked.
+    let chosen = text_of(&dom, "selection-summary");
+    assert!(
+        chosen.starts_with("chosen: shape, light_position, light_intensity, 1 specular bases,"),
+        "{chosen}"
+    );
+    let table = &dom[dom
+        .find("id=\"model-selection\"")
+        .expect("#model-selection")..];
+    let table = &table[..table.find("</table>").expect("table end")];
+    assert!(table.matches("<tr").count() >= 7, "{table}");
+    assert_eq!(table.matches("class=\"chosen\"").count(), 1, "{table}");
     // The calibration panel: the entry in force, and the rejected one with its reason.
     let summary = text_of(&dom, "calibration-summary");
     assert!(
