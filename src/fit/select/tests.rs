@@ -194,3 +194,31 @@ fn a_single_height_session_does_not_free_eta() {
         "no eta is fitted"
     );
 }
+
+/// A cancel raised during the selection ends it at once: the candidate being fitted is the
+/// result, marked `Cancelled`, and the report says the selection did not finish.
+#[test]
+fn a_cancelled_selection_returns_its_candidate_marked_cancelled() {
+    let s = sphere(&scene(46));
+    let cancel = crate::fit::minimize::Cancel::new();
+    cancel.cancel();
+    let options = FitOptions {
+        images: false,
+        shadows: false,
+        ..FitOptions::default()
+    };
+    let input = Input {
+        observations: &s.observations,
+        maps: &s.maps,
+        in_force: Calibration::IDENTITY,
+        anchor: Anchor::Range,
+        warm: None,
+    };
+    let selected = fit(&input, &options, &mut Silent, &Control::new(cancel)).expect("selection");
+    assert_eq!(selected.fitted.summary.termination, Termination::Cancelled);
+    let m = &selected.selection;
+    assert_eq!(m.chosen.index, None);
+    assert!(m.chosen.why.starts_with("cancelled"), "{}", m.chosen.why);
+    assert_eq!(m.candidates.len(), 1, "{m:?}");
+    assert_eq!(m.candidates[0].stage, "cancelled");
+}
