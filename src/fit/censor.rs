@@ -38,7 +38,6 @@ pub const CENSOR_ROUNDS: usize = 8;
 /// The targets have settled when a round moves them by less than this on average (8-bit units
 /// per censored channel; a tenth of a typical camera's noise).
 pub const SETTLED: f64 = 0.01;
-
 /// What a saturated sample becomes (`fit --saturation`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -157,10 +156,11 @@ pub fn settle(obs: &mut Observations, solution: &Solution) -> Retarget {
     let set = &solution.set;
     let n = set.len();
     let mut weights = solution.weights.clone();
+    let unit = obs.ridge_unit();
     weights
         .par_chunks_mut(n)
         .enumerate()
-        .for_each(|(p, w)| pixel_weights(obs, p, &set.bases, w));
+        .for_each(|(p, w)| pixel_weights(obs, p, &set.bases, unit, w));
     let last = retarget_by(obs, set, &weights);
     // The first shift says how far the round's end was from its targets.
     Retarget {
@@ -171,8 +171,15 @@ pub fn settle(obs: &mut Observations, solution: &Solution) -> Retarget {
 
 /// Pixel `p`'s weights (`w`: in, the start; out, the solution) minimising its censored loss
 /// under `bases`: eq 7 ([`solve_weights`]) over its exact channels and the bounds its model
-/// lies below, until that set stops changing ([`ACTIVE_SET_ITERATIONS`] at most).
-pub fn pixel_weights(obs: &Observations, p: usize, bases: &[Basis], w: &mut [f64]) {
+/// lies below, until that set stops changing ([`ACTIVE_SET_ITERATIONS`] at most). `ridge_unit`
+/// is `obs`'s ([`Observations::ridge_unit`]).
+pub fn pixel_weights(
+    obs: &Observations,
+    p: usize,
+    bases: &[Basis],
+    ridge_unit: f64,
+    w: &mut [f64],
+) {
     let n = bases.len();
     let pt = obs.pixels[p].point;
     let cols: Vec<[Vector3<f64>; MAX_BASES]> = obs
@@ -255,7 +262,7 @@ pub fn pixel_weights(obs: &Observations, p: usize, bases: &[Basis], w: &mut [f64
     // The gate: a pixel whose exact samples leave a weight undetermined keeps its weights (the
     // bounds alone would let that weight take any value that clears them).
     let (a, _, ii) = normal(&vec![0; cols.len()]);
-    let exact = Pseudo::new(n, &a, TIKHONOV * ii).status();
+    let exact = Pseudo::new(n, &a, TIKHONOV * ii * ridge_unit).status();
     if exact.is_held() || exact.is_regularised() {
         return;
     }
@@ -264,7 +271,7 @@ pub fn pixel_weights(obs: &Observations, p: usize, bases: &[Basis], w: &mut [f64
     for _ in 0..ACTIVE_SET_ITERATIONS {
         let (a, b, ii) = normal(&active);
         let w0 = w.to_vec();
-        solve_weights(n, &a, &b, ii, &w0, w);
+        solve_weights(n, &a, &b, ii * ridge_unit, &w0, w);
         let l = loss(w);
         if l < best.0 {
             best = (l, w.to_vec());
@@ -398,7 +405,7 @@ mod tests {
         for p in 0..obs.pixel_count() {
             let start = &w[p * n..(p + 1) * n];
             let mut solved = start.to_vec();
-            pixel_weights(&obs, p, &set.bases, &mut solved);
+            pixel_weights(&obs, p, &set.bases, obs.ridge_unit(), &mut solved);
             let loss = |x: &[f64]| {
                 let one = obs.filtered(|q| q == p, |_, _| true, true).0;
                 censored_loss(&one, &set, x)

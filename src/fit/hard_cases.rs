@@ -5,9 +5,7 @@
 //! under a finite budget and must end within it). The scenes are tiny: the whole module runs
 //! in seconds in the debug profile.
 //!
-//! Cases also covered elsewhere are referenced from the test nearest to them. One test is
-//! `#[ignore]`d with the change it needs (eq 7's ridge is in absolute units, so data scaled by
-//! 1e30 stop at their start: `values_beyond_f32_range_are_fitted_in_f64_or_named`).
+//! Cases also covered elsewhere are referenced from the test nearest to them.
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -809,12 +807,11 @@ fn nan_inf_and_negative_inputs_are_diagnosed_or_fitted() {
 
 /// Exponents that overflow f32: samples near 1e30 (their squares, the cost's terms, are far
 /// beyond f32's range; the kernels sum in f64) should fit exactly as the same scene at 1: the
-/// same `rho` to 1e-6 and an RMS 1e30 times larger. Measured: the fit stops at its start
-/// (ρ = −10, "the model predicts a relative decrease of 1.4e-8"): eq 7's ridge is
-/// `TIKHONOV iᵀi` in absolute units, so against `A = MᵀM` (independent of the data's scale)
-/// it grows with the square of the scale and at 1e30 it swamps eq 7.
+/// same `rho` to 1e-6 and an RMS 1e30 times larger. While eq 7's ridge was `TIKHONOV iᵀi` in
+/// absolute units it grew with the square of the scale, swamped eq 7 at 1e30, and the fit
+/// stopped at its start (ρ = −10) reporting `Converged`; the ridge's unit is now the
+/// session's (`Observations::ridge_unit`).
 #[test]
-#[ignore = "needs eq 7's ridge to be scale-free (fit::linear::weights: TIKHONOV iᵀi relative to the session's mean pixel energy, not absolute)"]
 fn values_beyond_f32_range_are_fitted_in_f64_or_named() {
     let s = sphere(&tiny(31));
     let mut big = s.observations.clone();

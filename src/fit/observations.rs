@@ -69,6 +69,10 @@ pub struct Counts {
     pub pixels: usize,
 }
 
+/// The RMS channel value (8-bit units) at which eq 7's ridge is `TIKHONOV` times a pixel's
+/// observed energy, unscaled ([`Observations::ridge_unit`]).
+pub const RIDGE_LEVEL: f64 = 100.0;
+
 /// The fit's observations: pixels, frames and per-pixel CSR lists.
 #[derive(Debug, Clone)]
 pub struct Observations {
@@ -104,6 +108,31 @@ pub struct Observations {
 }
 
 impl Observations {
+    /// The unit of eq 7's ridge ([`crate::fit::linear::TIKHONOV`] times a pixel's observed
+    /// energy times this): [`RIDGE_LEVEL`]² over the mean squared channel value, weighted as
+    /// the objective weighs each observation. The ridge is then the same share of the
+    /// objective whatever the data's units (samples x1e30 fit as at x1), and the one
+    /// `TIKHONOV` was tuned at for 8-bit data near [`RIDGE_LEVEL`]; a weight of 2 is the
+    /// observation twice. Computed from the samples and weights alone, so it is the same at
+    /// every parameter value (the variable-projection gradient needs that).
+    pub fn ridge_unit(&self) -> f64 {
+        let (mut sum, mut weight) = (0.0, 0.0);
+        for (k, rgb) in self.rgb.iter().enumerate() {
+            let e: f64 = rgb.iter().map(|&c| f64::from(c) * f64::from(c)).sum();
+            let w = self.weight_of(k);
+            if e.is_finite() && w.is_finite() {
+                sum += w * e;
+                weight += 3.0 * w;
+            }
+        }
+        let mean = if weight > 0.0 { sum / weight } else { 0.0 };
+        if mean > 0.0 && mean.is_finite() {
+            RIDGE_LEVEL * RIDGE_LEVEL / mean
+        } else {
+            1.0
+        }
+    }
+
     /// Number of pixels.
     pub fn pixel_count(&self) -> usize {
         self.pixels.len()

@@ -295,6 +295,10 @@ pub fn fit(
 ) -> Result<Fitted, FitError> {
     options.validate()?;
     let solver = options.solver_options();
+    tracing::debug!(
+        ridge_unit = input.observations.ridge_unit(),
+        "eq 7's ridge unit"
+    );
     let fitted = match options.estimate {
         Estimate::Reflectance => reflectance_only(input, options, &solver, rec, control),
         Estimate::Calibration => calibration(input, options, &solver, rec, control),

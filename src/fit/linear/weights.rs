@@ -6,8 +6,9 @@
 //!    their weight keeps its prior value `w0_j` (a basis that sees no light here says nothing).
 //! 2. The remaining block is scaled to unit diagonal, `Â = D^-1 A D^-1` with `D = sqrt(diag A)`,
 //!    which removes any dynamic range between bases (a dim specular lobe next to a bright albedo).
-//! 3. A small ridge `rho = TIKHONOV iᵀi` (the pixel's observed energy, so the same at every
-//!    parameter value), `A + rho I` (in the scaled form `Â_jj += rho / A_jj`), then Cholesky.
+//! 3. A small ridge `rho = TIKHONOV iᵀi u` (the pixel's observed energy, so the same at every
+//!    parameter value, in the session's unit `u`, which makes it free of the data's scale:
+//!    [`crate::fit::observations::Observations::ridge_unit`]), `A + rho I` (in the scaled form `Â_jj += rho / A_jj`), then Cholesky.
 //!    A basis with strong signal moves by about `rho / A_jj` relative (see [`TIKHONOV`] for why
 //!    that must stay small); a basis whose column is weak here (a lobe the pixel only grazes,
 //!    far below the noise) is shrunk smoothly towards 0 instead of taking a weight of `1e10`
@@ -283,7 +284,8 @@ fn cholesky(m: usize, s: &[f64]) -> Option<[f64; MAX_BASES * MAX_BASES]> {
 }
 
 /// Eq 7 for one pixel with the rules of the module docs. `a` is the `n x n` normal matrix
-/// (row-major, upper triangle read), `b = M'^T i'`, `ii = i'^T i'` (the ridge's scale), `w0`
+/// (row-major, upper triangle read), `b = M'^T i'`, `ii = i'^T i'` times the session's ridge unit
+/// (the ridge's scale, [`crate::fit::observations::Observations::ridge_unit`]), `w0`
 /// the prior that held weights keep. Returns the factorisation (for further right-hand sides)
 /// and writes `w`.
 pub fn solve_weights(n: usize, a: &[f64], b: &[f64], ii: f64, w0: &[f64], w: &mut [f64]) -> Pseudo {

@@ -42,6 +42,8 @@ pub struct CalibrationProblem<'a> {
     pub obs: &'a Observations,
     /// Commanded lights, free heights, the globals' layout.
     pub block: CalibrationBlock,
+    /// Eq 7's ridge unit of `obs` ([`Observations::ridge_unit`]).
+    ridge_unit: f64,
 }
 
 impl<'a> CalibrationProblem<'a> {
@@ -50,6 +52,7 @@ impl<'a> CalibrationProblem<'a> {
         Ok(CalibrationProblem {
             obs,
             block: CalibrationBlock::new(&obs.frames, in_force)?,
+            ridge_unit: obs.ridge_unit(),
         })
     }
 
@@ -155,7 +158,7 @@ impl<'a> CalibrationProblem<'a> {
         let px = &obs.pixels[p];
         let pt = &px.point;
         let ne = NormalEquations::of_pixel(obs, p, pt, &set.bases, ctx.lights);
-        let ps = solve_weights(n, &ne.a, &ne.b, ne.ii, w0, w_out);
+        let ps = solve_weights(n, &ne.a, &ne.b, ne.ii * self.ridge_unit, w0, w_out);
         *st = ps.status();
         acc.held_pixels += usize::from(st.is_held());
         acc.regularised_pixels += usize::from(st.is_regularised());

@@ -33,6 +33,8 @@ use crate::model::{shading, Basis};
 pub struct ShadingTable {
     /// Indexed like `Observations::rgb`.
     pub abq: Vec<[f64; 3]>,
+    /// Eq 7's ridge unit of these observations ([`Observations::ridge_unit`]).
+    pub ridge_unit: f64,
 }
 
 impl ShadingTable {
@@ -55,7 +57,10 @@ impl ShadingTable {
                 *o = [e * s.cos_beta, e / s.cos_gamma, s.alpha2];
             }
         });
-        ShadingTable { abq }
+        ShadingTable {
+            abq,
+            ridge_unit: obs.ridge_unit(),
+        }
     }
 }
 
@@ -266,7 +271,8 @@ impl ReflectanceProblem<'_> {
             bv[r] = g(r, ic);
         }
         let pseudo = if mode.solves() {
-            let ps = solve_weights(n, &a_mat, &bv, g(ic, ic), w0, w_out);
+            let ridge_scale = g(ic, ic) * self.shading.ridge_unit;
+            let ps = solve_weights(n, &a_mat, &bv, ridge_scale, w0, w_out);
             *status = ps.status();
             acc.held_pixels += usize::from(status.is_held());
             acc.regularised_pixels += usize::from(status.is_regularised());

@@ -155,6 +155,8 @@ pub struct ShapeProblem<'a> {
     refs: Vec<(u32, u8)>,
     /// The `H_λλ` pattern.
     pattern: Arc<Pattern>,
+    /// Eq 7's ridge unit of `obs` ([`Observations::ridge_unit`]).
+    ridge_unit: f64,
 }
 
 impl<'a> ShapeProblem<'a> {
@@ -251,6 +253,7 @@ impl<'a> ShapeProblem<'a> {
             ref_offsets,
             refs,
             pattern,
+            ridge_unit: obs.ridge_unit(),
         })
     }
 
@@ -472,7 +475,7 @@ impl<'a> ShapeProblem<'a> {
         acc.invalid += usize::from(ne.min_cos_gamma <= COS_GAMMA_FLOOR);
         let projected = matches!(ctx.mode, Weights::Projected { .. });
         let pseudo = if projected {
-            let ps = solve_weights(n, &ne.a, &ne.b, ne.ii, w_in, w_out);
+            let ps = solve_weights(n, &ne.a, &ne.b, ne.ii * self.ridge_unit, w_in, w_out);
             *st = ps.status();
             acc.held_pixels += usize::from(st.is_held());
             acc.regularised_pixels += usize::from(st.is_regularised());
