@@ -237,9 +237,14 @@ struct SynthArgs {
     /// Add outliers to range.npy.
     #[arg(long)]
     range_spikes: bool,
-    /// Render cast shadows (the model has none).
-    #[arg(long)]
+    /// Render cast shadows (the default, `[camera.synthetic] cast_shadows`): an observation
+    /// whose lamp the object itself hides is dark, and `fit` drops it.
+    #[arg(long, overrides_with = "no_cast_shadows")]
     cast_shadows: bool,
+    /// Render no cast shadows: the scenes made before shadows were the default, which btfrig's
+    /// forward model matches exactly at the truth.
+    #[arg(long, overrides_with = "cast_shadows")]
+    no_cast_shadows: bool,
     /// How the lamps' light falls off with distance: `inverse-square` (default: the config's
     /// `[calibration] falloff`) or `none` (the paper's eq 18, the scenes before fall-off).
     /// Recorded in session.json's calibration, so `fit` models what was rendered.
@@ -429,6 +434,7 @@ fn fit_bench(args: FitBenchArgs) -> anyhow::Result<()> {
                 range_holes: false,
                 range_spikes: false,
                 cast_shadows: false,
+                no_cast_shadows: true,
                 falloff: None,
                 config: None,
             })?;
@@ -480,7 +486,12 @@ fn synth(args: SynthArgs) -> anyhow::Result<()> {
     }
     spec.range_holes |= args.range_holes;
     spec.range_spikes |= args.range_spikes;
-    spec.cast_shadows |= args.cast_shadows;
+    if args.cast_shadows {
+        spec.cast_shadows = true;
+    }
+    if args.no_cast_shadows {
+        spec.cast_shadows = false;
+    }
     if let Some(f) = args.falloff {
         let f = f.model();
         config.calibration.falloff = f;

@@ -32,6 +32,9 @@ fn small_config(kind: SceneKind) -> Config {
     spec.seed = 7;
     spec.calibration_error = CalibrationError::Paper;
     spec.range_noise = RangeNoiseKind::Paper;
+    // The forward model's own scenes: it has no cast shadows, and this test checks that it
+    // explains them to the noise (fit::tests covers the shadowed default).
+    spec.cast_shadows = false;
     Size::Small.apply(&mut config.camera);
     config
 }

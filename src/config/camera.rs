@@ -128,7 +128,8 @@ pub struct SyntheticCameraConfig {
     pub range_holes: bool,
     /// Add a few large outliers to the range map.
     pub range_spikes: bool,
-    /// Render cast shadows (the model has none, so the fit is no longer exact at the truth).
+    /// Render cast shadows: an observation whose lamp the object hides is dark (the fit drops
+    /// such observations). Default on; off renders the scenes made before it was.
     pub cast_shadows: bool,
     /// The calibration the simulated rig's TRUE calibration derives from (with
     /// `calibration_error`); absent: `[calibration]`. The calibration loop sets it to the
@@ -147,7 +148,7 @@ impl Default for SyntheticCameraConfig {
             range_noise: RangeNoiseKind::Paper,
             range_holes: false,
             range_spikes: false,
-            cast_shadows: false,
+            cast_shadows: true,
             rig_calibration: None,
         }
     }

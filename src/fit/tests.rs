@@ -28,18 +28,13 @@ fn scratch(name: &str) -> PathBuf {
     dir
 }
 
-/// The small vase session (seed 1, calibration and range exact), written once per process.
+/// The small vase session (seed 1, calibration and range exact, no cast shadows), written once
+/// per process.
 fn small_vase() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
         let dir = scratch("vase-small");
-        let mut config = Config::embedded_default().expect("embedded config");
-        let spec = &mut config.camera.synthetic;
-        spec.scene = SceneKind::Vase;
-        spec.calibration_error = CalibrationError::None;
-        spec.range_noise = RangeNoiseKind::None;
-        spec.seed = 1;
-        Size::Small.apply(&mut config.camera);
+        let config = small_vase_config(CalibrationError::None);
         let scene = Scene::from_config(&config);
         write_session(&scene, &config, &dir).expect("synthetic session");
         dir
@@ -79,13 +74,17 @@ fn assert_close(a: &crate::geometry::Calibration, b: &crate::geometry::Calibrati
     );
 }
 
-/// The small vase's config (seed 1, exact range) with `error`.
+/// The small vase's config (seed 1, exact range) with `error`, rendered without cast shadows:
+/// btfrig's forward model exactly, so these tests can hold the fit to the noise floor. With
+/// shadows (`synth`'s default) the fit's shadow test misses some of the renderer's
+/// (`the_fits_shadow_test_misses_few_of_the_renderers_cast_shadows`).
 fn small_vase_config(error: CalibrationError) -> Config {
     let mut config = Config::embedded_default().expect("embedded config");
     let spec = &mut config.camera.synthetic;
     spec.scene = SceneKind::Vase;
     spec.calibration_error = error;
     spec.range_noise = RangeNoiseKind::None;
+    spec.cast_shadows = false;
     spec.seed = 1;
     Size::Small.apply(&mut config.camera);
     config
@@ -384,6 +383,8 @@ fn small_vase_shape_fit_from_noisy_range_reaches_the_noise_floor() {
     let dir = scratch("vase-small-range-noise");
     let mut config = small_vase_config(CalibrationError::Paper);
     config.camera.synthetic.range_noise = RangeNoiseKind::Paper;
+    // `synth`'s default: the full fit re-tests the shadows on its fitted shape.
+    config.camera.synthetic.cast_shadows = true;
     let scene = Scene::from_config(&config);
     write_session(&scene, &config, &dir).expect("synthetic session");
     let out = scratch("fit-small-shape");
@@ -475,6 +476,8 @@ fn small_tile_shape_fit_keeps_its_edges_straight() {
     let mut config = small_vase_config(CalibrationError::Paper);
     config.camera.synthetic.scene = SceneKind::Tile;
     config.camera.synthetic.range_noise = RangeNoiseKind::Paper;
+    // The model's exact case (see `small_vase_config`).
+    config.camera.synthetic.cast_shadows = false;
     let scene = Scene::from_config(&config);
     write_session(&scene, &config, &dir).expect("synthetic session");
     let options = FitOptions {
@@ -714,6 +717,49 @@ fn the_report_lists_the_skipped_frames_with_their_flags() {
             .expect("json");
     assert_eq!(json["skipped_frames"].as_array().map(Vec::len), Some(3));
     assert_eq!(json["skipped_frames"][1]["flags"][1], "occluded:arm");
+}
+
+/// `synth`'s default scene has cast shadows, which the fit drops by its own test on the
+/// distance map (`fit::shadows`: the object as a solid between its visible surface and that
+/// surface mirrored about its outline's depth). The renderer intersects the true vase. With the
+/// shape and lights exact, what the fit's test misses shows as RMS at the truth above the noise;
+/// measured: 2.231 against the noise's 2.021 (+10.4%; 6,472 observations dropped as shadowed),
+/// where the same scene without shadows is at 2.02 (`small_vase_fit_meets_the_accuracy_targets`).
+/// The lobe is still recovered (rho 0.14%, s 0.12% off). Tolerances: RMS at the truth within
+/// 15% of the noise, rho and s within 2%.
+#[test]
+fn the_fits_shadow_test_misses_few_of_the_renderers_cast_shadows() {
+    let dir = scratch("vase-small-shadows");
+    let mut config = small_vase_config(CalibrationError::None);
+    config.camera.synthetic.cast_shadows = true;
+    let scene = Scene::from_config(&config);
+    write_session(&scene, &config, &dir).expect("synthetic session");
+    let out = scratch("fit-small-shadows");
+    let options = FitOptions {
+        estimate: Estimate::Reflectance,
+        images: false,
+        ..FitOptions::default()
+    };
+    let report = fit_session(&dir, &out, &options, &|_| {}, &Cancel::new()).expect("fit");
+    let truth = report.truth.as_ref().expect("truth block");
+    println!(
+        "rms at truth {:.3} vs noise {:.3}; rho {:?} s {:?}",
+        truth.rms_at_truth,
+        truth.expected_rms_at_truth,
+        truth.rho_relative_error,
+        truth.s_relative_error
+    );
+    assert!(
+        report.counts.shadowed_observations > 1000,
+        "{:?}",
+        report.counts
+    );
+    assert!(
+        truth.rms_at_truth < 1.15 * truth.expected_rms_at_truth,
+        "{truth:?}"
+    );
+    assert!(truth.rho_relative_error[0] < 0.02, "{truth:?}");
+    assert!(truth.s_relative_error[0] < 0.02, "{truth:?}");
 }
 
 #[test]

@@ -164,12 +164,13 @@ impl std::fmt::Display for Summary {
         writeln!(
             f,
             "wrote {}: {} frames, {} object pixels, {:.2}% of object observations saturated \
-             ({:.2}% of usable ones), {:.1} s",
+             ({:.2}% of usable ones), {} in cast shadows, {:.1} s",
             self.dir.display(),
             self.frames,
             self.object_pixels,
             100.0 * self.saturated_fraction,
             100.0 * self.usable_saturated_fraction,
+            self.stats.shadowed,
             self.wall_seconds
         )?;
         let e = &self.range_normal_error;
