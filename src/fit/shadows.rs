@@ -20,8 +20,7 @@
 //!
 //! Near `x`, on a locally planar surface seen from the camera's side, a step towards a lamp
 //! that lights `x` (`cos beta > 0`) stays in front of the surface, so the test does not shadow
-//! a point by its own surface; [`START_MM`] and [`DEPTH_TOLERANCE_MM`] absorb curvature and the
-//! map's noise. What it cannot see: a thin object's back (a handle, a rim) is taken as solid
+//! a point by its own surface; [`START_MM`] absorbs curvature and the map's noise. What it cannot see: a thin object's back (a handle, a rim) is taken as solid
 //! down to the bounding sphere.
 
 use nalgebra::Vector3;
@@ -35,8 +34,12 @@ pub const START_MM: f64 = 2.0;
 /// Steps of about this much of the segment's projection (pixels): an occluder narrower than
 /// that along the march may be missed.
 pub const STEP_PX: f64 = 2.0;
-/// A step is inside when the mapped surface is this much nearer the camera (mm).
-pub const DEPTH_TOLERANCE_MM: f64 = 1.0;
+/// A step is inside when the mapped surface is this much nearer the camera (mm). At 1 mm the
+/// test missed 4.9% of the true vase's cast shadows (shallow chords through its belly, whose
+/// samples render black and were fitted as lit: RMS at the truth +10%); at 0 it misses 2.2% and
+/// calls as many lit pairs shadowed as before (`the_distance_map_test_agrees_with_the_true_vases_shadows`).
+/// A shadow missed biases the fit; one called wrongly loses a sample.
+pub const DEPTH_TOLERANCE_MM: f64 = 0.0;
 /// Most steps of one march (a segment crossing a whole 640-pixel frame).
 const MAX_STEPS: usize = 1024;
 /// The march looks at [`GROUP`] steps at a time first against the bounds of the
@@ -500,5 +503,73 @@ mod tests {
         assert!(test.shadowed(&x, &through));
         let aside = Vector3::new(500.0, 400.0, 100.0);
         assert!(!test.shadowed(&x, &aside));
+    }
+
+    /// The test against the renderer's: `synth` intersects the true vase; this test marches
+    /// through its distance map. On the small vase with the true distances and lights, over
+    /// every lit (pixel, frame) pair of every third plan position, a true cast shadow is a hit
+    /// beyond [`START_MM`] (a nearer one is the surface's own curvature at a grazing lamp, dark
+    /// either way). Measured: 2,632 shadowed by both, 60 missed (2.2%), 145 called shadowed
+    /// that are lit, of 133,672 lit pairs (at a 1 mm depth tolerance: 131 missed, 141 extra).
+    /// Tolerances: under 3% missed, under 10% extra.
+    #[test]
+    fn the_distance_map_test_agrees_with_the_true_vases_shadows() {
+        use crate::config::{Config, SceneKind};
+        use crate::model::shading;
+        use crate::rig::plan::Plan;
+        use crate::synth::{Size, SyntheticCamera};
+        let mut config = Config::embedded_default().expect("embedded config");
+        config.camera.synthetic.scene = SceneKind::Vase;
+        Size::Small.apply(&mut config.camera);
+        let cam = SyntheticCamera::from_config(&config).expect("camera");
+        let (scene, truth) = (cam.scene(), cam.truth());
+        let maps = ShapeMaps {
+            camera: cam.camera().clone(),
+            mask: truth.mask.clone(),
+            range: truth.hit_lambda.iter().map(|&l| l as f32).collect(),
+        };
+        let test = ShadowTest::new(&maps).expect("mapped");
+        let plan = Plan::from_config(&config).expect("plan");
+        let (mut lit, mut both, mut missed, mut extra) = (0usize, 0usize, 0usize, 0usize);
+        let mut missed_at = Vec::new();
+        for p in plan.positions.iter().step_by(3) {
+            let light = cam.true_light(p.height, p.angle_deg).expect("light");
+            for (k, point) in truth.points.iter().enumerate() {
+                let s = shading(&point.n, &point.x, &point.camera, &light.position);
+                if s.cos_beta <= 0.0 {
+                    continue;
+                }
+                lit += 1;
+                let n = scene.shape.normal(&point.x);
+                let start = point.x + n * 1e-3;
+                let to = light.position - start;
+                let d = to.norm();
+                // A hit within START_MM of the point is the surface's own curvature at a
+                // grazing lamp (cos beta ~ 0, so dark either way): not a cast shadow.
+                let truly = scene
+                    .shape
+                    .intersect(&start, &(to / d), START_MM, d)
+                    .is_some();
+                let ours = test.shadowed(&point.x, &light.position);
+                match (truly, ours) {
+                    (true, true) => both += 1,
+                    (true, false) => {
+                        missed += 1;
+                        missed_at.push((truth.pixels[k], p.height, p.angle_deg));
+                    }
+                    (false, true) => extra += 1,
+                    (false, false) => {}
+                }
+            }
+        }
+        println!(
+            "lit {lit}: shadowed by both {both}, missed {missed}, extra {extra}; first missed \
+             (pixel, height, angle) {:?}",
+            &missed_at[..missed_at.len().min(6)]
+        );
+        let truly = both + missed;
+        assert!(truly > 1000, "{truly} true shadows");
+        assert!(missed * 100 < 3 * truly, "missed {missed} of {truly}");
+        assert!(extra * 10 < truly, "extra {extra} against {truly}");
     }
 }

@@ -723,10 +723,10 @@ fn the_report_lists_the_skipped_frames_with_their_flags() {
 /// distance map (`fit::shadows`: the object as a solid between its visible surface and that
 /// surface mirrored about its outline's depth). The renderer intersects the true vase. With the
 /// shape and lights exact, what the fit's test misses shows as RMS at the truth above the noise;
-/// measured: 2.231 against the noise's 2.021 (+10.4%; 6,472 observations dropped as shadowed),
-/// where the same scene without shadows is at 2.02 (`small_vase_fit_meets_the_accuracy_targets`).
-/// The lobe is still recovered (rho 0.14%, s 0.12% off). Tolerances: RMS at the truth within
-/// 15% of the noise, rho and s within 2%.
+/// measured: 2.152 against the noise's 2.021 (+6.5%), where the same scene without shadows is at
+/// 2.02 (`small_vase_fit_meets_the_accuracy_targets`); with the march's depth tolerance at 1 mm
+/// it was 2.231 (+10.4%). The lobe is recovered (rho 0.12%, s 0.13% off). Tolerances: RMS at the
+/// truth within 10% of the noise, rho and s within 2%.
 #[test]
 fn the_fits_shadow_test_misses_few_of_the_renderers_cast_shadows() {
     let dir = scratch("vase-small-shadows");
@@ -755,7 +755,7 @@ fn the_fits_shadow_test_misses_few_of_the_renderers_cast_shadows() {
         report.counts
     );
     assert!(
-        truth.rms_at_truth < 1.15 * truth.expected_rms_at_truth,
+        truth.rms_at_truth < 1.10 * truth.expected_rms_at_truth,
         "{truth:?}"
     );
     assert!(truth.rho_relative_error[0] < 0.02, "{truth:?}");

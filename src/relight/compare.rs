@@ -2,7 +2,9 @@
 //! The RMS is the fit's own definition restricted to one frame: over the fitted pixels whose
 //! observation is usable under the lamp and unsaturated in the frame, `sqrt(sum r^2 / (3 n))`
 //! of the unrounded prediction minus the linear measured value, in 8-bit units. For a frame
-//! the fit did not use (held out) it measures how well the material predicts new light.
+//! the fit did not use (held out) it measures how well the material predicts new light. The
+//! callers leave out the pixels in the fitted shape's cast shadows ([`lit`]): the fit drops
+//! such observations rather than model them dark, so neither side predicts them.
 
 use image::{Rgb, RgbImage};
 use nalgebra::Vector3;
@@ -11,7 +13,20 @@ use super::render::{shade, to_rgb};
 use super::texture::Texture;
 use crate::fit::linear::MAX_BASES;
 use crate::fit::observations::{Encoding, Pixel, RawPixels};
+use crate::fit::shadows::ShadowTest;
 use crate::model::{Basis, Light};
+
+/// The pixels of `pixels` that `lamp` lights past `test`'s shape (`None`: no shape, all).
+pub fn lit(pixels: &[Pixel], test: Option<&ShadowTest<'_>>, lamp: &Light) -> Vec<Pixel> {
+    let Some(test) = test else {
+        return pixels.to_vec();
+    };
+    pixels
+        .iter()
+        .filter(|p| !test.shadowed(&p.point.x, &lamp.position))
+        .copied()
+        .collect()
+}
 
 /// A comparison with a measured frame.
 #[derive(Debug, Clone)]

@@ -1,7 +1,8 @@
 //! `btfrig fit --holdout K`: after the fit, the fitted model under each held-out frame's lamp
 //! against that frame as measured, exactly as `btfrig render FIT --frame N --compare` makes
 //! it (docs/render.md: the fit read back, the frame's commanded lamp through the fitted
-//! calibration, the RMS over the fitted pixels usable under it and unsaturated). Writes
+//! calibration, the RMS over the fitted pixels usable under it, unsaturated and outside the
+//! fitted shape's cast shadows). Writes
 //! `holdout/frame-NNN.png` (measured | rendered | difference) and fills report.json's
 //! `holdout`. For a fit that estimated the rig calibration it also compares, over the same
 //! observations, the reflectance-only model with the lights as commanded against the final
@@ -10,7 +11,7 @@
 
 use std::path::Path;
 
-use super::compare::{compare, compare_paired, Model};
+use super::compare::{compare, compare_paired, lit, Model};
 use super::io::{comparison_strip, with_measured, write_png};
 use super::texture::Texture;
 use super::RelightError;
@@ -18,6 +19,7 @@ use crate::fit::minimize::{Cancel, Termination};
 use crate::fit::observations::Pixel;
 use crate::fit::report::Report;
 use crate::fit::run::{fit_session_keeping_start, FitOptions, FitProgress};
+use crate::fit::shadows::ShadowTest;
 use crate::fit::strategy::AsCommanded;
 use crate::fitted::{Fitted, WeightGrid};
 
@@ -58,6 +60,11 @@ pub fn compare_held_out(
     let surface = fitted.surface();
     let texture = Texture::Own(&fitted.weights);
     let pair = as_commanded.map(|a| Pair::new(&fitted, &surface, a));
+    // Each model's own shape decides its cast shadows; a pair is compared where neither is.
+    let maps = fitted.maps();
+    let shadows = ShadowTest::new(&maps);
+    let commanded_maps = pair.as_ref().map(|p| p.model.maps());
+    let commanded_shadows = commanded_maps.as_ref().and_then(ShadowTest::new);
     let (w, h) = (fitted.camera.width(), fitted.camera.height());
     let (mut sum, mut count) = (0.0, 0usize);
     let (mut sum_c, mut sum_r, mut count_p) = (0.0, 0.0, 0usize);
@@ -68,18 +75,33 @@ pub fn compare_held_out(
             .as_ref()
             .map(|p| p.model.lamp_of(&record))
             .transpose()?;
+        let lit_surface = lit(&surface, shadows.as_ref(), &lamp);
         let (c, sums) = with_measured(&fitted, &record, |measured| {
-            let c = compare(&fitted.bases, &surface, &texture, &lamp, measured);
+            let c = compare(&fitted.bases, &lit_surface, &texture, &lamp, measured);
             let sums = pair.as_ref().zip(commanded_lamp.as_ref()).map(|(p, cl)| {
+                let (refined, commanded): (Vec<Pixel>, Vec<Pixel>) = p
+                    .refined
+                    .iter()
+                    .zip(&p.commanded)
+                    .filter(|(r, c)| {
+                        !shadows
+                            .as_ref()
+                            .is_some_and(|t| t.shadowed(&r.point.x, &lamp.position))
+                            && !commanded_shadows
+                                .as_ref()
+                                .is_some_and(|t| t.shadowed(&c.point.x, &cl.position))
+                    })
+                    .map(|(r, c)| (*r, *c))
+                    .unzip();
                 let as_refined = Model {
                     bases: &fitted.bases,
-                    pixels: &p.refined,
+                    pixels: &refined,
                     texture: &texture,
                     lamp: &lamp,
                 };
                 let as_commanded = Model {
                     bases: &p.model.bases,
-                    pixels: &p.commanded,
+                    pixels: &commanded,
                     texture: &Texture::Own(&p.model.weights),
                     lamp: cl,
                 };

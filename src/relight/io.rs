@@ -13,6 +13,7 @@ use super::texture::{Patch, Region, Texture};
 use super::RelightError;
 use crate::fit::load::{encoding_for, read_frame};
 use crate::fit::observations::pixel_geometry;
+use crate::fit::shadows::ShadowTest;
 use crate::fitted::Fitted;
 use crate::geometry::Falloff;
 use crate::model::Light;
@@ -222,8 +223,10 @@ pub fn compare_frame(
     texture: &Texture<'_>,
     lamp: &Light,
 ) -> Result<Comparison, RelightError> {
+    let maps = fitted.maps();
+    let pixels = super::compare::lit(pixels, ShadowTest::new(&maps).as_ref(), lamp);
     with_measured(fitted, record, |frame| {
-        compare(&fitted.bases, pixels, texture, lamp, frame)
+        compare(&fitted.bases, &pixels, texture, lamp, frame)
     })
 }
 

@@ -77,10 +77,6 @@ fn make() -> Fixture {
         "small",
         "--config",
         path(&config),
-        // The held-out predictions (`relight`) test no cast shadows: with synth's default
-        // shadows, frame 89's shadowed samples are predicted lit (RMS 2.82 against the noise's
-        // 2.05).
-        "--no-cast-shadows",
         "--out",
         path(&session),
     ]);
