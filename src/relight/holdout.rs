@@ -9,6 +9,7 @@
 //! model with the lights as refined (`holdout.rms_as_commanded`, `holdout.rms_refined`): the
 //! calibration loop's evidence.
 
+use std::collections::HashSet;
 use std::path::Path;
 
 use super::compare::{compare, compare_paired, lit, Model};
@@ -76,6 +77,7 @@ pub fn compare_held_out(
             .map(|p| p.model.lamp_of(&record))
             .transpose()?;
         let lit_surface = lit(&surface, shadows.as_ref(), &lamp);
+        let lit_pixels: HashSet<(u32, u32)> = lit_surface.iter().map(|p| (p.u, p.v)).collect();
         let (c, sums) = with_measured(&fitted, &record, |measured| {
             let c = compare(&fitted.bases, &lit_surface, &texture, &lamp, measured);
             let sums = pair.as_ref().zip(commanded_lamp.as_ref()).map(|(p, cl)| {
@@ -84,9 +86,7 @@ pub fn compare_held_out(
                     .iter()
                     .zip(&p.commanded)
                     .filter(|(r, c)| {
-                        !shadows
-                            .as_ref()
-                            .is_some_and(|t| t.shadowed(&r.point.x, &lamp.position))
+                        lit_pixels.contains(&(r.u, r.v))
                             && !commanded_shadows
                                 .as_ref()
                                 .is_some_and(|t| t.shadowed(&c.point.x, &cl.position))
