@@ -85,6 +85,7 @@ impl TruthCurve {
             precision: Vec::new(),
             censored: Vec::new(),
             bound: Vec::new(),
+            weight_prior: None,
             counts: pixels.counts,
         };
         Ok(TruthCurve {

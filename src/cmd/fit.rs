@@ -312,6 +312,14 @@ pub struct FitOptionArgs {
     /// `exclude` under any other estimate.
     #[arg(long, value_enum, default_value = "auto")]
     pub saturation: SaturationArg,
+    /// A prior on the specular weights, scaled by the fit's own noise: where a pixel's samples
+    /// say less about its specular weight than the object's best-determined pixels do, the
+    /// weight is pulled towards their median instead of fitting noise or floating above the
+    /// bounds of a clipped highlight (report.json `weight_prior` counts and lists those
+    /// pixels). Built from each round's end for the next, so a one-round fit (`--estimate
+    /// reflectance` without censored samples) has none. `off`: eq 7 alone, as in the paper.
+    #[arg(long, value_enum, default_value = "on")]
+    pub weight_prior: WeightPriorArg,
 }
 
 impl FitOptionArgs {
@@ -345,6 +353,10 @@ impl FitOptionArgs {
                 SaturationArg::Auto => btfrig::fit::censor::Saturation::Auto,
                 SaturationArg::Exclude => btfrig::fit::censor::Saturation::Exclude,
                 SaturationArg::Censored => btfrig::fit::censor::Saturation::Censored,
+            },
+            weight_prior: match self.weight_prior {
+                WeightPriorArg::On => btfrig::fit::weight_prior::PriorUse::On,
+                WeightPriorArg::Off => btfrig::fit::weight_prior::PriorUse::Off,
             },
             ..FitOptions::default()
         };
@@ -380,6 +392,13 @@ pub enum SaturationArg {
     Auto,
     Exclude,
     Censored,
+}
+
+/// `--weight-prior`.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum WeightPriorArg {
+    On,
+    Off,
 }
 
 /// `--falloff`.

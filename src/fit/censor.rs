@@ -30,6 +30,7 @@ use super::linear::{solve_weights, Pseudo, MAX_BASES, TIKHONOV};
 use super::minimize::Solution;
 use super::observations::Observations;
 use super::problem::BasisSet;
+use super::weight_prior;
 use crate::model::{basis_value, predict, shading, Basis};
 use nalgebra::Vector3;
 
@@ -230,7 +231,8 @@ pub fn pixel_weights(
                     .sum();
                 obs.weight_of(k) * e
             })
-            .sum()
+            .sum::<f64>()
+            + weight_prior::cost(obs, p, w)
     };
     // Eq 7's sums over the exact channels and the bounds in `active`.
     let normal = |active: &[u8]| {
@@ -257,10 +259,11 @@ pub fn pixel_weights(
                 ii += wk * y * y;
             }
         }
+        weight_prior::fold(obs, p, n, &mut a, &mut b);
         (a, b, ii)
     };
-    // The gate: a pixel whose exact samples leave a weight undetermined keeps its weights (the
-    // bounds alone would let that weight take any value that clears them).
+    // The gate: a pixel whose exact samples (and prior) leave a weight undetermined keeps its
+    // weights (the bounds alone would let that weight take any value that clears them).
     let (a, _, ii) = normal(&vec![0; cols.len()]);
     let exact = Pseudo::new(n, &a, TIKHONOV * ii * ridge_unit).status();
     if exact.is_held() || exact.is_regularised() {

@@ -274,7 +274,7 @@ fn saturated_highlights_are_excluded_and_the_lobe_still_fitted() {
 
 /// Pixels lit by three lamps or fewer: with three lamps in all, most pixels have 1-3
 /// observations for 4 weights (eq 7 rank-deficient where fewer than two light them). Every
-/// such pixel is regularised or held (counted), never NaN; the fit converges and explains its
+/// such pixel is regularised, held or bound by the weights' prior (counted), never NaN; the fit converges and explains its
 /// samples to the noise. (The reflectance minimisers alone on a 4-lamp ring:
 /// `fit::tests::rank_deficient_pixels_stay_finite_and_are_counted`.)
 #[test]
@@ -305,7 +305,17 @@ fn pixels_lit_by_three_lamps_or_fewer_are_regularised_and_finite() {
             sum.termination, sum.message, sum.regularised_pixels, sum.held_pixels, sum.rms
         );
         assert!(matches!(sum.termination, Termination::Converged), "{sum:?}");
-        assert!(sum.regularised_pixels + sum.held_pixels >= few, "{sum:?}");
+        // From the second round the weights' prior binds where eq 7 was rank-deficient.
+        let fo = &f.observations;
+        let bound = fo.weight_prior.as_ref().map_or(0, |prior| {
+            (0..fo.pixel_count())
+                .filter(|&p| prior.binds(fo, p))
+                .count()
+        });
+        assert!(
+            sum.regularised_pixels + sum.held_pixels + bound >= few,
+            "{bound} bound by the prior; {sum:?}"
+        );
         assert!(sum.rms < 1.05 * noise_rms(&s), "{sum:?}");
         let top = s.truth_weights.iter().fold(0.0f64, |a, b| a.max(b.abs()));
         let wmax = f

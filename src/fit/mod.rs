@@ -33,6 +33,7 @@ pub mod select;
 pub mod shadows;
 pub mod start;
 pub mod strategy;
+pub mod weight_prior;
 
 use std::path::PathBuf;
 

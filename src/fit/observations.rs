@@ -9,9 +9,12 @@
 //! or kept with its saturated channels as lower bounds: [`Observations::censored`]).
 //! Pixels with no range, no normal or no unsaturated usable observation are excluded and counted.
 
+use std::sync::Arc;
+
 use nalgebra::Vector3;
 use serde::Serialize;
 
+use super::weight_prior::WeightPrior;
 use crate::geometry::Camera;
 use crate::model::{shading, stencil_rays, surface_point, Light, Stencil, SurfacePoint};
 use crate::session::format::Response;
@@ -103,6 +106,9 @@ pub struct Observations {
     /// The lower bound (the saturation level) of each censored channel; `rgb` holds its current
     /// target there, `max(bound, model)` at the last re-targeting. Empty with `censored`.
     pub bound: Vec<[f32; 3]>,
+    /// The specular weights' prior of this round ([`crate::fit::weight_prior`]); `None`: eq 7 alone.
+    /// Keyed by image position, so a filtered copy keeps it.
+    pub weight_prior: Option<Arc<WeightPrior>>,
     /// What was excluded.
     pub counts: Counts,
 }
@@ -468,6 +474,7 @@ impl Selection {
             precision: prec,
             censored: bounds,
             bound,
+            weight_prior: None,
             counts,
         }
     }

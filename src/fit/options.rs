@@ -194,6 +194,9 @@ pub struct FitOptions {
     /// What a saturated sample becomes: excluded (the paper's rule) or a lower bound, a
     /// one-sided residual ([`crate::fit::censor`]).
     pub saturation: super::censor::Saturation,
+    /// Whether the specular weights get their noise-scaled prior ([`crate::fit::weight_prior`]),
+    /// from a fit's second round on.
+    pub weight_prior: super::weight_prior::PriorUse,
     /// Instead of a count: hold out every k-th of the usable frames (`floor(N / k)` frames,
     /// spread the same way; 0: none). The calibration loop's default (`[calibration_acceptance]
     /// holdout_every`), so that a refined calibration is judged on frames the fit never saw.
@@ -216,6 +219,7 @@ impl Default for FitOptions {
             shadows: true,
             robust: super::robust::Loss::None,
             saturation: super::censor::Saturation::Auto,
+            weight_prior: super::weight_prior::PriorUse::On,
             holdout_every: 0,
         }
     }

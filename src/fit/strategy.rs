@@ -36,9 +36,11 @@ use super::problem::{
 };
 use super::robust::{self, Loss};
 use super::shadows::drop_shadowed;
+use super::weight_prior;
 use super::FitError;
 use crate::geometry::Calibration;
 use serde::Serialize;
+use std::sync::Arc;
 
 /// Selection rounds of the shape fit at most (measured at paper size: round 1 drops ~100,000
 /// of 6.8 M observations, round 2 ~30,000, round 3 ~1,000).
@@ -360,6 +362,7 @@ fn reflectance_only(
             outcome = budget_spent(solver, outcome.cost, &outcome);
             break;
         };
+        with_prior(&mut obs, options, &solution, &outcome);
         (solution, outcome) = reflectance_from(&obs, &solution.set, &stage, rec, control)?;
     }
     Ok(Fitted {
@@ -391,6 +394,37 @@ fn log_retarget(round: usize, outcome: &Outcome, targets: &Retarget) {
             "censored channels re-targeted"
         );
     }
+}
+
+/// Give `obs` the specular weights' prior for the next round (`fit --weight-prior`,
+/// [`weight_prior`]), from the round that ended at `solution` with `outcome`: its noise is that
+/// round's mean squared residual. Set where the next round's observations are final, so the
+/// prior a fit reports is the one its last round solved with (and re-targeted its censored
+/// channels with).
+fn with_prior(
+    obs: &mut Observations,
+    options: &FitOptions,
+    solution: &Solution,
+    outcome: &Outcome,
+) {
+    if options.weight_prior == weight_prior::PriorUse::Off {
+        return;
+    }
+    let sigma2 = outcome.cost / outcome.residuals.max(1) as f64;
+    let built = weight_prior::build(obs, &solution.set, &solution.weights, sigma2);
+    if let Some(p) = &built {
+        for b in &p.bases {
+            tracing::info!(
+                basis = b.basis,
+                mean = b.mean,
+                spread = b.spread,
+                binding = b.binding,
+                sigma = p.sigma,
+                "specular weights' prior"
+            );
+        }
+    }
+    obs.weight_prior = built.map(Arc::new);
 }
 
 /// The reflectance fit over `obs` with its lights and geometry, from the generic bases.
@@ -491,11 +525,12 @@ fn calibration(
         let targets = censor::settle(&mut relit, &solution);
         censoring = CensorFit::after(censoring, &relit, targets);
         log_retarget(round, &outcome, &targets);
-        let (next, dropped) = if relit.censored.is_empty() {
+        let (mut next, dropped) = if relit.censored.is_empty() {
             problem.reselect(&calibration)
         } else {
             retain_usable(&relit)
         };
+
         tracing::info!(
             round,
             dropped,
@@ -505,6 +540,7 @@ fn calibration(
             current = relit;
             break;
         }
+        with_prior(&mut next, options, &solution, &outcome);
         current = next;
     }
     Ok(Fitted {
@@ -738,6 +774,7 @@ fn full(
         last = last
             || ((dropped as f64) < LAST_ROUND_DROP * current.len() as f64 && settled)
             || round + 1 >= max_rounds;
+        with_prior(&mut next, options, &solution, &outcome);
         current = next;
         lights_of_current = calibration;
     }

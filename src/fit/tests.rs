@@ -982,11 +982,13 @@ fn fit_options_from_json_deny_unknown_fields() {
 /// unsaturated exposures are fused (`fit::io::load::fuse`) into the observations the single
 /// exposure loses. The errors of `s`, `rho` and the specular-only image against the truth are
 /// printed (the HDR issue's note quotes them). Expectations: censored within 5% and its
-/// objective minimised to the truth's level; bracketed within 2% and its highlights nearer
-/// the truth than the excluded fit's. On btfrig's own model the excluded fit is not clearly
-/// off (the samples left around a clipped highlight still pin an exact lobe), and the censored
-/// one's specular image is worse than it: a bound leaves the weights free above it
-/// (docs/estimator.md, "Saturated samples").
+/// objective minimised to the truth's level; bracketed within 2%; the highlights of both
+/// nearer the truth than the excluded fit's. On btfrig's own model the excluded fit's `s` and
+/// `rho` are not clearly off (the samples left around a clipped highlight still pin an exact
+/// lobe), but its specular image is (relative error 1.38: weights fitted to the few samples a
+/// pixel's lobe leaves). Censored, a bound leaves a weight free above it; the weights'
+/// noise-scaled prior ([`crate::fit::weight_prior`]) holds those (measured in one run: 0.041
+/// relative with it, 8.3 without; bracketed 0.012).
 #[test]
 fn a_bracket_or_censored_samples_recover_the_highlights_a_single_exposure_clips() {
     let fit = |exposures: Vec<f64>, saturation: Saturation, name: &str| {
@@ -1019,18 +1021,23 @@ fn a_bracket_or_censored_samples_recover_the_highlights_a_single_exposure_clips(
         ("bracket", &bracket, &tb),
     ] {
         println!(
-            "{name}: rho {:.4} s {:.4} specular image rms {:.3}; {} saturated, {} censored, {} \
-             observations, rms {:.4} (at truth {:.4}), {} iterations, censoring {:?}",
+            "{name}: rho {:.4} s {:.4} specular image rms {:.3} ({:.4} relative); {} saturated, \
+             {} censored, {} observations, rms {:.4} (at truth {:.4}), {} iterations, censoring \
+             {:?}, prior {:?}",
             t.rho_relative_error[0],
             t.s_relative_error[0],
             t.specular_image_rms,
+            t.specular_image_relative_error,
             r.counts.saturated_observations,
             r.counts.censored_observations,
             r.counts.observations,
             r.rms,
             t.rms_at_truth,
             r.iterations,
-            r.censoring
+            r.censoring,
+            r.weight_prior
+                .as_ref()
+                .map(|p| (p.binding_pixels, p.bases.clone()))
         );
     }
     // Kept as bounds but for the pixels without an unsaturated sample.
@@ -1054,6 +1061,26 @@ fn a_bracket_or_censored_samples_recover_the_highlights_a_single_exposure_clips(
         censored.rms,
         tc.rms_at_truth
     );
+    // The prior holds the weights a bound leaves free: no weight stands out, and the
+    // highlights come out within 5% (measured 4.05%), far nearer than the excluded fit's.
+    let prior = censored
+        .weight_prior
+        .as_ref()
+        .expect("the censored fit has a prior");
+    assert!(prior.binding_pixels > 0, "{prior:?}");
+    assert_eq!(
+        censored.weight_outliers.count, 0,
+        "{:?}",
+        censored.weight_outliers
+    );
+    assert!(tc.specular_image_relative_error < 0.05, "{tc:?}");
+    assert!(
+        tc.specular_image_rms < ts.specular_image_rms / 4.0,
+        "censored {} vs excluded {}",
+        tc.specular_image_rms,
+        ts.specular_image_rms
+    );
+    assert!(single.weight_prior.is_none() && bracket.weight_prior.is_none());
     assert!(
         single.counts.saturated_observations > 1000,
         "the reference exposure clips: {:?}",

@@ -118,6 +118,11 @@ pub struct Report {
     pub rms_weighted: Option<f64>,
     /// Pixels whose specular weight stands out from its neighbourhood's ([`crate::fit::sanity`]).
     pub weight_outliers: crate::fit::sanity::WeightOutliers,
+    /// The specular weights' noise-scaled prior at the fit's end (`--weight-prior`,
+    /// [`crate::fit::weight_prior`]): per basis its mean, spread and strength, and the pixels where it
+    /// binds; absent when the fit used none.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub weight_prior: Option<crate::fit::weight_prior::PriorReport>,
     /// `--estimate auto`: the candidates, their held-out RMS, and which was fitted on every
     /// frame and why ([`crate::fit::select`]); `null` for any other estimate.
     pub model_selection: Option<crate::fit::select::ModelSelection>,

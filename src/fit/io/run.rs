@@ -207,6 +207,10 @@ pub fn fit_session_keeping_start(
         rms_weighted: fitted.rms_weighted,
         censoring: fitted.censoring,
         weight_outliers,
+        weight_prior: obs
+            .weight_prior
+            .as_ref()
+            .map(|p| crate::fit::weight_prior::PriorReport::of(options.weight_prior, p, obs)),
         model_selection,
     };
     super::report::write(&report, out)?;

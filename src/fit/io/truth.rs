@@ -61,6 +61,9 @@ pub struct TruthReport {
     /// The RMS of the specular-only image against the truth's over the fitted pixels under
     /// every frame that lights them, saturated samples included (8-bit units per channel).
     pub specular_image_rms: f64,
+    /// That RMS over the true specular image's own RMS (the same samples): the highlights'
+    /// relative error.
+    pub specular_image_relative_error: f64,
     /// Pixels compared.
     pub pixels: usize,
     /// `estimate full`: the shape's errors before and after the fit.
@@ -343,6 +346,7 @@ pub fn compare(
             }
         }
     }
+    let specular = specular_image_rms(&true_obs, &tset, &tw, obs, set, weights);
     TruthReport {
         rms_at_truth,
         expected_rms_at_truth: truth.manifest.expected_rms_at_truth,
@@ -353,7 +357,8 @@ pub fn compare(
         rho_relative_error: rho_err,
         s_relative_error: s_err,
         albedo_relative_error_median: median(albedo),
-        specular_image_rms: specular_image_rms(&true_obs, &tset, &tw, obs, set, weights),
+        specular_image_rms: specular.0,
+        specular_image_relative_error: specular.0 / specular.1,
         pixels: np,
         shape: None,
     }
@@ -362,7 +367,8 @@ pub fn compare(
 /// The RMS (8-bit units per channel) of the estimate's specular-only image (its specular
 /// bases under its lights and geometry) against the truth's (`true_obs`, `tset`, `tw`), over
 /// every frame that lights a pixel of `obs` under the truth, so saturated samples count whether
-/// the fit kept them or not: how well the highlights came out.
+/// the fit kept them or not: how well the highlights came out. Second, the RMS of the true
+/// specular image over the same samples.
 /// The product of a weight and its basis colour is gauge-invariant, so both sides are in the
 /// data's units.
 fn specular_image_rms(
@@ -372,7 +378,7 @@ fn specular_image_rms(
     obs: &Observations,
     set: &BasisSet,
     weights: &[f64],
-) -> f64 {
+) -> (f64, f64) {
     let specular_only = |s: &BasisSet| -> Vec<Basis> {
         s.bases
             .iter()
@@ -384,7 +390,7 @@ fn specular_image_rms(
     };
     let (fb, tb) = (specular_only(set), specular_only(tset));
     let (n, nt) = (set.len(), tset.len());
-    let (mut sum, mut count) = (0.0, 0usize);
+    let (mut sum, mut truth_sum, mut count) = (0.0, 0.0, 0usize);
     for p in 0..obs.pixel_count() {
         let (w, wt) = (&weights[p * n..(p + 1) * n], &tw[p * nt..(p + 1) * nt]);
         let (pt, tpt) = (&obs.pixels[p].point, &true_obs.pixels[p].point);
@@ -396,8 +402,10 @@ fn specular_image_rms(
             let fitted = predict(pt, l, &fb, w).rgb;
             let truth = predict(tpt, tl, &tb, wt).rgb;
             sum += (fitted - truth).norm_squared();
+            truth_sum += truth.norm_squared();
             count += 3;
         }
     }
-    (sum / count.max(1) as f64).sqrt()
+    let n = count.max(1) as f64;
+    ((sum / n).sqrt(), (truth_sum / n).sqrt())
 }

@@ -28,6 +28,7 @@ use super::pixel::{basis_energy, observed, Columns, Gram, NormalEquations};
 use super::reflectance::PassResult;
 use crate::fit::linear::{solve_weights, SolveStatus, MAX_BASES};
 use crate::fit::observations::Observations;
+use crate::fit::weight_prior;
 use crate::fit::FitError;
 use crate::geometry::calibration::HEIGHTS;
 use crate::geometry::Calibration;
@@ -158,13 +159,15 @@ impl<'a> CalibrationProblem<'a> {
         let px = &obs.pixels[p];
         let pt = &px.point;
         let ne = NormalEquations::of_pixel(obs, p, pt, &set.bases, ctx.lights);
-        let ps = solve_weights(n, &ne.a, &ne.b, ne.ii * self.ridge_unit, w0, w_out);
+        let (mut pa, mut pb) = (ne.a, ne.b);
+        weight_prior::fold(obs, p, n, &mut pa, &mut pb);
+        let ps = solve_weights(n, &pa, &pb, ne.ii * self.ridge_unit, w0, w_out);
         *st = ps.status();
         acc.held_pixels += usize::from(st.is_held());
         acc.regularised_pixels += usize::from(st.is_regularised());
         let w = &*w_out;
         acc.cost += ne.cost(w);
-        acc.penalty += ps.penalty(w);
+        acc.penalty += ps.penalty(w) + weight_prior::cost(obs, p, w);
         let kt = ctx.k;
         if kt == 0 {
             return;

@@ -25,6 +25,7 @@ use rayon::prelude::*;
 use super::bases::{BasisSet, Param, MAX_COLUMNS};
 use crate::fit::linear::{solve_weights, SolveStatus, MAX_BASES};
 use crate::fit::observations::Observations;
+use crate::fit::weight_prior;
 use crate::model::{shading, Basis};
 
 /// Per observation `(eta cos beta, eta / cos gamma, alpha^2)`, computed once for fixed shape and
@@ -272,7 +273,11 @@ impl ReflectanceProblem<'_> {
         }
         let pseudo = if mode.solves() {
             let ridge_scale = g(ic, ic) * self.shading.ridge_unit;
-            let ps = solve_weights(n, &a_mat, &bv, ridge_scale, w0, w_out);
+            // The weights' prior as pseudo-observations: in the solve and the penalty, not in
+            // the data's cost.
+            let (mut pa, mut pb) = (a_mat, bv);
+            weight_prior::fold(self.obs, p, n, &mut pa, &mut pb);
+            let ps = solve_weights(n, &pa, &pb, ridge_scale, w0, w_out);
             *status = ps.status();
             acc.held_pixels += usize::from(status.is_held());
             acc.regularised_pixels += usize::from(status.is_regularised());
@@ -291,7 +296,7 @@ impl ReflectanceProblem<'_> {
         }
         acc.cost += cost.max(0.0);
         if let Some(ps) = &pseudo {
-            acc.penalty += ps.penalty(w);
+            acc.penalty += ps.penalty(w) + weight_prior::cost(self.obs, p, w);
         }
         if t == 0 {
             return;

@@ -43,6 +43,7 @@ use super::pixel::{basis_energy, observed, Columns, Gram, NormalEquations};
 use crate::fit::linear::node_system::Aggregates;
 use crate::fit::linear::{solve_weights, NodeSystem, Pattern, SolveStatus, MAX_BASES};
 use crate::fit::observations::{Observations, ShapeMaps};
+use crate::fit::weight_prior;
 use crate::fit::FitError;
 use crate::geometry::calibration::HEIGHTS;
 use crate::geometry::Calibration;
@@ -475,7 +476,9 @@ impl<'a> ShapeProblem<'a> {
         acc.invalid += usize::from(ne.min_cos_gamma <= COS_GAMMA_FLOOR);
         let projected = matches!(ctx.mode, Weights::Projected { .. });
         let pseudo = if projected {
-            let ps = solve_weights(n, &ne.a, &ne.b, ne.ii * self.ridge_unit, w_in, w_out);
+            let (mut pa, mut pb) = (ne.a, ne.b);
+            weight_prior::fold(obs, p, n, &mut pa, &mut pb);
+            let ps = solve_weights(n, &pa, &pb, ne.ii * self.ridge_unit, w_in, w_out);
             *st = ps.status();
             acc.held_pixels += usize::from(st.is_held());
             acc.regularised_pixels += usize::from(st.is_regularised());
@@ -487,7 +490,7 @@ impl<'a> ShapeProblem<'a> {
         let w = &*w_out;
         acc.cost += ne.cost(w);
         if let Some(ps) = &pseudo {
-            acc.penalty += ps.penalty(w);
+            acc.penalty += ps.penalty(w) + weight_prior::cost(obs, p, w);
         }
         let wanted = matches!(
             ctx.mode,
