@@ -40,6 +40,7 @@ use super::options::{Estimate, FitOptions};
 use super::problem::CalibrationProblem;
 use super::robust::Loss;
 use super::strategy::{self, Fitted, Input, WarmStart};
+use super::weight_prior::PriorUse;
 use super::FitError;
 use crate::geometry::{Calibration, Falloff};
 use score::{bic, common_rms, heldout_errors, pick, why};
@@ -569,11 +570,15 @@ impl<'a> Split<'a> {
     }
 
     /// The options of `spec`'s candidate fit: [`Split::options_of`] at
-    /// [`CANDIDATE_TOLERANCE`].
+    /// [`CANDIDATE_TOLERANCE`], without the weights' prior: candidates are compared on their
+    /// model terms alone, and the prior, which is built between rounds, would cost the
+    /// multi-round candidates alone (the calibration candidate of the small vase 0.47 -> 1.26
+    /// s); the chosen model's fit on every frame has it.
     fn candidate_options(&self, spec: &Spec) -> FitOptions {
         let options = self.options_of(spec);
         FitOptions {
             function_tolerance: options.function_tolerance.max(CANDIDATE_TOLERANCE),
+            weight_prior: PriorUse::Off,
             ..options
         }
     }
