@@ -156,12 +156,40 @@ fn summary(report: &btfrig::fit::report::Report, out: &Path) -> String {
         }
         text.push_str(&format!(
             "vs truth: rms at truth {:.3} (final/truth {:.4}), rho error {:?}, s error {:?}, \
-             median albedo error {:.4}\n",
+             median albedo error {:.4}, specular image error {:.3} of its rms\n",
             t.rms_at_truth,
             t.rms_ratio,
             t.rho_relative_error,
             t.s_relative_error,
-            t.albedo_relative_error_median
+            t.albedo_relative_error_median,
+            t.specular_image_relative_error
+        ));
+    }
+    if let Some(p) = &report.weight_prior {
+        let bases: Vec<String> = p
+            .bases
+            .iter()
+            .map(|b| {
+                format!(
+                    "basis {}: mean {:.3}, spread {:.3}, {} pixels",
+                    b.basis, b.mean, b.spread, b.binding
+                )
+            })
+            .collect();
+        text.push_str(&format!(
+            "specular weights' prior (noise {:.3}): binds at {} of {} pixels ({}); report.json \
+             weight_prior lists them\n",
+            p.sigma,
+            p.binding_pixels,
+            report.counts.pixels,
+            bases.join("; ")
+        ));
+    }
+    let outliers = &report.weight_outliers;
+    if outliers.count > 0 {
+        text.push_str(&format!(
+            "{} pixels flagged ({}); report.json weight_outliers lists them\n",
+            outliers.count, outliers.rule
         ));
     }
     if let Some(h) = &report.holdout {

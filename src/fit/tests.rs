@@ -792,6 +792,9 @@ fn small_vase_fit_meets_the_accuracy_targets() {
     assert!(report.rms_initial > 2.0 * report.rms, "{report:?}");
     assert_eq!(report.estimate, ["reflection", "weights"]);
     assert!(report.rms_reflectance_only.is_none());
+    // One round: no round's end to build the weights' prior from, so neither it nor its map.
+    assert!(report.weight_prior.is_none());
+    assert!(!report.images.iter().any(|i| i == "images/weight_prior.png"));
     assert_eq!(report.calibration, report.calibration_in_force);
     // Progress: once at the start and per iteration, as in the history.
     let seen = seen.into_inner().expect("lock");
@@ -991,24 +994,26 @@ fn fit_options_from_json_deny_unknown_fields() {
 /// relative with it, 8.3 without; bracketed 0.012).
 #[test]
 fn a_bracket_or_censored_samples_recover_the_highlights_a_single_exposure_clips() {
-    let fit = |exposures: Vec<f64>, saturation: Saturation, name: &str| {
+    let fit = |exposures: Vec<f64>, saturation: Saturation, name: &str| -> (Report, PathBuf) {
         let dir = scratch(name);
         let mut config = small_vase_config(CalibrationError::None);
         config.camera.exposures_s = exposures;
         let scene = Scene::from_config(&config);
         write_session(&scene, &config, &dir).expect("synthetic session");
+        // Images for the censored fit alone: its prior's map is checked.
         let options = FitOptions {
             estimate: Estimate::Reflectance,
-            images: false,
+            images: saturation == Saturation::Censored,
             saturation,
             ..FitOptions::default()
         };
         let out = scratch(&format!("{name}-fit"));
-        fit_session(&dir, &out, &options, &|_| {}, &Cancel::new()).expect("fit")
+        let report = fit_session(&dir, &out, &options, &|_| {}, &Cancel::new()).expect("fit");
+        (report, out)
     };
-    let single = fit(vec![2.0], Saturation::Exclude, "glossy-single");
-    let censored = fit(vec![2.0], Saturation::Censored, "glossy-censored");
-    let bracket = fit(
+    let (single, _) = fit(vec![2.0], Saturation::Exclude, "glossy-single");
+    let (censored, censored_out) = fit(vec![2.0], Saturation::Censored, "glossy-censored");
+    let (bracket, _) = fit(
         vec![3.0, 0.75, 0.1875],
         Saturation::Exclude,
         "glossy-bracket",
@@ -1080,7 +1085,13 @@ fn a_bracket_or_censored_samples_recover_the_highlights_a_single_exposure_clips(
         tc.specular_image_rms,
         ts.specular_image_rms
     );
+    // One-round fits have no prior; the censored one's is mapped, white where it binds.
     assert!(single.weight_prior.is_none() && bracket.weight_prior.is_none());
+    let map = image::open(censored_out.join("images/weight_prior.png"))
+        .expect("the prior's map")
+        .to_rgb8();
+    let white = map.pixels().filter(|p| p.0 == [255, 255, 255]).count();
+    assert_eq!(white, prior.binding_pixels);
     assert!(
         single.counts.saturated_observations > 1000,
         "the reference exposure clips: {:?}",

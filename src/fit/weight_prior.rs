@@ -348,7 +348,8 @@ fn median(v: &mut [f64]) -> f64 {
     }
 }
 
-/// report.json's `weight_prior`: the prior of the final round, where it binds.
+/// report.json's `weight_prior`: the prior of the final round, where it binds (as an image:
+/// `images/weight_prior.png`, white where it binds).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct PriorReport {
     /// `fit --weight-prior`.

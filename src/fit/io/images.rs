@@ -142,6 +142,17 @@ pub fn weight_map(obs: &Observations, n: usize, weights: &[f64], m: usize) -> (R
     (img, top)
 }
 
+/// Where the specular weights' prior binds ([`crate::fit::weight_prior`]): white where it binds
+/// for some basis, grey at the other fitted pixels, black off the object.
+pub fn prior_map(obs: &Observations, prior: &crate::fit::weight_prior::WeightPrior) -> RgbImage {
+    let mut img = RgbImage::new(obs.width, obs.height);
+    for (p, px) in obs.pixels.iter().enumerate() {
+        let g = if prior.binds(obs, p) { 255 } else { 96 };
+        img.put_pixel(px.u, px.v, Rgb([g, g, g]));
+    }
+    img
+}
+
 /// The first three (diffuse R, G, B) weights as an RGB image in 8-bit units: the albedo seen
 /// under a unit-intensity head-on light.
 pub fn albedo_map(obs: &Observations, n: usize, weights: &[f64]) -> RgbImage {

@@ -413,6 +413,9 @@ fn write_images(
         let (img, _) = images::weight_map(obs, n, &solution.weights, m);
         put(format!("weights_{m}.png"), &img)?;
     }
+    if let Some(prior) = &obs.weight_prior {
+        put("weight_prior.png".into(), &images::prior_map(obs, prior))?;
+    }
     let (heat, _) = images::residual_map(obs, &solution.set, &solution.weights, &shading.abq);
     put("residuals.png".into(), &heat)?;
     Ok(files)
