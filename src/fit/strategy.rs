@@ -530,7 +530,6 @@ fn calibration(
         } else {
             retain_usable(&relit)
         };
-
         tracing::info!(
             round,
             dropped,
