@@ -250,6 +250,11 @@ struct SynthArgs {
     /// Recorded in session.json's calibration, so `fit` models what was rendered.
     #[arg(long, value_enum)]
     falloff: Option<cmd::fit::FalloffArg>,
+    /// The glazes' specular lobe (`[camera.synthetic] lobe`): `gaussian` (eq 2, default) or a
+    /// microfacet `ggx` or `beckmann` lobe with a dielectric's Fresnel; recorded in
+    /// truth/truth.json, so `fit --lobe` can be checked against it.
+    #[arg(long, value_enum)]
+    lobe: Option<cmd::fit::LobeArg>,
     /// Config file (TOML); the embedded default when omitted.
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
@@ -436,6 +441,7 @@ fn fit_bench(args: FitBenchArgs) -> anyhow::Result<()> {
                 cast_shadows: false,
                 no_cast_shadows: true,
                 falloff: None,
+                lobe: None,
                 config: None,
             })?;
             (dir, true)
@@ -491,6 +497,9 @@ fn synth(args: SynthArgs) -> anyhow::Result<()> {
     }
     if args.no_cast_shadows {
         spec.cast_shadows = false;
+    }
+    if let Some(lobe) = args.lobe {
+        spec.lobe = lobe.kind();
     }
     if let Some(f) = args.falloff {
         let f = f.model();

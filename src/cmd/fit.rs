@@ -127,6 +127,26 @@ fn summary(report: &btfrig::fit::report::Report, out: &Path) -> String {
     if let Some(m) = &report.model_selection {
         text.push_str(&selection_table(m));
     }
+    let lobes: Vec<String> = report
+        .bases
+        .iter()
+        .enumerate()
+        .filter(|(_, b)| b.s != [0.0; 3])
+        .map(|(m, b)| {
+            format!(
+                "basis {m}: {} rho {:.2} (roughness a {:.3}), s [{:.2}, {:.2}, {:.2}]",
+                b.lobe.name(),
+                b.rho,
+                (-1.0 / b.rho).sqrt(),
+                b.s[0],
+                b.s[1],
+                b.s[2]
+            )
+        })
+        .collect();
+    if !lobes.is_empty() {
+        text.push_str(&format!("specular lobes: {}\n", lobes.join("; ")));
+    }
     if let Some(before) = report.rms_reflectance_only {
         let c = &report.calibration;
         text.push_str(&format!(
@@ -301,6 +321,17 @@ pub struct FitOptionArgs {
     /// Specular bases besides the three diffuse ones.
     #[arg(long, default_value_t = 1)]
     pub specular_bases: usize,
+    /// The specular lobe: `gaussian` is the paper's eq 2, `s exp(rho alpha^2) / cos gamma`;
+    /// `ggx` and `beckmann` are Cook-Torrance microfacet lobes (that distribution, Schlick's
+    /// Fresnel, Smith masking) with roughness `a^2 = -1/rho`, normalised so that `s` is still
+    /// the highlight's peak colour. One kind for every specular basis, or a comma-separated
+    /// kind per basis (`--lobe ggx,gaussian`). docs/estimator.md, "Microfacet lobes".
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "gaussian")]
+    pub lobe: Vec<LobeArg>,
+    /// Schlick's reflectance at normal incidence of the microfacet lobes: 0.04 for a
+    /// dielectric of index 1.5 (glaze, plastic), higher for a metal, 1 for no Fresnel factor.
+    #[arg(long, value_name = "F0", default_value_t = btfrig::model::DIELECTRIC_F0)]
+    pub fresnel_f0: f64,
     /// Skip the images.
     #[arg(long)]
     pub no_images: bool,
@@ -367,6 +398,8 @@ impl FitOptionArgs {
                 SolverArg::Alternation => SolverKind::Alternation,
             },
             specular_bases: self.specular_bases,
+            lobes: self.lobe.iter().map(|l| l.kind()).collect(),
+            fresnel_f0: self.fresnel_f0,
             images: !self.no_images,
             holdout: self.holdout.unwrap_or(0),
             holdout_every: self.holdout_every.unwrap_or(0),
@@ -404,6 +437,26 @@ pub enum EstimateArg {
     Full,
     Auto,
     Calibration,
+}
+
+/// `--lobe`.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum LobeArg {
+    Gaussian,
+    Beckmann,
+    Ggx,
+}
+
+impl LobeArg {
+    /// The library's kind.
+    pub fn kind(self) -> btfrig::model::LobeKind {
+        use btfrig::model::LobeKind;
+        match self {
+            LobeArg::Gaussian => LobeKind::Gaussian,
+            LobeArg::Beckmann => LobeKind::Beckmann,
+            LobeArg::Ggx => LobeKind::Ggx,
+        }
+    }
 }
 
 /// `--robust`.

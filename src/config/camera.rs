@@ -6,6 +6,7 @@ use nalgebra::{Matrix3, Matrix3x4, Vector3};
 use serde::{Deserialize, Serialize};
 
 use super::CalibrationConfig;
+use crate::model::LobeKind;
 
 /// Where the camera's frames come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -131,6 +132,10 @@ pub struct SyntheticCameraConfig {
     /// Render cast shadows: an observation whose lamp the object hides is dark (the fit drops
     /// such observations). Default on; off renders the scenes made before it was.
     pub cast_shadows: bool,
+    /// The glazes' specular lobe: `gaussian` (eq 2, the default), or the microfacet `ggx` or
+    /// `beckmann` with a dielectric's Fresnel (`f0 = 0.04`) and the same `rho`.
+    #[serde(skip_serializing_if = "LobeKind::is_gaussian")]
+    pub lobe: LobeKind,
     /// The calibration the simulated rig's TRUE calibration derives from (with
     /// `calibration_error`); absent: `[calibration]`. The calibration loop sets it to the
     /// config's `[calibration]` when it replaces the calibration in force with a refined one,
@@ -149,6 +154,7 @@ impl Default for SyntheticCameraConfig {
             range_holes: false,
             range_spikes: false,
             cast_shadows: true,
+            lobe: LobeKind::Gaussian,
             rig_calibration: None,
         }
     }

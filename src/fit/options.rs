@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 use super::linear::MAX_BASES;
 use super::FitError;
 use crate::geometry::Falloff;
+use crate::model::{LobeKind, DIELECTRIC_F0};
 
 /// A method that ran, as report.json's `solver` names it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -175,6 +176,13 @@ pub struct FitOptions {
     pub function_tolerance: f64,
     /// Specular bases besides the three diffuse ones (the paper's 4.2 uses 1).
     pub specular_bases: usize,
+    /// The specular bases' lobes, in order: empty (the default) is eq 2's Gaussian for all, one
+    /// kind is that kind for all, otherwise one per basis (a basis past the list's end takes
+    /// its last entry, so `auto`'s candidates with more bases are defined too).
+    pub lobes: Vec<LobeKind>,
+    /// Schlick's reflectance at normal incidence of the microfacet lobes (0.04: a dielectric
+    /// of index 1.5, glaze or plastic; 1: no Fresnel factor).
+    pub fresnel_f0: f64,
     /// Plan indices of the frames to reconstruct in images (empty: three spread over the session).
     pub frames: Vec<usize>,
     /// Write the images (report.json and weights.npy are always written).
@@ -212,6 +220,8 @@ impl Default for FitOptions {
             max_iterations: solver.max_iterations,
             function_tolerance: solver.function_tolerance,
             specular_bases: 1,
+            lobes: Vec::new(),
+            fresnel_f0: DIELECTRIC_F0,
             frames: Vec::new(),
             images: true,
             holdout: 0,
@@ -226,6 +236,11 @@ impl Default for FitOptions {
 }
 
 impl FitOptions {
+    /// The generic bases (section 2.2.1) with `specular` specular bases and the options' lobes.
+    pub fn basis_set(&self, specular: usize) -> crate::fit::problem::BasisSet {
+        crate::fit::problem::BasisSet::generic(specular).with_lobes(&self.lobes, self.fresnel_f0)
+    }
+
     /// Which frames to hold out.
     pub fn held_out(&self) -> super::holdout::HoldOut {
         use super::holdout::HoldOut;
@@ -254,6 +269,19 @@ impl FitOptions {
                 field: "specular_bases".into(),
                 why: format!("must be 0..={}", MAX_BASES - 3),
             });
+        }
+        let lobes = self.lobes.len();
+        if lobes > 1 && self.estimate != Estimate::Auto && lobes != self.specular_bases {
+            return bad(
+                "lobes",
+                &format!(
+                    "names {lobes} lobes for {} specular bases: give one for all, or one per basis",
+                    self.specular_bases
+                ),
+            );
+        }
+        if let Err(why) = LobeKind::Ggx.with_f0(self.fresnel_f0).validate() {
+            return bad("fresnel_f0", &why);
         }
         if self.holdout_every == 1 {
             return bad(

@@ -347,7 +347,7 @@ fn reflectance_only(
     control: &Control,
 ) -> Result<Fitted, FitError> {
     let mut obs = unshadowed(input.observations, input.maps, options);
-    let set = BasisSet::generic(options.specular_bases);
+    let set = options.basis_set(options.specular_bases);
     let (mut solution, mut outcome) = reflectance_from(&obs, &set, solver, rec, control)?;
     let mut censoring = None;
     loop {
@@ -435,7 +435,7 @@ fn reflectance(
     rec: &mut Recorder<'_>,
     control: &Control,
 ) -> Result<(Solution, Outcome), FitError> {
-    let set = BasisSet::generic(options.specular_bases);
+    let set = options.basis_set(options.specular_bases);
     reflectance_from(obs, &set, solver, rec, control)
 }
 

@@ -9,7 +9,7 @@ use serde::Deserialize;
 use super::{Fitted, FittedError, WeightGrid};
 use crate::fit::load::{read_mask, read_range};
 use crate::geometry::{Calibration, Camera};
-use crate::model::Basis;
+use crate::model::{Basis, Lobe};
 use crate::session::npy::Array;
 use crate::session::Manifest;
 
@@ -27,6 +27,9 @@ struct BasisKeys {
     d: [f64; 3],
     s: [f64; 3],
     rho: f64,
+    /// Absent in reports written before the microfacet lobes: eq 2's Gaussian.
+    #[serde(default)]
+    lobe: Lobe,
 }
 
 /// Read the fit in `dir`. Its session is `session` when given, else the report's `session`
@@ -57,6 +60,7 @@ pub fn open(dir: &Path, session: Option<&Path>) -> Result<Fitted, FittedError> {
             diffuse: Vector3::from(b.d),
             specular: Vector3::from(b.s),
             rho: b.rho,
+            lobe: b.lobe,
         })
         .collect::<Vec<_>>();
     for (m, b) in bases.iter().enumerate() {

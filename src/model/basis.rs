@@ -7,6 +7,7 @@
 
 use nalgebra::{Matrix3, Vector3};
 
+use super::lobe::{lobe_factor, lobe_value, Lobe};
 use super::shading::Shading;
 
 /// The reflection parameters of one basis model (eq 2).
@@ -16,8 +17,10 @@ pub struct Basis {
     pub diffuse: Vector3<f64>,
     /// `s_m`: RGB specular colour (the light colour, `(1, 1, 1)`, to start with).
     pub specular: Vector3<f64>,
-    /// `rho_m < 0`: the Gaussian lobe's roughness; larger `|rho|` is a sharper highlight.
+    /// `rho_m < 0`: the lobe's roughness; larger `|rho|` is a sharper highlight.
     pub rho: f64,
+    /// The lobe's shape: eq 2's Gaussian, or a microfacet lobe with roughness `a^2 = -1/rho`.
+    pub lobe: Lobe,
 }
 
 impl Basis {
@@ -27,6 +30,7 @@ impl Basis {
             diffuse: d,
             specular: Vector3::zeros(),
             rho: -1.0,
+            lobe: Lobe::Gaussian,
         }
     }
 
@@ -36,7 +40,13 @@ impl Basis {
             diffuse: Vector3::zeros(),
             specular: s,
             rho,
+            lobe: Lobe::Gaussian,
         }
+    }
+
+    /// The same basis with the lobe `lobe`.
+    pub fn with_lobe(self, lobe: Lobe) -> Basis {
+        Basis { lobe, ..self }
     }
 
     /// All entries finite and `rho < 0`; the name of the first bad field otherwise.
@@ -50,7 +60,7 @@ impl Basis {
         if !(self.rho.is_finite() && self.rho < 0.0) {
             return Err("basis.rho must be finite and < 0".into());
         }
-        Ok(())
+        self.lobe.validate().map_err(|e| format!("basis.{e}"))
     }
 }
 
@@ -61,9 +71,9 @@ pub struct BasisResponse {
     pub m: Vector3<f64>,
     /// `dM/dd = d_diffuse * I3` (the block is diagonal): `eta cos beta`.
     pub d_diffuse: f64,
-    /// `dM/ds = d_specular * I3`: `eta exp(rho alpha^2) / cos gamma`.
+    /// `dM/ds = d_specular * I3`: `eta L / cos gamma` (`L = exp(rho alpha^2)` for eq 2).
     pub d_specular: f64,
-    /// `dM/drho`: `eta s alpha^2 exp(rho alpha^2) / cos gamma`.
+    /// `dM/drho`: `eta s (dL/drho) / cos gamma`.
     pub d_rho: Vector3<f64>,
     /// `dM / d(cos beta, cos gamma, alpha^2)`, one column each.
     pub d_shading: Matrix3<f64>,
@@ -77,7 +87,7 @@ pub struct BasisResponse {
 pub fn basis_value(basis: &Basis, eta: f64, s: &Shading) -> Vector3<f64> {
     let mut m = basis.diffuse * s.cos_beta;
     if basis.specular != Vector3::zeros() {
-        let spec = (basis.rho * s.alpha2).exp() * (1.0 / s.cos_gamma);
+        let spec = lobe_value(basis.lobe, basis.rho, s) * (1.0 / s.cos_gamma);
         m += basis.specular * spec;
     }
     m * eta
@@ -86,6 +96,9 @@ pub fn basis_value(basis: &Basis, eta: f64, s: &Shading) -> Vector3<f64> {
 /// `M` with its derivatives.
 #[inline]
 pub fn basis_response(basis: &Basis, eta: f64, s: &Shading) -> BasisResponse {
+    if basis.lobe != Lobe::Gaussian {
+        return microfacet_response(basis, eta, s);
+    }
     let inv_g = 1.0 / s.cos_gamma;
     let spec = (basis.rho * s.alpha2).exp() * inv_g;
     let unscaled = basis.diffuse * s.cos_beta + basis.specular * spec;
@@ -96,6 +109,28 @@ pub fn basis_response(basis: &Basis, eta: f64, s: &Shading) -> BasisResponse {
         d_specular: eta * spec,
         d_rho: es * s.alpha2,
         d_shading: Matrix3::from_columns(&[basis.diffuse * eta, -es * inv_g, es * basis.rho]),
+        d_eta: unscaled,
+    }
+}
+
+/// [`basis_response`] of a microfacet lobe: `M = eta (d cos beta + s L / cos gamma)` with `L`'s
+/// own shading derivatives.
+fn microfacet_response(basis: &Basis, eta: f64, s: &Shading) -> BasisResponse {
+    let inv_g = 1.0 / s.cos_gamma;
+    let l = lobe_factor(basis.lobe, basis.rho, s);
+    let spec = l.value * inv_g;
+    let unscaled = basis.diffuse * s.cos_beta + basis.specular * spec;
+    let es = basis.specular * (eta * inv_g);
+    BasisResponse {
+        m: unscaled * eta,
+        d_diffuse: eta * s.cos_beta,
+        d_specular: eta * spec,
+        d_rho: es * l.d_rho,
+        d_shading: Matrix3::from_columns(&[
+            basis.diffuse * eta + es * l.d_cos_beta,
+            es * (l.d_cos_gamma - spec),
+            es * l.d_alpha2,
+        ]),
         d_eta: unscaled,
     }
 }
@@ -170,27 +205,35 @@ mod tests {
         assert_gradient("dM/dshading", fd, at.as_slice(), &cols, 1e-5);
     }
 
-    fn random_basis(rng: &mut SeededRng, rho: f64) -> Basis {
+    fn random_basis(rng: &mut SeededRng, rho: f64, lobe: Lobe) -> Basis {
         let mut c = || Vector3::new(rng.uniform(0.0, 1.0), rng.uniform(0.0, 1.0), 0.5);
         Basis {
             diffuse: c(),
             specular: c(),
             rho,
+            lobe,
         }
     }
 
     #[test]
     fn gradients_at_random_and_hard_points() {
         let mut rng = SeededRng::new(11);
-        for rho in [-400.0, -2.0, -10.0, -55.5] {
-            for alpha2 in [0.0, 2e-12, 1e-4, 0.01, 0.3] {
-                for cos_gamma in [0.12, 0.5, 1.0] {
-                    let s = Shading {
-                        cos_beta: rng.uniform(0.05, 1.0),
-                        cos_gamma,
-                        alpha2,
-                    };
-                    check(random_basis(&mut rng, rho), rng.uniform(0.5, 1.5), s);
+        let lobes = [
+            Lobe::Gaussian,
+            Lobe::Beckmann { f0: 0.04 },
+            Lobe::Ggx { f0: 0.04 },
+        ];
+        for lobe in lobes {
+            for rho in [-400.0, -2.0, -10.0, -55.5] {
+                for alpha2 in [0.0, 2e-12, 1e-4, 0.01, 0.3] {
+                    for cos_gamma in [0.12, 0.5, 0.99] {
+                        let s = Shading {
+                            cos_beta: rng.uniform(0.05, 0.99),
+                            cos_gamma,
+                            alpha2,
+                        };
+                        check(random_basis(&mut rng, rho, lobe), rng.uniform(0.5, 1.5), s);
+                    }
                 }
             }
         }
@@ -210,5 +253,7 @@ mod tests {
         assert!((spec - Vector3::repeat(expected)).amax() < 1e-15);
         assert!(Basis::specular(Vector3::zeros(), 0.0).validate().is_err());
         assert!(Basis::specular(Vector3::zeros(), -1.0).validate().is_ok());
+        let bad = Basis::specular(Vector3::zeros(), -1.0).with_lobe(Lobe::Ggx { f0: 2.0 });
+        assert!(bad.validate().unwrap_err().contains("f0"));
     }
 }

@@ -214,6 +214,7 @@ mod tests {
     use super::*;
     use crate::geometry::Camera;
     use crate::model::gradient_check::{assert_gradient, SeededRng};
+    use crate::model::Lobe;
     use crate::model::normal::{surface_point, Stencil, NEIGHBOUR_OFFSETS};
     use std::time::Instant;
 
@@ -433,7 +434,11 @@ mod tests {
             diffuse: colour(rng),
             specular: colour(rng),
             rho: -25.0,
+            lobe: Lobe::Gaussian,
         });
+        // And the microfacet lobes, whose shading derivatives chain through the same layers.
+        bases.push(Basis::specular(colour(rng), -40.0).with_lobe(Lobe::Beckmann { f0: 0.04 }));
+        bases.push(Basis::specular(colour(rng), -12.0).with_lobe(Lobe::Ggx { f0: 0.04 }));
         let weights = (0..bases.len()).map(|_| rng.uniform(0.1, 1.0)).collect();
         let observed = colour(rng);
         Scene {

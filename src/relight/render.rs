@@ -12,7 +12,7 @@ use rayon::prelude::*;
 use super::texture::Texture;
 use crate::fit::linear::MAX_BASES;
 use crate::fit::observations::Pixel;
-use crate::fit::problem::predict_fast;
+use crate::fit::problem::{predict_fast, Lit};
 use crate::model::{shading, Basis, Light, SurfacePoint};
 
 /// A rendered image in linear 8-bit units, row-major; `None` where no surface is lit usably.
@@ -60,9 +60,11 @@ pub fn shade(
         if !s.usable() {
             continue;
         }
-        let e = lamp.irradiance_at(&point.x);
-        let abq = [e * s.cos_beta, e / s.cos_gamma, s.alpha2];
-        sum += predict_fast(bases, w, &abq);
+        let light = Lit {
+            irradiance: lamp.irradiance_at(&point.x),
+            shading: s,
+        };
+        sum += predict_fast(bases, w, &light);
         lit = true;
     }
     lit.then_some(sum)

@@ -9,6 +9,7 @@ use super::noise::{domain, key, Stream};
 use super::shapes::Shape;
 use super::textures::Textures;
 use crate::config::{CalibrationError, Config, RangeNoiseKind, SceneKind, SyntheticCameraConfig};
+use crate::model::DIELECTRIC_F0;
 use crate::geometry::calibration::HEIGHTS;
 use crate::geometry::Calibration;
 use crate::model::Basis;
@@ -90,7 +91,16 @@ impl Scene {
             seed: spec.seed,
             shape: Shape::for_scene(spec.scene),
             textures: Textures::new(spec.seed, two_glaze),
-            bases: true_bases(spec.seed, two_glaze),
+            bases: true_bases(spec.seed, two_glaze)
+                .into_iter()
+                .map(|b| {
+                    if b.specular == Vector3::zeros() {
+                        b
+                    } else {
+                        b.with_lobe(spec.lobe.with_f0(DIELECTRIC_F0))
+                    }
+                })
+                .collect(),
             calibration,
             calibration_in_force: *in_force,
             calibration_error: spec.calibration_error,

@@ -21,6 +21,7 @@ use super::SynthError;
 use crate::config::{CalibrationError, Config, SceneKind};
 use crate::geometry::calibration::HEIGHTS;
 use crate::geometry::Calibration;
+use crate::model::Lobe;
 use crate::rig::plan::Plan;
 use crate::session::format::{
     planned, recorded_bracket, BracketRecord, CameraRecord, ObjectRecord, Response, RigRecord,
@@ -40,6 +41,9 @@ pub struct BasisRecord {
     pub s: [f64; 3],
     /// Roughness `rho < 0`.
     pub rho: f64,
+    /// The lobe; absent for eq 2's Gaussian.
+    #[serde(default, skip_serializing_if = "Lobe::is_gaussian")]
+    pub lobe: Lobe,
 }
 
 /// The true light of one frame in `truth.json`.
@@ -368,6 +372,7 @@ pub fn write_truth(
                 d: b.diffuse.into(),
                 s: b.specular.into(),
                 rho: b.rho,
+                lobe: b.lobe,
             })
             .collect(),
         calibration: scene.calibration,

@@ -15,7 +15,7 @@ use nalgebra::Vector3;
 use crate::fit::observations::{Encoding, Observations};
 use crate::fit::problem::BasisSet;
 use crate::fit::FitError;
-use crate::model::shading;
+use crate::model::{lobe_value, shading};
 
 /// The reconstruction of one frame and its two parts.
 #[derive(Debug, Clone)]
@@ -55,7 +55,7 @@ pub fn render_frame(obs: &Observations, set: &BasisSet, weights: &[f64], f: usiz
         for (bm, wm) in set.bases.iter().zip(&weights[p * n..(p + 1) * n]) {
             diffuse += bm.diffuse * (a * wm);
             if bm.specular != Vector3::zeros() {
-                specular += bm.specular * ((bm.rho * s.alpha2).exp() * b * wm);
+                specular += bm.specular * (lobe_value(bm.lobe, bm.rho, &s) * b * wm);
             }
         }
         out.reconstruction
@@ -171,7 +171,7 @@ pub fn residual_map(
     obs: &Observations,
     set: &BasisSet,
     weights: &[f64],
-    abq: &[[f64; 3]],
+    lit: &[crate::fit::problem::Lit],
 ) -> (RgbImage, f64) {
     let n = set.len();
     let rms: Vec<f64> = (0..obs.pixel_count())
@@ -183,7 +183,7 @@ pub fn residual_map(
                     let pred = crate::fit::problem::predict_fast(
                         &set.bases,
                         &weights[p * n..(p + 1) * n],
-                        &abq[k],
+                        &lit[k],
                     );
                     let i = obs.rgb[k];
                     (pred - Vector3::new(f64::from(i[0]), f64::from(i[1]), f64::from(i[2])))

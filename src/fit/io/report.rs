@@ -13,6 +13,7 @@ use crate::fit::options::Estimate;
 use crate::fit::problem::{BasisSet, CalibrationErrors};
 use crate::fit::FitError;
 use crate::geometry::Calibration;
+use crate::model::Lobe;
 
 /// One basis as reported.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -23,6 +24,8 @@ pub struct BasisReport {
     pub s: [f64; 3],
     /// Roughness `rho_m` (meaningless when `s = 0`).
     pub rho: f64,
+    /// The lobe: `"gaussian"` (eq 2), or `{"beckmann": {"f0": ..}}` / `{"ggx": {"f0": ..}}`.
+    pub lobe: Lobe,
 }
 
 /// The content of `report.json`.
@@ -236,6 +239,7 @@ pub fn bases_of(set: &BasisSet) -> Vec<BasisReport> {
             d: b.diffuse.into(),
             s: b.specular.into(),
             rho: b.rho,
+            lobe: b.lobe,
         })
         .collect()
 }

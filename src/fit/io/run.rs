@@ -416,7 +416,7 @@ fn write_images(
     if let Some(prior) = &obs.weight_prior {
         put("weight_prior.png".into(), &images::prior_map(obs, prior))?;
     }
-    let (heat, _) = images::residual_map(obs, &solution.set, &solution.weights, &shading.abq);
+    let (heat, _) = images::residual_map(obs, &solution.set, &solution.weights, &shading.lit);
     put("residuals.png".into(), &heat)?;
     Ok(files)
 }

@@ -197,6 +197,7 @@ impl Truth {
                 diffuse: Vector3::from(b.d),
                 specular: Vector3::from(b.s),
                 rho: b.rho,
+                lobe: b.lobe,
             })
             .collect();
         let free = bases

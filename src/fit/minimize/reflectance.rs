@@ -229,7 +229,7 @@ pub fn solve_reflectance(
     // The colour gauge, held during the solve (see `fit::gauge`).
     let initial = &initial.anchored();
     check_start(options, initial, problem.obs.len())?;
-    if problem.shading.abq.len() != problem.obs.len() {
+    if problem.shading.lit.len() != problem.obs.len() {
         return Err(FitError::Data(
             "shading table does not match the observations".into(),
         ));

@@ -5,7 +5,7 @@ use nalgebra::Vector3;
 use serde::Serialize;
 
 use crate::fit::linear::MAX_BASES;
-use crate::model::Basis;
+use crate::model::{Basis, LobeKind};
 
 /// Largest number of reflectance-kernel columns (`N + T + 1`).
 pub const MAX_COLUMNS: usize = 32;
@@ -66,6 +66,18 @@ impl BasisSet {
             });
         }
         BasisSet { bases, free }
+    }
+
+    /// The same set with specular basis `k` (in order, after the diffuse ones) given the lobe
+    /// `lobes[min(k, len - 1)]` with Schlick's `f0`; `lobes` empty: eq 2's Gaussian for all.
+    pub fn with_lobes(mut self, lobes: &[LobeKind], f0: f64) -> BasisSet {
+        if let Some(last) = lobes.last() {
+            let specular = self.bases.iter_mut().filter(|b| b.specular != Vector3::zeros());
+            for (k, b) in specular.enumerate() {
+                b.lobe = lobes.get(k).unwrap_or(last).with_f0(f0);
+            }
+        }
+        self
     }
 
     /// Number of bases `N`.

@@ -23,7 +23,7 @@ pub use covariance::{CalibrationErrors, GlobalsNormal};
 pub use globals::{CalibrationBlock, MAX_K};
 pub use pixel::NormalEquations;
 pub use prior::RangePrior;
-pub use reflectance::{predict_fast, Mode, PassResult, ReflectanceProblem, ShadingTable};
+pub use reflectance::{predict_fast, Lit, Mode, PassResult, ReflectanceProblem, ShadingTable};
 pub use shape::{interior, Reuse, ShapePass, ShapeProblem, Weights};
 
 #[cfg(test)]

@@ -3,10 +3,11 @@
 //! Gram matrix and turns it into the cost, eq 7's weights and the θ-Jacobian products.
 //!
 //! # Model and derivatives (eq 2 with eq 18)
-//! Per observation `o` of pixel `p`: `a = eta cos beta`, `b = eta / cos gamma`, `alpha^2`
-//! (precomputed, [`ShadingTable`]); per basis `e_m = exp(rho_m alpha^2)` and
-//! `M_m = d_m a + s_m b e_m` (RGB). Free θ entries and their columns `D_j = dM_m/dθ_j`:
-//! `d_m,c -> a u_c`, `s_m,c -> b e_m u_c`, `rho_m -> s_m b alpha^2 e_m` (`u_c` the unit RGB vector).
+//! Per observation `o` of pixel `p`: `a = eta cos beta`, `b = eta / cos gamma` and the shading
+//! (precomputed, [`ShadingTable`]); per basis the lobe `L_m` (`exp(rho_m alpha^2)` for eq 2, see
+//! [`crate::model::lobe`]) and `M_m = d_m a + s_m b L_m` (RGB). Free θ entries and their columns
+//! `D_j = dM_m/dθ_j`: `d_m,c -> a u_c`, `s_m,c -> b L_m u_c`, `rho_m -> s_m b dL_m/drho`
+//! (`alpha^2 L_m` for eq 2; `u_c` the unit RGB vector).
 //!
 //! # Pixel Gram (the layout the solvers read)
 //! Columns `[M_1..M_N | D_1..D_T | i]` (RGB rows of all of the pixel's observations stacked);
@@ -26,14 +27,57 @@ use super::bases::{BasisSet, Param, MAX_COLUMNS};
 use crate::fit::linear::{solve_weights, SolveStatus, MAX_BASES};
 use crate::fit::observations::Observations;
 use crate::fit::weight_prior;
-use crate::model::{shading, Basis};
+use crate::model::{lobe_factor, shading, Basis, Lobe, Shading};
 
-/// Per observation `(eta cos beta, eta / cos gamma, alpha^2)`, computed once for fixed shape and
-/// lights.
+/// One observation's light: the irradiance `eta` (with fall-off) and the shading of eq 2.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Lit {
+    /// `eta_h` times the fall-off at the surface point.
+    pub irradiance: f64,
+    /// `cos beta`, `cos gamma`, `alpha^2`.
+    pub shading: Shading,
+}
+
+impl Lit {
+    /// `eta cos beta`: the diffuse columns' factor.
+    #[inline]
+    pub fn a(&self) -> f64 {
+        self.irradiance * self.shading.cos_beta
+    }
+
+    /// `eta / cos gamma`: the specular columns' factor.
+    #[inline]
+    pub fn b(&self) -> f64 {
+        self.irradiance / self.shading.cos_gamma
+    }
+}
+
+/// Per basis and observation: `L` and `dL/drho` (see [`crate::model::lobe`]).
+#[inline]
+fn lobe_and_d_rho(basis: &Basis, s: &Shading) -> (f64, f64) {
+    match basis.lobe {
+        Lobe::Gaussian => {
+            let e = (basis.rho * s.alpha2).exp();
+            (e, s.alpha2 * e)
+        }
+        lobe => {
+            let f = lobe_factor(lobe, basis.rho, s);
+            (f.value, f.d_rho)
+        }
+    }
+}
+
+/// The specular part of basis `basis` at `lit` without its colour: `b L`.
+#[inline]
+fn specular_factor(basis: &Basis, lit: &Lit) -> f64 {
+    crate::model::lobe_value(basis.lobe, basis.rho, &lit.shading) * lit.b()
+}
+
+/// Every observation's [`Lit`], computed once for fixed shape and lights.
 #[derive(Debug, Clone)]
 pub struct ShadingTable {
     /// Indexed like `Observations::rgb`.
-    pub abq: Vec<[f64; 3]>,
+    pub lit: Vec<Lit>,
     /// Eq 7's ridge unit of these observations ([`Observations::ridge_unit`]).
     pub ridge_unit: f64,
 }
@@ -41,9 +85,17 @@ pub struct ShadingTable {
 impl ShadingTable {
     /// Shading of every observation under its frame's light.
     pub fn new(obs: &Observations) -> ShadingTable {
-        let mut abq = vec![[0.0; 3]; obs.len()];
-        let mut chunks: Vec<(usize, &mut [[f64; 3]])> = Vec::new();
-        let mut rest: &mut [[f64; 3]] = &mut abq;
+        let dark = Lit {
+            irradiance: 0.0,
+            shading: Shading {
+                cos_beta: 0.0,
+                cos_gamma: 1.0,
+                alpha2: 0.0,
+            },
+        };
+        let mut lit = vec![dark; obs.len()];
+        let mut chunks: Vec<(usize, &mut [Lit])> = Vec::new();
+        let mut rest: &mut [Lit] = &mut lit;
         for p in 0..obs.pixel_count() {
             let (head, tail) = rest.split_at_mut(obs.range(p).len());
             chunks.push((p, head));
@@ -53,13 +105,14 @@ impl ShadingTable {
             let pt = &obs.pixels[p].point;
             for (k, o) in obs.range(p).zip(out.iter_mut()) {
                 let light = &obs.frames[obs.frame_of[k] as usize].light;
-                let s = shading(&pt.n, &pt.x, &pt.camera, &light.position);
-                let e = light.irradiance_at(&pt.x);
-                *o = [e * s.cos_beta, e / s.cos_gamma, s.alpha2];
+                *o = Lit {
+                    irradiance: light.irradiance_at(&pt.x),
+                    shading: shading(&pt.n, &pt.x, &pt.camera, &light.position),
+                };
             }
         });
         ShadingTable {
-            abq,
+            lit,
             ridge_unit: obs.ridge_unit(),
         }
     }
@@ -220,13 +273,18 @@ impl ReflectanceProblem<'_> {
         });
         let mut cols = [[0.0f64; 3]; MAX_COLUMNS];
         for k in self.obs.range(p) {
-            let [a, b, q] = self.shading.abq[k];
+            let lit = &self.shading.lit[k];
+            let (a, b) = (lit.a(), lit.b());
+            // Per basis `b L` and `b dL/drho`.
             let mut e = [0.0; MAX_BASES];
+            let mut de = [0.0; MAX_BASES];
             for m in 0..n {
                 let bm = &bases[m];
                 let mut col = [bm.diffuse.x * a, bm.diffuse.y * a, bm.diffuse.z * a];
                 if has_spec[m] {
-                    e[m] = (bm.rho * q).exp() * b;
+                    let (l, dl) = lobe_and_d_rho(bm, &lit.shading);
+                    e[m] = l * b;
+                    de[m] = dl * b;
                     for ch in 0..3 {
                         col[ch] += bm.specular[ch] * e[m];
                     }
@@ -239,7 +297,7 @@ impl ReflectanceProblem<'_> {
                     Param::Specular(m, ch) => unit(ch, e[m]),
                     Param::Rho(m) => {
                         let s = &bases[m].specular;
-                        let f = q * e[m];
+                        let f = de[m];
                         [s.x * f, s.y * f, s.z * f]
                     }
                 };
@@ -349,11 +407,11 @@ impl ReflectanceProblem<'_> {
         let mut out = vec![0.0; self.obs.pixel_count() * n];
         out.par_chunks_mut(n).enumerate().for_each(|(p, e)| {
             for k in self.obs.range(p) {
-                let [a, b, q] = self.shading.abq[k];
+                let lit = &self.shading.lit[k];
                 for (m, bm) in set.bases.iter().enumerate() {
-                    let mut col = bm.diffuse * a;
+                    let mut col = bm.diffuse * lit.a();
                     if bm.specular != Vector3::zeros() {
-                        col += bm.specular * ((bm.rho * q).exp() * b);
+                        col += bm.specular * specular_factor(bm, lit);
                     }
                     e[m] += self.obs.weight_of(k) * col.norm_squared();
                 }
@@ -423,13 +481,13 @@ fn unit(ch: usize, v: f64) -> [f64; 3] {
 
 /// The model's prediction of one observation from the precomputed shading (RGB, 8-bit units).
 #[inline]
-pub fn predict_fast(bases: &[Basis], weights: &[f64], abq: &[f64; 3]) -> Vector3<f64> {
-    let [a, b, q] = *abq;
+pub fn predict_fast(bases: &[Basis], weights: &[f64], lit: &Lit) -> Vector3<f64> {
+    let a = lit.a();
     let mut rgb = Vector3::zeros();
     for (bm, w) in bases.iter().zip(weights) {
         let mut m = bm.diffuse * a;
         if bm.specular != Vector3::zeros() {
-            m += bm.specular * ((bm.rho * q).exp() * b);
+            m += bm.specular * specular_factor(bm, lit);
         }
         rgb += m * *w;
     }
@@ -477,7 +535,7 @@ mod tests {
         for p in 0..obs.pixel_count() {
             for k in obs.range(p) {
                 let pred =
-                    predict_fast(&set.bases, &w[p * n..(p + 1) * n], &problem.shading.abq[k]);
+                    predict_fast(&set.bases, &w[p * n..(p + 1) * n], &problem.shading.lit[k]);
                 for c in 0..3 {
                     out.push(pred[c] - f64::from(obs.rgb[k][c]));
                 }
