@@ -255,6 +255,10 @@ struct SynthArgs {
     /// truth/truth.json, so `fit --lobe` can be checked against it.
     #[arg(long, value_enum)]
     lobe: Option<cmd::fit::LobeArg>,
+    /// The diffuse law (`[camera.synthetic] diffuse_law`): `lambert` (eq 2, default) or
+    /// `fresnel` (a diffuse body under a dielectric coat, see `fit --diffuse`).
+    #[arg(long, value_enum)]
+    diffuse: Option<cmd::fit::DiffuseArg>,
     /// Config file (TOML); the embedded default when omitted.
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
@@ -442,6 +446,7 @@ fn fit_bench(args: FitBenchArgs) -> anyhow::Result<()> {
                 no_cast_shadows: true,
                 falloff: None,
                 lobe: None,
+                diffuse: None,
                 config: None,
             })?;
             (dir, true)
@@ -500,6 +505,9 @@ fn synth(args: SynthArgs) -> anyhow::Result<()> {
     }
     if let Some(lobe) = args.lobe {
         spec.lobe = lobe.kind();
+    }
+    if let Some(law) = args.diffuse {
+        spec.diffuse_law = law.law();
     }
     if let Some(f) = args.falloff {
         let f = f.model();

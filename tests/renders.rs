@@ -5,8 +5,8 @@
 //! - every render loads through `fit::load` and its truth is consistent with the manifest, the
 //!   default plan, the paper-like calibration error, the range noise, and the eq 11 normals of
 //!   btfrig's own model code;
-//! - `fit --estimate full` runs to the end on one of them. Its accuracy is printed, not asserted
-//!   (the model does not yet have the fall-off, shadows and lobes these frames have).
+//! - `fit --estimate full` on the vase, with the defaults and with the renders' lobe and the
+//!   coat's diffuse law, against bounds on its accuracy (issue 13's targets where they are met).
 
 use std::path::{Path, PathBuf};
 
@@ -15,6 +15,7 @@ use btfrig::fit::load::load_session;
 use btfrig::fit::truth::read_truth;
 use btfrig::fit::{fit_session, Cancel, Estimate, FitOptions};
 use btfrig::geometry::Camera;
+use btfrig::model::{DiffuseLaw, LobeKind};
 use btfrig::rig::plan::Plan;
 use btfrig::session::npy::Array;
 use btfrig::session::Manifest;
@@ -187,13 +188,36 @@ fn full_fit_on_a_render_models_the_falloff() {
     assert!(fit.worst_light_mm <= 120.0, "{fit:?}");
 }
 
+/// The same with the model terms the renders' BSDFs have: the microfacet lobe (GGX, with
+/// Schlick's Fresnel and Smith masking) and roughplastic's diffuse under a dielectric coat
+/// (`fit --lobe ggx --diffuse fresnel`). Issue 13's normals, eta and RMS targets are met on this
+/// render; the lamps are not (measured 10.7 mm against 3 mm; eq 2's model: 91 mm).
+#[test]
+fn full_fit_on_a_render_with_its_lobe_and_the_coats_diffuse_law() {
+    let options = FitOptions {
+        lobes: vec![LobeKind::Ggx],
+        diffuse: DiffuseLaw::Fresnel,
+        ..FitOptions::default()
+    };
+    let fit = fit_and_print("mitsuba-vase", 1, options);
+    assert!(fit.normal_error_deg <= 1.0, "{fit:?}");
+    assert!(fit.eta_ratio_error <= 0.01, "{fit:?}");
+    assert!(fit.rms_over_lit_noise <= 1.15, "{fit:?}");
+    assert!(fit.worst_light_mm <= 20.0, "{fit:?}");
+}
+
 /// The same on every render (slow in a debug build): `cargo test --release --test renders --
 /// --ignored --nocapture` prints the figures of docs/renders.md.
 #[test]
 #[ignore = "minutes: fits all three renders; run for the figures of docs/renders.md"]
 fn full_fit_on_every_render_prints_its_figures() {
     use btfrig::geometry::Falloff;
-    for (name, specular_bases) in [("mitsuba-vase", 1), ("mitsuba-tile", 1), ("mitsuba-jar", 2)] {
+    let renders = [
+        ("mitsuba-vase", 1, LobeKind::Ggx),
+        ("mitsuba-tile", 1, LobeKind::Beckmann),
+        ("mitsuba-jar", 2, LobeKind::Ggx),
+    ];
+    for (name, specular_bases, lobe) in renders {
         for (falloff, shadows) in [
             (Falloff::InverseSquare, true),
             (Falloff::InverseSquare, false),
@@ -207,6 +231,19 @@ fn full_fit_on_every_render_prints_its_figures() {
             };
             fit_and_print(name, specular_bases, options);
         }
+        for (lobe, diffuse) in [
+            (lobe, DiffuseLaw::Lambert),
+            (LobeKind::Gaussian, DiffuseLaw::Fresnel),
+            (lobe, DiffuseLaw::Fresnel),
+        ] {
+            println!("{name}: lobe {lobe:?}, diffuse {diffuse:?}");
+            let options = FitOptions {
+                lobes: vec![lobe],
+                diffuse,
+                ..FitOptions::default()
+            };
+            fit_and_print(name, specular_bases, options);
+        }
     }
 }
 
@@ -215,6 +252,8 @@ fn full_fit_on_every_render_prints_its_figures() {
 #[allow(dead_code)] // Read through `Debug` in the assertions' messages.
 struct RenderFit {
     rms_over_noise: f64,
+    /// Over `noise_rms_lit`, the noise of pixels lit in every channel (docs/renders.md).
+    rms_over_lit_noise: f64,
     normal_error_deg: f64,
     worst_light_mm: f64,
     /// The largest relative error of a fitted eta ratio to the reference height.
@@ -290,6 +329,7 @@ fn fit_and_print(name: &str, specular_bases: usize, options: FitOptions) -> Rend
     let _ = std::fs::remove_dir_all(&out);
     RenderFit {
         rms_over_noise: report.rms / noise,
+        rms_over_lit_noise: report.rms / extras(&dir)["noise_rms_lit"].as_f64().expect("lit"),
         normal_error_deg: truth.normal_error_deg_median,
         worst_light_mm: truth.light_position_error_mm_max,
         eta_ratio_error,

@@ -145,7 +145,15 @@ fn summary(report: &btfrig::fit::report::Report, out: &Path) -> String {
         })
         .collect();
     if !lobes.is_empty() {
-        text.push_str(&format!("specular lobes: {}\n", lobes.join("; ")));
+        let law = report
+            .bases
+            .iter()
+            .find(|b| b.d != [0.0; 3])
+            .map_or("none", |b| b.diffuse_law.name());
+        text.push_str(&format!(
+            "specular lobes: {}; diffuse law: {law}\n",
+            lobes.join("; ")
+        ));
     }
     if let Some(before) = report.rms_reflectance_only {
         let c = &report.calibration;
@@ -329,9 +337,16 @@ pub struct FitOptionArgs {
     #[arg(long, value_enum, value_delimiter = ',', default_value = "gaussian")]
     pub lobe: Vec<LobeArg>,
     /// Schlick's reflectance at normal incidence of the microfacet lobes: 0.04 for a
-    /// dielectric of index 1.5 (glaze, plastic), higher for a metal, 1 for no Fresnel factor.
-    #[arg(long, value_name = "F0", default_value_t = btfrig::model::DIELECTRIC_F0)]
-    pub fresnel_f0: f64,
+    /// dielectric of index 1.5 (glaze, plastic), 0.5-0.95 for a metal, 1 for no Fresnel
+    /// factor. One for all, or one per specular basis like `--lobe` (`--fresnel-f0 0.04,0.6`).
+    #[arg(long, value_name = "F0", value_delimiter = ',', default_value = "0.04")]
+    pub fresnel_f0: Vec<f64>,
+    /// The diffuse term: `lambert` is the paper's eq 2, `d cos beta`; `fresnel` is a diffuse
+    /// body under a dielectric coat (a glaze, a varnish, plastic), whose light enters through
+    /// the coat's Fresnel transmittance, `d cos beta (1 - (1 - cos beta)^5)` (Schlick's): a
+    /// third darker at grazing light, where Lambert would pull the lamps to explain it.
+    #[arg(long, value_enum, default_value = "lambert")]
+    pub diffuse: DiffuseArg,
     /// Skip the images.
     #[arg(long)]
     pub no_images: bool,
@@ -399,7 +414,8 @@ impl FitOptionArgs {
             },
             specular_bases: self.specular_bases,
             lobes: self.lobe.iter().map(|l| l.kind()).collect(),
-            fresnel_f0: self.fresnel_f0,
+            fresnel_f0: self.fresnel_f0.clone(),
+            diffuse: self.diffuse.law(),
             images: !self.no_images,
             holdout: self.holdout.unwrap_or(0),
             holdout_every: self.holdout_every.unwrap_or(0),
@@ -455,6 +471,23 @@ impl LobeArg {
             LobeArg::Gaussian => LobeKind::Gaussian,
             LobeArg::Beckmann => LobeKind::Beckmann,
             LobeArg::Ggx => LobeKind::Ggx,
+        }
+    }
+}
+
+/// `--diffuse`.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum DiffuseArg {
+    Lambert,
+    Fresnel,
+}
+
+impl DiffuseArg {
+    /// The library's law.
+    pub fn law(self) -> btfrig::model::DiffuseLaw {
+        match self {
+            DiffuseArg::Lambert => btfrig::model::DiffuseLaw::Lambert,
+            DiffuseArg::Fresnel => btfrig::model::DiffuseLaw::Fresnel,
         }
     }
 }

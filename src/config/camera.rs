@@ -6,7 +6,7 @@ use nalgebra::{Matrix3, Matrix3x4, Vector3};
 use serde::{Deserialize, Serialize};
 
 use super::CalibrationConfig;
-use crate::model::LobeKind;
+use crate::model::{DiffuseLaw, LobeKind};
 
 /// Where the camera's frames come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -136,6 +136,10 @@ pub struct SyntheticCameraConfig {
     /// `beckmann` with a dielectric's Fresnel (`f0 = 0.04`) and the same `rho`.
     #[serde(skip_serializing_if = "LobeKind::is_gaussian")]
     pub lobe: LobeKind,
+    /// The diffuse law: `lambert` (eq 2, the default) or `fresnel` (a diffuse body under a
+    /// dielectric coat, see `fit --diffuse`).
+    #[serde(skip_serializing_if = "DiffuseLaw::is_lambert")]
+    pub diffuse_law: DiffuseLaw,
     /// The calibration the simulated rig's TRUE calibration derives from (with
     /// `calibration_error`); absent: `[calibration]`. The calibration loop sets it to the
     /// config's `[calibration]` when it replaces the calibration in force with a refined one,
@@ -155,6 +159,7 @@ impl Default for SyntheticCameraConfig {
             range_spikes: false,
             cast_shadows: true,
             lobe: LobeKind::Gaussian,
+            diffuse_law: DiffuseLaw::Lambert,
             rig_calibration: None,
         }
     }

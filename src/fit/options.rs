@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 use super::linear::MAX_BASES;
 use super::FitError;
 use crate::geometry::Falloff;
-use crate::model::{LobeKind, DIELECTRIC_F0};
+use crate::model::{DiffuseLaw, LobeKind};
 
 /// A method that ran, as report.json's `solver` names it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -180,9 +180,13 @@ pub struct FitOptions {
     /// kind is that kind for all, otherwise one per basis (a basis past the list's end takes
     /// its last entry, so `auto`'s candidates with more bases are defined too).
     pub lobes: Vec<LobeKind>,
-    /// Schlick's reflectance at normal incidence of the microfacet lobes (0.04: a dielectric
-    /// of index 1.5, glaze or plastic; 1: no Fresnel factor).
-    pub fresnel_f0: f64,
+    /// Schlick's reflectance at normal incidence of the microfacet lobes, one for all or one
+    /// per basis like `lobes` (empty: 0.04, a dielectric of index 1.5, glaze or plastic; 1: no
+    /// Fresnel factor).
+    pub fresnel_f0: Vec<f64>,
+    /// The diffuse bases' law: eq 2's Lambert, or a diffuse body under a dielectric coat
+    /// (Fresnel transmittance on the light's way in).
+    pub diffuse: DiffuseLaw,
     /// Plan indices of the frames to reconstruct in images (empty: three spread over the session).
     pub frames: Vec<usize>,
     /// Write the images (report.json and weights.npy are always written).
@@ -221,7 +225,8 @@ impl Default for FitOptions {
             function_tolerance: solver.function_tolerance,
             specular_bases: 1,
             lobes: Vec::new(),
-            fresnel_f0: DIELECTRIC_F0,
+            fresnel_f0: Vec::new(),
+            diffuse: DiffuseLaw::Lambert,
             frames: Vec::new(),
             images: true,
             holdout: 0,
@@ -238,7 +243,9 @@ impl Default for FitOptions {
 impl FitOptions {
     /// The generic bases (section 2.2.1) with `specular` specular bases and the options' lobes.
     pub fn basis_set(&self, specular: usize) -> crate::fit::problem::BasisSet {
-        crate::fit::problem::BasisSet::generic(specular).with_lobes(&self.lobes, self.fresnel_f0)
+        crate::fit::problem::BasisSet::generic(specular)
+            .with_lobes(&self.lobes, &self.fresnel_f0)
+            .with_diffuse_law(self.diffuse)
     }
 
     /// Which frames to hold out.
@@ -280,8 +287,20 @@ impl FitOptions {
                 ),
             );
         }
-        if let Err(why) = LobeKind::Ggx.with_f0(self.fresnel_f0).validate() {
-            return bad("fresnel_f0", &why);
+        let f0s = self.fresnel_f0.len();
+        if f0s > 1 && self.estimate != Estimate::Auto && f0s != self.specular_bases {
+            return bad(
+                "fresnel_f0",
+                &format!(
+                    "names {f0s} values for {} specular bases: give one for all, or one per basis",
+                    self.specular_bases
+                ),
+            );
+        }
+        for &f0 in &self.fresnel_f0 {
+            if let Err(why) = LobeKind::Ggx.with_f0(f0).validate() {
+                return bad("fresnel_f0", &why);
+            }
         }
         if self.holdout_every == 1 {
             return bad(

@@ -1118,3 +1118,46 @@ fn a_bracket_or_censored_samples_recover_the_highlights_a_single_exposure_clips(
         tb.expected_rms_at_truth
     );
 }
+
+/// A glaze as a physically based renderer has it: a GGX lobe with Schlick's Fresnel and a
+/// diffuse body under the coat (`synth --lobe ggx --diffuse fresnel`, the paper's calibration
+/// error, exact range). Fitted with that model, the rig calibration comes back to the noise
+/// floor; fitted with eq 2's Gaussian lobe and Lambert's diffuse, the coat's darkening towards
+/// grazing light is explained by moving the lamps, which end far off (measured 118 mm, against
+/// 24 mm as commanded): the Mitsuba renders' gap in miniature (docs/renders.md).
+#[test]
+fn a_coated_glaze_is_fitted_by_its_own_model_and_biases_eq_2s() {
+    use crate::model::{DiffuseLaw, LobeKind};
+    let dir = scratch("vase-small-coated");
+    let mut config = small_vase_config(CalibrationError::Paper);
+    config.camera.synthetic.lobe = LobeKind::Ggx;
+    config.camera.synthetic.diffuse_law = DiffuseLaw::Fresnel;
+    let scene = Scene::from_config(&config);
+    write_session(&scene, &config, &dir).expect("synthetic session");
+    let fit = |lobe: LobeKind, diffuse: DiffuseLaw, name: &str| {
+        let options = FitOptions {
+            estimate: Estimate::Calibration,
+            lobes: vec![lobe],
+            diffuse,
+            images: false,
+            ..FitOptions::default()
+        };
+        let out = scratch(name);
+        fit_session(&dir, &out, &options, &|_| {}, &Cancel::new()).expect("fit")
+    };
+    let own = fit(LobeKind::Ggx, DiffuseLaw::Fresnel, "coated-own");
+    let t = own.truth.as_ref().expect("truth block");
+    assert_eq!(own.bases[3].lobe, crate::model::Lobe::Ggx { f0: 0.04 });
+    assert_eq!(own.bases[0].diffuse_law, DiffuseLaw::Fresnel);
+    assert!(own.rms <= 1.02 * t.rms_at_truth, "{own:?}");
+    assert!(t.light_position_error_mm_max < 1.0, "{t:?}");
+    assert!(t.eta_error_max < 1e-3, "{t:?}");
+    assert!(
+        t.rho_relative_error[0] < 0.01 && t.s_relative_error[0] < 0.01,
+        "{t:?}"
+    );
+    let eq2 = fit(LobeKind::Gaussian, DiffuseLaw::Lambert, "coated-eq2");
+    let t2 = eq2.truth.as_ref().expect("truth block");
+    assert!(t2.light_position_error_mm_max > 50.0, "{t2:?}");
+    assert!(eq2.rms > 1.3 * own.rms, "{} vs {}", eq2.rms, own.rms);
+}

@@ -9,7 +9,7 @@ use serde::Deserialize;
 use super::{Fitted, FittedError, WeightGrid};
 use crate::fit::load::{read_mask, read_range};
 use crate::geometry::{Calibration, Camera};
-use crate::model::{Basis, Lobe};
+use crate::model::{Basis, DiffuseLaw, Lobe};
 use crate::session::npy::Array;
 use crate::session::Manifest;
 
@@ -30,6 +30,9 @@ struct BasisKeys {
     /// Absent in reports written before the microfacet lobes: eq 2's Gaussian.
     #[serde(default)]
     lobe: Lobe,
+    /// Likewise: eq 2's Lambert.
+    #[serde(default)]
+    diffuse_law: DiffuseLaw,
 }
 
 /// Read the fit in `dir`. Its session is `session` when given, else the report's `session`
@@ -61,6 +64,7 @@ pub fn open(dir: &Path, session: Option<&Path>) -> Result<Fitted, FittedError> {
             specular: Vector3::from(b.s),
             rho: b.rho,
             lobe: b.lobe,
+            diffuse_law: b.diffuse_law,
         })
         .collect::<Vec<_>>();
     for (m, b) in bases.iter().enumerate() {

@@ -7,7 +7,7 @@
 
 use nalgebra::{Matrix3, Vector3};
 
-use super::lobe::{lobe_factor, lobe_value, Lobe};
+use super::lobe::{lobe_factor, lobe_value, DiffuseLaw, Lobe};
 use super::shading::Shading;
 
 /// The reflection parameters of one basis model (eq 2).
@@ -21,6 +21,8 @@ pub struct Basis {
     pub rho: f64,
     /// The lobe's shape: eq 2's Gaussian, or a microfacet lobe with roughness `a^2 = -1/rho`.
     pub lobe: Lobe,
+    /// The diffuse term's law: eq 2's Lambert, or under a dielectric coat.
+    pub diffuse_law: DiffuseLaw,
 }
 
 impl Basis {
@@ -31,6 +33,7 @@ impl Basis {
             specular: Vector3::zeros(),
             rho: -1.0,
             lobe: Lobe::Gaussian,
+            diffuse_law: DiffuseLaw::Lambert,
         }
     }
 
@@ -41,12 +44,21 @@ impl Basis {
             specular: s,
             rho,
             lobe: Lobe::Gaussian,
+            diffuse_law: DiffuseLaw::Lambert,
         }
     }
 
     /// The same basis with the lobe `lobe`.
     pub fn with_lobe(self, lobe: Lobe) -> Basis {
         Basis { lobe, ..self }
+    }
+
+    /// The same basis with the diffuse law `law`.
+    pub fn with_diffuse_law(self, diffuse_law: DiffuseLaw) -> Basis {
+        Basis {
+            diffuse_law,
+            ..self
+        }
     }
 
     /// All entries finite and `rho < 0`; the name of the first bad field otherwise.
@@ -85,7 +97,7 @@ pub struct BasisResponse {
 /// bases), whose specular term is exactly zero inside the usable set.
 #[inline]
 pub fn basis_value(basis: &Basis, eta: f64, s: &Shading) -> Vector3<f64> {
-    let mut m = basis.diffuse * s.cos_beta;
+    let mut m = basis.diffuse * basis.diffuse_law.value(s.cos_beta);
     if basis.specular != Vector3::zeros() {
         let spec = lobe_value(basis.lobe, basis.rho, s) * (1.0 / s.cos_gamma);
         m += basis.specular * spec;
@@ -96,7 +108,7 @@ pub fn basis_value(basis: &Basis, eta: f64, s: &Shading) -> Vector3<f64> {
 /// `M` with its derivatives.
 #[inline]
 pub fn basis_response(basis: &Basis, eta: f64, s: &Shading) -> BasisResponse {
-    if basis.lobe != Lobe::Gaussian {
+    if basis.lobe != Lobe::Gaussian || basis.diffuse_law != DiffuseLaw::Lambert {
         return microfacet_response(basis, eta, s);
     }
     let inv_g = 1.0 / s.cos_gamma;
@@ -113,21 +125,23 @@ pub fn basis_response(basis: &Basis, eta: f64, s: &Shading) -> BasisResponse {
     }
 }
 
-/// [`basis_response`] of a microfacet lobe: `M = eta (d cos beta + s L / cos gamma)` with `L`'s
-/// own shading derivatives.
+/// [`basis_response`] of any lobe and diffuse law: `M = eta (d f(cos beta) + s L / cos gamma)`
+/// with `f`'s and `L`'s own shading derivatives (eq 2's Lambert and Gaussian keep the shorter
+/// path above).
 fn microfacet_response(basis: &Basis, eta: f64, s: &Shading) -> BasisResponse {
     let inv_g = 1.0 / s.cos_gamma;
     let l = lobe_factor(basis.lobe, basis.rho, s);
+    let (f, df) = basis.diffuse_law.factor(s.cos_beta);
     let spec = l.value * inv_g;
-    let unscaled = basis.diffuse * s.cos_beta + basis.specular * spec;
+    let unscaled = basis.diffuse * f + basis.specular * spec;
     let es = basis.specular * (eta * inv_g);
     BasisResponse {
         m: unscaled * eta,
-        d_diffuse: eta * s.cos_beta,
+        d_diffuse: eta * f,
         d_specular: eta * spec,
         d_rho: es * l.d_rho,
         d_shading: Matrix3::from_columns(&[
-            basis.diffuse * eta + es * l.d_cos_beta,
+            basis.diffuse * (eta * df) + es * l.d_cos_beta,
             es * (l.d_cos_gamma - spec),
             es * l.d_alpha2,
         ]),
@@ -207,11 +221,17 @@ mod tests {
 
     fn random_basis(rng: &mut SeededRng, rho: f64, lobe: Lobe) -> Basis {
         let mut c = || Vector3::new(rng.uniform(0.0, 1.0), rng.uniform(0.0, 1.0), 0.5);
+        let diffuse_law = if lobe == Lobe::Gaussian {
+            DiffuseLaw::Lambert
+        } else {
+            DiffuseLaw::Fresnel
+        };
         Basis {
             diffuse: c(),
             specular: c(),
             rho,
             lobe,
+            diffuse_law,
         }
     }
 

@@ -23,6 +23,12 @@
 //! - `v.h = (cos beta + cos gamma) sqrt(1 + t) / 2`.
 //!
 //! So the shape, light and calibration derivatives chain through [`super::shading`] unchanged.
+//!
+//! The diffuse term has a law too ([`DiffuseLaw`]): eq 2's Lambert `d cos beta`, or a diffuse
+//! body under a dielectric coat (glaze, plastic; Mitsuba's `roughplastic`), whose light enters
+//! and leaves through the coat's Fresnel transmittance: `d cos beta T(cos beta) T(cos gamma)`.
+//! `T(cos gamma)` depends on the pixel alone (the camera is fixed), so the pixel's weights carry
+//! it; Schlick's `T(c) / T(1) = 1 - (1 - c)^5` is what remains, the same for every `f0`.
 
 use serde::{Deserialize, Serialize};
 
@@ -101,6 +107,55 @@ impl Lobe {
             }
             _ => Ok(()),
         }
+    }
+}
+
+/// The diffuse term's dependence on the light: `d f(cos beta)`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DiffuseLaw {
+    /// Eq 2: `f = cos beta`.
+    #[default]
+    Lambert,
+    /// Under a dielectric coat: `f = cos beta (1 - (1 - cos beta)^5)` (see the module docs).
+    Fresnel,
+}
+
+impl DiffuseLaw {
+    /// `f(cos beta)` and `df / d cos beta`.
+    #[inline]
+    pub fn factor(self, cos_beta: f64) -> (f64, f64) {
+        match self {
+            DiffuseLaw::Lambert => (cos_beta, 1.0),
+            DiffuseLaw::Fresnel => {
+                let x = 1.0 - cos_beta;
+                let x4 = (x * x) * (x * x);
+                let t = 1.0 - x4 * x;
+                (cos_beta * t, t + 5.0 * cos_beta * x4)
+            }
+        }
+    }
+
+    /// `f(cos beta)`.
+    #[inline]
+    pub fn value(self, cos_beta: f64) -> f64 {
+        match self {
+            DiffuseLaw::Lambert => cos_beta,
+            DiffuseLaw::Fresnel => self.factor(cos_beta).0,
+        }
+    }
+
+    /// The name used by the CLI and report.json.
+    pub fn name(&self) -> &'static str {
+        match self {
+            DiffuseLaw::Lambert => "lambert",
+            DiffuseLaw::Fresnel => "fresnel",
+        }
+    }
+
+    /// Whether this is eq 2's Lambert (for `skip_serializing_if`).
+    pub fn is_lambert(&self) -> bool {
+        *self == DiffuseLaw::Lambert
     }
 }
 
@@ -351,6 +406,27 @@ mod tests {
     }
 
     #[test]
+    fn the_diffuse_laws_derivatives_and_limits() {
+        for law in [DiffuseLaw::Lambert, DiffuseLaw::Fresnel] {
+            for cb in [0.051, 0.2, 0.5, 0.9, 0.999] {
+                let (f, df) = law.factor(cb);
+                assert_eq!(f, law.value(cb));
+                assert_gradient(
+                    law.name(),
+                    |p: &[f64]| Vector3::repeat(law.value(p[0])),
+                    &[cb],
+                    &[Vector3::repeat(df)],
+                    1e-6,
+                );
+            }
+        }
+        // Head-on the coat changes nothing; at grazing light it takes a third.
+        let f = |c: f64| DiffuseLaw::Fresnel.value(c) / c;
+        assert!((f(1.0) - 1.0).abs() < 1e-15);
+        assert!((f(0.2) - (1.0 - 0.8f64.powi(5))).abs() < 1e-15 && f(0.2) < 0.68);
+    }
+
+    #[test]
     fn the_beckmann_lobe_is_eq_2s_gaussian_near_the_mirror_direction() {
         // Without Fresnel and masking (head-on, f0 = 1), D^ = (1 + t)^2 exp(rho t) with
         // t = tan^2 alpha = alpha^2 + O(alpha^4).
@@ -390,8 +466,8 @@ mod tests {
             let a = case["alpha"].as_f64().expect("alpha");
             let exact_fresnel = case["fresnel"] == "dielectric";
             let f0 = if exact_fresnel { DIELECTRIC_F0 } else { 1.0 };
-            let lobe = Lobe::from_name(case["distribution"].as_str().expect("name"), f0)
-                .expect("lobe");
+            let lobe =
+                Lobe::from_name(case["distribution"].as_str().expect("name"), f0).expect("lobe");
             let rho = -1.0 / (a * a);
             let peak = 1.0 / (4.0 * std::f64::consts::PI * a * a);
             let mut worst: f64 = 0.0;
@@ -439,7 +515,9 @@ mod tests {
                 Ok(lobe)
             );
         }
-        assert!(Lobe::from_name("phong", 0.04).unwrap_err().contains("phong"));
+        assert!(Lobe::from_name("phong", 0.04)
+            .unwrap_err()
+            .contains("phong"));
         assert!(Lobe::from_name("ggx", 0.0).unwrap_err().contains("f0"));
         assert!(Lobe::from_name("ggx", f64::NAN).is_err());
     }

@@ -33,7 +33,7 @@ pub mod observation;
 pub mod shading;
 
 pub use basis::{basis_response, basis_value, Basis, BasisResponse};
-pub use lobe::{lobe_factor, lobe_value, Lobe, LobeFactor, LobeKind, DIELECTRIC_F0};
+pub use lobe::{lobe_factor, lobe_value, DiffuseLaw, Lobe, LobeFactor, LobeKind, DIELECTRIC_F0};
 pub use normal::{
     ray_point, stencil_normal, stencil_rays, surface_point, Difference, PixelGeometry, Stencil,
     SurfacePoint, DOWN, LEFT, NEIGHBOUR_OFFSETS, OWN, RIGHT, UP,

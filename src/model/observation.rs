@@ -214,8 +214,8 @@ mod tests {
     use super::*;
     use crate::geometry::Camera;
     use crate::model::gradient_check::{assert_gradient, SeededRng};
-    use crate::model::Lobe;
     use crate::model::normal::{surface_point, Stencil, NEIGHBOUR_OFFSETS};
+    use crate::model::Lobe;
     use std::time::Instant;
 
     /// Everything one observation depends on, as plain parameters.
@@ -435,7 +435,9 @@ mod tests {
             specular: colour(rng),
             rho: -25.0,
             lobe: Lobe::Gaussian,
+            diffuse_law: crate::model::DiffuseLaw::Lambert,
         });
+        bases.push(Basis::diffuse(colour(rng)).with_diffuse_law(crate::model::DiffuseLaw::Fresnel));
         // And the microfacet lobes, whose shading derivatives chain through the same layers.
         bases.push(Basis::specular(colour(rng), -40.0).with_lobe(Lobe::Beckmann { f0: 0.04 }));
         bases.push(Basis::specular(colour(rng), -12.0).with_lobe(Lobe::Ggx { f0: 0.04 }));

@@ -9,10 +9,10 @@ use super::noise::{domain, key, Stream};
 use super::shapes::Shape;
 use super::textures::Textures;
 use crate::config::{CalibrationError, Config, RangeNoiseKind, SceneKind, SyntheticCameraConfig};
-use crate::model::DIELECTRIC_F0;
 use crate::geometry::calibration::HEIGHTS;
 use crate::geometry::Calibration;
 use crate::model::Basis;
+use crate::model::DIELECTRIC_F0;
 
 /// Standard deviation of the image noise, in 8-bit pixel units (before quantisation).
 pub const NOISE_SIGMA: f64 = 2.0;
@@ -95,7 +95,7 @@ impl Scene {
                 .into_iter()
                 .map(|b| {
                     if b.specular == Vector3::zeros() {
-                        b
+                        b.with_diffuse_law(spec.diffuse_law)
                     } else {
                         b.with_lobe(spec.lobe.with_f0(DIELECTRIC_F0))
                     }

@@ -21,7 +21,7 @@ use super::SynthError;
 use crate::config::{CalibrationError, Config, SceneKind};
 use crate::geometry::calibration::HEIGHTS;
 use crate::geometry::Calibration;
-use crate::model::Lobe;
+use crate::model::{DiffuseLaw, Lobe};
 use crate::rig::plan::Plan;
 use crate::session::format::{
     planned, recorded_bracket, BracketRecord, CameraRecord, ObjectRecord, Response, RigRecord,
@@ -44,6 +44,9 @@ pub struct BasisRecord {
     /// The lobe; absent for eq 2's Gaussian.
     #[serde(default, skip_serializing_if = "Lobe::is_gaussian")]
     pub lobe: Lobe,
+    /// The diffuse law; absent for eq 2's Lambert.
+    #[serde(default, skip_serializing_if = "DiffuseLaw::is_lambert")]
+    pub diffuse_law: DiffuseLaw,
 }
 
 /// The true light of one frame in `truth.json`.
@@ -373,6 +376,7 @@ pub fn write_truth(
                 s: b.specular.into(),
                 rho: b.rho,
                 lobe: b.lobe,
+                diffuse_law: b.diffuse_law,
             })
             .collect(),
         calibration: scene.calibration,

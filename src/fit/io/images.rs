@@ -49,11 +49,11 @@ pub fn render_frame(obs: &Observations, set: &BasisSet, weights: &[f64], f: usiz
             continue;
         }
         let e = light.irradiance_at(&pt.x);
-        let (a, b) = (e * s.cos_beta, e / s.cos_gamma);
+        let b = e / s.cos_gamma;
         let mut diffuse = Vector3::zeros();
         let mut specular = Vector3::zeros();
         for (bm, wm) in set.bases.iter().zip(&weights[p * n..(p + 1) * n]) {
-            diffuse += bm.diffuse * (a * wm);
+            diffuse += bm.diffuse * (e * bm.diffuse_law.value(s.cos_beta) * wm);
             if bm.specular != Vector3::zeros() {
                 specular += bm.specular * (lobe_value(bm.lobe, bm.rho, &s) * b * wm);
             }

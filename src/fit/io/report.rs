@@ -13,7 +13,7 @@ use crate::fit::options::Estimate;
 use crate::fit::problem::{BasisSet, CalibrationErrors};
 use crate::fit::FitError;
 use crate::geometry::Calibration;
-use crate::model::Lobe;
+use crate::model::{DiffuseLaw, Lobe};
 
 /// One basis as reported.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -26,6 +26,8 @@ pub struct BasisReport {
     pub rho: f64,
     /// The lobe: `"gaussian"` (eq 2), or `{"beckmann": {"f0": ..}}` / `{"ggx": {"f0": ..}}`.
     pub lobe: Lobe,
+    /// The diffuse term's law: `"lambert"` (eq 2) or `"fresnel"` (under a dielectric coat).
+    pub diffuse_law: DiffuseLaw,
 }
 
 /// The content of `report.json`.
@@ -240,6 +242,7 @@ pub fn bases_of(set: &BasisSet) -> Vec<BasisReport> {
             s: b.specular.into(),
             rho: b.rho,
             lobe: b.lobe,
+            diffuse_law: b.diffuse_law,
         })
         .collect()
 }

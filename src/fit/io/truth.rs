@@ -198,6 +198,7 @@ impl Truth {
                 specular: Vector3::from(b.s),
                 rho: b.rho,
                 lobe: b.lobe,
+                diffuse_law: b.diffuse_law,
             })
             .collect();
         let free = bases

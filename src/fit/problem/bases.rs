@@ -5,7 +5,7 @@ use nalgebra::Vector3;
 use serde::Serialize;
 
 use crate::fit::linear::MAX_BASES;
-use crate::model::{Basis, LobeKind};
+use crate::model::{Basis, DiffuseLaw, LobeKind, DIELECTRIC_F0};
 
 /// Largest number of reflectance-kernel columns (`N + T + 1`).
 pub const MAX_COLUMNS: usize = 32;
@@ -69,13 +69,31 @@ impl BasisSet {
     }
 
     /// The same set with specular basis `k` (in order, after the diffuse ones) given the lobe
-    /// `lobes[min(k, len - 1)]` with Schlick's `f0`; `lobes` empty: eq 2's Gaussian for all.
-    pub fn with_lobes(mut self, lobes: &[LobeKind], f0: f64) -> BasisSet {
+    /// `lobes[min(k, len - 1)]` with Schlick's `f0[min(k, len - 1)]`; `lobes` empty: eq 2's
+    /// Gaussian for all; `f0` empty: a dielectric's.
+    pub fn with_lobes(mut self, lobes: &[LobeKind], f0: &[f64]) -> BasisSet {
+        let nth = |list: &[f64], k: usize| list.get(k).or(list.last()).copied();
         if let Some(last) = lobes.last() {
-            let specular = self.bases.iter_mut().filter(|b| b.specular != Vector3::zeros());
+            let specular = self
+                .bases
+                .iter_mut()
+                .filter(|b| b.specular != Vector3::zeros());
             for (k, b) in specular.enumerate() {
-                b.lobe = lobes.get(k).unwrap_or(last).with_f0(f0);
+                let f = nth(f0, k).unwrap_or(DIELECTRIC_F0);
+                b.lobe = lobes.get(k).unwrap_or(last).with_f0(f);
             }
+        }
+        self
+    }
+
+    /// The same set with every basis that has a diffuse colour given the diffuse law `law`.
+    pub fn with_diffuse_law(mut self, law: DiffuseLaw) -> BasisSet {
+        for b in self
+            .bases
+            .iter_mut()
+            .filter(|b| b.diffuse != Vector3::zeros())
+        {
+            b.diffuse_law = law;
         }
         self
     }

@@ -27,7 +27,7 @@ use super::bases::{BasisSet, Param, MAX_COLUMNS};
 use crate::fit::linear::{solve_weights, SolveStatus, MAX_BASES};
 use crate::fit::observations::Observations;
 use crate::fit::weight_prior;
-use crate::model::{lobe_factor, shading, Basis, Lobe, Shading};
+use crate::model::{lobe_factor, shading, Basis, DiffuseLaw, Lobe, Shading};
 
 /// One observation's light: the irradiance `eta` (with fall-off) and the shading of eq 2.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -39,10 +39,19 @@ pub struct Lit {
 }
 
 impl Lit {
-    /// `eta cos beta`: the diffuse columns' factor.
+    /// `eta cos beta`: the diffuse columns' factor (eq 2's Lambert).
     #[inline]
     pub fn a(&self) -> f64 {
         self.irradiance * self.shading.cos_beta
+    }
+
+    /// `eta f(cos beta)`: the diffuse columns' factor of a basis with diffuse law `law`.
+    #[inline]
+    pub fn a_of(&self, law: DiffuseLaw) -> f64 {
+        match law {
+            DiffuseLaw::Lambert => self.a(),
+            law => self.irradiance * law.value(self.shading.cos_beta),
+        }
     }
 
     /// `eta / cos gamma`: the specular columns' factor.
@@ -274,13 +283,16 @@ impl ReflectanceProblem<'_> {
         let mut cols = [[0.0f64; 3]; MAX_COLUMNS];
         for k in self.obs.range(p) {
             let lit = &self.shading.lit[k];
-            let (a, b) = (lit.a(), lit.b());
-            // Per basis `b L` and `b dL/drho`.
+            let b = lit.b();
+            // Per basis `eta f(cos beta)`, `b L` and `b dL/drho`.
+            let mut a = [0.0; MAX_BASES];
             let mut e = [0.0; MAX_BASES];
             let mut de = [0.0; MAX_BASES];
             for m in 0..n {
                 let bm = &bases[m];
-                let mut col = [bm.diffuse.x * a, bm.diffuse.y * a, bm.diffuse.z * a];
+                a[m] = lit.a_of(bm.diffuse_law);
+                let am = a[m];
+                let mut col = [bm.diffuse.x * am, bm.diffuse.y * am, bm.diffuse.z * am];
                 if has_spec[m] {
                     let (l, dl) = lobe_and_d_rho(bm, &lit.shading);
                     e[m] = l * b;
@@ -293,7 +305,7 @@ impl ReflectanceProblem<'_> {
             }
             for (j, prm) in params.iter().take(t).enumerate() {
                 cols[n + j] = match *prm {
-                    Param::Diffuse(_, ch) => unit(ch, a),
+                    Param::Diffuse(m, ch) => unit(ch, a[m]),
                     Param::Specular(m, ch) => unit(ch, e[m]),
                     Param::Rho(m) => {
                         let s = &bases[m].specular;
@@ -409,7 +421,7 @@ impl ReflectanceProblem<'_> {
             for k in self.obs.range(p) {
                 let lit = &self.shading.lit[k];
                 for (m, bm) in set.bases.iter().enumerate() {
-                    let mut col = bm.diffuse * lit.a();
+                    let mut col = bm.diffuse * lit.a_of(bm.diffuse_law);
                     if bm.specular != Vector3::zeros() {
                         col += bm.specular * specular_factor(bm, lit);
                     }
@@ -482,10 +494,9 @@ fn unit(ch: usize, v: f64) -> [f64; 3] {
 /// The model's prediction of one observation from the precomputed shading (RGB, 8-bit units).
 #[inline]
 pub fn predict_fast(bases: &[Basis], weights: &[f64], lit: &Lit) -> Vector3<f64> {
-    let a = lit.a();
     let mut rgb = Vector3::zeros();
     for (bm, w) in bases.iter().zip(weights) {
-        let mut m = bm.diffuse * a;
+        let mut m = bm.diffuse * lit.a_of(bm.diffuse_law);
         if bm.specular != Vector3::zeros() {
             m += bm.specular * specular_factor(bm, lit);
         }
