@@ -415,6 +415,14 @@ fn small_vase_shape_fit_from_noisy_range_reaches_the_noise_floor() {
         .iter()
         .any(|t| t == "falloff:inverse-square"));
     assert!(selection.candidates.len() >= 6, "{selection:?}");
+    // The coated glaze (GGX and the coat's diffuse law) was screened and lost: this vase was
+    // rendered with eq 2's lobe and Lambert.
+    let coat = |terms: &[String]| terms.iter().any(|t| t == "diffuse:fresnel");
+    assert!(
+        selection.candidates.iter().any(|c| coat(&c.terms)),
+        "{selection:?}"
+    );
+    assert!(!coat(&selection.chosen.terms), "{selection:?}");
     let json = std::fs::read_to_string(out.join("report.json")).expect("report.json");
     let json: serde_json::Value = serde_json::from_str(&json).expect("json");
     for key in ["chosen", "tolerance", "candidates"] {

@@ -173,6 +173,11 @@ pub enum LobeKind {
 }
 
 impl LobeKind {
+    /// [`Lobe::name`].
+    pub fn name(self) -> &'static str {
+        self.with_f0(1.0).name()
+    }
+
     /// Whether this is eq 2's Gaussian (for `skip_serializing_if`).
     pub fn is_gaussian(&self) -> bool {
         *self == LobeKind::Gaussian

@@ -17,8 +17,10 @@
 //!    tolerance (at most [`MAX_SPECULAR`]).
 //! 3. **Terms** (the same screen): the other fall-off law (inverse-square or none), unless
 //!    `--falloff` names one; with saturated samples and `--saturation auto`, censored bounds
-//!    instead of exclusion. (The screen holds lights fitted under the session's law, which
-//!    favours it; a law that is clearly wrong still shows.)
+//!    instead of exclusion; unless `--lobe` or `--diffuse` names one, the coated glaze of a
+//!    physically based renderer (a GGX lobe and the coat's diffuse law, docs/estimator.md,
+//!    "Where the model leaves the paper"). (The screen holds lights fitted under the session's
+//!    law and eq 2's lobe, which favours them; a model that is clearly wrong still shows.)
 //!
 //! The winning groups with the screen's bases and terms are then fitted again on every frame,
 //! a `full` fit from where its candidate ended ([`WarmStart`]). Candidates are compared on the
@@ -43,6 +45,7 @@ use super::strategy::{self, Fitted, Input, WarmStart};
 use super::weight_prior::PriorUse;
 use super::FitError;
 use crate::geometry::{Calibration, Falloff};
+use crate::model::{DiffuseLaw, LobeKind};
 use score::{bic, common_rms, heldout_errors, pick, why};
 
 /// One frame in this many is held out of the candidates' fits.
@@ -138,6 +141,9 @@ struct Spec {
     specular_bases: usize,
     falloff: Falloff,
     censored: bool,
+    /// A glaze as a physically based renderer has it: a GGX lobe and the coat's diffuse law
+    /// (`--lobe ggx --diffuse fresnel`).
+    coat: bool,
 }
 
 /// A fitted candidate.
@@ -261,6 +267,7 @@ impl Run<'_, '_, '_> {
             specular_bases: split.options.specular_bases,
             falloff: split.falloff,
             censored: false,
+            coat: false,
         };
         let mut groups = Vec::new();
         for estimate in [Estimate::Reflectance, Estimate::Calibration, Estimate::Full] {
@@ -309,6 +316,15 @@ impl Run<'_, '_, '_> {
         if split.censorable() {
             let spec = Spec {
                 censored: true,
+                ..self.trials[best].spec
+            };
+            let t = self.trial(spec, &geometry)?;
+            terms.push(t);
+            best = self.pick(&[best, t]);
+        }
+        if split.coatable() && self.trials[best].spec.specular_bases > 0 {
+            let spec = Spec {
+                coat: true,
                 ..self.trials[best].spec
             };
             let t = self.trial(spec, &geometry)?;
@@ -499,6 +515,13 @@ impl<'a> Split<'a> {
             && self.training.censored.iter().any(|&m| m != 0)
     }
 
+    /// Whether the lobe and the diffuse law are the screen's to choose (the options name
+    /// neither).
+    fn coatable(&self) -> bool {
+        self.options.lobes.iter().all(|l| l.is_gaussian())
+            && self.options.diffuse == DiffuseLaw::Lambert
+    }
+
     /// `obs` and the calibration in force as `spec` has them: its fall-off on every light,
     /// censored samples dropped unless it keeps them.
     fn prepared(&self, obs: &Observations, spec: &Spec) -> (Observations, Calibration) {
@@ -530,6 +553,16 @@ impl<'a> Split<'a> {
             },
             holdout: 0,
             holdout_every: 0,
+            lobes: if spec.coat {
+                vec![LobeKind::Ggx]
+            } else {
+                self.options.lobes.clone()
+            },
+            diffuse: if spec.coat {
+                DiffuseLaw::Fresnel
+            } else {
+                self.options.diffuse
+            },
             ..self.options.clone()
         }
     }
@@ -614,6 +647,7 @@ impl<'a> Split<'a> {
             specular_bases = spec.specular_bases,
             falloff = spec.falloff.name(),
             censored = spec.censored,
+            coat = spec.coat,
             rms = fitted.summary.rms,
             seconds,
             "model selection: candidate fitted"
@@ -669,6 +703,13 @@ fn terms_of(options: &FitOptions, falloff: Falloff) -> Vec<String> {
     }
     if options.robust != Loss::None {
         terms.push(format!("robust:{}", options.robust.name()));
+    }
+    if !options.lobes.iter().all(|l| l.is_gaussian()) {
+        let names: Vec<&str> = options.lobes.iter().map(|l| l.name()).collect();
+        terms.push(format!("lobe:{}", names.join(",")));
+    }
+    if options.diffuse != DiffuseLaw::Lambert {
+        terms.push(format!("diffuse:{}", options.diffuse.name()));
     }
     terms
 }

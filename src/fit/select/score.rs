@@ -128,7 +128,7 @@ pub(super) fn common_rms(trials: &[Trial], among: &[usize]) -> Vec<(Option<f64>,
 
 /// Terms beyond the session's own.
 fn extra_terms(spec: &Spec, session: Falloff) -> usize {
-    usize::from(spec.falloff != session) + usize::from(spec.censored)
+    usize::from(spec.falloff != session) + usize::from(spec.censored) + usize::from(spec.coat)
 }
 
 /// The BIC of a trial's fit.
