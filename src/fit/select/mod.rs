@@ -327,9 +327,11 @@ impl Run<'_, '_, '_> {
                 coat: true,
                 ..self.trials[best].spec
             };
-            let t = self.trial(spec, &geometry)?;
-            terms.push(t);
-            best = self.pick(&[best, t]);
+            terms.push(self.trial(spec, &geometry)?);
+            // Over the stage's common samples, as the report's `why` has it: pairwise, the
+            // samples only censored candidates predict come in, and there a candidate fitted
+            // without the weights' prior can be wild (39.5 against 5.7 on a 26-frame session).
+            best = self.pick(&terms);
         }
         self.stages.push(("terms", terms));
         Ok(best)
