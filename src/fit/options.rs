@@ -268,6 +268,19 @@ impl FitOptions {
         }
     }
 
+    /// A per-basis list (`field`, `len` entries) gives one value for all or one per specular
+    /// basis; `auto`'s candidates have their own counts, so any length goes there.
+    fn one_or_per_basis(&self, field: &str, len: usize) -> Result<(), FitError> {
+        if len > 1 && self.estimate != Estimate::Auto && len != self.specular_bases {
+            let why = format!(
+                "names {len} values for {} specular bases: give one for all, or one per basis",
+                self.specular_bases
+            );
+            return bad(field, &why);
+        }
+        Ok(())
+    }
+
     /// Every field in range; the bad field named otherwise.
     pub fn validate(&self) -> Result<(), FitError> {
         self.solver_options().validate()?;
@@ -277,26 +290,8 @@ impl FitOptions {
                 why: format!("must be 0..={}", MAX_BASES - 3),
             });
         }
-        let lobes = self.lobes.len();
-        if lobes > 1 && self.estimate != Estimate::Auto && lobes != self.specular_bases {
-            return bad(
-                "lobes",
-                &format!(
-                    "names {lobes} lobes for {} specular bases: give one for all, or one per basis",
-                    self.specular_bases
-                ),
-            );
-        }
-        let f0s = self.fresnel_f0.len();
-        if f0s > 1 && self.estimate != Estimate::Auto && f0s != self.specular_bases {
-            return bad(
-                "fresnel_f0",
-                &format!(
-                    "names {f0s} values for {} specular bases: give one for all, or one per basis",
-                    self.specular_bases
-                ),
-            );
-        }
+        self.one_or_per_basis("lobes", self.lobes.len())?;
+        self.one_or_per_basis("fresnel_f0", self.fresnel_f0.len())?;
         for &f0 in &self.fresnel_f0 {
             if let Err(why) = LobeKind::Ggx.with_f0(f0).validate() {
                 return bad("fresnel_f0", &why);

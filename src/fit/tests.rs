@@ -984,6 +984,26 @@ fn fit_options_from_json_deny_unknown_fields() {
         .expect_err("invalid")
         .to_string()
         .contains("specular_bases"));
+    // The lobes over HTTP's JSON, and a bad count or f0 named.
+    let o: FitOptions =
+        serde_json::from_str(r#"{"lobes": ["ggx"], "diffuse": "fresnel", "fresnel_f0": [0.05]}"#)
+            .expect("valid");
+    assert_eq!(o.lobes, [crate::model::LobeKind::Ggx]);
+    assert_eq!(o.diffuse, crate::model::DiffuseLaw::Fresnel);
+    assert!(o.validate().is_ok());
+    let named = |o: FitOptions| o.validate().expect_err("invalid").to_string();
+    let two = FitOptions {
+        estimate: Estimate::Full,
+        lobes: vec![crate::model::LobeKind::Ggx; 2],
+        ..FitOptions::default()
+    };
+    assert!(named(two).contains("lobes"));
+    let f0 = FitOptions {
+        fresnel_f0: vec![1.5],
+        ..FitOptions::default()
+    };
+    assert!(named(f0).contains("fresnel_f0"));
+    assert!(serde_json::from_str::<FitOptions>(r#"{"lobes": ["phong"]}"#).is_err());
 }
 
 /// A glossy small vase (exact calibration and range) whose highlights saturate at its
