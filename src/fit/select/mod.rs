@@ -17,10 +17,13 @@
 //!    tolerance (at most [`MAX_SPECULAR`]).
 //! 3. **Terms** (the same screen): the other fall-off law (inverse-square or none), unless
 //!    `--falloff` names one; with saturated samples and `--saturation auto`, censored bounds
-//!    instead of exclusion; unless `--lobe` or `--diffuse` names one, the coated glaze of a
-//!    physically based renderer (a GGX lobe and the coat's diffuse law, docs/estimator.md,
-//!    "Where the model leaves the paper"). (The screen holds lights fitted under the session's
-//!    law and eq 2's lobe, which favours them; a model that is clearly wrong still shows.)
+//!    instead of exclusion. (The screen holds lights fitted under the session's law, which
+//!    favours it; a law that is clearly wrong still shows.) Last, unless `--lobe` or
+//!    `--diffuse` names one, the coated glaze of a physically based renderer (a GGX lobe and
+//!    the coat's diffuse law, docs/estimator.md, "Where the model leaves the paper"): not
+//!    screened but fitted with the winning groups from the winner's geometry, because the coat
+//!    moves the lamps (with saturated samples excluded: censoring's re-targeting rounds would
+//!    double its cost).
 //!
 //! The winning groups with the screen's bases and terms are then fitted again on every frame,
 //! a `full` fit from where its candidate ended ([`WarmStart`]). Candidates are compared on the
@@ -323,8 +326,13 @@ impl Run<'_, '_, '_> {
             best = self.pick(&[best, t]);
         }
         if split.coatable() && self.trials[best].spec.specular_bases > 0 {
+            // Fitted with the winner's groups from its geometry, not screened in it: the coat
+            // changes where the lamps go, and lamps fitted under eq 2's model favour eq 2 (the
+            // Mitsuba vase: screened, the coat lost, 3.277 against 2.969).
             let spec = Spec {
                 coat: true,
+                estimate: self.trials[winner].spec.estimate,
+                censored: false,
                 ..self.trials[best].spec
             };
             terms.push(self.trial(spec, &geometry)?);
