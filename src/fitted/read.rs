@@ -183,3 +183,39 @@ fn find_session(fit_dir: &Path, recorded: &str) -> Option<PathBuf> {
     }
     None
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fit::problem::BasisSet;
+    use crate::fit::report::bases_of;
+    use crate::model::LobeKind;
+
+    /// What report.json writes of a basis reads back as the same basis: the lobe and the
+    /// diffuse law included; a report from before them reads as eq 2's.
+    #[test]
+    fn bases_read_back_as_the_report_wrote_them() {
+        let set = BasisSet::generic(2)
+            .with_lobes(&[LobeKind::Ggx, LobeKind::Beckmann], &[0.04, 0.6])
+            .with_diffuse_law(DiffuseLaw::Fresnel);
+        let json = serde_json::to_string(&bases_of(&set)).expect("json");
+        let keys: Vec<BasisKeys> = serde_json::from_str(&json).expect("reads back");
+        for (k, b) in keys.iter().zip(&set.bases) {
+            let read = Basis {
+                diffuse: Vector3::from(k.d),
+                specular: Vector3::from(k.s),
+                rho: k.rho,
+                lobe: k.lobe,
+                diffuse_law: k.diffuse_law,
+            };
+            assert_eq!(&read, b);
+        }
+        assert_eq!(keys[4].lobe, Lobe::Beckmann { f0: 0.6 });
+        let old: BasisKeys =
+            serde_json::from_str(r#"{"d": [0, 0, 0], "s": [1, 1, 1], "rho": -10}"#).expect("old");
+        assert_eq!(
+            (old.lobe, old.diffuse_law),
+            (Lobe::Gaussian, DiffuseLaw::Lambert)
+        );
+    }
+}

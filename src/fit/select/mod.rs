@@ -23,7 +23,8 @@
 //!    the coat's diffuse law, docs/estimator.md, "Where the model leaves the paper"): not
 //!    screened but fitted with the winning groups from the winner's geometry, because the coat
 //!    moves the lamps (with saturated samples excluded: censoring's re-targeting rounds would
-//!    double its cost).
+//!    double its cost). When it wins, the bases are counted again, screened in its geometry:
+//!    under eq 2's model extra lobes stand in for the coat.
 //!
 //! The winning groups with the screen's bases and terms are then fitted again on every frame,
 //! a `full` fit from where its candidate ended ([`WarmStart`]). Candidates are compared on the
@@ -102,7 +103,8 @@ pub struct Chosen {
 /// One candidate.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct CandidateReport {
-    /// `bases`, `terms` or `groups`.
+    /// `groups`, `bases` or `terms` (a second `bases` stage, in the coat's geometry, when the
+    /// coated glaze wins).
     pub stage: &'static str,
     /// Its free parameter groups.
     pub groups: Vec<&'static str>,
@@ -342,6 +344,24 @@ impl Run<'_, '_, '_> {
             best = self.pick(&terms);
         }
         self.stages.push(("terms", terms));
+        // The bases were chosen under eq 2's model, where extra lobes stand in for the coat
+        // (the coated synthetic glaze kept 3 for its one): when the coat wins, count them
+        // again, screened in its geometry.
+        let won = self.trials[best].spec;
+        if won.coat && won.specular_bases > 1 {
+            let geometry = split.geometry_of(&self.trials[best])?;
+            let mut again = Vec::new();
+            for b in 1..=won.specular_bases {
+                let spec = Spec {
+                    estimate: Estimate::Reflectance,
+                    specular_bases: b,
+                    ..won
+                };
+                again.push(self.trial(spec, &geometry)?);
+            }
+            best = self.pick(&again);
+            self.stages.push(("bases", again));
+        }
         Ok(best)
     }
 
