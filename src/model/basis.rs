@@ -109,7 +109,7 @@ pub fn basis_value(basis: &Basis, eta: f64, s: &Shading) -> Vector3<f64> {
 #[inline]
 pub fn basis_response(basis: &Basis, eta: f64, s: &Shading) -> BasisResponse {
     if basis.lobe != Lobe::Gaussian || basis.diffuse_law != DiffuseLaw::Lambert {
-        return microfacet_response(basis, eta, s);
+        return general_response(basis, eta, s);
     }
     let inv_g = 1.0 / s.cos_gamma;
     let spec = (basis.rho * s.alpha2).exp() * inv_g;
@@ -128,7 +128,7 @@ pub fn basis_response(basis: &Basis, eta: f64, s: &Shading) -> BasisResponse {
 /// [`basis_response`] of any lobe and diffuse law: `M = eta (d f(cos beta) + s L / cos gamma)`
 /// with `f`'s and `L`'s own shading derivatives (eq 2's Lambert and Gaussian keep the shorter
 /// path above).
-fn microfacet_response(basis: &Basis, eta: f64, s: &Shading) -> BasisResponse {
+fn general_response(basis: &Basis, eta: f64, s: &Shading) -> BasisResponse {
     let inv_g = 1.0 / s.cos_gamma;
     let l = lobe_factor(basis.lobe, basis.rho, s);
     let (f, df) = basis.diffuse_law.factor(s.cos_beta);

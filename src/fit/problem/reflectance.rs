@@ -27,7 +27,7 @@ use super::bases::{BasisSet, Param, MAX_COLUMNS};
 use crate::fit::linear::{solve_weights, SolveStatus, MAX_BASES};
 use crate::fit::observations::Observations;
 use crate::fit::weight_prior;
-use crate::model::{lobe_factor, shading, Basis, DiffuseLaw, Lobe, Shading};
+use crate::model::{lobe_factor, shading, Basis, DiffuseLaw, Shading};
 
 /// One observation's light: the irradiance `eta` (with fall-off) and the shading of eq 2.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -58,21 +58,6 @@ impl Lit {
     #[inline]
     pub fn b(&self) -> f64 {
         self.irradiance / self.shading.cos_gamma
-    }
-}
-
-/// Per basis and observation: `L` and `dL/drho` (see [`crate::model::lobe`]).
-#[inline]
-fn lobe_and_d_rho(basis: &Basis, s: &Shading) -> (f64, f64) {
-    match basis.lobe {
-        Lobe::Gaussian => {
-            let e = (basis.rho * s.alpha2).exp();
-            (e, s.alpha2 * e)
-        }
-        lobe => {
-            let f = lobe_factor(lobe, basis.rho, s);
-            (f.value, f.d_rho)
-        }
     }
 }
 
@@ -294,9 +279,9 @@ impl ReflectanceProblem<'_> {
                 let am = a[m];
                 let mut col = [bm.diffuse.x * am, bm.diffuse.y * am, bm.diffuse.z * am];
                 if has_spec[m] {
-                    let (l, dl) = lobe_and_d_rho(bm, &lit.shading);
-                    e[m] = l * b;
-                    de[m] = dl * b;
+                    let l = lobe_factor(bm.lobe, bm.rho, &lit.shading);
+                    e[m] = l.value * b;
+                    de[m] = l.d_rho * b;
                     for ch in 0..3 {
                         col[ch] += bm.specular[ch] * e[m];
                     }
