@@ -86,6 +86,7 @@ impl TruthCurve {
             censored: Vec::new(),
             bound: Vec::new(),
             weight_prior: None,
+            pool: None,
             counts: pixels.counts,
         };
         Ok(TruthCurve {

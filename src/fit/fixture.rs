@@ -241,13 +241,21 @@ pub fn sphere_with_range(spec: &SphereSpec, damage: impl FnOnce(&mut Vec<f32>)) 
     let samples: Vec<Vec<Option<[f32; 3]>>> = (0..selection.frames().len())
         .into_par_iter()
         .map(|f| {
-            let mut rng =
-                SplitMix64::new(spec.seed.wrapping_mul(1_000_003).wrapping_add(f as u64) ^ GOLDEN);
+            let seed = spec.seed.wrapping_mul(1_000_003).wrapping_add(f as u64) ^ GOLDEN;
+            // The pool's reserve draws its own noise: the usable samples' is what it was
+            // before the reserve existed.
+            let (mut rng, mut reserve_rng) = (SplitMix64::new(seed), SplitMix64::new(!seed));
             let light = selection.frames()[f].light;
             selection
                 .frame_pixels(f)
                 .iter()
-                .map(|&p| {
+                .enumerate()
+                .map(|(k, &p)| {
+                    let rng = if selection.is_usable(f, k) {
+                        &mut rng
+                    } else {
+                        &mut reserve_rng
+                    };
                     let px = &selection.pixels()[p as usize];
                     let wt = weights_of(px.u, px.v);
                     // A pixel the damaged map invented (none here: damage only removes or

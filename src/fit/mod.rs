@@ -3,7 +3,7 @@
 //!
 //! | layer | module | owns |
 //! |---|---|---|
-//! | data | [`observations`], [`fixture`], [`holdout`] (the frames `--holdout` keeps out) | pixels with geometry and their usable samples (CSR); in-memory test scenes |
+//! | data | [`observations`], [`reselect`] (the pool a later round takes observations back from), [`fixture`], [`holdout`] (the frames `--holdout` keeps out) | pixels with geometry and their usable samples (CSR); in-memory test scenes |
 //! | problem | [`problem`] | parameter blocks (bases, calibration), the three problems and their evaluation passes, the range prior |
 //! | gauges | [`gauge`] | every invariance of the model and how it is fixed |
 //! | linear | [`linear`] | eq 7 per pixel, dense damped steps, the node system, preconditioners, PCG |
@@ -27,6 +27,7 @@ pub mod minimize;
 pub mod observations;
 pub mod options;
 pub mod problem;
+pub mod reselect;
 pub mod robust;
 pub mod sanity;
 pub mod select;

@@ -14,6 +14,7 @@ use std::sync::Arc;
 use nalgebra::Vector3;
 use serde::Serialize;
 
+use super::reselect::{in_reserve, Pool};
 use super::weight_prior::WeightPrior;
 use crate::geometry::Camera;
 use crate::model::{shading, stencil_rays, surface_point, Light, Stencil, SurfacePoint};
@@ -66,6 +67,9 @@ pub struct Counts {
     /// Usable observations left out because the object hides their lamp (a cast shadow of the
     /// fitted shape, [`crate::fit::shadows`]).
     pub shadowed_observations: usize,
+    /// Observations dropped in an earlier round that came back under a later round's
+    /// geometry, and reserve ones that joined ([`crate::fit::reselect`]).
+    pub readmitted_observations: usize,
     /// Observations kept.
     pub observations: usize,
     /// Pixels kept.
@@ -109,6 +113,9 @@ pub struct Observations {
     /// The specular weights' prior of this round ([`crate::fit::weight_prior`]); `None`: eq 7 alone.
     /// Keyed by image position, so a filtered copy keeps it.
     pub weight_prior: Option<Arc<WeightPrior>>,
+    /// Every sample loaded, the ones near the usability rule included, that a later round may
+    /// take back ([`crate::fit::reselect`]); `None`: what is here is all there is.
+    pub pool: Option<Arc<Pool>>,
     /// What was excluded.
     pub counts: Counts,
 }
@@ -223,6 +230,19 @@ impl Observations {
         (out, emptied)
     }
 
+    /// A copy with the observations of the frames `keep` accepts (by index into `frames`), in
+    /// the fit and in its pool (so a later round takes none of the others back); a pixel left
+    /// without one is dropped. Counts are the caller's to update.
+    pub fn keeping_frames(&self, keep: impl Fn(usize) -> bool) -> Observations {
+        let (mut out, _) =
+            self.filtered(|_| true, |_, k| keep(usize::from(self.frame_of[k])), true);
+        out.pool = self
+            .pool
+            .as_deref()
+            .map(|q| Arc::new(q.keeping_frames(&keep)));
+        out
+    }
+
     /// Residual count: three channels per observation.
     pub fn residuals(&self) -> usize {
         3 * self.len()
@@ -249,6 +269,8 @@ pub struct Selection {
     pixels: Vec<Pixel>,
     /// For each frame, the selected pixels (increasing indices into `pixels`).
     by_frame: Vec<Vec<u32>>,
+    /// Parallel to `by_frame`: whether the pair is usable (else it is in the reserve only).
+    usable: Vec<Vec<bool>>,
     counts: Counts,
 }
 
@@ -311,30 +333,37 @@ pub fn pixel_geometry(maps: &ShapeMaps) -> (Vec<Pixel>, Counts) {
 
 impl Selection {
     /// Pixels with geometry, and per frame the pixels whose observation is usable under the
-    /// frame's (commanded) light.
+    /// frame's (commanded) light, or within [`crate::fit::reselect::RESERVE_MARGIN`] of it (the
+    /// pool's reserve, [`Selection::is_usable`] tells which).
     pub fn new(maps: &ShapeMaps, frames: Vec<FrameInfo>) -> Selection {
         let (pixels, mut counts) = pixel_geometry(maps);
         use rayon::prelude::*;
-        let by_frame: Vec<Vec<u32>> = frames
+        let selected: Vec<(Vec<u32>, Vec<bool>)> = frames
             .par_iter()
             .map(|f| {
                 let l = f.light.position;
                 (0..pixels.len() as u32)
-                    .filter(|&p| {
+                    .filter_map(|p| {
                         let pt = &pixels[p as usize].point;
-                        shading(&pt.n, &pt.x, &pt.camera, &l).usable()
+                        let s = shading(&pt.n, &pt.x, &pt.camera, &l);
+                        in_reserve(s.cos_beta, s.cos_gamma).then(|| (p, s.usable()))
                     })
-                    .collect()
+                    .unzip()
             })
             .collect();
-        let usable: usize = by_frame.iter().map(Vec::len).sum();
-        counts.unusable_observations = pixels.len() * frames.len() - usable;
+        let (by_frame, usable): (Vec<_>, Vec<_>) = selected.into_iter().unzip();
+        let strict: usize = usable
+            .iter()
+            .map(|u: &Vec<bool>| u.iter().filter(|&&x| x).count())
+            .sum();
+        counts.unusable_observations = pixels.len() * frames.len() - strict;
         Selection {
             width: maps.camera.width(),
             height: maps.camera.height(),
             frames,
             pixels,
             by_frame,
+            usable,
             counts,
         }
     }
@@ -354,6 +383,12 @@ impl Selection {
         &self.by_frame[f]
     }
 
+    /// Whether frame `f`'s `k`-th selected pixel is usable under the recorded geometry (else
+    /// its sample is only kept in the pool).
+    pub fn is_usable(&self, f: usize, k: usize) -> bool {
+        self.usable[f][k]
+    }
+
     /// The second step: `samples[f][k]` is the linear RGB (8-bit units) of pixel
     /// `frame_pixels(f)[k]` in frame `f`, `None` if saturated. Panics if the shapes disagree.
     pub fn assemble(self, samples: Vec<Vec<Option<[f32; 3]>>>) -> Observations {
@@ -368,6 +403,22 @@ impl Selection {
         samples: Vec<Vec<Option<[f32; 3]>>>,
         precision: Option<Vec<Vec<f32>>>,
         censored: Option<Vec<Vec<u8>>>,
+    ) -> Observations {
+        let pool = self.build(&samples, precision.as_ref(), censored.as_ref(), |_, _| true);
+        let mut obs = self.build(&samples, precision.as_ref(), censored.as_ref(), |f, i| {
+            self.usable[f][i]
+        });
+        obs.pool = Some(Arc::new(Pool::of(&pool)));
+        obs
+    }
+
+    /// The observations of the pairs `take(f, i)` accepts, counted.
+    fn build(
+        &self,
+        samples: &[Vec<Option<[f32; 3]>>],
+        precision: Option<&Vec<Vec<f32>>>,
+        censored: Option<&Vec<Vec<u8>>>,
+        take: impl Fn(usize, usize) -> bool,
     ) -> Observations {
         assert_eq!(
             samples.len(),
@@ -392,6 +443,9 @@ impl Selection {
                 "one sample per selected pixel"
             );
             for (i, (&p, v)) in self.by_frame[f].iter().zip(s).enumerate() {
+                if !take(f, i) {
+                    continue;
+                }
                 match v {
                     Some(_) => count[p as usize] += 1,
                     None => counts.saturated_observations += 1,
@@ -431,6 +485,9 @@ impl Selection {
         // Frames in order, so each pixel's list is sorted by frame.
         for (f, s) in samples.iter().enumerate() {
             for (i, (&p, v)) in self.by_frame[f].iter().zip(s).enumerate() {
+                if !take(f, i) {
+                    continue;
+                }
                 if new_index[p as usize] == u32::MAX {
                     if is_bound(f, i) {
                         counts.saturated_observations += 1;
@@ -465,7 +522,7 @@ impl Selection {
         Observations {
             width: self.width,
             height: self.height,
-            frames: self.frames,
+            frames: self.frames.clone(),
             pixels,
             offsets,
             frame_of,
@@ -475,6 +532,7 @@ impl Selection {
             censored: bounds,
             bound,
             weight_prior: None,
+            pool: None,
             counts,
         }
     }
@@ -555,8 +613,8 @@ pub fn with_geometry(obs: &Observations, maps: &ShapeMaps) -> Observations {
 
 /// The observations still usable ([`crate::model::usable`]) under their own points, normals
 /// and lights, and how many were dropped; pixels left without one are dropped too (counted as
-/// `excluded_no_observations`). Observations are only dropped, never added (their samples were
-/// not kept).
+/// `excluded_no_observations`). Drops only: the rounds of a fit re-select both ways, from the
+/// pool ([`crate::fit::reselect`]).
 pub fn retain_usable(obs: &Observations) -> (Observations, usize) {
     let (mut out, emptied) = obs.filtered(
         |_| true,

@@ -28,17 +28,19 @@ use super::minimize::reflectance::solve_reflectance;
 use super::minimize::{
     solve_calibration, Control, Outcome, Recorder, Solution, Summary, Termination,
 };
-use super::observations::{retain_usable, smoothed, with_geometry, Observations, ShapeMaps};
+use super::observations::{smoothed, with_geometry, Observations, ShapeMaps};
 use super::options::{Estimate, FitOptions, Method, Options};
 use super::problem::{
     interior, BasisSet, CalibrationProblem, GlobalsNormal, RangePrior, ReflectanceProblem,
     ShadingTable, ShapeProblem,
 };
+use super::reselect::{reselect, Reselection};
 use super::robust::{self, Loss};
-use super::shadows::drop_shadowed;
+use super::shadows::{drop_shadowed, ShadowTest};
 use super::weight_prior;
 use super::FitError;
 use crate::geometry::Calibration;
+use crate::model::Light;
 use serde::Serialize;
 use std::sync::Arc;
 
@@ -479,6 +481,35 @@ fn unshadowed(obs: &Observations, maps: &ShapeMaps, options: &FitOptions) -> Obs
     lit
 }
 
+/// `obs` re-selected both ways ([`reselect`]) under `lights` and its pixels' points; with
+/// shadows on, an observation coming back must be lit in `shape`. Logged.
+fn reselected(
+    obs: &Observations,
+    lights: &[Light],
+    shape: &ShapeMaps,
+    options: &FitOptions,
+    round: usize,
+) -> (Observations, Reselection) {
+    let test = if options.shadows {
+        ShadowTest::new(shape)
+    } else {
+        None
+    };
+    let (out, re) = reselect(obs, lights, test.as_ref());
+    tracing::info!(
+        round,
+        dropped = re.dropped,
+        readmitted = re.readmitted,
+        "observations re-selected"
+    );
+    (out, re)
+}
+
+/// Every frame's light as `obs` holds it.
+fn lights_of(obs: &Observations) -> Vec<Light> {
+    obs.frames.iter().map(|f| f.light).collect()
+}
+
 /// `estimate calibration` (see the module docs).
 fn calibration(
     input: &Input<'_>,
@@ -525,20 +556,15 @@ fn calibration(
         let targets = censor::settle(&mut relit, &solution);
         censoring = CensorFit::after(censoring, &relit, targets);
         log_retarget(round, &outcome, &targets);
-        let (mut next, dropped) = if relit.censored.is_empty() {
-            problem.reselect(&calibration)
-        } else {
-            retain_usable(&relit)
-        };
-        tracing::info!(
-            round,
-            dropped,
-            "observations re-selected under the fitted lights"
-        );
-        if stops(&outcome) || (dropped == 0 && targets.settled()) || round == rounds {
+        let lights = lights_of(&relit);
+        let (mut next, re) = reselected(&relit, &lights, input.maps, options, round);
+        if stops(&outcome) || (re.changed() == 0 && targets.settled()) || round == rounds {
             current = relit;
             break;
         }
+        // The next problem computes its lights from the commanded ones (and starts at the
+        // fitted calibration): its frames are the commanded, its targets the settled ones.
+        next.frames.clone_from(&current.frames);
         with_prior(&mut next, options, &solution, &outcome);
         current = next;
     }
@@ -574,7 +600,12 @@ fn full(
     // The selection was made under the raw range normals (10-20 degrees off); the
     // observations unusable under the smoothed ones (mostly clamped past the terminator)
     // would pull the first round away.
-    let mut first = retain_usable(&with_geometry(&before, &start_maps)).0;
+    let mut first = reselect(
+        &with_geometry(&before, &start_maps),
+        &lights_of(&before),
+        None,
+    )
+    .0;
     if options.shadows {
         let (lit, shadowed) = drop_shadowed(&first, &start_maps);
         tracing::info!(
@@ -597,7 +628,7 @@ fn full(
         shape.range.clone_from(&w.range);
         let relit = CalibrationProblem::new(&with_geometry(&before, &shape), &in_force)?
             .relit(&w.calibration);
-        let mut warm = retain_usable(&relit).0;
+        let mut warm = reselect(&relit, &lights_of(&relit), None).0;
         if options.shadows {
             warm = drop_shadowed(&warm, &shape).0;
         }
@@ -749,11 +780,12 @@ fn full(
                 at.weight = rw.weights;
             }
         }
-        let (mut next, mut dropped) = retain_usable(&at);
+        let (mut next, re) = reselected(&at, &lights_of(&at), &shape, options, round);
+        let mut dropped = re.changed();
         fitted_obs = Some(at);
-        // Shadows are re-tested once, on the first fitted shape: later rounds move the shape
-        // by hundredths of a millimetre (the paper vase's second test dropped 0.02%), at
-        // ~1.3 s a test.
+        // The fitted observations' shadows are re-tested once, on the first fitted shape:
+        // later rounds move the shape by hundredths of a millimetre (the paper vase's second
+        // test dropped 0.02%), at ~1.3 s a test. Those coming back are tested every round.
         if options.shadows && round == 1 {
             let (lit, shadowed) = drop_shadowed(&next, &shape);
             next = lit;
@@ -762,7 +794,7 @@ fn full(
         tracing::info!(
             round,
             dropped,
-            "observations re-selected under the fitted shape"
+            "observations changed under the fitted shape"
         );
         if dropped == 0 && tolerance <= tight && settled {
             break;

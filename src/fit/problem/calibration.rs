@@ -72,29 +72,6 @@ impl<'a> CalibrationProblem<'a> {
         out
     }
 
-    /// The observations still usable ([`crate::model::usable`]) under `calib`'s lights, and
-    /// how many were dropped. The selection was made with the commanded lights; where the
-    /// fitted ones put an observation past the terminator or at a grazing view, its sample
-    /// was clamped by the renderer (or the camera) and would bias the smooth model.
-    /// Observations are only dropped, never added (their samples were not kept).
-    pub fn reselect(&self, calib: &Calibration) -> (Observations, usize) {
-        let lights = self.lights(calib);
-        let obs = self.obs;
-        let (mut out, _) = obs.filtered(
-            |_| true,
-            |p, k| {
-                let pt = &obs.pixels[p].point;
-                let light = &lights[obs.frame_of[k] as usize];
-                shading(&pt.n, &pt.x, &pt.camera, &light.position).usable()
-            },
-            false,
-        );
-        let dropped = obs.len() - out.len();
-        out.counts.observations = out.len();
-        out.counts.unusable_observations += dropped;
-        (out, dropped)
-    }
-
     /// One pass: eq 7 per pixel (weights into `w_out`, statuses into `status`; `w_in` is the
     /// prior of held weights), the cost and, with `jacobian`, Kaufman's reduced `JᵀJ`, `Jᵀr` over
     /// `(θ, q, t, free eta)` in that order.
@@ -313,42 +290,5 @@ mod tests {
         assert!((&m - m.transpose()).amax() < 1e-9 * m.amax());
         let eig = nalgebra::SymmetricEigen::new(m.clone());
         assert!(eig.eigenvalues.iter().all(|&l| l > -1e-9 * m.amax()));
-    }
-
-    /// Under the lights the selection was made with nothing is dropped; under moved lights
-    /// exactly the observations that became unusable are, and the CSR stays consistent.
-    #[test]
-    fn reselect_drops_exactly_the_newly_unusable_observations() {
-        let s = sphere(&SphereSpec {
-            per_ring: 6,
-            ..SphereSpec::small(5)
-        });
-        let obs = &s.observations;
-        let problem = CalibrationProblem::new(obs, &Calibration::IDENTITY).expect("problem");
-        let (same, dropped) = problem.reselect(&Calibration::IDENTITY);
-        assert_eq!((dropped, same.len()), (0, obs.len()));
-        let moved = Calibration {
-            t: [150.0, -80.0, -120.0],
-            ..Calibration::IDENTITY
-        };
-        let lights = problem.lights(&moved);
-        let expected = (0..obs.pixel_count())
-            .flat_map(|p| obs.range(p).map(move |k| (p, k)))
-            .filter(|&(p, k)| {
-                let pt = &obs.pixels[p].point;
-                let l = &lights[obs.frame_of[k] as usize];
-                !shading(&pt.n, &pt.x, &pt.camera, &l.position).usable()
-            })
-            .count();
-        let (kept, dropped) = problem.reselect(&moved);
-        assert!(dropped > 0);
-        assert_eq!(dropped, expected);
-        assert_eq!(kept.len() + dropped, obs.len());
-        assert_eq!(kept.offsets.len(), obs.pixel_count() + 1);
-        assert_eq!(kept.counts.observations, kept.len());
-        assert_eq!(
-            kept.counts.unusable_observations,
-            obs.counts.unusable_observations + dropped
-        );
     }
 }

@@ -20,8 +20,9 @@
 //!    instead of exclusion. (The screen holds lights fitted under the session's law, which
 //!    favours it; a law that is clearly wrong still shows.) Last, unless `--lobe` or
 //!    `--diffuse` names one, the coated glaze of a physically based renderer (a GGX lobe and
-//!    the coat's diffuse law, docs/estimator.md, "Where the model leaves the paper"): not
-//!    screened but fitted with the winning groups from the winner's geometry, because the coat
+//!    the coat's diffuse law, docs/estimator.md, "Where the model leaves the paper"): screened
+//!    (a veto: skipped beyond [`COAT_SCREEN`]), then fitted with the winning groups from the
+//!    winner's geometry, because the coat
 //!    moves the lamps (with saturated samples excluded: censoring's re-targeting rounds would
 //!    double its cost). When it wins, the bases are counted again, screened in its geometry:
 //!    under eq 2's model extra lobes stand in for the coat.
@@ -67,6 +68,11 @@ pub const TOLERANCE: f64 = 0.01;
 pub const CANDIDATE_TOLERANCE: f64 = 1e-4;
 /// The most specular bases the screen tries.
 pub const MAX_SPECULAR: usize = 3;
+/// The coated glaze is fitted with the winning groups only when its screen in the winner's
+/// geometry predicts the held-out frames within this factor of the best screen's RMS
+/// (measured: 1.09 on the coated synthetic glaze and 1.18 on the Mitsuba vase, where the coat
+/// wins fitted; 3.10 on the small vase and 2.09 on the two-glaze scene, where it loses).
+pub const COAT_SCREEN: f64 = 1.5;
 
 /// report.json `model_selection`.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -328,16 +334,29 @@ impl Run<'_, '_, '_> {
             best = self.pick(&[best, t]);
         }
         if split.coatable() && self.trials[best].spec.specular_bases > 0 {
-            // Fitted with the winner's groups from its geometry, not screened in it: the coat
-            // changes where the lamps go, and lamps fitted under eq 2's model favour eq 2 (the
-            // Mitsuba vase: screened, the coat lost, 3.277 against 2.969).
-            let spec = Spec {
+            // Screened first, then, unless the screen is far behind, fitted with the winner's
+            // groups from its geometry: the coat changes where the lamps go, and lamps fitted
+            // under eq 2's model favour eq 2 (the Mitsuba vase: screened, the coat lost,
+            // 3.277 against 2.969, and won fitted), so the screen alone cannot choose it.
+            let coat = Spec {
                 coat: true,
-                estimate: self.trials[winner].spec.estimate,
                 censored: false,
                 ..self.trials[best].spec
             };
-            terms.push(self.trial(spec, &geometry)?);
+            let screen = self.trial(coat, &geometry)?;
+            terms.push(screen);
+            let ratio = match common_rms(&self.trials, &[best, screen])[..] {
+                [(Some(b), _), (Some(c), _)] if b > 0.0 => c / b,
+                _ => f64::INFINITY,
+            };
+            tracing::info!(ratio, "the coated glaze screened in the winner's geometry");
+            if ratio <= COAT_SCREEN {
+                let spec = Spec {
+                    estimate: self.trials[winner].spec.estimate,
+                    ..coat
+                };
+                terms.push(self.trial(spec, &geometry)?);
+            }
             // Over the stage's common samples, as the report's `why` has it: pairwise, the
             // samples only censored candidates predict come in, and there a candidate fitted
             // without the weights' prior can be wild (39.5 against 5.7 on a 26-frame session).
@@ -524,9 +543,8 @@ impl<'a> Split<'a> {
     ) -> Split<'a> {
         let obs = input.observations;
         let out: Vec<bool> = obs.frames.iter().map(|f| held.contains(&f.index)).collect();
-        let frame_out = |k: usize| out[obs.frame_of[k] as usize];
-        let (training, _) = obs.filtered(|_| true, |_, k| !frame_out(k), true);
-        let (validation, _) = obs.filtered(|_| true, |_, k| frame_out(k), true);
+        let training = obs.keeping_frames(|f| !out[f]);
+        let validation = obs.keeping_frames(|f| out[f]);
         let censored = std::sync::Arc::new(validation.censored.iter().map(|&m| m != 0).collect());
         Split {
             censored,
@@ -624,6 +642,10 @@ impl<'a> Split<'a> {
         let shaped = with_geometry(&self.training, maps);
         let relit =
             CalibrationProblem::new(&shaped, &self.input.in_force)?.relit(&t.fitted.calibration);
+        // One way: the screens take the observations usable under both geometries. Those
+        // near the edge are where a winner's shape error shows most: taken back, a third
+        // basis of the two-glaze scene bought 1.2% (beyond the tolerance) standing in for the
+        // shape error of the one-basis winner.
         let (observations, _) = retain_usable(&relit);
         Ok(Geometry {
             observations,
