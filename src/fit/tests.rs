@@ -337,6 +337,46 @@ fn small_vase_calibration_fit_recovers_the_rig_calibration() {
     assert_eq!(report.iterations, seen.last().expect("records").iteration);
 }
 
+/// `--estimate calibration` with saturated samples kept as bounds: the calibration it reports
+/// (the one the calibration loop would put in force) is the rig's. Its later rounds once took
+/// the fitted lights for commanded ones, so the lamps came out right and the reported
+/// calibration was only the last round's change to it: identity, 20 mm from the truth's `t`.
+/// Tolerances (measured in brackets): `t` within 1 mm of the truth's (0.03), lights within 1 mm (0.20).
+#[test]
+fn a_censored_calibration_fit_reports_the_rigs_calibration() {
+    let dir = small_vase_miscalibrated();
+    let out = scratch("fit-small-calibration-censored");
+    let options = FitOptions {
+        estimate: Estimate::Calibration,
+        saturation: Saturation::Censored,
+        images: false,
+        ..FitOptions::default()
+    };
+    let report = fit_session(dir, &out, &options, &|_| {}, &Cancel::new()).expect("fit");
+    let text = std::fs::read_to_string(dir.join("truth/truth.json")).expect("truth.json");
+    let truth: serde_json::Value = serde_json::from_str(&text).expect("truth.json parses");
+    let t: Vec<f64> = (0..3)
+        .map(|i| truth["calibration"]["t"][i].as_f64().expect("truth t"))
+        .collect();
+    let off = (0..3)
+        .map(|i| (report.calibration.t[i] - t[i]).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    let lights = report
+        .truth
+        .as_ref()
+        .expect("truth")
+        .light_position_error_mm_max;
+    println!(
+        "censored calibration: t {:?} (truth {t:?}, {off:.3} mm off), lights {lights:.3} mm, \
+         {} censored",
+        report.calibration.t, report.counts.censored_observations
+    );
+    assert!(report.counts.censored_observations > 0);
+    assert!(lights <= 1.0, "lights {lights} mm");
+    assert!(off <= 1.0, "t {off} mm from the truth's");
+}
+
 /// Without image noise (8-bit quantisation only) and with the shape exact, the rig calibration
 /// must come out at the truth: nothing but a bias of the objective can move it. This caught the
 /// weights' ridge (`fit::linear::TIKHONOV`) shrinking the albedo of highlight pixels, which put
