@@ -17,7 +17,9 @@
 //! - a censored one comes back only into a fit that keeps censored samples (an excluding fit
 //!   left them out on purpose).
 //!
-//! A pixel left without observations stays out: the rounds after it fit the others' shape, and
+//! The first round's selection (under the smoothed range map, not a fitted shape) and the
+//! model-selection screens stay one-way (docs/estimator.md, "Re-selection both ways", has the
+//! measurements). A pixel left without observations stays out: the rounds after it fit the others' shape, and
 //! its weights would be held by whatever came back alone. Without a pool (an in-memory set built
 //! without one) this is [`super::observations::retain_usable`]: drops only.
 
@@ -97,7 +99,25 @@ impl Pool {
 
     /// The pool less the frames `keep` rejects (by index into the observations' frames).
     pub fn keeping_frames(&self, keep: impl Fn(usize) -> bool) -> Pool {
-        let mut out = Pool {
+        self.without(|_, _, f| !keep(usize::from(f)))
+    }
+
+    /// The pool less the samples `drop(u, v, frame)` names.
+    pub fn without(&self, drop: impl Fn(u32, u32, u16) -> bool) -> Pool {
+        let mut out = self.empty();
+        for (p, &key) in self.keys.iter().enumerate() {
+            let (u, v) = (key % self.width, key / self.width);
+            for k in self.range(p).filter(|&k| !drop(u, v, self.frame_of[k])) {
+                out.push(self, k);
+            }
+            out.offsets.push(out.frame_of.len() as u32);
+        }
+        out
+    }
+
+    /// The same pixels, no sample yet (`offsets` to be pushed per pixel).
+    fn empty(&self) -> Pool {
+        Pool {
             width: self.width,
             keys: self.keys.clone(),
             offsets: vec![0],
@@ -105,23 +125,19 @@ impl Pool {
             rgb: Vec::new(),
             precision: Vec::new(),
             censored: Vec::new(),
-        };
-        for p in 0..self.keys.len() {
-            for k in self.range(p) {
-                if keep(usize::from(self.frame_of[k])) {
-                    out.frame_of.push(self.frame_of[k]);
-                    out.rgb.push(self.rgb[k]);
-                    if let Some(&w) = self.precision.get(k) {
-                        out.precision.push(w);
-                    }
-                    if let Some(&c) = self.censored.get(k) {
-                        out.censored.push(c);
-                    }
-                }
-            }
-            out.offsets.push(out.frame_of.len() as u32);
         }
-        out
+    }
+
+    /// Append `from`'s sample `k`.
+    fn push(&mut self, from: &Pool, k: usize) {
+        self.frame_of.push(from.frame_of[k]);
+        self.rgb.push(from.rgb[k]);
+        if let Some(&w) = from.precision.get(k) {
+            self.precision.push(w);
+        }
+        if let Some(&c) = from.censored.get(k) {
+            self.censored.push(c);
+        }
     }
 
     fn range(&self, p: usize) -> Range<usize> {

@@ -28,7 +28,7 @@ use super::minimize::reflectance::solve_reflectance;
 use super::minimize::{
     solve_calibration, Control, Outcome, Recorder, Solution, Summary, Termination,
 };
-use super::observations::{smoothed, with_geometry, Observations, ShapeMaps};
+use super::observations::{retain_usable, smoothed, with_geometry, Observations, ShapeMaps};
 use super::options::{Estimate, FitOptions, Method, Options};
 use super::problem::{
     interior, BasisSet, CalibrationProblem, GlobalsNormal, RangePrior, ReflectanceProblem,
@@ -600,12 +600,10 @@ fn full(
     // The selection was made under the raw range normals (10-20 degrees off); the
     // observations unusable under the smoothed ones (mostly clamped past the terminator)
     // would pull the first round away.
-    let mut first = reselect(
-        &with_geometry(&before, &start_maps),
-        &lights_of(&before),
-        None,
-    )
-    .0;
+    // One way here: observations come back only under a fitted geometry. The smoothed map is
+    // not one, and what it alone admitted took the Mitsuba jar's two-basis fit (GGX and the
+    // coat) into another minimum (RMS 4.14 against 2.65, lamps 267 mm off against 111).
+    let mut first = retain_usable(&with_geometry(&before, &start_maps)).0;
     if options.shadows {
         let (lit, shadowed) = drop_shadowed(&first, &start_maps);
         tracing::info!(
