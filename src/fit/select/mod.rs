@@ -411,11 +411,13 @@ impl Run<'_, '_, '_> {
         };
         // A `full` winner's shape and lights, with the screen's bases, start the final fit:
         // its rounds then refine rather than repeat (`strategy::WarmStart`; the Mitsuba vase:
-        // 7 iterations instead of 12, the same RMS). Not under censoring: its re-targeting
-        // rounds cost the same either way, and warm they ended higher on the Mitsuba vase
-        // (3.399 against 3.078 cold).
+        // 7 iterations instead of 12, the same RMS). Under censoring too, since the re-targeting
+        // rounds re-select both ways: the small vase 13 -> 8 iterations (the final fit 9.5 ->
+        // 7.4 s, RMS 1.9770 -> 1.9768, lamps 0.06 -> 0.14 mm), the two-glaze 12 -> 9 (10.1 ->
+        // 8.4 s, lamps 1.28 -> 0.61 mm). (Before, warm ended higher on the Mitsuba vase, 3.399
+        // against 3.078 cold, which now chooses the coat and exclusion.)
         let warm = match &self.trials[winner].fitted.shape {
-            Some(shape) if spec.estimate == Estimate::Full && !spec.censored => Some(WarmStart {
+            Some(shape) if spec.estimate == Estimate::Full => Some(WarmStart {
                 range: shape.fitted.range.clone(),
                 calibration: Calibration {
                     falloff: spec.falloff,
