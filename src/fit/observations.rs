@@ -179,6 +179,25 @@ impl Observations {
         self.offsets[p] as usize..self.offsets[p + 1] as usize
     }
 
+    /// A copy without pixels or observations (frames, prior, pool and counts kept), for a filter
+    /// to push into.
+    pub fn emptied(&self) -> Observations {
+        Observations {
+            pixels: Vec::new(),
+            offsets: vec![0],
+            frame_of: Vec::new(),
+            rgb: Vec::new(),
+            weight: Vec::new(),
+            precision: Vec::new(),
+            censored: Vec::new(),
+            bound: Vec::new(),
+            frames: self.frames.clone(),
+            weight_prior: self.weight_prior.clone(),
+            pool: self.pool.clone(),
+            ..*self
+        }
+    }
+
     /// A copy with the pixels `p` where `keep_pixel(p)` and, of those, the samples `k` where
     /// `keep_sample(p, k)`; with `drop_empty`, a pixel left without a sample is dropped too
     /// (how many is returned), else kept with none. Counts are the caller's to update.
@@ -188,15 +207,7 @@ impl Observations {
         keep_sample: impl Fn(usize, usize) -> bool,
         drop_empty: bool,
     ) -> (Observations, usize) {
-        let mut out = self.clone();
-        out.pixels.clear();
-        out.offsets = vec![0];
-        out.frame_of.clear();
-        out.rgb.clear();
-        out.weight.clear();
-        out.precision.clear();
-        out.censored.clear();
-        out.bound.clear();
+        let mut out = self.emptied();
         let weighted = !self.weight.is_empty();
         let precise = !self.precision.is_empty();
         let censored = !self.censored.is_empty();

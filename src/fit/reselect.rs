@@ -262,15 +262,7 @@ fn assemble(
     let weighted = !obs.weight.is_empty() || back_censored;
     let precise = !obs.precision.is_empty();
     let censored = !obs.censored.is_empty();
-    let mut out = obs.clone();
-    out.pixels.clear();
-    out.offsets = vec![0];
-    out.frame_of.clear();
-    out.rgb.clear();
-    out.weight.clear();
-    out.precision.clear();
-    out.censored.clear();
-    out.bound.clear();
+    let mut out = obs.emptied();
     let mut emptied = 0;
     for (p, list) in sources.iter().enumerate() {
         if list.is_empty() {
