@@ -364,7 +364,7 @@ fn reflectance_only(
             outcome = budget_spent(solver, outcome.cost, &outcome);
             break;
         };
-        with_prior(&mut obs, options, &solution, &outcome);
+        with_prior(&mut obs, &solution.weights, options, &solution, &outcome);
         (solution, outcome) = reflectance_from(&obs, &solution.set, &stage, rec, control)?;
     }
     Ok(Fitted {
@@ -399,12 +399,13 @@ fn log_retarget(round: usize, outcome: &Outcome, targets: &Retarget) {
 }
 
 /// Give `obs` the specular weights' prior for the next round (`fit --weight-prior`,
-/// [`weight_prior`]), from the round that ended at `solution` with `outcome`: its noise is that
-/// round's mean squared residual. Set where the next round's observations are final, so the
-/// prior a fit reports is the one its last round solved with (and re-targeted its censored
-/// channels with).
+/// [`weight_prior`]), from the round that ended at `solution` with `outcome` (`weights`: its
+/// weights on `obs`' pixels, [`weights_on`]): its noise is that round's mean squared residual.
+/// Set where the next round's observations are final, so the prior a fit reports is the one its
+/// last round solved with (and re-targeted its censored channels with).
 fn with_prior(
     obs: &mut Observations,
+    weights: &[f64],
     options: &FitOptions,
     solution: &Solution,
     outcome: &Outcome,
@@ -413,7 +414,7 @@ fn with_prior(
         return;
     }
     let sigma2 = outcome.cost / outcome.residuals.max(1) as f64;
-    let built = weight_prior::build(obs, &solution.set, &solution.weights, sigma2);
+    let built = weight_prior::build(obs, &solution.set, weights, sigma2);
     if let Some(p) = &built {
         for b in &p.bases {
             tracing::info!(
@@ -427,6 +428,31 @@ fn with_prior(
         }
     }
     obs.weight_prior = built.map(Arc::new);
+}
+
+/// `weights` (`n` per pixel of `from`) on the pixels of `to`, by image position: a
+/// re-selection may drop a pixel, and the prior must not read the next pixel's weights (a
+/// pixel `from` lacks gets NaN, which the prior skips).
+fn weights_on(to: &Observations, from: &Observations, weights: &[f64], n: usize) -> Vec<f64> {
+    if to.pixels.len() == from.pixels.len() {
+        return weights.to_vec();
+    }
+    let mut out = vec![f64::NAN; to.pixel_count() * n];
+    let mut q = 0;
+    for (p, px) in to.pixels.iter().enumerate() {
+        // Both in row-major order, `to`'s a subset of `from`'s.
+        while q < from.pixels.len() && (from.pixels[q].v, from.pixels[q].u) < (px.v, px.u) {
+            q += 1;
+        }
+        if from
+            .pixels
+            .get(q)
+            .is_some_and(|f| (f.u, f.v) == (px.u, px.v))
+        {
+            out[p * n..(p + 1) * n].copy_from_slice(&weights[q * n..(q + 1) * n]);
+        }
+    }
+    out
 }
 
 /// The reflectance fit over `obs` with its lights and geometry, from the generic bases.
@@ -565,7 +591,8 @@ fn calibration(
         // The next problem computes its lights from the commanded ones (and starts at the
         // fitted calibration): its frames are the commanded, its targets the settled ones.
         next.frames.clone_from(&current.frames);
-        with_prior(&mut next, options, &solution, &outcome);
+        let weights = weights_on(&next, &relit, &solution.weights, solution.set.len());
+        with_prior(&mut next, &weights, options, &solution, &outcome);
         current = next;
     }
     Ok(Fitted {
@@ -803,7 +830,10 @@ fn full(
         last = last
             || ((dropped as f64) < LAST_ROUND_DROP * current.len() as f64 && settled)
             || round + 1 >= max_rounds;
-        with_prior(&mut next, options, &solution, &outcome);
+        if let Some(fitted) = &fitted_obs {
+            let weights = weights_on(&next, fitted, &solution.weights, solution.set.len());
+            with_prior(&mut next, &weights, options, &solution, &outcome);
+        }
         current = next;
         lights_of_current = calibration;
     }
@@ -849,4 +879,35 @@ fn full(
         rms_weighted: None,
         censoring,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fit::fixture::{sphere, SphereSpec};
+
+    /// A re-selection that drops a pixel: every other pixel still gets its own weights, the
+    /// dropped one's are nowhere, and a pixel the fit lacked gets NaN.
+    #[test]
+    fn weights_follow_their_pixels_across_a_dropped_pixel() {
+        let s = sphere(&SphereSpec::small(3));
+        let from = &s.observations;
+        let n = 2;
+        let weights: Vec<f64> = (0..from.pixel_count() * n).map(|i| i as f64).collect();
+        let gone = from.pixel_count() / 2;
+        let (to, _) = from.filtered(|p| p != gone, |_, _| true, true);
+        let on = weights_on(&to, from, &weights, n);
+        assert_eq!(on.len(), to.pixel_count() * n);
+        for (p, px) in to.pixels.iter().enumerate() {
+            let q = from
+                .pixels
+                .iter()
+                .position(|f| (f.u, f.v) == (px.u, px.v))
+                .expect("a pixel of the fit");
+            assert_eq!(on[p * n..(p + 1) * n], weights[q * n..(q + 1) * n], "pixel {p}");
+        }
+        let (lacking, _) = to.filtered(|_| true, |_, _| true, true);
+        let back = weights_on(from, &lacking, &on, n);
+        assert!(back[gone * n..(gone + 1) * n].iter().all(|w| w.is_nan()));
+    }
 }
