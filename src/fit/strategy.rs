@@ -904,7 +904,11 @@ mod tests {
                 .iter()
                 .position(|f| (f.u, f.v) == (px.u, px.v))
                 .expect("a pixel of the fit");
-            assert_eq!(on[p * n..(p + 1) * n], weights[q * n..(q + 1) * n], "pixel {p}");
+            assert_eq!(
+                on[p * n..(p + 1) * n],
+                weights[q * n..(q + 1) * n],
+                "pixel {p}"
+            );
         }
         let (lacking, _) = to.filtered(|_| true, |_, _| true, true);
         let back = weights_on(from, &lacking, &on, n);
