@@ -73,21 +73,14 @@ impl TruthCurve {
                     .ok_or_else(|| FitError::Data(format!("{}: no true light", f.file)))
             })
             .collect::<Result<_, _>>()?;
+        // The pixels' geometry alone: no frame, observation, prior or pool.
         let pixels = Observations {
-            width: pixels.width,
-            height: pixels.height,
             frames: Vec::new(),
             pixels: pixels.pixels.clone(),
             offsets: vec![0; pixels.pixels.len() + 1],
-            frame_of: Vec::new(),
-            rgb: Vec::new(),
-            weight: Vec::new(),
-            precision: Vec::new(),
-            censored: Vec::new(),
-            bound: Vec::new(),
             weight_prior: None,
             pool: None,
-            counts: pixels.counts,
+            ..pixels.emptied()
         };
         Ok(TruthCurve {
             truth,
